@@ -2,4 +2,42 @@
 
 from __future__ import annotations
 
+from torchrl_sileo.geometry import (
+    RotationAccumulator,
+    chordal_distance,
+    compose,
+    from_sphere,
+    geodesic_distance,
+    invert,
+    match_skills,
+    pairwise_geodesic_distance,
+    project_to_so,
+    random_rotation,
+    rotation_angles,
+    sphere_map,
+    task_distance,
+    to_sphere,
+    wahba,
+)
+from torchrl_sileo.objectives import GeodesicLoss
+
 __version__ = "0.1.0"
+
+__all__ = [
+    "GeodesicLoss",
+    "RotationAccumulator",
+    "chordal_distance",
+    "compose",
+    "from_sphere",
+    "geodesic_distance",
+    "invert",
+    "match_skills",
+    "pairwise_geodesic_distance",
+    "project_to_so",
+    "random_rotation",
+    "rotation_angles",
+    "sphere_map",
+    "task_distance",
+    "to_sphere",
+    "wahba",
+]
