@@ -11,7 +11,8 @@ def check_finite(x: torch.Tensor, name: str) -> None:
     """Raise ``ValueError`` naming ``name`` if ``x`` holds a nan or an inf."""
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}.")
-    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+    # a sum is finite when every term is (barring overflow, which the exact check below then rules out)
+    if x.is_floating_point() and not bool(torch.isfinite(x.sum())) and not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name} holds {bad} non-finite value(s) (nan or inf); shape {tuple(x.shape)}.")
 

@@ -216,51 +216,61 @@ class RotationAccumulator(nn.Module):
         if actions.numel() == 0:
             return
         actions = actions.long().to(self.B.device)
-        before = before.to(self.B)
-        after = after.to(self.B)
-        w = torch.ones_like(before[:, 0]) if weights is None else weights.to(self.B)
         counts = torch.bincount(actions, minlength=self.num_actions)
         order = torch.argsort(actions, stable=True)
         a_sorted = actions[order]
         starts = torch.cumsum(counts, 0) - counts
-        pos = torch.arange(actions.numel(), device=actions.device) - starts[a_sorted]
-        w_sorted = w[order]
+        pos_sorted = torch.arange(actions.numel(), device=actions.device) - starts[a_sorted]
+        pos = torch.empty_like(pos_sorted).index_copy_(0, order, pos_sorted)  # rank within its action
+        if weights is not None:
+            weights = weights.to(self.B)
         if self.forgetting < 1:
             lam = self.forgetting
-            later = counts[a_sorted] - 1 - pos
-            w_sorted = w_sorted * lam ** later.to(w_sorted)
+            later = (counts[actions] - 1 - pos).to(self.B)
+            decay_w = lam**later
+            weights = decay_w if weights is None else weights * decay_w
             decay = lam ** counts.to(self.B)
             self.B.mul_(decay[:, None, None])
             self.count.mul_(decay)
-        self.B.index_add_(
-            0, *self._grouped_outer(a_sorted, pos, counts, before[order], after[order] * w_sorted[:, None])
+        owner, contrib = self._grouped_outer(
+            actions, pos, counts, before.to(self.B), after.to(self.B), weights
         )
-        self.count.index_add_(0, a_sorted, w_sorted)
+        self.B.index_add_(0, owner, contrib)
+        self.count.index_add_(
+            0, actions, torch.ones_like(self.count[actions]) if weights is None else weights
+        )
 
     def _grouped_outer(
         self,
-        a_sorted: torch.Tensor,
+        actions: torch.Tensor,
         pos: torch.Tensor,
         counts: torch.Tensor,
         x: torch.Tensor,
         y: torch.Tensor,
+        weights: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-action sums of ``y x^T`` as chunks of ``length`` rows, padded with zeros, in one batched matmul.
+        """Per-action sums of ``w y x^T``, as one batched matmul over padded chunks of ``length`` rows.
 
-        The chunk length is the largest count when counts are balanced (one chunk per action) and twice the mean
-        count otherwise, so the padding never more than triples the rows.
+        Each padded slot gathers its row (padding slots gather row 0 with weight 0). The chunk length is the
+        largest count when counts are balanced (one chunk per action) and twice the mean count otherwise, so
+        padding at most triples the rows.
         """
-        used = counts > 0
-        mean = -(-a_sorted.numel() // int(used.sum()))
+        used = int((counts > 0).sum())
+        mean = -(-actions.numel() // used)
         length = max(1, min(int(counts.max()), 2 * mean))
         chunks = -(-counts // length)
         first_chunk = torch.cumsum(chunks, 0) - chunks
-        chunk = first_chunk[a_sorted] + pos // length
+        slot = (first_chunk[actions] + pos // length) * length + pos % length
         num_chunks = int(chunks.sum())
-        px = x.new_zeros(num_chunks, length, self.n)
-        py = x.new_zeros(num_chunks, length, self.n)
-        px[chunk, pos % length] = x
-        py[chunk, pos % length] = y
+        rows = num_chunks * length
+        source = torch.zeros(rows, dtype=torch.long, device=x.device).index_copy_(
+            0, slot, torch.arange(actions.numel(), device=x.device)
+        )
+        slot_weight = torch.zeros(rows, 1, dtype=x.dtype, device=x.device).index_copy_(
+            0, slot, torch.ones_like(x[:, :1]) if weights is None else weights[:, None]
+        )
+        px = torch.index_select(x, 0, source).view(num_chunks, length, self.n)
+        py = torch.index_select(y, 0, source).mul_(slot_weight).view(num_chunks, length, self.n)
         owner = torch.repeat_interleave(torch.arange(self.num_actions, device=counts.device), chunks)
         return owner, py.mT @ px
 
