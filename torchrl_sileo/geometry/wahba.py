@@ -189,7 +189,8 @@ class RotationAccumulator(nn.Module):
 
     def _check_actions(self, actions: torch.Tensor, name: str = "actions") -> None:
         if not isinstance(actions, torch.Tensor) or actions.dtype not in (torch.int32, torch.int64):
-            raise ValueError(f"{name} must be an integer tensor of action indices.")
+            got = actions.dtype if isinstance(actions, torch.Tensor) else type(actions).__name__
+            raise ValueError(f"{name} must be an integer tensor of action indices, got {got}.")
         if actions.numel() and (int(actions.min()) < 0 or int(actions.max()) >= self.num_actions):
             raise ValueError(
                 f"{name} must lie in [0, {self.num_actions}), got values in "
