@@ -20,12 +20,17 @@ from torchrl_sileo.geometry import (
     wahba,
 )
 from torchrl_sileo.objectives import GeodesicLoss
+from torchrl_sileo.planners import DiscreteMPPIPlanner
+from torchrl_sileo.world_model import ImaginedSkillEnv, RotationWorldModel
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "DiscreteMPPIPlanner",
     "GeodesicLoss",
+    "ImaginedSkillEnv",
     "RotationAccumulator",
+    "RotationWorldModel",
     "chordal_distance",
     "compose",
     "from_sphere",

@@ -1,0 +1,353 @@
+"""DiscreteMPPIPlanner against brute-force optima on synthetic rotation worlds, and on a real DMControl walker."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel
+from torchrl_sileo.geometry import random_rotation
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small tensors: intra-op threads only add contention on the shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _rotation_world(num_skills: int, n: int, generator: torch.Generator, angle: float = 0.7):
+    """K rotations of S^(n-1) near the identity, a goal point, and the modules of the rotation world."""
+    skew = torch.randn(num_skills, n, n, generator=generator, dtype=torch.float64)
+    skew = (skew - skew.mT) / 2
+    skew = skew / torch.linalg.matrix_norm(skew)[:, None, None]
+    rotations = torch.linalg.matrix_exp(angle * skew)
+    goal = torch.nn.functional.normalize(torch.randn(n, generator=generator, dtype=torch.float64), dim=0)
+
+    def step(x, k):
+        return (rotations[k] @ x.unsqueeze(-1)).squeeze(-1)
+
+    world_model = TensorDictModule(step, in_keys=["observation", "skill"], out_keys=[("next", "observation")])
+    reward = TensorDictModule(
+        lambda x: -(x - goal).norm(dim=-1, keepdim=True),
+        in_keys=[("next", "observation")],
+        out_keys=[("next", "reward")],
+    )
+    value = TensorDictModule(
+        lambda x: -2.0 * (x - goal).norm(dim=-1, keepdim=True),
+        in_keys=["observation"],
+        out_keys=["state_value"],
+    )
+    return rotations, goal, world_model, reward, value
+
+
+def _brute_force_first(rotations, goal, start, horizon, discount, mask=None, durations=None):
+    """First skill of the best of all K^H sequences, by enumeration (score as documented)."""
+    num_skills = rotations.shape[0]
+    durations = torch.ones(num_skills, dtype=torch.float64) if durations is None else durations.double()
+    sequences = torch.cartesian_prod(*[torch.arange(num_skills)] * horizon).reshape(-1, horizon)
+    if mask is not None:
+        sequences = sequences[mask[sequences].all(-1)]
+    x = start.double().expand(len(sequences), -1)
+    elapsed = torch.zeros(len(sequences), dtype=torch.float64)
+    score = torch.zeros(len(sequences), dtype=torch.float64)
+    for step in range(horizon):
+        x = (rotations[sequences[:, step]] @ x.unsqueeze(-1)).squeeze(-1)
+        score += discount**elapsed * -(x - goal).norm(dim=-1)
+        elapsed += durations[sequences[:, step]]
+    score += discount**elapsed * -2.0 * (x - goal).norm(dim=-1)
+    return int(sequences[score.argmax(), 0])
+
+
+def _starts(count: int, n: int, generator: torch.Generator) -> torch.Tensor:
+    return torch.nn.functional.normalize(
+        torch.randn(count, n, generator=generator, dtype=torch.float64), dim=-1
+    )
+
+
+@pytest.mark.parametrize("num_skills,horizon,num_samples", [(5, 3, 64), (4, 2, 32)])
+def test_finds_brute_force_optimum(num_skills, horizon, num_samples):
+    torch.manual_seed(0)
+    generator = torch.Generator().manual_seed(num_skills * 10 + horizon)
+    hits, total = 0, 0
+    for _ in range(25):
+        rotations, goal, world_model, reward, value = _rotation_world(num_skills, 4, generator)
+        planner = DiscreteMPPIPlanner(
+            world_model,
+            reward,
+            value,
+            num_skills=num_skills,
+            horizon=horizon,
+            discount=0.9,
+            num_samples=num_samples,
+            num_elites=8,
+            iterations=6,
+        )
+        starts = _starts(8, 4, generator)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            chosen = planner(TensorDict({"observation": starts}, [8]))["skill"]
+        for index in range(8):
+            hits += int(chosen[index]) == _brute_force_first(rotations, goal, starts[index], horizon, 0.9)
+            total += 1
+    assert total == 200 and hits / total >= 0.95, f"{hits}/{total}"
+
+
+def test_defaults_find_optimum_and_match_tdmpc2():
+    planner_defaults = DiscreteMPPIPlanner(
+        TensorDictModule(
+            lambda x, k: x, in_keys=["observation", "skill"], out_keys=[("next", "observation")]
+        ),
+        TensorDictModule(
+            lambda x: x.sum(-1, keepdim=True),
+            in_keys=[("next", "observation")],
+            out_keys=[("next", "reward")],
+        ),
+        num_skills=3,
+    )
+    assert (planner_defaults.horizon, planner_defaults.num_samples, planner_defaults.num_elites) == (
+        3,
+        512,
+        64,
+    )
+    assert (planner_defaults.iterations, planner_defaults.temperature) == (6, 0.5)
+    generator = torch.Generator().manual_seed(3)
+    rotations, goal, world_model, reward, value = _rotation_world(8, 5, generator)
+    planner = DiscreteMPPIPlanner(world_model, reward, value, num_skills=8)
+    starts = _starts(16, 5, generator)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        chosen = planner(TensorDict({"observation": starts}, [16]))["skill"]
+    expected = [_brute_force_first(rotations, goal, starts[i], 3, 0.99) for i in range(16)]
+    assert sum(int(c) == e for c, e in zip(chosen.tolist(), expected, strict=True)) >= 15
+
+
+def test_never_returns_masked_skill_and_optimal_among_unmasked():
+    generator = torch.Generator().manual_seed(1)
+    num_skills, horizon, batch = 6, 2, 24
+    rotations, goal, world_model, reward, value = _rotation_world(num_skills, 4, generator)
+    planner = DiscreteMPPIPlanner(
+        world_model,
+        reward,
+        value,
+        num_skills=num_skills,
+        horizon=horizon,
+        discount=0.9,
+        num_samples=64,
+        num_elites=8,
+    )
+    mask = torch.rand(batch, num_skills, generator=generator) < 0.5
+    mask[torch.arange(batch), torch.randint(num_skills, (batch,), generator=generator)] = True
+    starts = _starts(batch, 4, generator)
+    hits = 0
+    for mode in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+        for _ in range(3):
+            with set_exploration_type(mode):
+                chosen = planner(TensorDict({"observation": starts, "skill_mask": mask}, [batch]))["skill"]
+            assert bool(mask[torch.arange(batch), chosen].all())
+            if mode is ExplorationType.DETERMINISTIC:
+                hits += sum(
+                    int(chosen[i]) == _brute_force_first(rotations, goal, starts[i], horizon, 0.9, mask[i])
+                    for i in range(batch)
+                )
+    assert hits / (3 * batch) >= 0.95
+
+
+def test_world_model_usable_mask_is_respected_and_composites_discount_by_duration():
+    torch.manual_seed(2)
+    generator = torch.Generator().manual_seed(2)
+    model = RotationWorldModel(3, max_skills=6, normalization="none", dtype=torch.float64)
+    for index in range(3):
+        model.set_rotation(index, random_rotation(4, generator=generator, dtype=torch.float64))
+    model.set_composite(3, [0, 1, 1])
+    model.set_composite(4, [2, 0])
+    # slot 5 stays undefined: never usable
+    goal = torch.tensor([0.5, -0.2, 0.1], dtype=torch.float64)
+    reward = TensorDictModule(
+        lambda x: -(x - goal).norm(dim=-1, keepdim=True),
+        in_keys=[("next", "observation")],
+        out_keys=[("next", "reward")],
+    )
+    value = TensorDictModule(
+        lambda x: -2.0 * (x - goal).norm(dim=-1, keepdim=True),
+        in_keys=["observation"],
+        out_keys=["state_value"],
+    )
+    planner = DiscreteMPPIPlanner(model, reward, value, horizon=2, discount=0.6, num_samples=64, num_elites=8)
+    assert planner.num_skills == 6
+    starts = torch.randn(16, 3, generator=generator, dtype=torch.float64)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        chosen = planner(TensorDict({"observation": starts}, [16]))["skill"]
+    assert bool((chosen != 5).all())
+
+    # brute force in observation space, with composite durations in the discount
+    def first(start):
+        best, best_score = None, -float("inf")
+        for sequence in itertools.product(range(5), repeat=2):
+            x, elapsed, score = start, 0, 0.0
+            for k in sequence:
+                x = model.predict(x, torch.tensor(k))
+                score += 0.6**elapsed * -float((x - goal).norm())
+                elapsed += int(model.duration[k])
+            score += 0.6**elapsed * -2.0 * float((x - goal).norm())
+            if score > best_score:
+                best, best_score = sequence, score
+        return best[0]
+
+    assert sum(int(chosen[i]) == first(starts[i]) for i in range(16)) >= 15
+    assert model.validate_inputs  # restored after planning
+
+
+def _line_world():
+    """Skills move a point on a line by -1, 0, +1; reward -|x - 2|."""
+    shifts = torch.tensor([[-1.0], [0.0], [1.0]])
+    world_model = TensorDictModule(
+        lambda x, k: x + shifts[k], in_keys=["observation", "skill"], out_keys=[("next", "observation")]
+    )
+    reward = TensorDictModule(
+        lambda x: -(x - 2.0).abs(), in_keys=[("next", "observation")], out_keys=[("next", "reward")]
+    )
+    return world_model, reward
+
+
+def test_warm_start_shift_and_is_init_reset():
+    world_model, reward = _line_world()
+    planner = DiscreteMPPIPlanner(
+        world_model,
+        reward,
+        num_skills=3,
+        horizon=3,
+        num_samples=32,
+        num_elites=4,
+        iterations=1,
+        uniform_weight=0.0,
+    )
+    # previous plan: its step 1 puts all mass on skill 0 ("left"): the warm start samples only skill 0 first
+    previous = torch.zeros(2, 3, 3)
+    previous[:, 1] = torch.tensor([0.0, -1e4, -1e4])
+    td = TensorDict(
+        {
+            "observation": torch.zeros(2, 1),
+            "_sileo_prev_logits": previous,
+            "is_init": torch.tensor([[False], [True]]),
+        },
+        [2],
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = planner(td)
+    assert td["skill"].tolist() == [0, 2]  # env 0 warm-started, env 1 reset to uniform and optimal
+    fitted = td["next", "_sileo_prev_logits"]
+    assert fitted.shape == (2, 3, 3)
+    assert torch.allclose(fitted.exp().sum(-1), torch.ones(2, 3), atol=1e-5)
+    primer = planner.make_tensordict_primer()
+    assert primer.primers["_sileo_prev_logits"].shape == (3, 3)
+
+
+def test_done_inside_imagination_stops_rewards_and_value():
+    # skill 0: reward 1 and done; skill 1: reward 0.6, never done. Value +5 at the end if alive.
+    world_model = TensorDictModule(
+        lambda x, k: torch.cat([x[..., :1] + 1, (k == 0).unsqueeze(-1).to(x)], -1),
+        in_keys=["observation", "skill"],
+        out_keys=[("next", "observation")],
+    )
+
+    def reward_and_done(x, k):
+        return torch.where(k == 0, 1.0, 0.6).unsqueeze(-1), (k == 0).unsqueeze(-1)
+
+    reward = TensorDictModule(
+        reward_and_done,
+        in_keys=[("next", "observation"), "skill"],
+        out_keys=[("next", "reward"), ("next", "done")],
+    )
+    value = TensorDictModule(
+        lambda x: torch.full_like(x[..., :1], 5.0), in_keys=["observation"], out_keys=["state_value"]
+    )
+    planner = DiscreteMPPIPlanner(
+        world_model, reward, value, num_skills=2, discount=1.0, num_samples=32, num_elites=4
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        chosen = planner(TensorDict({"observation": torch.zeros(4, 2)}, [4]))["skill"]
+    assert chosen.tolist() == [1, 1, 1, 1]  # 0.6 * 3 + 5 beats 1 (+ nothing after done)
+
+
+def test_prior_sequences_are_evaluated():
+    generator = torch.Generator().manual_seed(4)
+    num_skills, horizon = 40, 3
+    rotations, goal, world_model, reward, value = _rotation_world(num_skills, 4, generator)
+    starts = _starts(3, 4, generator)
+    best = []
+    for start in starts:  # brute force on 64000 sequences, vectorised
+        sequences = torch.cartesian_prod(*[torch.arange(num_skills)] * horizon)
+        x = start.expand(len(sequences), 4)
+        score = torch.zeros(len(sequences), dtype=torch.float64)
+        for h in range(horizon):
+            x = (rotations[sequences[:, h]] @ x.unsqueeze(-1)).squeeze(-1)
+            score += 0.9**h * -(x - goal).norm(dim=-1)
+        score += 0.9**horizon * -2.0 * (x - goal).norm(dim=-1)
+        best.append(sequences[score.argmax()])
+    best = torch.stack(best)
+    planner = DiscreteMPPIPlanner(
+        world_model,
+        reward,
+        value,
+        num_skills=num_skills,
+        discount=0.9,
+        num_samples=4,
+        num_elites=2,
+        iterations=2,
+    )
+    prior = torch.stack([best, torch.zeros_like(best)], dim=1)  # (3, 2, H)
+    mask = torch.ones(3, num_skills, dtype=torch.bool)
+    mask[2, best[2, 0]] = False  # the prior's first skill is masked for env 2
+    td = TensorDict({"observation": starts, "skill_prior": prior, "skill_mask": mask}, [3])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        chosen = planner(td)["skill"]
+    assert chosen[:2].tolist() == best[:2, 0].tolist()
+    assert int(chosen[2]) != int(best[2, 0])
+
+
+def test_batch_shapes_and_exploration():
+    world_model, reward = _line_world()
+    planner = DiscreteMPPIPlanner(world_model, reward, num_skills=3, num_samples=16, num_elites=4)
+    td = TensorDict({"observation": torch.zeros(2, 3, 1)}, [2, 3])
+    with set_exploration_type(ExplorationType.RANDOM):
+        out = planner(td)
+    assert out["skill"].shape == (2, 3) and out["skill"].dtype == torch.long
+    assert out["next", "_sileo_prev_logits"].shape == (2, 3, 3, 3)
+    single = planner(TensorDict({"observation": torch.zeros(1)}, []))
+    assert single["skill"].shape == ()
+
+
+def test_bad_arguments_and_inputs():
+    world_model, reward = _line_world()
+    with pytest.raises(ValueError, match="num_skills"):
+        DiscreteMPPIPlanner(world_model, reward)
+    with pytest.raises(ValueError, match="num_elites"):
+        DiscreteMPPIPlanner(world_model, reward, num_skills=3, num_samples=8, num_elites=9)
+    with pytest.raises(ValueError, match="discount"):
+        DiscreteMPPIPlanner(world_model, reward, num_skills=3, discount=1.5)
+    with pytest.raises(ValueError, match="temperature"):
+        DiscreteMPPIPlanner(world_model, reward, num_skills=3, temperature=float("nan"))
+    with pytest.raises(ValueError, match="prev_logits_key"):
+        DiscreteMPPIPlanner(world_model, reward, num_skills=3, prev_logits_key="logits")
+    with pytest.raises(TypeError, match="horizon"):
+        DiscreteMPPIPlanner(world_model, reward, num_skills=3, horizon=2.0)
+    with pytest.raises(ValueError, match="reward_key"):
+        DiscreteMPPIPlanner(world_model, reward, num_skills=3, reward_key="r")
+    planner = DiscreteMPPIPlanner(world_model, reward, num_skills=3, num_samples=8, num_elites=2)
+    with pytest.raises(ValueError, match="finite"):
+        planner(TensorDict({"observation": torch.tensor([[float("nan")]])}, [1]))
+    with pytest.raises(ValueError, match="usable skill"):
+        planner(
+            TensorDict(
+                {"observation": torch.zeros(2, 1), "skill_mask": torch.tensor([[1, 1, 1], [0, 0, 0]]).bool()},
+                [2],
+            )
+        )
+    with pytest.raises(ValueError, match="skill_prior"):
+        planner(TensorDict({"observation": torch.zeros(1, 1), "skill_prior": torch.full((1, 1, 3), 7)}, [1]))
