@@ -1,0 +1,323 @@
+"""RotationWorldModel against planted rotations, chained predictions and its own state; ImaginedSkillEnv specs."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel
+from torchrl_sileo.geometry import geodesic_distance, random_rotation
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small tensors: intra-op threads only add contention on the shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _observations(count: int, dim: int, generator: torch.Generator, dtype=torch.float32) -> torch.Tensor:
+    """DMControl-like observations: some coordinates of order 1, some "velocities" of order 10."""
+    scale = torch.ones(dim, dtype=dtype)
+    scale[dim // 2 :] = 10.0
+    return torch.randn(count, dim, generator=generator, dtype=dtype) * scale + 0.5
+
+
+def _planted(
+    dim: int, num_skills: int, generator: torch.Generator, dtype=torch.float32, device="cpu", **kwargs
+):
+    """A model whose first ``num_skills`` slots hold Haar-random rotations, normalisation fitted on data."""
+    model = RotationWorldModel(
+        dim, max_skills=num_skills + 3, normalization="fixed", dtype=dtype, device=device, **kwargs
+    )
+    model.fit_normalization(_observations(512, dim, generator, dtype).to(device))
+    for index in range(num_skills):
+        model.set_rotation(index, random_rotation(dim + 1, generator=generator, dtype=dtype).to(device))
+    return model
+
+
+def _transitions(truth: RotationWorldModel, skills: torch.Tensor, generator: torch.Generator) -> TensorDict:
+    before = _observations(len(skills), truth.observation_dim, generator, truth.rotations.dtype).to(
+        skills.device
+    )
+    after = truth.predict(before, skills)
+    return TensorDict({"observation": before, "skill": skills, ("next", "observation"): after}, [len(skills)])
+
+
+def _snapshot(model: RotationWorldModel) -> dict[str, torch.Tensor]:
+    return {key: value.clone() for key, value in model.state_dict().items()}
+
+
+def _assert_same_state(model: RotationWorldModel, snapshot: dict[str, torch.Tensor]) -> None:
+    state = model.state_dict()
+    assert state.keys() == snapshot.keys()
+    for key, value in snapshot.items():
+        assert torch.equal(state[key], value), key
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 2e-3), (torch.float64, 1e-8)])
+@pytest.mark.parametrize("sphere", ["stereographic", "geodesic"])
+def test_recovers_planted_rotations(device, dtype, tol, sphere):
+    generator = torch.Generator().manual_seed(0)
+    dim, num_skills = 8, 3
+    truth = _planted(dim, num_skills, generator, dtype, device, sphere_map=sphere)
+    learner = RotationWorldModel(
+        dim,
+        max_skills=num_skills + 3,
+        normalization="fixed",
+        sphere_map=sphere,
+        resolve_every=40,
+        dtype=dtype,
+        device=device,
+    )
+    learner.fit_normalization(torch.stack([truth.loc - truth.scale, truth.loc + truth.scale]))
+    torch.testing.assert_close(learner.scale, truth.scale * 2**0.5)
+    learner.scale.copy_(truth.scale)
+    for _ in range(8):
+        skills = torch.randint(num_skills, (32,), generator=generator).to(device)
+        learner.observe(_transitions(truth, skills, generator))
+    assert learner.usable_mask[:num_skills].all() and not learner.usable_mask[num_skills:].any()
+    distance = geodesic_distance(learner.rotations[:num_skills], truth.rotations[:num_skills])
+    assert float(distance.max()) < tol
+    assert learner.rotations.dtype == dtype and learner.rotations.device.type == device
+
+
+def test_uniqueness_needs_enough_transitions_and_gates_usability():
+    generator = torch.Generator().manual_seed(1)
+    dim = 5
+    truth = _planted(dim, 1, generator)
+    for allow in (False, True):
+        model = RotationWorldModel(dim, max_skills=2, normalization="fixed", allow_non_unique=allow)
+        model.load_state_dict({**model.state_dict(), "loc": truth.loc, "scale": truth.scale})
+        model.observe(
+            _transitions(truth, torch.zeros(3, dtype=torch.long), generator)
+        )  # 3 < d: rank deficient
+        model.solve()
+        assert bool(model.defined[0]) and not bool(model.unique[0])
+        assert bool(model.usable_mask[0]) == allow
+        td = TensorDict({"observation": torch.zeros(2, dim), "skill": torch.zeros(2, dtype=torch.long)}, [2])
+        if not allow:
+            with pytest.raises(ValueError, match="not usable"):
+                model(td)
+        model.observe(_transitions(truth, torch.zeros(12, dtype=torch.long), generator))
+        model.solve([0])
+        assert bool(model.unique[0]) and bool(model.usable_mask[0])
+        assert float(geodesic_distance(model.rotations[0], truth.rotations[0])) < 2e-3
+
+
+def test_resolve_schedule_and_on_demand():
+    generator = torch.Generator().manual_seed(2)
+    truth = _planted(4, 2, generator)
+    model = RotationWorldModel(4, max_skills=2, normalization="fixed", resolve_every=10)
+    model.load_state_dict({**model.state_dict(), "loc": truth.loc, "scale": truth.scale})
+    model.observe(_transitions(truth, torch.tensor([0] * 9 + [1] * 3), generator))
+    assert model.defined.tolist() == [False, False] and model.pending.tolist() == [9, 3]
+    model.observe(_transitions(truth, torch.tensor([0]), generator))
+    assert model.defined.tolist() == [True, False] and model.pending.tolist() == [0, 3]
+    on_demand = RotationWorldModel(4, max_skills=2, normalization="fixed")
+    on_demand.load_state_dict({**on_demand.state_dict(), "loc": truth.loc, "scale": truth.scale})
+    on_demand.observe(_transitions(truth, torch.tensor([1] * 30), generator))
+    assert not on_demand.defined.any()
+    on_demand.solve()
+    assert on_demand.usable_mask.tolist() == [False, True]
+
+
+def test_forgetting_tracks_a_changed_skill():
+    generator = torch.Generator().manual_seed(3)
+    old, new = _planted(4, 1, generator), _planted(4, 1, generator)
+    new.load_state_dict({**new.state_dict(), "loc": old.loc, "scale": old.scale})
+    distances = {}
+    for forgetting in (1.0, 0.9):
+        model = RotationWorldModel(4, max_skills=1, normalization="fixed", forgetting=forgetting)
+        model.load_state_dict({**model.state_dict(), "loc": old.loc, "scale": old.scale})
+        model.observe(_transitions(old, torch.zeros(200, dtype=torch.long), generator))
+        model.observe(_transitions(new, torch.zeros(200, dtype=torch.long), generator))
+        model.solve()
+        distances[forgetting] = float(geodesic_distance(model.rotations[0], new.rotations[0]))
+    assert distances[0.9] < 1e-3 < distances[1.0]
+
+
+def test_composites_equal_chained_primitives_and_follow_them():
+    generator = torch.Generator().manual_seed(4)
+    model = _planted(6, 3, generator, dtype=torch.float64)
+    model.set_composite(3, [0, 1, 2])
+    model.set_composite(4, [3, 0])  # a composite of a composite: 0, 1, 2, 0
+    assert model.duration.tolist() == [1, 1, 1, 3, 4, 1]
+    assert model.is_composite.tolist() == [False, False, False, True, True, False]
+    x = _observations(16, 6, generator, torch.float64)
+
+    def chain(x, skills):
+        for skill in skills:
+            x = model.predict(x, torch.full((len(x),), skill))
+        return x
+
+    td = TensorDict({"observation": x, "skill": torch.full((16,), 4)}, [16])
+    torch.testing.assert_close(model(td)["next", "observation"], chain(x, [0, 1, 2, 0]), rtol=1e-9, atol=1e-9)
+    # re-solving a primitive refreshes the composites built on it
+    other = _planted(6, 1, generator, dtype=torch.float64)
+    other.load_state_dict({**other.state_dict(), "loc": model.loc, "scale": model.scale})
+    model.observe(_transitions(other, torch.zeros(40, dtype=torch.long), generator))
+    model.solve([0])
+    torch.testing.assert_close(model.rotations[0], other.rotations[0], rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(
+        model.predict(x, torch.full((16,), 3)), chain(x, [0, 1, 2]), rtol=1e-9, atol=1e-9
+    )
+    # resetting a primitive makes its composites undefined
+    model.reset_skills([1])
+    assert model.usable_mask.tolist() == [True, False, True, False, False, False]
+
+
+def test_state_dict_round_trip():
+    generator = torch.Generator().manual_seed(5)
+    truth = _planted(5, 2, generator)
+    kwargs = {"normalization": "running", "forgetting": 0.99, "resolve_every": 16, "max_skills": 4}
+    model = RotationWorldModel(5, **kwargs)
+    model.observe(_transitions(truth, torch.randint(2, (40,), generator=generator), generator))
+    model.set_composite(2, [0, 1])
+    clone = RotationWorldModel(5, **kwargs)
+    clone.load_state_dict(model.state_dict())
+    _assert_same_state(clone, _snapshot(model))
+    batch = _transitions(truth, torch.randint(2, (24,), generator=generator), generator)
+    model.observe(batch.clone())
+    clone.observe(batch.clone())
+    model.solve()
+    clone.solve()
+    _assert_same_state(clone, _snapshot(model))
+    td = TensorDict({"observation": batch["observation"], "skill": torch.full((24,), 2)}, [24])
+    torch.testing.assert_close(
+        model(td.clone())["next", "observation"], clone(td.clone())["next", "observation"]
+    )
+    assert {"accumulator.B", "accumulator.count", "rotations", "loc", "scale", "stat_m2", "composite"} <= set(
+        model.state_dict()
+    )
+
+
+def test_bad_input_raises_and_changes_nothing():
+    generator = torch.Generator().manual_seed(6)
+    model = _planted(4, 2, generator, resolve_every=4)
+    model.set_composite(2, [0, 1])
+    model.observe(_transitions(model, torch.tensor([0, 1, 1]), generator))
+    snapshot = _snapshot(model)
+    good = _transitions(model, torch.tensor([0, 1]), generator)
+    nan = good["observation"].clone()
+    nan[0, 1] = float("nan")
+    bad_observe = {
+        "must have shape": good.clone()
+        .set("observation", torch.zeros(2, 5))
+        .set(("next", "observation"), torch.zeros(2, 5)),
+        "shape of": good.clone().set(("next", "observation"), torch.zeros(2, 1, 4)),
+        r"in \[0, 5\)": good.clone().set("skill", torch.tensor([0, 5])),
+        "not primitive": good.clone().set("skill", torch.tensor([2, 0])),
+        "'observation'.*finite": good.clone().set("observation", nan),
+        r"\('next', 'observation'\).*finite": good.clone().set(("next", "observation"), nan),
+        "batch shape": TensorDict(
+            {
+                "observation": good["observation"],
+                "skill": torch.tensor([0, 1, 1]),
+                "next": good["next"].to_dict(),
+            },
+            [],
+        ),
+        "integer": good.clone().set("skill", torch.tensor([0.0, 1.0])),
+    }
+    for message, td in bad_observe.items():
+        with pytest.raises(ValueError, match=message):
+            model.observe(td)
+        _assert_same_state(model, snapshot)
+    bad_forward = {
+        "must have shape": TensorDict({"observation": torch.zeros(2, 3), "skill": torch.tensor([0, 1])}, [2]),
+        r"in \[0, 5\)": TensorDict({"observation": torch.zeros(2, 4), "skill": torch.tensor([-1, 1])}, [2]),
+        "not usable": TensorDict({"observation": torch.zeros(2, 4), "skill": torch.tensor([3, 1])}, [2]),
+        "finite": TensorDict({"observation": nan, "skill": torch.tensor([0, 1])}, [2]),
+    }
+    for message, td in bad_forward.items():
+        with pytest.raises(ValueError, match=message):
+            model(td)
+        _assert_same_state(model, snapshot)
+    for call, message in [
+        (lambda: model.set_composite(4, [0, 3]), "undefined"),
+        (lambda: model.set_composite(4, [4, 0]), "own index"),
+        (lambda: model.set_composite(4, [0]), "at least 2"),
+        (lambda: model.set_rotation(0, 2 * torch.eye(5)), "SO"),
+        (lambda: model.set_rotation(2, torch.eye(5)), "composite"),
+        (lambda: model.fit_normalization(torch.zeros(1, 4)), "at least 2"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            call()
+        _assert_same_state(model, snapshot)
+    with pytest.raises(ValueError, match="normalization"):
+        RotationWorldModel(4, 2, normalization="minmax")
+    with pytest.raises(ValueError, match="sphere_map"):
+        RotationWorldModel(4, 2, sphere_map="mercator")
+    with pytest.raises(ValueError, match="forgetting"):
+        RotationWorldModel(4, 2, forgetting=0.0)
+
+
+def test_prediction_error_one_and_k_step_skip_done_windows():
+    generator = torch.Generator().manual_seed(7)
+    model = _planted(4, 2, generator)
+    skills = torch.randint(2, (2, 10), generator=generator)
+
+    def segment(start, steps):
+        states = [start]
+        for step in steps.unbind(-1):
+            states.append(model.predict(states[-1], step))
+        return torch.stack(states, 1)
+
+    # two episodes of 5 steps each, the second starting far away; done on the last step of the first
+    first = segment(_observations(2, 4, generator), skills[:, :5])
+    second = segment(_observations(2, 4, generator) + 50.0, skills[:, 5:])
+    done = torch.zeros(2, 10, 1, dtype=torch.bool)
+    done[:, 4] = True
+    trajectory = TensorDict(
+        {
+            "observation": torch.cat([first[:, :-1], second[:, :-1]], 1),
+            "skill": skills,
+            ("next", "observation"): torch.cat([first[:, 1:], second[:, 1:]], 1),
+            ("next", "done"): done,
+        },
+        [2, 10],
+    )
+    metrics = model.prediction_metrics(trajectory, horizons=(1, 3))
+    assert set(metrics) == {"prediction_error/1_step", "prediction_error/3_step"}
+    assert metrics["prediction_error/1_step"] < 1e-3 and metrics["prediction_error/3_step"] < 1e-3
+    del trajectory["next", "done"]
+    assert float(model.prediction_error(trajectory, 1)) < 1e-3
+    assert float(model.prediction_error(trajectory, 3)) > 1.0  # now windows cross the episode boundary
+    noisy = trajectory.clone()
+    noisy["next", "observation"] = noisy["next", "observation"] + 0.1
+    assert 0.1 < float(model.prediction_error(noisy, 1)) < 0.3  # |0.1 * ones(4)| = 0.2
+
+
+def test_imagined_env_specs_and_rollout():
+    generator = torch.Generator().manual_seed(8)
+    model = _planted(4, 2, generator)
+    model.set_composite(3, [0, 1])  # slot 2 stays undefined
+    reward = TensorDictModule(
+        lambda x: -x.norm(dim=-1, keepdim=True),
+        in_keys=[("next", "observation")],
+        out_keys=[("next", "reward")],
+    )
+    done = TensorDictModule(
+        lambda x: x.norm(dim=-1, keepdim=True) > 1e6,
+        in_keys=[("next", "observation")],
+        out_keys=[("next", "done")],
+    )
+    env = ImaginedSkillEnv(model, reward, done_module=done, batch_size=[3])
+    check_env_specs(env)
+    start = TensorDict({"observation": _observations(3, 4, generator)}, [3])
+    rollout = env.rollout(6, tensordict=start, auto_reset=False)
+    assert rollout.shape == (3, 6)
+    assert not bool((rollout["skill"] == 2).any()) and not bool((rollout["skill"] == 4).any())
+    expected = model.predict(rollout["observation"], rollout["skill"])
+    torch.testing.assert_close(rollout["next", "observation"], expected)
+    torch.testing.assert_close(rollout["next", "reward"], -expected.norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(rollout["observation"][:, 1:], rollout["next", "observation"][:, :-1])
