@@ -8,6 +8,18 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.data import Categorical
+from torchrl.envs import (
+    CatTensors,
+    Compose,
+    DoubleToFloat,
+    InitTracker,
+    StepCounter,
+    Transform,
+    TransformedEnv,
+)
+from torchrl.envs.libs.dm_control import DMControlEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel
@@ -351,3 +363,100 @@ def test_bad_arguments_and_inputs():
         )
     with pytest.raises(ValueError, match="skill_prior"):
         planner(TensorDict({"observation": torch.zeros(1, 1), "skill_prior": torch.full((1, 1, 3), 7)}, [1]))
+
+
+class _SkillToAction(Transform):
+    """Minimal skill-to-action transform: the env's action becomes a skill index into a fixed action table."""
+
+    def __init__(self, table: torch.Tensor, issued: list[torch.Tensor]) -> None:
+        super().__init__(in_keys_inv=["action"], out_keys_inv=["skill"])
+        self.register_buffer("table", table)
+        self.issued = issued  # every action sent to the env, for the test to check
+
+    def _inv_call(self, tensordict):
+        action = self.table[tensordict.get("skill")].to(torch.float32)
+        self.issued.append(action)
+        return tensordict.set("action", action)
+
+    def transform_input_spec(self, input_spec):
+        action = input_spec["full_action_spec", "action"]
+        input_spec["full_state_spec", "action"] = action.clone()
+        del input_spec["full_action_spec", "action"]
+        input_spec["full_action_spec", "skill"] = Categorical(len(self.table), shape=action.shape[:-1])
+        return input_spec
+
+
+def test_planner_drives_dmcontrol_walker_through_a_collector():
+    torch.manual_seed(0)
+    table = torch.tensor(
+        [[0.0] * 6, [0.8, -0.8, 0.5, 0.8, -0.8, 0.5], [-0.8, 0.8, -0.5, -0.8, 0.8, -0.5], [0.5] * 6]
+    )
+    num_skills, horizon = len(table), 2
+    model = RotationWorldModel(24, max_skills=num_skills, normalization="running", allow_non_unique=True)
+    # upright reward: predicted torso height (coordinate 14 of orientations(14), height(1), velocity(9))
+    reward = TensorDictModule(
+        lambda x: x[..., 14:15], in_keys=[("next", "observation")], out_keys=[("next", "reward")]
+    )
+    planner = DiscreteMPPIPlanner(model, reward, horizon=horizon, num_samples=128, num_elites=8, iterations=3)
+
+    issued = []
+
+    def make_env():
+        return TransformedEnv(
+            DMControlEnv("walker", "walk"),
+            Compose(
+                CatTensors(["orientations", "height", "velocity"], "observation"),
+                DoubleToFloat(),
+                InitTracker(),
+                StepCounter(max_steps=25),
+                _SkillToAction(table, issued),
+                planner.make_tensordict_primer(),
+            ),
+        )
+
+    env = make_env()
+    warmup = env.rollout(200, break_when_any_done=False)  # random skills from the Categorical spec
+    assert torch.equal(torch.stack(issued), table[warmup["skill"]])
+    issued.clear()
+    model.observe(warmup)
+    model.solve()
+    assert model.usable_mask.all()
+
+    calls = []
+
+    def policy(td):  # the planner, recording the warm-start state it reads and writes
+        planner(td)
+        calls.append(
+            (
+                td["is_init"].clone(),
+                td["_sileo_prev_logits"].clone(),
+                td["next", "_sileo_prev_logits"].clone(),
+            )
+        )
+        return td
+
+    collector = Collector(
+        make_env,
+        policy,
+        frames_per_batch=25,
+        total_frames=50,
+        exploration_type=ExplorationType.DETERMINISTIC,
+    )
+    batches = list(collector)
+    collector.shutdown()
+    data = torch.cat(batches)
+    assert data.shape == (50,)
+    assert torch.equal(torch.stack(issued), table[data["skill"]])
+    assert len(calls) >= 50 and bool(calls[-50][0]) and bool(calls[-25][0])  # episodes of 25 steps
+    for (_, _, written), (is_init, read, _) in zip(calls[-50:-1], calls[-49:], strict=True):
+        assert torch.equal(read, torch.zeros_like(read)) if bool(is_init) else torch.equal(read, written)
+    assert written.shape == (horizon, num_skills) and not torch.equal(written, torch.zeros_like(written))
+    # each chosen skill is the brute-force best of the K^H sequences under the world model at that observation
+    sequences = torch.cartesian_prod(*[torch.arange(num_skills)] * horizon)
+    x = data["observation"].unsqueeze(1).expand(-1, len(sequences), -1)
+    score = torch.zeros(50, len(sequences))
+    for step in range(horizon):
+        x = model.predict(x, sequences[:, step].expand(50, -1))
+        score += 0.99**step * x[..., 14]
+    best = sequences[score.argmax(-1), 0]
+    assert (best == data["skill"]).float().mean() >= 0.9
