@@ -3,5 +3,6 @@
 from __future__ import annotations
 
 from torchrl_sileo.skills.clustering import KMedoidsResult, kmedoids
+from torchrl_sileo.skills.library import SkillLibrary
 
-__all__ = ["KMedoidsResult", "kmedoids"]
+__all__ = ["KMedoidsResult", "SkillLibrary", "kmedoids"]
