@@ -4,5 +4,6 @@ from __future__ import annotations
 
 from torchrl_sileo.skills.clustering import KMedoidsResult, kmedoids
 from torchrl_sileo.skills.library import SkillLibrary
+from torchrl_sileo.skills.pruner import SkillPruner
 
-__all__ = ["KMedoidsResult", "SkillLibrary", "kmedoids"]
+__all__ = ["KMedoidsResult", "SkillLibrary", "SkillPruner", "kmedoids"]

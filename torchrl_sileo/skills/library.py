@@ -284,6 +284,18 @@ class SkillLibrary(nn.Module):
         actions = self.primitive_action[seq.clamp(min=0)] * (seq >= 0).unsqueeze(-1)
         return actions, self.length[ids]
 
+    def nearest_primitive(self, action: torch.Tensor) -> torch.Tensor:
+        """Ids of the active primitives nearest (Euclidean) to continuous actions ``(..., action_dim)``."""
+        action = torch.as_tensor(action)
+        if action.ndim == 0 or action.shape[-1] != self.action_dim:
+            raise ValueError(f"action must have shape (..., {self.action_dim}), got {tuple(action.shape)}.")
+        if not bool(self.is_primitive.any()):
+            raise ValueError("the library has no active primitive skill.")
+        flat = action.reshape(-1, self.action_dim).to(self.primitive_action)
+        dist = torch.cdist(flat, self.primitive_action)
+        dist = dist.masked_fill(~self.is_primitive, float("inf"))
+        return dist.argmin(-1).reshape(action.shape[:-1])
+
     def occurrence_entropy(self) -> torch.Tensor:
         """Shannon entropy (nats) of the occurrence distribution over active skills; 0 when nothing occurred."""
         occ = torch.where(self.active, self.occurrences, torch.zeros_like(self.occurrences)).double()

@@ -1,0 +1,297 @@
+"""SkillPruner: a torchrl transform that makes an env act on SILEO skills (discrete, of varying length).
+
+The agent picks a skill index; the transform executes the skill's primitive actions in the base env, one base
+step each, and returns the macro-transition together with the primitive transitions it went through (SILEO,
+section 3.2). The pruning itself (Algorithm 1) extends the skill library this transform reads.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Binary, Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from torchrl_sileo.skills.library import SkillLibrary
+
+__all__ = ["SkillPruner"]
+
+logger = logging.getLogger(__name__)
+
+
+def _expand_like(mask: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    return mask.reshape(mask.shape + (1,) * (value.ndim - mask.ndim))
+
+
+def _merge(active: torch.Tensor, old: TensorDictBase, new: TensorDictBase) -> TensorDictBase:
+    """``new`` where ``active`` (batch mask), ``old`` elsewhere, for the leaves of ``old`` that ``new`` has."""
+    out = old.clone(False)
+    for key in new.keys(True, True):
+        value = new.get(key)
+        if key in old.keys(True, True):
+            prev = old.get(key)
+            value = torch.where(_expand_like(active, prev), value, prev)
+        out.set(key, value)
+    return out
+
+
+class SkillPruner(Transform):
+    """Turns an env's continuous action into a choice among the skills of a :class:`SkillLibrary`.
+
+    **Action.** The action spec at ``skill_key`` becomes a :class:`~torchrl.data.Categorical` of size
+    ``library.max_skills`` whose mask is the set of active skills, and the mask is also written to the
+    observation at ``mask_key`` at every reset and step. The spec never changes shape when skills are added or
+    retired, only its mask (refreshed at every reset; call :meth:`update_mask` after changing the library
+    between resets). A :class:`~torchrl.envs.SerialEnv` or :class:`~torchrl.envs.ParallelEnv` of transformed
+    envs rebuilds its specs from the workers' metadata without the mask: append torchrl's
+    :class:`~torchrl.envs.transforms.ActionMask` to it so that random actions respect the active skills.
+    An inactive skill index raises a ``ValueError`` at ``step``.
+    With ``skill_key == action_key`` (the default) the skill index replaces the base action; otherwise the base
+    action leaves the action spec and is only written into the base env's input, never at the root of the
+    rollout (so it is not moved into the state spec, which would make ``check_env_specs`` expect it at reset).
+
+    **Step.** One step executes the chosen skill's primitive actions in the parent env, one base step each, as
+    :class:`~torchrl.envs.transforms.FrameSkipTransform` repeats an action, and stops early on done. In a batch,
+    each env runs its own skill's length (shorter or finished envs are masked with torchrl's ``"_step"``
+    partial steps; a custom batch-locked env must honour that entry, as for
+    :class:`~torchrl.envs.transforms.MultiAction`). The returned observation and done state are those after the
+    last executed primitive step; the reward is the **undiscounted sum** of the primitive rewards, as in
+    ``FrameSkipTransform``. The number of executed primitive steps is written to ``length_key`` so that a
+    planner can discount a skill by ``gamma ** skill_length``.
+
+    **Primitive transitions.** ``primitives_key`` holds a ``(*batch, max_length)`` sub-tensordict of the
+    executed primitive actions, their rewards, a ``valid`` mask (the first ``skill_length`` entries) and, with
+    ``record_observations=True``, the observations after each primitive step. Stored in a replay buffer they
+    give the real primitive transitions the world model and TD-MPC2's losses train on (the observation before
+    primitive ``j > 0`` is the one after primitive ``j - 1``).
+
+    Place this transform before transforms that act on the base action (e.g. action scaling): the primitive
+    steps of a composite go through the transforms in front of it (its parent) but not through those after it.
+
+    Args:
+        library: the :class:`SkillLibrary` whose skills are executed (shared, not copied; part of the
+            transform's ``state_dict``).
+
+    Keyword Args:
+        action_key: the base env's (continuous) action. Defaults to ``"action"``.
+        skill_key: where the agent writes the skill index. Defaults to ``action_key``.
+        mask_key: the observation holding the active-skill mask. Defaults to ``"action_mask"``.
+        length_key: the observation holding the number of executed primitive steps. Defaults to
+            ``"skill_length"``.
+        primitives_key: the observation holding the primitive transitions. Defaults to ``"primitives"``.
+        record_observations: also stack the observations after each primitive step. Defaults to ``True``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv, check_env_specs
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> lib = SkillLibrary(7, max_skills=8, max_length=3)
+        >>> a = lib.add_primitive(torch.full((7,), 0.5), step=0)
+        >>> b = lib.add_primitive(torch.full((7,), -0.5), step=0)
+        >>> ab = lib.add_composite(a, b, step=0)
+        >>> env = TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(lib))
+        >>> check_env_specs(env)
+        >>> td = env.reset()
+        >>> td["action"] = torch.tensor(ab)
+        >>> out = env.step(td)["next"]
+        >>> out["skill_length"], out["primitives", "action"][:, 0]
+        (tensor([2]), tensor([ 0.5000, -0.5000,  0.0000]))
+    """
+
+    def __init__(
+        self,
+        library: SkillLibrary,
+        *,
+        action_key: NestedKey = "action",
+        skill_key: NestedKey | None = None,
+        mask_key: NestedKey = "action_mask",
+        length_key: NestedKey = "skill_length",
+        primitives_key: NestedKey = "primitives",
+        record_observations: bool = True,
+    ):
+        if not isinstance(library, SkillLibrary):
+            raise ValueError(f"library must be a SkillLibrary, got {type(library).__name__}.")
+        skill_key = action_key if skill_key is None else skill_key
+        super().__init__(
+            in_keys=[], out_keys=[mask_key, length_key], in_keys_inv=[action_key], out_keys_inv=[skill_key]
+        )
+        self.library = library
+        self.action_key = action_key
+        self.skill_key = skill_key
+        self.mask_key = mask_key
+        self.length_key = length_key
+        self.primitives_key = primitives_key
+        self.record_observations = record_observations
+        self._plan: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._observation_keys: list[NestedKey] = []
+
+    # ----------------------------------------------------------------- specs
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        action_spec = input_spec["full_action_spec"]
+        if self.action_key not in action_spec.keys(True, True):
+            raise ValueError(
+                f"action_key={self.action_key!r} is not in the env's action spec keys "
+                f"{list(action_spec.keys(True, True))}."
+            )
+        base = action_spec[self.action_key]
+        batch = input_spec.shape
+        if base.shape[len(batch) :] != (self.library.action_dim,):
+            raise ValueError(
+                f"the env's action at {self.action_key!r} has shape {tuple(base.shape[len(batch) :])} per env but "
+                f"the library's action_dim is {self.library.action_dim}."
+            )
+        mask = self.library.active.to(base.device).expand(*batch, self.library.max_skills).clone()
+        skill_spec = Categorical(self.library.max_skills, shape=batch, device=base.device, mask=mask)
+        if self.skill_key != self.action_key:
+            del action_spec[self.action_key]
+        action_spec[self.skill_key] = skill_spec
+        input_spec["full_action_spec"] = action_spec
+        return input_spec
+
+    def transform_output_spec(self, output_spec: Composite) -> Composite:
+        obs_spec = output_spec["full_observation_spec"]
+        batch = output_spec.shape
+        device = output_spec.device
+        n, length = self.library.max_skills, self.library.max_length
+        stack_shape = (*batch, length)
+        reward_spec = output_spec["full_reward_spec"]
+        reward_keys = list(reward_spec.keys(True, True))
+        if len(reward_keys) != 1:
+            raise ValueError(f"SkillPruner needs an env with a single reward key, got {reward_keys}.")
+        reward = reward_spec[reward_keys[0]]
+        primitives = Composite(
+            action=Unbounded(
+                shape=(*stack_shape, self.library.action_dim), dtype=self.library.primitive_action.dtype
+            ),
+            reward=Unbounded(shape=(*stack_shape, *reward.shape[len(batch) :]), dtype=reward.dtype),
+            valid=Categorical(2, shape=stack_shape, dtype=torch.bool),
+            shape=stack_shape,
+            device=device,
+        )
+        if self.record_observations:
+            self._observation_keys = [
+                k for k in obs_spec.keys(True, True) if k not in (self.mask_key, self.length_key)
+            ]
+            for key in self._observation_keys:
+                leaf = obs_spec[key]
+                primitives[key] = (
+                    leaf.unsqueeze(len(batch)).expand(*stack_shape, *leaf.shape[len(batch) :]).clone()
+                )
+        obs_spec[self.mask_key] = Binary(n=n, shape=(*batch, n), dtype=torch.bool, device=device)
+        obs_spec[self.length_key] = Unbounded(shape=(*batch, 1), dtype=torch.long, device=device)
+        obs_spec[self.primitives_key] = primitives
+        output_spec["full_observation_spec"] = obs_spec
+        return output_spec
+
+    def update_mask(self) -> None:
+        """Copies the library's active skills into the mask of the container's action spec."""
+        container = self.container
+        if container is None:
+            return
+        spec = container.full_action_spec[self.skill_key]
+        spec.update_mask(self.library.active.to(spec.device).expand(spec.shape + (self.library.max_skills,)))
+
+    # ------------------------------------------------------------ execution
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError("SkillPruner executes skills in an env: append it to a TransformedEnv.")
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.parent is None:
+            raise RuntimeError("SkillPruner executes skills in an env: append it to a TransformedEnv.")
+        skill = tensordict.get(self.skill_key)
+        if skill.is_floating_point():
+            raise ValueError(
+                f"the skill at {self.skill_key!r} must be an integer index, got dtype {skill.dtype}."
+            )
+        actions, lengths = self.library.expand(skill)
+        self._plan = (actions, lengths)
+        if self.skill_key != self.action_key:
+            tensordict = tensordict.exclude(self.skill_key)
+        return tensordict.set(self.action_key, actions[..., 0, :])
+
+    def _any_done(self, next_td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
+        done = torch.zeros(batch, dtype=torch.bool, device=next_td.device)
+        for key in self.parent.done_keys:
+            done = done | next_td.get(key).reshape(*batch, -1).any(-1)
+        return done
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self._plan is None:
+            raise RuntimeError("SkillPruner._step called without the inverse pass that expands the skill.")
+        actions, lengths = self._plan
+        self._plan = None
+        parent = self.parent
+        batch = next_tensordict.batch_size
+        reward_key = parent.reward_key
+        done = self._any_done(next_tensordict, batch)
+        executed = torch.ones(batch, dtype=torch.long, device=lengths.device)
+        rewards = [next_tensordict.get(reward_key)]
+        observations = [next_tensordict.select(*self._observation_keys)]
+        valids = [torch.ones(batch, dtype=torch.bool, device=lengths.device)]
+        current = next_tensordict
+        total = rewards[0].clone()
+        root = tensordict.exclude("next")
+        steps = int(lengths.max()) if lengths.numel() else 1
+        for j in range(1, steps):
+            active = (lengths > j) & ~done
+            if not bool(active.any()):
+                break
+            inputs = root.clone(False).update(current.exclude(reward_key))
+            inputs.set(self.action_key, actions[..., j, :])
+            if batch:
+                inputs.set("_step", active)
+            stepped = parent._step(inputs)
+            current = _merge(active, current, stepped) if batch else current.update(stepped)
+            reward = stepped.get(reward_key)
+            reward = torch.where(_expand_like(active, reward), reward, torch.zeros_like(reward))
+            total = total + reward
+            rewards.append(reward)
+            observations.append(current.select(*self._observation_keys))
+            valids.append(active)
+            executed = executed + active.long()
+            done = done | (active & self._any_done(stepped, batch))
+        next_tensordict = current
+        next_tensordict.set(reward_key, total)
+        next_tensordict.set(self.length_key, executed.unsqueeze(-1))
+        next_tensordict.set(self.primitives_key, self._stack(actions, rewards, observations, valids, batch))
+        return self._write_mask(next_tensordict)
+
+    def _stack(self, actions, rewards, observations, valids, batch) -> TensorDictBase:
+        dim = len(batch)
+        pad = self.library.max_length - len(valids)
+
+        def padded(t: torch.Tensor) -> torch.Tensor:
+            if not pad:
+                return t
+            return torch.cat([t, t.new_zeros(*t.shape[:dim], pad, *t.shape[dim + 1 :])], dim)
+
+        out = torch.stack(observations, dim).apply(padded, batch_size=(*batch, self.library.max_length))
+        valid = padded(torch.stack(valids, dim))
+        out.set("action", actions * _expand_like(valid, actions))
+        out.set("reward", padded(torch.stack(rewards, dim)))
+        out.set("valid", valid)
+        return out
+
+    def _write_mask(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        mask = self.library.active.to(tensordict.device).expand(*batch, self.library.max_skills).clone()
+        return tensordict.set(self.mask_key, mask)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        self._plan = None
+        self.update_mask()
+        batch = tensordict_reset.batch_size
+        tensordict_reset.set(
+            self.length_key, torch.zeros(*batch, 1, dtype=torch.long, device=tensordict_reset.device)
+        )
+        spec = self.container.full_observation_spec[self.primitives_key]
+        tensordict_reset.set(self.primitives_key, spec.zero().to(tensordict_reset.device))
+        return self._write_mask(tensordict_reset)
+
+    # -------------------------------------------------------- reverse map
+    def nearest_skill(self, action: torch.Tensor) -> torch.Tensor:
+        """Maps continuous actions ``(..., action_dim)`` to their nearest active primitive skill ``(...)``."""
+        return self.library.nearest_primitive(action)
