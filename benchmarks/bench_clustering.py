@@ -5,7 +5,8 @@ with Gaussian noise (std 0.3) and clipped, as a pre-trained policy's actions clu
 
 Figures (each a ratio against FasterPAM measured in the same run):
 
-* 20k subset, full distance matrix: time and loss of ours vs ``kmedoids.fasterpam`` (same float32 matrix).
+* 20k subset, full distance matrix: time and loss of ours vs ``kmedoids.fasterpam`` (same float32 matrix,
+  ``n_cpu`` = ``--threads``).
 * 20k subset, our default sampled mode: time and loss vs FasterPAM.
 * 50k, our sampled mode: time, peak resident memory (``resource`` in a fresh subprocess, so the 20k matrices
   do not count), and the loss of its medoids on the 20k subset relative to FasterPAM's loss there.
@@ -94,7 +95,7 @@ def main() -> None:
     diss.diagonal().zero_()
     t_matrix = time.perf_counter() - t
     t = time.perf_counter()
-    ref = kmedoids_ref.fasterpam(diss.numpy(), K, random_state=args.seed)
+    ref = kmedoids_ref.fasterpam(diss.numpy(), K, random_state=args.seed, n_cpu=args.threads)
     t_ref = time.perf_counter() - t
     ref_loss = _loss_on(sub, sub[torch.as_tensor(ref.medoids.astype("int64"))])
     del diss

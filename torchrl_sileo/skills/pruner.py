@@ -8,6 +8,7 @@ section 3.2). The pruning itself (Algorithm 1) extends the skill library this tr
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -16,6 +17,7 @@ from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_sileo.skills.library import SkillLibrary
+from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, prune_skills
 
 __all__ = ["SkillPruner"]
 
@@ -83,6 +85,7 @@ class SkillPruner(Transform):
             ``"skill_length"``.
         primitives_key: the observation holding the primitive transitions. Defaults to ``"primitives"``.
         record_observations: also stack the observations after each primitive step. Defaults to ``True``.
+        pruning: the :class:`~torchrl_sileo.skills.pruning.PruningConfig` used by :meth:`prune`.
 
     Examples:
         >>> import torch
@@ -111,6 +114,7 @@ class SkillPruner(Transform):
         length_key: NestedKey = "skill_length",
         primitives_key: NestedKey = "primitives",
         record_observations: bool = True,
+        pruning: PruningConfig | None = None,
     ):
         if not isinstance(library, SkillLibrary):
             raise ValueError(f"library must be a SkillLibrary, got {type(library).__name__}.")
@@ -125,6 +129,7 @@ class SkillPruner(Transform):
         self.length_key = length_key
         self.primitives_key = primitives_key
         self.record_observations = record_observations
+        self.pruning = PruningConfig() if pruning is None else pruning
         self._plan: tuple[torch.Tensor, torch.Tensor] | None = None
         self._observation_keys: list[NestedKey] = []
 
@@ -290,6 +295,15 @@ class SkillPruner(Transform):
         spec = self.container.full_observation_spec[self.primitives_key]
         tensordict_reset.set(self.primitives_key, spec.zero().to(tensordict_reset.device))
         return self._write_mask(tensordict_reset)
+
+    # --------------------------------------------------------------- pruning
+    def prune(self, data: Any, **kwargs: Any) -> PruningSummary:
+        """Runs :func:`~torchrl_sileo.skills.pruning.prune_skills` on this transform's library with its
+        ``pruning`` config (keyword arguments are forwarded: ``world_model``, ``policy``, ``value``, ``step``,
+        ``protected``, keys, ``generator``), then refreshes the action mask."""
+        summary = prune_skills(self.library, data, config=kwargs.pop("config", self.pruning), **kwargs)
+        self.update_mask()
+        return summary
 
     # -------------------------------------------------------- reverse map
     def nearest_skill(self, action: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,294 @@
+"""Planted-data tests of skill pruning (Algorithm 1): clustering back to planted actions, composites of a
+dominant action, termination, max_skills, retirement, return ranking and bad input."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from torchrl_sileo.skills.library import SkillLibrary
+from torchrl_sileo.skills.pruning import PruningConfig, prune_skills
+
+# 16 planted primitive actions on the unit circle (the paper's 16 primitives), 0.39 apart.
+_ANGLES = torch.arange(16) * (2 * torch.pi / 16)
+CENTRES = torch.stack([_ANGLES.cos(), _ANGLES.sin()], -1)
+OBS = 3
+
+
+def _buffer(
+    tokens: torch.Tensor, seed: int = 0, noise: float = 0.02, batch: tuple[int, ...] = ()
+) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    n = tokens.numel()
+    obs = torch.randn(n + 1, OBS, generator=g)
+    td = TensorDict(
+        {
+            "observation": obs[:-1],
+            "action": CENTRES[tokens.flatten()] + noise * torch.randn(n, 2, generator=g),
+            ("next", "observation"): obs[1:],
+            ("next", "reward"): torch.zeros(n, 1),
+            ("next", "done"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
+    return td.reshape(*tokens.shape) if batch else td
+
+
+def _nearest_ids(lib: SkillLibrary, tokens: list[int]) -> list[int]:
+    return lib.nearest_primitive(CENTRES[tokens]).tolist()
+
+
+def _dominant_tokens(n_other: int = 40, seed: int = 0) -> torch.Tensor:
+    """Token 0 is ten times more frequent than each of tokens 2..15 and always followed by token 1."""
+    g = torch.Generator().manual_seed(seed)
+    chunks = [torch.tensor([0, 1])] * (10 * n_other) + [torch.tensor([t]) for t in range(2, 16)] * n_other
+    order = torch.randperm(len(chunks), generator=g)
+    return torch.cat([chunks[i] for i in order])
+
+
+def test_clusters_back_to_planted_actions():
+    tokens = torch.randint(4, (800,), generator=torch.Generator().manual_seed(1))
+    lib = SkillLibrary(2, max_skills=32, max_length=4)
+    summary = prune_skills(lib, _buffer(tokens), config=PruningConfig(num_primitives=4), generator=None)
+    assert len(summary.primitives) == 4
+    prim = lib.primitive_action[summary.primitives]
+    assert torch.cdist(CENTRES[:4], prim).min(1).values.max() < 0.05
+    # Uniform random tokens: nothing is overused, so no composite.
+    assert summary.composites == [] and lib.num_active == 4
+    assert summary.not_unique == [] and bool(lib.rotation_unique[summary.primitives].all())
+
+
+def test_dominant_action_yields_its_composite():
+    tokens = _dominant_tokens()
+    lib = SkillLibrary(2, max_skills=64, max_length=4)
+    summary = prune_skills(lib, _buffer(tokens), generator=torch.Generator().manual_seed(0))
+    a, b = _nearest_ids(lib, [0, 1])
+    ab = lib.find([a, b])
+    assert ab is not None and ab in summary.composites
+    assert (int(lib.parent[ab]), int(lib.continuation[ab])) == (a, b)
+    # The composite took over all of a's occurrences (a is always followed by b).
+    assert float(lib.occurrences[a]) == 0
+    assert lib.find([b, a]) is not None  # b is followed by a 10 times out of 24: also a frequent continuation
+    for t in range(2, 16):  # no composite starts with a rare action
+        (x,) = _nearest_ids(lib, [t])
+        assert not bool((lib.active & (lib.parent == x)).any())
+    assert summary.occurrence_entropy == pytest.approx(float(lib.occurrence_entropy()))
+
+
+def test_composites_respect_trajectory_boundaries():
+    # Each trajectory is a single pair (0, 1) followed by a done: 0 -> 1 holds inside, 1 -> 0 never does.
+    tokens = torch.tensor([0, 1] * 300 + list(range(2, 16)) * 20)
+    td = _buffer(tokens)
+    td["next", "done"][1:600:2] = True
+    lib = SkillLibrary(2, max_skills=64, max_length=4)
+    prune_skills(lib, td, generator=torch.Generator().manual_seed(0))
+    a, b = _nearest_ids(lib, [0, 1])
+    assert lib.find([a, b]) is not None and lib.find([b, a]) is None
+
+
+def test_terminates_and_never_exceeds_max_skills():
+    tokens = _dominant_tokens(n_other=20)
+    lib = SkillLibrary(2, max_skills=12, max_length=8)
+    config = PruningConfig(deviation=0.0, min_continuation_fraction=0.0)
+    with pytest.warns(UserWarning, match="max_skills=12"):
+        prune_skills(lib, _buffer(tokens), config=config, generator=torch.Generator().manual_seed(0))
+    assert lib.num_active == 12
+    # Unbounded room and the most permissive criterion still terminate (each skill is split once per call).
+    lib = SkillLibrary(2, max_skills=512, max_length=3)
+    summary = prune_skills(lib, _buffer(tokens), config=config, generator=torch.Generator().manual_seed(0))
+    assert lib.num_active < 512 and len(set(summary.composites)) == len(summary.composites)
+
+
+def test_median_rule_and_replay_buffer_input():
+    tokens = _dominant_tokens(n_other=30)
+    rb = ReplayBuffer(storage=LazyTensorStorage(10_000))
+    rb.extend(_buffer(tokens))
+    lib = SkillLibrary(2, max_skills=64, max_length=4)
+    config = PruningConfig(threshold="median_mad", deviation=3.0)
+    prune_skills(lib, rb, config=config, generator=torch.Generator().manual_seed(0))
+    a, b = _nearest_ids(lib, [0, 1])
+    assert lib.find([a, b]) is not None
+
+
+def test_repeated_pruning_retires_unused_but_not_protected():
+    lib = SkillLibrary(2, max_skills=64, max_length=4)
+    first = torch.randint(4, (600,), generator=torch.Generator().manual_seed(2))
+    prune_skills(lib, _buffer(first), config=PruningConfig(num_primitives=4), step=0)
+    old = _nearest_ids(lib, [0, 1, 2, 3])
+    # Later experience uses only actions 0 and 1, plus new actions 4 and 5.
+    later = torch.tensor([0, 1, 4, 5]).repeat(150)
+    config = PruningConfig(num_primitives=4, min_distance=0.1, min_age=5)
+    summary = prune_skills(
+        lib, _buffer(later, seed=3), config=config, step=10, protected=torch.tensor([old[3]])
+    )
+    assert sorted(summary.retired) == [old[2]]
+    assert bool(lib.active[old[3]]) and not bool(lib.active[old[2]])
+    assert len(summary.primitives) == 2  # the medoids near 0 and 1 are too close to existing skills
+    assert sorted(_nearest_ids(lib, [4, 5])) == sorted(summary.primitives)
+    # Too young to retire: nothing goes.
+    young = prune_skills(
+        lib, _buffer(later, seed=4), config=PruningConfig(num_primitives=4, min_age=50), step=11
+    )
+    assert young.retired == []
+
+
+def test_value_module_picks_the_most_rewarding_continuation():
+    # 0 is followed equally often by 1 and by 2; the next observation after "0 then 2" is worth more.
+    g = torch.Generator().manual_seed(5)
+    chunks = (
+        [torch.tensor([0, 1])] * 200
+        + [torch.tensor([0, 2])] * 200
+        + [torch.tensor([t]) for t in range(3, 16)] * 20
+    )
+    tokens = torch.cat([chunks[i] for i in torch.randperm(len(chunks), generator=g)])
+    td = _buffer(tokens)
+    after_02 = torch.zeros(tokens.numel(), dtype=torch.bool)
+    after_02[1:] = (tokens[:-1] == 0) & (tokens[1:] == 2)
+    td["next", "observation"][after_02] = 10.0
+    value = TensorDictModule(lambda o: o[..., :1], in_keys=["observation"], out_keys=["state_value"])
+    config = PruningConfig(max_continuations=1)
+    lib = SkillLibrary(2, max_skills=64, max_length=4)
+    prune_skills(lib, td, value=value, config=config, generator=torch.Generator().manual_seed(0))
+    a, b, c = _nearest_ids(lib, [0, 1, 2])
+    assert lib.find([a, c]) is not None and lib.find([a, b]) is None
+
+
+def test_policy_actions_are_clustered():
+    tokens = torch.randint(3, (300,), generator=torch.Generator().manual_seed(6))
+    td = _buffer(tokens)
+    td["action"] = torch.zeros(300, 2)  # ignored: the policy decides
+    policy = TensorDictModule(
+        lambda o: CENTRES[(o[..., 0] > 0).long() * 4], in_keys=["observation"], out_keys=["action"]
+    )
+    lib = SkillLibrary(2, max_skills=16, max_length=4)
+    summary = prune_skills(lib, td, policy=policy, config=PruningConfig(num_primitives=2))
+    assert sorted(_nearest_ids(lib, [0, 4])) == sorted(summary.primitives)
+    assert torch.cdist(CENTRES[[0, 4]], lib.primitive_action[summary.primitives]).min(1).values.max() < 1e-6
+
+
+def test_few_transitions_warn_and_mark():
+    tokens = torch.tensor([0] * 40 + [1] * 3)  # 3 transitions < obs_dim + 1 = 4
+    lib = SkillLibrary(2, max_skills=16, max_length=4)
+    with pytest.warns(UserWarning, match="not unique"):
+        summary = prune_skills(
+            lib, _buffer(tokens), config=PruningConfig(num_primitives=2, min_frequency=0.0)
+        )
+    (rare,) = _nearest_ids(lib, [1])
+    assert summary.not_unique == [rare] and not bool(lib.rotation_unique[rare])
+
+
+def _state(lib):
+    return {k: v.clone() for k, v in lib.state_dict().items()}
+
+
+@pytest.mark.parametrize("case", ["empty", "empty_rb", "nan", "policy_size", "no_action", "no_time"])
+def test_bad_input_leaves_library_unchanged(case):
+    lib = SkillLibrary(2, max_skills=16, max_length=4)
+    prune_skills(lib, _buffer(torch.randint(3, (200,), generator=torch.Generator().manual_seed(0))),
+                 config=PruningConfig(num_primitives=3))  # fmt: skip
+    before = _state(lib)
+    td = _buffer(torch.randint(3, (50,), generator=torch.Generator().manual_seed(1)))
+    kwargs = {}
+    if case == "empty":
+        td, match = td[:0], "no transitions"
+    elif case == "empty_rb":
+        td, match = ReplayBuffer(storage=LazyTensorStorage(10)), "empty"
+    elif case == "nan":
+        td["action"][3, 1] = float("nan")
+        match = "finite"
+    elif case == "policy_size":
+        kwargs["policy"] = TensorDictModule(lambda o: o, in_keys=["observation"], out_keys=["action"])
+        match = r"policy's actions must have shape \(50, 2\), got \(50, 3\)"
+    elif case == "no_action":
+        td, match = td.exclude("action"), "no actions"
+    else:
+        td, match = td[0], "batch dimension"
+    with pytest.raises(ValueError, match=match):
+        prune_skills(lib, td, **kwargs)
+    for k, v in lib.state_dict().items():
+        assert torch.equal(v, before[k]), k
+
+
+def test_config_validation():
+    for kwargs, match in [
+        ({"num_primitives": 0}, "num_primitives"),
+        ({"min_frequency": 1.5}, "min_frequency"),
+        ({"threshold": "mode"}, "threshold"),
+        ({"deviation": -1.0}, "deviation"),
+        ({"discount": 0.0}, "discount"),
+        ({"max_continuations": 0}, "max_continuations"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            PruningConfig(**kwargs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        PruningConfig()
+
+
+class _Trainer:
+    """The part of torchrl's Trainer a hook touches: registration, the replay buffer, the frame count."""
+
+    def __init__(self, replay_buffer):
+        self.replay_buffer = replay_buffer
+        self.collected_frames = 0
+        self.ops, self.modules = [], {}
+
+    def register_op(self, dest, op):
+        self.ops.append((dest, op))
+
+    def register_module(self, name, module):
+        self.modules[name] = module
+
+
+def test_trainer_hook_prunes_every_n_frames():
+    from torchrl.trainers import TrainerHookBase
+
+    from torchrl_sileo.skills.pruner import SkillPruner
+    from torchrl_sileo.skills.pruning import SkillPruningHook
+
+    rb = ReplayBuffer(storage=LazyTensorStorage(5000))
+    rb.extend(_buffer(_dominant_tokens(n_other=20)))
+    pruner = SkillPruner(SkillLibrary(2, max_skills=64, max_length=4))
+    hook = SkillPruningHook(pruner, every=1000, buffer_size=500)
+    assert isinstance(hook, TrainerHookBase)
+    trainer = _Trainer(rb)
+    hook.register(trainer)
+    assert trainer.ops == [("post_steps", hook)] and trainer.modules == {"skill_pruning": hook}
+    trainer.collected_frames = 999
+    hook()
+    assert hook.summaries == [] and pruner.library.num_active == 0
+    trainer.collected_frames = 1500
+    hook()
+    (summary,) = hook.summaries
+    assert summary.num_transitions == 500 and len(summary.primitives) > 0
+    assert int(pruner.library.created_step[summary.primitives[0]]) == 1500
+    hook()  # next pruning at 2000
+    assert len(hook.summaries) == 1
+    restored = SkillPruningHook(pruner, every=1000)
+    restored.load_state_dict(hook.state_dict())
+    assert restored.next_frame == 2000
+    with pytest.raises(ValueError, match="every"):
+        SkillPruningHook(pruner, every=0)
+    with pytest.raises(ValueError, match="target"):
+        SkillPruningHook(object(), every=5)
+
+
+def test_transform_prune_updates_the_mask():
+    from torchrl.envs import TransformedEnv
+
+    from tests.test_pruner import WalkEnv
+    from torchrl_sileo.skills.pruner import SkillPruner
+
+    pruner = SkillPruner(
+        SkillLibrary(2, max_skills=64, max_length=4), pruning=PruningConfig(num_primitives=4)
+    )
+    env = TransformedEnv(WalkEnv(), pruner)
+    tokens = torch.randint(4, (400,), generator=torch.Generator().manual_seed(0))
+    summary = pruner.prune(_buffer(tokens))
+    assert len(summary.primitives) == 4
+    assert env.full_action_spec["action"].mask.nonzero().squeeze(-1).tolist() == sorted(summary.primitives)

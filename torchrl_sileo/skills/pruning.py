@@ -1,0 +1,596 @@
+"""Skill pruning (SILEO, section 3.2, Algorithm 1): cluster actions into primitives, split overused skills.
+
+One call of :func:`prune_skills` on a buffer of successive transitions:
+
+1. **Actions**: those stored with the observations, or ``policy(observation)`` when a policy is given.
+2. **CLUSTER**: :func:`~torchrl_sileo.skills.kmedoids` into ``num_primitives`` medoids.
+3. **Criterion** (the paper's two): a medoid becomes a primitive skill when its cluster holds at least
+   ``min_frequency`` of the transitions and it lies at least ``min_distance`` from the closest active primitive.
+4. **EXTRACT + BUILD**: every transition is labelled with its nearest active primitive; the transitions of each
+   new primitive feed the world model's accumulator of that skill (skill id == world-model slot), which gives its
+   rotation. A skill with fewer transitions than a unique rotation needs is kept, marked not unique, with a
+   warning.
+5. **Occurrences** of every active skill are counted in the buffer's trajectories (a composite occurs where its
+   primitive sequence does, within one trajectory).
+6. **Retirement** (repeated pruning): active skills that did not occur in the buffer, are at least ``min_age``
+   steps old and are not ``protected`` (executing, or in the planner's plan) are retired.
+7. **Composites**: while a not yet split skill ``a`` occurs more than the threshold (``mean + deviation * std``
+   of the occurrences, or ``median + deviation * MAD``), each continuation ``b`` (a skill that follows ``a``)
+   gives ``c = a then b`` when ``c`` occurs at least ``min_continuation_fraction`` of ``a``'s occurrences. With
+   a value module the candidates are ranked by their estimated return ``sum_i gamma^i r_i + gamma^L V(s_L)``
+   (the "most rewarding continuations"), otherwise by frequency; at most ``max_continuations`` per ``a``.
+   ``c``'s occurrences are subtracted from ``a``'s. Every skill is split at most once per call and the library
+   has at most ``max_skills`` slots, so the loop terminates.
+
+The library's occurrence counts are then set to the buffer's counts, so that the buffer size is the paper's
+third knob (with the pruning frequency and the accepted deviation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import warnings
+from collections.abc import Callable
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.trainers import TrainerHookBase
+
+from torchrl_sileo.skills.clustering import kmedoids
+from torchrl_sileo.skills.library import SkillLibrary
+
+__all__ = ["PruningConfig", "PruningSummary", "SkillPruningHook", "prune_skills"]
+
+logger = logging.getLogger(__name__)
+
+_MATCH_CHUNK = 4096
+
+
+@dataclasses.dataclass
+class PruningConfig:
+    """The knobs of :func:`prune_skills`, each validated at construction.
+
+    Attributes:
+        num_primitives: K-medoids clusters per call (the paper uses 16).
+        min_frequency: a cluster becomes a primitive when it holds at least this fraction of the transitions.
+        min_distance: ... and its medoid is at least this far (Euclidean, action space) from every active
+            primitive.
+        threshold: ``"mean_std"`` (``mean + deviation * std`` of the occurrences, the paper's rule) or
+            ``"median_mad"`` (``median + deviation * MAD``).
+        deviation: the accepted deviation ``k`` of the threshold (paper: 2).
+        min_continuation_fraction: a composite ``a then b`` is created when it occurs at least this fraction of
+            ``a``'s occurrences.
+        max_continuations: most composites created from one ``a`` per call (``None``: all that qualify).
+        discount: discount of the estimated return of a composite when a value module is given.
+        min_age: skills younger than this many steps are never retired.
+        retire_unused: retire active skills that do not occur in the buffer.
+        kmedoids_kwargs: extra keyword arguments of :func:`~torchrl_sileo.skills.kmedoids`.
+    """
+
+    num_primitives: int = 16
+    min_frequency: float = 0.01
+    min_distance: float = 0.0
+    threshold: Literal["mean_std", "median_mad"] = "mean_std"
+    deviation: float = 2.0
+    min_continuation_fraction: float = 0.1
+    max_continuations: int | None = None
+    discount: float = 0.99
+    min_age: int = 0
+    retire_unused: bool = True
+    kmedoids_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.num_primitives, int) or self.num_primitives < 1:
+            raise ValueError(f"num_primitives must be an integer >= 1, got {self.num_primitives!r}.")
+        for name in ("min_frequency", "min_continuation_fraction"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value!r}.")
+        if not (math.isfinite(self.min_distance) and self.min_distance >= 0):
+            raise ValueError(f"min_distance must be finite and >= 0, got {self.min_distance!r}.")
+        if self.threshold not in ("mean_std", "median_mad"):
+            raise ValueError(f"threshold must be 'mean_std' or 'median_mad', got {self.threshold!r}.")
+        if not (math.isfinite(self.deviation) and self.deviation >= 0):
+            raise ValueError(f"deviation must be finite and >= 0, got {self.deviation!r}.")
+        if self.max_continuations is not None and self.max_continuations < 1:
+            raise ValueError(f"max_continuations must be >= 1 or None, got {self.max_continuations!r}.")
+        if not 0.0 < self.discount <= 1.0:
+            raise ValueError(f"discount must be in (0, 1], got {self.discount!r}.")
+        if self.min_age < 0:
+            raise ValueError(f"min_age must be >= 0, got {self.min_age!r}.")
+
+
+@dataclasses.dataclass
+class PruningSummary:
+    """What one pruning call did, for logging (:meth:`as_dict` gives scalars)."""
+
+    primitives: list[int]
+    composites: list[int]
+    retired: list[int]
+    not_unique: list[int]
+    occurrence_entropy: float
+    num_active: int
+    num_transitions: int
+    threshold: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {
+            "pruning/primitives_added": float(len(self.primitives)),
+            "pruning/composites_added": float(len(self.composites)),
+            "pruning/retired": float(len(self.retired)),
+            "pruning/not_unique": float(len(self.not_unique)),
+            "pruning/occurrence_entropy": self.occurrence_entropy,
+            "pruning/num_active": float(self.num_active),
+            "pruning/threshold": self.threshold,
+        }
+
+
+# --------------------------------------------------------------------------- data
+def _as_tensordict(data: Any) -> TensorDictBase:
+    """A TensorDict of transitions in time order from a TensorDict or a torchrl ReplayBuffer."""
+    if isinstance(data, TensorDictBase):
+        return data
+    if not (hasattr(data, "storage") and hasattr(data, "__len__")):
+        raise ValueError(f"data must be a TensorDict or a torchrl ReplayBuffer, got {type(data).__name__}.")
+    n = len(data)
+    if n == 0:
+        raise ValueError("data holds no transitions: the replay buffer is empty.")
+    td = data[:n]
+    # A full circular storage overwrites its oldest entries: start from the write cursor to keep time order.
+    write_count = getattr(data, "write_count", n)
+    cursor = write_count % n if write_count > n and td.ndim == 1 else 0
+    return torch.cat([td[cursor:], td[:cursor]]) if cursor else td
+
+
+def _flatten(td: TensorDictBase, done_key: NestedKey) -> tuple[TensorDictBase, torch.Tensor]:
+    """Flattens ``(..., T)`` transitions to ``(N,)`` and says which transition continues the previous one."""
+    if td.batch_dims == 0:
+        raise ValueError(
+            f"data must have at least one batch dimension (time), got batch_size {td.batch_size}."
+        )
+    if td.batch_size.numel() == 0:
+        raise ValueError(f"data holds no transitions, got batch_size {td.batch_size}.")
+    time = td.batch_size[-1]
+    flat = td.reshape(-1)
+    n = flat.shape[0]
+    follows = torch.ones(n, dtype=torch.bool, device=flat.device)  # follows[t]: transition t continues t - 1
+    follows[torch.arange(0, n, time, device=flat.device)] = False
+    done = flat.get(("next", done_key), None)
+    if done is not None:
+        done = done.reshape(n, -1).any(-1)
+        follows[1:] &= ~done[:-1]
+    traj = flat.get(("collector", "traj_ids"), None)
+    if traj is not None:
+        traj = traj.reshape(n)
+        follows[1:] &= traj[1:] == traj[:-1]
+    return flat, follows
+
+
+def _windows(labels: torch.Tensor, follows: torch.Tensor, length: int) -> torch.Tensor:
+    """``(N, length)`` primitive ids of the windows starting at each transition, ``-2`` where invalid."""
+    n = labels.shape[0]
+    idx = torch.arange(n, device=labels.device).unsqueeze(1) + torch.arange(length, device=labels.device)
+    inside = idx < n
+    idx = idx.clamp(max=n - 1)
+    win = labels[idx]
+    # A window is valid when each of its later transitions continues the previous one.
+    ok = inside.clone()
+    ok[:, 1:] &= follows[idx[:, 1:]]
+    ok = ok.cumprod(1).bool()
+    return torch.where(ok, win, torch.full_like(win, -2))
+
+
+def _matches(
+    windows: dict[int, torch.Tensor], sequences: torch.Tensor, lengths: torch.Tensor
+) -> torch.Tensor:
+    """``(S, N)`` bool: skill ``s`` (primitive sequence, ``-1`` padded) occurs at transition ``t``."""
+    n = next(iter(windows.values())).shape[0]
+    out = torch.zeros(sequences.shape[0], n, dtype=torch.bool, device=sequences.device)
+    for length in lengths.unique().tolist():
+        rows = (lengths == length).nonzero().squeeze(-1)
+        seqs = sequences[rows, :length]
+        win = windows[length]
+        for start in range(0, n, _MATCH_CHUNK):
+            chunk = win[start : start + _MATCH_CHUNK]
+            out[rows, start : start + _MATCH_CHUNK] = (chunk.unsqueeze(0) == seqs.unsqueeze(1)).all(-1)
+    return out
+
+
+def _threshold(occ: torch.Tensor, config: PruningConfig) -> float:
+    occ = occ.double()
+    if config.threshold == "mean_std":
+        return float(occ.mean() + config.deviation * occ.std(unbiased=False))
+    median = occ.median()
+    return float(median + config.deviation * (occ - median).abs().median())
+
+
+# ------------------------------------------------------------------------ pruning
+def prune_skills(
+    library: SkillLibrary,
+    data: TensorDictBase | Any,
+    *,
+    world_model: Any = None,
+    policy: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    value: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    config: PruningConfig | None = None,
+    step: int = 0,
+    protected: torch.Tensor | None = None,
+    observation_key: NestedKey = "observation",
+    action_key: NestedKey = "action",
+    reward_key: NestedKey = "reward",
+    done_key: NestedKey = "done",
+    value_key: NestedKey = "state_value",
+    generator: torch.Generator | None = None,
+) -> PruningSummary:
+    """Runs SILEO's pruning (Algorithm 1) on a buffer of successive transitions; see the module docstring.
+
+    Args:
+        library: the :class:`SkillLibrary` to extend (and retire from).
+        data: a TensorDict of transitions with a time dimension last (``(T,)`` or ``(B, T)``), holding
+            ``observation_key``, ``action_key`` (primitive actions), ``("next", observation_key)`` and, when
+            present, ``("next", done_key)``, ``("next", reward_key)`` and ``("collector", "traj_ids")``; or a
+            torchrl ``ReplayBuffer`` of such transitions (read in insertion order).
+
+    Keyword Args:
+        world_model: optional world model whose accumulators the new skills' transitions feed (skill id ==
+            slot); it must offer ``observe(td)`` reading ``observation_key``, ``"skill"`` and
+            ``("next", observation_key)``.
+        policy: optional TensorDict module writing ``action_key`` from ``observation_key``; its actions are
+            clustered instead of the stored ones.
+        value: optional TensorDict module writing ``value_key`` from ``observation_key``; ranks composites by
+            estimated return.
+        config: the :class:`PruningConfig` (defaults when ``None``).
+        step: the training step, stored as the new skills' creation step.
+        protected: skill ids never retired (executing skills, the planner's current plan).
+        generator: optional CPU generator of the clustering.
+
+    Returns:
+        A :class:`PruningSummary`.
+
+    Raises:
+        ValueError: on an empty buffer, non-finite actions or a policy/actions of the wrong size; the library
+            is left unchanged.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> g = torch.Generator().manual_seed(0)
+        >>> centres = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+        >>> which = torch.randint(3, (300,), generator=g)
+        >>> obs = torch.randn(300, 4, generator=g)
+        >>> data = TensorDict(
+        ...     {"observation": obs, "action": centres[which] + 0.01 * torch.randn(300, 2, generator=g),
+        ...      ("next", "observation"): obs.roll(-1, 0)}, batch_size=[300])
+        >>> lib = SkillLibrary(2, max_skills=32, max_length=4)
+        >>> summary = prune_skills(lib, data, config=PruningConfig(num_primitives=3), generator=g)
+        >>> len(summary.primitives), lib.num_active >= 3
+        (3, True)
+    """
+    config = PruningConfig() if config is None else config
+    td, follows = _flatten(_as_tensordict(data), done_key)
+    n = td.shape[0]
+    if policy is not None:
+        actions = policy(td.select(observation_key).clone()).get(action_key)
+    else:
+        actions = td.get(action_key, None)
+        if actions is None:
+            raise ValueError(f"data has no actions at {action_key!r} and no policy was given.")
+    if actions.shape != (n, library.action_dim):
+        source = "the policy's actions" if policy is not None else f"data[{action_key!r}]"
+        raise ValueError(f"{source} must have shape ({n}, {library.action_dim}), got {tuple(actions.shape)}.")
+    actions = actions.detach().to(library.primitive_action)
+    if not bool(torch.isfinite(actions).all()):
+        raise ValueError(
+            f"actions must be finite, got {int((~torch.isfinite(actions)).any(1).sum())} bad rows."
+        )
+    if protected is not None:
+        protected = library._check_ids(torch.as_tensor(protected), "protected", allow_padding=True).flatten()
+
+    backup = {k: v.clone() for k, v in library.state_dict().items()}
+    try:
+        return _prune(
+            library, td, follows, actions, world_model, value, config, step, protected,
+            observation_key, reward_key, value_key, generator,
+        )  # fmt: skip
+    except BaseException:
+        library.load_state_dict(backup)
+        raise
+
+
+def _prune(
+    library, td, follows, actions, world_model, value, config, step, protected, observation_key, reward_key,
+    value_key, generator,
+) -> PruningSummary:  # fmt: skip
+    n = actions.shape[0]
+    # CLUSTER + criterion
+    res = kmedoids(actions, min(config.num_primitives, n), generator=generator, **config.kmedoids_kwargs)
+    freq = torch.bincount(res.labels, minlength=res.medoids.shape[0]).double() / n
+    accepted = freq >= config.min_frequency
+    if bool(library.is_primitive.any()) and config.min_distance > 0:
+        existing = library.primitive_action[library.is_primitive]
+        accepted &= torch.cdist(res.medoids, existing).min(1).values >= config.min_distance
+    new_primitives: list[int] = []
+    for medoid in res.medoids[accepted]:
+        if library.num_active >= library.max_skills or not _has_free_slot(library):
+            warnings.warn(
+                f"max_skills={library.max_skills} reached: remaining medoids dropped.", stacklevel=3
+            )
+            break
+        new_primitives.append(library.add_primitive(medoid, step))
+    if not bool(library.is_primitive.any()):
+        raise ValueError("no primitive skill: no cluster met the criterion and the library has none.")
+
+    # EXTRACT + BUILD: label transitions with their nearest primitive; new skills' transitions feed the model.
+    labels = library.nearest_primitive(actions)
+    not_unique = _build(library, td, labels, new_primitives, world_model, observation_key)
+
+    # Occurrences of every active skill in the buffer's trajectories: the positions where its sequence starts,
+    # less those claimed by its composites (c = a then b claims the positions of a that b follows).
+    windows = {length: _windows(labels, follows, length) for length in range(1, library.max_length + 1)}
+    active = library.active_ids()
+    positions = torch.zeros(library.max_skills, n, dtype=torch.bool, device=labels.device)
+    positions[active] = _matches(windows, library.sequence[active], library.length[active])
+    composites_by_age = active[library.parent[active] >= 0]
+    composites_by_age = composites_by_age[library.created_step[composites_by_age].argsort(stable=True)]
+    for c in composites_by_age.tolist():
+        parent = int(library.parent[c])
+        positions[c] &= positions[parent]
+        positions[parent] &= ~positions[c]
+    occ_all = positions.sum(1).double()
+
+    retired = _retire(library, occ_all, new_primitives, protected, config, step)
+
+    values = _returns_inputs(td, value, config, observation_key, reward_key, value_key, n)
+    composites, threshold = _split(library, windows, positions, occ_all, values, config, step, world_model)
+    active = library.active_ids()
+    library.set_occurrences(active, occ_all[active].to(library.occurrences.dtype))
+    summary = PruningSummary(
+        primitives=new_primitives,
+        composites=composites,
+        retired=retired,
+        not_unique=not_unique,
+        occurrence_entropy=float(library.occurrence_entropy()),
+        num_active=library.num_active,
+        num_transitions=n,
+        threshold=threshold,
+    )
+    logger.info("pruning: %s", summary.as_dict())
+    return summary
+
+
+def _has_free_slot(library: SkillLibrary) -> bool:
+    return bool((~library.active & ~library._referenced()).any())
+
+
+def _build(library, td, labels, new_primitives, world_model, observation_key) -> list[int]:
+    """Feeds the new skills' transitions to the world model; returns the skills without a unique rotation."""
+    if not new_primitives:
+        return []
+    new = torch.tensor(new_primitives, device=labels.device)
+    mine = torch.isin(labels, new)
+    if world_model is not None and bool(mine.any()):
+        batch = TensorDict(
+            {
+                observation_key: td.get(observation_key)[mine],
+                "skill": labels[mine],
+                ("next", observation_key): td.get(("next", observation_key))[mine],
+            },
+            batch_size=[int(mine.sum())],
+        )
+        world_model.observe(batch)
+    counts = torch.bincount(labels[mine], minlength=library.max_skills)[new]
+    obs_dim = td.get(observation_key).shape[-1]
+    unique = counts >= obs_dim + 1  # d + 1 points on S^d span its ambient space (paper section 3.1)
+    library.mark_rotation_unique(new[unique])
+    not_unique = new[~unique].tolist()
+    if not_unique:
+        warnings.warn(
+            f"skills {not_unique} have fewer than {obs_dim + 1} transitions ({counts[~unique].tolist()}): their "
+            "rotations are not unique yet and they are marked so.",
+            stacklevel=4,
+        )
+    return not_unique
+
+
+def _retire(library, occ_all, new_primitives, protected, config, step) -> list[int]:
+    if not config.retire_unused:
+        return []
+    candidates = library.active & (occ_all == 0) & (step - library.created_step >= config.min_age)
+    if new_primitives:
+        candidates[torch.tensor(new_primitives, device=candidates.device)] = False
+    if protected is not None:
+        candidates[protected[protected >= 0]] = False
+    ids = candidates.nonzero().squeeze(-1)
+    # Keep at least one primitive: nothing could be executed otherwise.
+    if bool((library.is_primitive & ~candidates).sum() == 0):
+        ids = ids[~library.is_primitive[ids]]
+    if ids.numel():
+        library.retire(ids)
+    return ids.tolist()
+
+
+def _returns_inputs(td, value, config, observation_key, reward_key, value_key, n):
+    """Rewards ``(N,)`` and the value of each transition's next observation ``(N,)``, or ``None``."""
+    if value is None:
+        return None
+    reward = td.get(("next", reward_key), None)
+    reward = torch.zeros(n) if reward is None else reward.reshape(n, -1).sum(-1)
+    nxt = TensorDict({observation_key: td.get(("next", observation_key))}, batch_size=[n])
+    with torch.no_grad():
+        v = value(nxt).get(value_key).reshape(n, -1)[:, 0]
+    return reward.double(), v.double()
+
+
+def _estimated_return(starts: torch.Tensor, length: int, values, config: PruningConfig) -> torch.Tensor:
+    """Mean over the positions ``starts`` (bool ``(N,)``) of ``sum_i gamma^i r_{t+i} + gamma^L V(s_{t+L})``."""
+    reward, v = values
+    n = reward.shape[0]
+    idx = (starts.nonzero().squeeze(-1).unsqueeze(1) + torch.arange(length, device=starts.device)).clamp(
+        max=n - 1
+    )
+    disc = config.discount ** torch.arange(length, dtype=torch.float64, device=starts.device)
+    ret = (reward[idx] * disc).sum(1) + config.discount**length * v[idx[:, -1]]
+    return ret.mean() if ret.numel() else torch.tensor(float("-inf"), dtype=torch.float64)
+
+
+def _split(
+    library, windows, positions, occ_all, values, config, step, world_model
+) -> tuple[list[int], float]:
+    """The composite phase of Algorithm 1; returns the new composites and the last threshold."""
+    composites: list[int] = []
+    split: set[int] = set()
+    threshold = float("nan")
+    while True:
+        active = library.active_ids()
+        occ = occ_all[active]
+        threshold = _threshold(occ, config)
+        over = [
+            (float(o), int(a))
+            for o, a in zip(occ, active, strict=True)
+            if o > threshold and int(a) not in split
+        ]
+        if not over:
+            break
+        a = max(over)[1]
+        split.add(a)
+        la = int(library.length[a])
+        conts = active[library.length[active] + la <= library.max_length]
+        seq_a = library.sequence[a, :la]
+        seqs = [torch.cat([seq_a, library.sequence[b, : int(library.length[b])]]) for b in conts.tolist()]
+        fresh = [i for i, seq in enumerate(seqs) if library.find(seq) is None]
+        if not fresh:
+            continue
+        lengths = torch.tensor([seqs[i].numel() for i in fresh], device=conts.device)
+        padded = torch.full((len(fresh), library.max_length), -1, dtype=torch.long, device=conts.device)
+        for row, i in enumerate(fresh):
+            padded[row, : seqs[i].numel()] = seqs[i]
+        # Where each candidate follows one of a's (unclaimed) occurrences.
+        starts = _matches(windows, padded, lengths) & positions[a]
+        counts = starts.sum(1).double()
+        if values is not None:
+            score = torch.stack(
+                [_estimated_return(starts[r], int(lengths[r]), values, config) for r in range(len(fresh))]
+            )
+        else:
+            score = counts
+        minimum = max(config.min_continuation_fraction * float(occ_all[a]), 1.0)
+        made = 0
+        for row in score.argsort(descending=True).tolist():
+            # Claims are exclusive: earlier (better ranked) composites take their positions from a first.
+            claim = starts[row] & positions[a]
+            count = float(claim.sum())
+            if count < minimum:
+                continue
+            if config.max_continuations is not None and made >= config.max_continuations:
+                break
+            if not _has_free_slot(library):
+                warnings.warn(
+                    f"max_skills={library.max_skills} reached: composite search stopped.", stacklevel=4
+                )
+                return composites, threshold
+            c = library.add_composite(a, int(conts[fresh[row]]), step)
+            seq_c = library.sequence[c, : int(library.length[c])]
+            if world_model is not None and hasattr(world_model, "set_composite"):
+                world_model.set_composite(c, seq_c)
+            library.mark_rotation_unique([c], bool(library.rotation_unique[seq_c].all()))
+            composites.append(c)
+            made += 1
+            positions[c] = claim
+            positions[a] &= ~claim
+            occ_all[c] = count
+            occ_all[a] -= count
+    return composites, threshold
+
+
+class SkillPruningHook(TrainerHookBase):
+    """Prunes the skills every ``every`` collected frames from the trainer's replay buffer (torchrl trainer hook).
+
+    Register it once on a :class:`torchrl.trainers.Trainer` (or torchrl's TD-MPC2 trainer):
+    ``hook.register(trainer)`` adds it to the ``"post_steps"`` stage. At each call where the trainer's
+    ``collected_frames`` has passed the next multiple of ``every``, the last ``buffer_size`` transitions of
+    ``trainer.replay_buffer`` (all of them when ``None``) are pruned with :func:`prune_skills`. ``protected``
+    is an optional callable returning the skill ids that must not be retired (e.g. the planner's plan). The
+    summaries are kept in :attr:`summaries` for logging.
+
+    Args:
+        target: a :class:`SkillLibrary`, or a ``SkillPruner`` transform (its library and config, and its mask
+            is refreshed after pruning).
+
+    Keyword Args:
+        every: pruning frequency in collected frames (the paper's first knob).
+        buffer_size: number of most recent transitions considered (the paper's third knob).
+        config: the :class:`PruningConfig` (the transform's, or the defaults, when ``None``).
+        protected: optional callable returning the ids never retired.
+        **prune_kwargs: forwarded to :func:`prune_skills` (``world_model``, ``policy``, ``value``, keys).
+
+    Examples:
+        >>> from torchrl_sileo.skills import SkillLibrary
+        >>> hook = SkillPruningHook(SkillLibrary(6), every=10_000, buffer_size=50_000)
+        >>> hook.state_dict()
+        {'next_frame': 10000}
+    """
+
+    def __init__(
+        self,
+        target: Any,
+        *,
+        every: int,
+        buffer_size: int | None = None,
+        config: PruningConfig | None = None,
+        protected: Callable[[], torch.Tensor] | None = None,
+        **prune_kwargs: Any,
+    ):
+        if not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an integer >= 1, got {every!r}.")
+        if buffer_size is not None and buffer_size < 1:
+            raise ValueError(f"buffer_size must be >= 1 or None, got {buffer_size!r}.")
+        library = target if isinstance(target, SkillLibrary) else getattr(target, "library", None)
+        if not isinstance(library, SkillLibrary):
+            raise ValueError(f"target must be a SkillLibrary or a SkillPruner, got {type(target).__name__}.")
+        self.target = target
+        self.library = library
+        self.every = every
+        self.buffer_size = buffer_size
+        self.config = config if config is not None else getattr(target, "pruning", PruningConfig())
+        self.protected = protected
+        self.prune_kwargs = prune_kwargs
+        self.next_frame = every
+        self.summaries: list[PruningSummary] = []
+        self._trainer = None
+
+    def register(self, trainer: Any, name: str = "skill_pruning") -> None:
+        self._trainer = trainer
+        trainer.register_module(name, self)
+        trainer.register_op("post_steps", self)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"next_frame": self.next_frame}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.next_frame = int(state_dict["next_frame"])
+
+    def maybe_prune(self, replay_buffer: Any, frames: int) -> PruningSummary | None:
+        """Prunes from ``replay_buffer`` if ``frames`` has reached the next pruning frame (for hand-written loops)."""
+        if frames < self.next_frame or len(replay_buffer) == 0:
+            return None
+        self.next_frame = (frames // self.every + 1) * self.every
+        data = _as_tensordict(replay_buffer)
+        if self.buffer_size is not None and data.shape[0] > self.buffer_size:
+            data = data[-self.buffer_size :]
+        protected = self.protected() if self.protected is not None else None
+        summary = prune_skills(
+            self.library, data, config=self.config, step=frames, protected=protected, **self.prune_kwargs
+        )
+        if hasattr(self.target, "update_mask"):
+            self.target.update_mask()
+        self.summaries.append(summary)
+        return summary
+
+    def __call__(self) -> None:
+        if self._trainer is None:
+            raise RuntimeError("SkillPruningHook must be registered on a trainer (hook.register(trainer)).")
+        self.maybe_prune(self._trainer.replay_buffer, int(self._trainer.collected_frames))
