@@ -21,11 +21,23 @@ from torchrl_sileo.geometry import (
 )
 from torchrl_sileo.objectives import GeodesicLoss
 from torchrl_sileo.planners import DiscreteMPPIPlanner
+from torchrl_sileo.skills.clustering import KMedoidsResult, kmedoids
+from torchrl_sileo.skills.library import SkillLibrary
+from torchrl_sileo.skills.pruner import SkillPruner
+from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, SkillPruningHook, prune_skills
 from torchrl_sileo.world_model import ImaginedSkillEnv, RotationWorldModel
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "KMedoidsResult",
+    "PruningConfig",
+    "PruningSummary",
+    "SkillLibrary",
+    "SkillPruner",
+    "SkillPruningHook",
+    "kmedoids",
+    "prune_skills",
     "DiscreteMPPIPlanner",
     "GeodesicLoss",
     "ImaginedSkillEnv",
