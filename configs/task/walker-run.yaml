@@ -1,0 +1,4 @@
+# DMControl walker-run, state observations; action repeat 2 and 500 agent steps per episode (tdmpc2/envs/dmcontrol.py).
+defaults:
+  - task_schema
+name: walker-run

@@ -1,0 +1,8 @@
+"""Agents: one builder per agent name, so the train recipe picks an agent by configuration."""
+
+from __future__ import annotations
+
+from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules, tdmpc2_discount
+from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
+
+__all__ = ["BatchedTdMpc2Planner", "TdMpc2Agent", "make_tdmpc2_modules", "tdmpc2_discount"]

@@ -1,0 +1,51 @@
+"""Agent builders keyed by ``agent.name``: each turns the typed config into a learner with explicit arguments.
+
+A builder returns an object with ``planner`` (the collector's policy), ``update(batch)``, ``state_dict()`` and
+``load_state_dict()``. Later agents (SILEO variants) register here and plug into the same train recipe.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
+from torchrl_sileo.config import TrainConfig
+
+AGENTS: dict[str, Callable[..., Any]] = {}
+
+
+def register_agent(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorator adding a builder ``(cfg, observation_dim, action_dim, discount) -> agent`` under ``name``."""
+
+    def wrap(builder: Callable[..., Any]) -> Callable[..., Any]:
+        AGENTS[name] = builder
+        return builder
+
+    return wrap
+
+
+def make_agent(cfg: TrainConfig, observation_dim: int, action_dim: int, discount: float) -> Any:
+    """Build the agent named by ``cfg.agent.name``."""
+    if cfg.agent.name not in AGENTS:
+        raise ValueError(f"agent.name must be one of {sorted(AGENTS)}, got {cfg.agent.name!r}.")
+    return AGENTS[cfg.agent.name](cfg, observation_dim, action_dim, discount)
+
+
+@register_agent("tdmpc2")
+def build_tdmpc2(cfg: TrainConfig, observation_dim: int, action_dim: int, discount: float) -> TdMpc2Agent:
+    """TD-MPC2 with the config's model and agent settings."""
+    m, a = cfg.model, cfg.agent
+    modules = make_tdmpc2_modules(
+        observation_dim=observation_dim, action_dim=action_dim, latent_dim=m.latent_dim, enc_dim=m.enc_dim,
+        num_enc_layers=m.num_enc_layers, mlp_dim=m.mlp_dim, num_q=m.num_q, simnorm_dim=m.simnorm_dim,
+        num_bins=m.num_bins, vmin=m.vmin, vmax=m.vmax, dropout=m.dropout, log_std_min=m.log_std_min,
+        log_std_max=m.log_std_max, device=cfg.device,
+    )  # fmt: skip
+    return TdMpc2Agent(
+        *modules, horizon=a.horizon, discount=discount, num_samples=a.num_samples, num_elites=a.num_elites,
+        num_pi_trajs=a.num_pi_trajs, iterations=a.iterations, min_std=a.min_std, max_std=a.max_std,
+        temperature=a.temperature, rho=a.rho, consistency_coef=a.consistency_coef, reward_coef=a.reward_coef,
+        value_coef=a.value_coef, entropy_coef=a.entropy_coef, lr=a.lr, enc_lr_scale=a.enc_lr_scale,
+        grad_clip_norm=a.grad_clip_norm, tau=a.tau, batched_planner=a.batched_planner,
+    )  # fmt: skip

@@ -1,0 +1,178 @@
+"""Typed configuration of the train recipe: one dataclass per config group, registered in hydra's ConfigStore.
+
+The yaml files under ``configs/`` only select and override these dataclasses; the defaults live here, each with
+the place in the official TD-MPC2 code it comes from (``tdmpc2/config.yaml``, ``tdmpc2/common/__init__.py``
+``MODEL_SIZE``, ``tdmpc2/envs/``). A key that is not a field fails at composition, a bad value fails in
+:func:`validate` before anything is built.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+DMC_TASKS = {
+    "walker-walk": ("walker", "walk"),
+    "walker-run": ("walker", "run"),
+    "dog-run": ("dog", "run"),
+    "dog-walk": ("dog", "walk"),
+    "humanoid-run": ("humanoid", "run"),
+    "humanoid-walk": ("humanoid", "walk"),
+}
+
+
+@dataclass
+class TaskConfig:
+    """A DMControl task (state observations)."""
+
+    name: str = MISSING  # "domain-task", a key of DMC_TASKS
+    action_repeat: int = 2  # tdmpc2/envs/dmcontrol.py: each action is repeated for 2 physics steps
+    episode_length: int = 500  # DMC's 1000-step time limit / action repeat 2 (env.max_episode_steps)
+
+
+@dataclass
+class ModelConfig:
+    """Network sizes; the defaults are the official 5M model."""
+
+    size: str = "5M"  # label only
+    latent_dim: int = 512  # MODEL_SIZE[5]
+    enc_dim: int = 256  # MODEL_SIZE[5]
+    num_enc_layers: int = 2  # MODEL_SIZE[5]; the encoder has max(num_enc_layers - 1, 1) hidden layers
+    mlp_dim: int = 512  # MODEL_SIZE[5]
+    num_q: int = 5  # config.yaml num_q
+    simnorm_dim: int = 8  # config.yaml simnorm_dim
+    num_bins: int = 101  # config.yaml num_bins
+    vmin: float = -10.0  # config.yaml vmin
+    vmax: float = 10.0  # config.yaml vmax
+    dropout: float = 0.01  # config.yaml dropout (first layer of each Q-function)
+    log_std_min: float = -10.0  # config.yaml log_std_min
+    log_std_max: float = 2.0  # config.yaml log_std_max
+
+
+@dataclass
+class AgentConfig:
+    """Planner, loss and optimiser settings of TD-MPC2 (all from tdmpc2/config.yaml)."""
+
+    name: str = "tdmpc2"  # key of torchrl_sileo.agents.AGENTS
+    horizon: int = 3  # horizon
+    num_samples: int = 512  # num_samples
+    num_elites: int = 64  # num_elites
+    num_pi_trajs: int = 24  # num_pi_trajs
+    iterations: int = 6  # iterations (+2 when the action dimension is >= 20, as tdmpc2.py)
+    min_std: float = 0.05  # min_std
+    max_std: float = 2.0  # max_std
+    temperature: float = 0.5  # temperature
+    batch_size: int = 256  # batch_size
+    rho: float = 0.5  # rho
+    consistency_coef: float = 20.0  # consistency_coef
+    reward_coef: float = 0.1  # reward_coef
+    value_coef: float = 0.1  # value_coef
+    entropy_coef: float = 1e-4  # entropy_coef
+    lr: float = 3e-4  # lr
+    enc_lr_scale: float = 0.3  # enc_lr_scale
+    grad_clip_norm: float = 20.0  # grad_clip_norm
+    tau: float = 0.01  # tau
+    discount: float | None = None  # None: tdmpc2.py _get_discount(episode_length) = 0.99 at 500 steps
+    discount_denom: float = 5.0  # discount_denom
+    discount_min: float = 0.95  # discount_min
+    discount_max: float = 0.995  # discount_max
+    buffer_size: int = 1_000_000  # buffer_size (transitions)
+    batched_planner: bool = True  # ours: plan the envs of a batch at once (False: torchrl's planner)
+
+
+@dataclass
+class LoggerConfig:
+    """Where metrics go besides ``eval.csv`` (always written)."""
+
+    backend: str = "wandb"  # wandb | csv | none
+    project: str | None = None  # wandb project; None keeps wandb offline (config.yaml wandb_project)
+    entity: str | None = None  # wandb entity (config.yaml wandb_entity)
+    log_every: int = 1000  # agent steps between training-metric logs
+
+
+@dataclass
+class TrainConfig:
+    """Root config of ``recipes/train.py``."""
+
+    task: TaskConfig = MISSING
+    agent: AgentConfig = MISSING
+    model: ModelConfig = MISSING
+    logger: LoggerConfig = MISSING
+    seed: int = 1  # seed
+    steps: int = 10_000_000  # steps: agent steps (x action repeat = env steps)
+    seed_steps: int | None = None  # None: max(1000, 5 * episode_length) as tdmpc2/envs/__init__.py
+    num_envs: int = 1  # ours: training envs stepped together (multi-process when > 1)
+    eval_every: int = 50_000  # eval_freq, agent steps
+    eval_episodes: int = 10  # eval_episodes (run as one batch of envs)
+    eval_video: bool = False  # save_video (off by default here: no GPU rendering on CPU)
+    checkpoint_every: int = 10_000  # ours: agent steps between checkpoints (0: only at the end)
+    resume: bool = False  # continue from <run_dir>/checkpoint if present
+    run_dir: str = "."  # outputs; hydra's run dir by default
+    device: str = "cpu"  # torch device of the networks and of the replay buffer
+    num_threads: int | None = None  # torch.set_num_threads (None: torch's default)
+    progress: bool = True  # tqdm progress bar
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Raise ``ValueError`` naming the first bad setting of a composed config."""
+
+    def check(name: str, value: Any, ok: bool, want: str) -> None:
+        if not ok:
+            raise ValueError(f"{name} must be {want}, got {value!r}.")
+
+    check("task.name", cfg.task.name, cfg.task.name in DMC_TASKS, f"one of {sorted(DMC_TASKS)}")
+    for name in ("task.action_repeat", "task.episode_length", "agent.horizon", "agent.num_samples",
+                 "agent.num_elites", "agent.iterations", "agent.batch_size", "agent.buffer_size",
+                 "model.latent_dim", "model.mlp_dim", "model.enc_dim", "model.num_q", "num_envs",
+                 "eval_episodes"):  # fmt: skip
+        value = _get(cfg, name)
+        check(name, value, isinstance(value, int) and value > 0, "a positive integer")
+    for name in ("steps", "eval_every", "checkpoint_every"):
+        value = _get(cfg, name)
+        check(name, value, value >= 0, "non-negative")
+    if cfg.seed_steps is not None:
+        check("seed_steps", cfg.seed_steps, cfg.seed_steps >= cfg.agent.horizon + 1, "> agent.horizon")
+    check("agent.num_elites", cfg.agent.num_elites, cfg.agent.num_elites <= cfg.agent.num_samples,
+          f"<= agent.num_samples ({cfg.agent.num_samples})")  # fmt: skip
+    check("agent.num_pi_trajs", cfg.agent.num_pi_trajs, 0 <= cfg.agent.num_pi_trajs <= cfg.agent.num_samples,
+          f"in [0, agent.num_samples={cfg.agent.num_samples}]")  # fmt: skip
+    check("model.latent_dim", cfg.model.latent_dim, cfg.model.latent_dim % cfg.model.simnorm_dim == 0,
+          f"a multiple of model.simnorm_dim ({cfg.model.simnorm_dim})")  # fmt: skip
+    check("model.num_q", cfg.model.num_q, cfg.model.num_q >= 2, ">= 2")
+    check("logger.backend", cfg.logger.backend, cfg.logger.backend in ("wandb", "csv", "none"),
+          "one of 'wandb', 'csv', 'none'")  # fmt: skip
+    check("task.episode_length", cfg.task.episode_length, cfg.task.episode_length > cfg.agent.horizon,
+          f"> agent.horizon ({cfg.agent.horizon})")  # fmt: skip
+
+
+def _get(cfg: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def seed_steps(cfg: TrainConfig) -> int:
+    """Agent steps of uniformly random actions before training: ``max(1000, 5 * episode_length)`` by default."""
+    return cfg.seed_steps if cfg.seed_steps is not None else max(1000, 5 * cfg.task.episode_length)
+
+
+def register_configs() -> None:
+    """Register the schemas; the yaml files in ``configs/`` extend them (``defaults: [<group>_schema]``).
+
+    torchrl registers its own ``logger/wandb`` and ``logger/csv`` nodes when its config package is imported (we
+    use its TD-MPC2 module factories); hydra would validate our ``configs/logger/*.yaml`` of the same names
+    against them, so they are dropped from the store here.
+    """
+    import torchrl.trainers.algorithms.configs  # noqa: F401  (registers torchrl's nodes first)
+
+    cs = ConfigStore.instance()
+    for group, name in (("logger", "wandb.yaml"), ("logger", "csv.yaml"), ("logger", "none.yaml")):
+        cs.repo.get(group, {}).pop(name, None)
+    cs.store(name="train_schema", node=TrainConfig)
+    cs.store(group="task", name="task_schema", node=TaskConfig)
+    cs.store(group="agent", name="agent_schema", node=AgentConfig)
+    cs.store(group="model", name="model_schema", node=ModelConfig)
+    cs.store(group="logger", name="logger_schema", node=LoggerConfig)
