@@ -106,6 +106,7 @@ class TrainConfig:
     seed_steps: int | None = None  # None: max(1000, 5 * episode_length) as tdmpc2/envs/__init__.py
     num_envs: int = 1  # ours: training envs stepped together (multi-process when > 1)
     eval_every: int = 50_000  # eval_freq, agent steps
+    eval_at_start: bool = True  # the official trainer also evaluates at step 0
     eval_episodes: int = 10  # eval_episodes (run as one batch of envs)
     eval_video: bool = False  # save_video (off by default here: no GPU rendering on CPU)
     checkpoint_every: int = 10_000  # ours: agent steps between checkpoints (0: only at the end)

@@ -77,7 +77,13 @@ class OnlineTrainer:
         )
         self.eval_env.set_seed(cfg.seed + 10_000)
         self.seed_steps = seed_steps(cfg)
-        capacity = min(a.buffer_size, cfg.steps + cfg.num_envs)
+        state = (
+            torch.load(self.ckpt_dir / "state.pt", weights_only=False)
+            if cfg.resume and (self.ckpt_dir / "state.pt").exists()
+            else None
+        )
+        # The buffer keeps the capacity it was created with (a resumed run may ask for more steps).
+        capacity = state["capacity"] if state else min(a.buffer_size, cfg.steps + cfg.num_envs)
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(capacity, ndim=1 if cfg.num_envs == 1 else 2, device=cfg.device),
             sampler=SliceSampler(
@@ -90,8 +96,9 @@ class OnlineTrainer:
         self.episode_offset = 0  # makes episode ids unique across resumed collectors
         self.last_eval = math.nan
         self.wall_time = 0.0
-        if cfg.resume and (self.ckpt_dir / "state.pt").exists():
-            self._load()
+        self.capacity = capacity
+        if state:
+            self._load(state)
         self.logger = _make_logger(cfg, self.run_dir)
 
     # --- loop -----------------------------------------------------------------------------------------------
@@ -112,7 +119,7 @@ class OnlineTrainer:
         )
         start, start_step = time.perf_counter() - self.wall_time, self.step
         timings = {"collect": 0.0, "update": 0.0}
-        if self.step == 0 and cfg.eval_every:
+        if self.step == 0 and cfg.eval_every and cfg.eval_at_start:
             self.evaluate()
         try:
             tic = time.perf_counter()
@@ -199,6 +206,7 @@ class OnlineTrainer:
         state = {
             "agent": self.agent.state_dict(),
             "step": self.step,
+            "capacity": self.capacity,
             "updates": self.updates,
             "episode_offset": getattr(self, "_max_episode", self.episode_offset - 1) + 1,
             "last_eval": self.last_eval,
@@ -213,8 +221,7 @@ class OnlineTrainer:
         tmp.rename(self.ckpt_dir)
         shutil.rmtree(old, ignore_errors=True)
 
-    def _load(self) -> None:
-        state = torch.load(self.ckpt_dir / "state.pt", weights_only=False)
+    def _load(self, state: dict) -> None:
         self.agent.load_state_dict(state["agent"])
         self.buffer.loads(self.ckpt_dir / "buffer")
         self.step, self.updates = state["step"], state["updates"]
