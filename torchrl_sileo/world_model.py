@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -22,6 +23,9 @@ from torchrl_sileo import geometry
 __all__ = ["ImaginedSkillEnv", "RotationWorldModel"]
 
 logger = logging.getLogger(__name__)
+
+# The one sparse CSR product of RotationWorldModel._rotate is a stable use of a "beta" API; keep its notice quiet.
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
 
 _NORMALIZATIONS = ("running", "fixed", "none")
 _SPHERE_MAPS = ("stereographic", "geodesic")
@@ -201,6 +205,8 @@ class RotationWorldModel(TensorDictModuleBase):
         self.register_buffer("stat_count", torch.zeros((), **factory))
         self.register_buffer("stat_mean", torch.zeros(observation_dim, **factory))
         self.register_buffer("stat_m2", torch.zeros(observation_dim, **factory))
+        self._stack: torch.Tensor | None = None
+        self._stack_source: tuple[torch.Tensor | None, int] = (None, -1)
 
     # ------------------------------------------------------------------ state
     @property
@@ -230,10 +236,34 @@ class RotationWorldModel(TensorDictModuleBase):
         batch_shape = observation.shape[:-1]
         x = observation.reshape(-1, self.observation_dim).to(self.rotations.dtype)
         y = self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
-        rotation = self.rotations.index_select(0, skill.reshape(-1))
-        y_next = torch.bmm(rotation, y.unsqueeze(-1)).squeeze(-1)
+        y_next = self._rotate(y, skill.reshape(-1))
         x_next = self._denormalize(self._sphere.from_sphere(y_next, scale=self.sphere_scale))
         return x_next.reshape(*batch_shape, self.observation_dim).to(observation.dtype)
+
+    def _rotate(self, y: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        """``R_skill @ y`` for ``y`` of shape ``(N, n)``, as one sparse-dense product.
+
+        Gathering one ``n x n`` rotation per sample copies ``N n^2`` floats, which is memory-bound and dominates
+        at large ``d``. Instead the samples form a sparse ``(N, K n)`` matrix holding ``y_i`` in the columns of
+        skill ``k_i``, multiplied by the ``(K n, n)`` stack of transposed rotations: ``N n^2`` multiply-adds,
+        each rotation read in place, static shapes (no host synchronisation).
+        """
+        num, n = y.shape
+        columns = (skill.unsqueeze(-1) * n + torch.arange(n, device=y.device)).reshape(-1)
+        rows = torch.arange(0, num * n + 1, n, device=y.device)
+        samples = torch.sparse_csr_tensor(
+            rows, columns, y.reshape(-1), size=(num, self.max_skills * n), check_invariants=False
+        )
+        return samples @ self._stacked_rotations()
+
+    def _stacked_rotations(self) -> torch.Tensor:
+        """``(K n, n)`` stack of the transposed rotations, cached until ``rotations`` changes in any way."""
+        rotations = self.rotations
+        source, version = self._stack_source
+        if source is not rotations or version != rotations._version:
+            self._stack = rotations.mT.reshape(-1, rotations.shape[-1]).contiguous()
+            self._stack_source = (rotations, rotations._version)
+        return self._stack
 
     def _check_observation(self, observation: torch.Tensor, name: NestedKey) -> None:
         if not torch.is_floating_point(observation) or observation.ndim == 0:
