@@ -54,7 +54,10 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
     The first skill of the plan is returned under ``skill_key``: while exploring
     (``ExplorationType.RANDOM``, or training mode outside of any exploration context) it is the first skill of
     an elite drawn with the MPPI weights, otherwise that of the best sequence found in all iterations. All
-    environments of a batch are planned at once, and the search loop has no host synchronisation.
+    environments of a batch are planned at once, and the search loop has no host synchronisation. The first
+    imagined step depends only on the skill: with fewer skills than samples it is evaluated once per skill (for
+    every slot, masked or not) and gathered in each iteration, so the world model, reward and done modules must
+    be deterministic functions of their inputs (they are put in eval mode while planning).
 
     Reference: Hansen, Su, Wang, "TD-MPC2: Scalable, Robust World Models for Continuous Control" (2024), for
     the search; the SILEO paper, sections 3.2 and 4, for planning with skills whose dynamics are rotations.
@@ -284,38 +287,75 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
             return torch.ones(self.num_skills, device=device, dtype=dtype)
         return duration.to(device=device, dtype=dtype)
 
+    def _imagine(
+        self, state: torch.Tensor, skill: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """One imagined step of flat ``state`` (M, d) and ``skill`` (M,): next state, reward (M,), done (M,)."""
+        flat = state.shape[0]
+        step_td = TensorDict(
+            {self.observation_key: state, self.skill_key: skill}, batch_size=[flat], device=state.device
+        )
+        self.world_model(step_td)
+        self.reward_module(step_td)
+        reward = step_td.get(self.reward_key).reshape(flat).to(state.dtype)
+        done = step_td.get(self.done_key, None)
+        if done is not None:
+            done = done.reshape(flat).to(torch.bool)
+        return step_td.get(self.next_observation_key), reward, done
+
+    def _first_steps(
+        self, observation: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """The first imagined step of every skill from ``observation`` (B, d): (B, K, d), (B, K), (B, K)."""
+        batch, dim = observation.shape
+        state = observation.unsqueeze(1).expand(batch, self.num_skills, dim).reshape(-1, dim)
+        skill = torch.arange(self.num_skills, device=observation.device).repeat(batch)
+        next_state, reward, done = self._imagine(state, skill)
+        shape = (batch, self.num_skills)
+        return (
+            next_state.reshape(*shape, -1),
+            reward.reshape(shape),
+            None if done is None else done.reshape(shape),
+        )
+
     def _rollout_value(
-        self, observation: torch.Tensor, sequences: torch.Tensor, durations: torch.Tensor
+        self,
+        observation: torch.Tensor,
+        sequences: torch.Tensor,
+        durations: torch.Tensor,
+        first: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None,
     ) -> torch.Tensor:
-        """Score ``sequences`` (B, N, H) from ``observation`` (B, d): (B, N) discounted returns."""
+        """Score ``sequences`` (B, N, H) from ``observation`` (B, d): (B, N) discounted returns.
+
+        ``first`` holds the first step of every skill (see :meth:`_first_steps`); step 0 then is a gather.
+        """
         batch, num, horizon = sequences.shape
         flat = batch * num
-        state = observation.unsqueeze(1).expand(batch, num, observation.shape[-1]).reshape(flat, -1)
         steps = durations[sequences].reshape(flat, horizon)
-        log_discount = math.log(self.discount) if self.discount > 0 else -math.inf
-        elapsed = torch.zeros(flat, device=state.device, dtype=state.dtype)
-        alive = torch.ones(flat, device=state.device, dtype=state.dtype)
-        score = torch.zeros(flat, device=state.device, dtype=state.dtype)
+        elapsed = torch.zeros(flat, device=observation.device, dtype=observation.dtype)
+        alive = torch.ones(flat, device=observation.device, dtype=observation.dtype)
+        score = torch.zeros(flat, device=observation.device, dtype=observation.dtype)
+        state = observation.unsqueeze(1).expand(batch, num, observation.shape[-1]).reshape(flat, -1)
         for step in range(horizon):
-            step_td = TensorDict(
-                {self.observation_key: state, self.skill_key: sequences[:, :, step].reshape(flat)},
-                batch_size=[flat],
-                device=state.device,
-            )
-            self.world_model(step_td)
-            self.reward_module(step_td)
-            reward = step_td.get(self.reward_key).reshape(flat).to(state.dtype)
-            score = score + alive * torch.exp(elapsed * log_discount).nan_to_num(0.0) * reward
-            done = step_td.get(self.done_key, None)
+            skill = sequences[:, :, step]
+            if step == 0 and first is not None:
+                first_state, first_reward, first_done = first
+                index = skill.unsqueeze(-1).expand(batch, num, first_state.shape[-1])
+                next_state = first_state.gather(1, index).reshape(flat, -1)
+                reward = first_reward.gather(1, skill).reshape(flat)
+                done = None if first_done is None else first_done.gather(1, skill).reshape(flat)
+            else:
+                next_state, reward, done = self._imagine(state, skill.reshape(flat))
+            score = score + alive * torch.pow(self.discount, elapsed) * reward
             if done is not None:
-                alive = alive * (~done.reshape(flat).to(torch.bool)).to(state.dtype)
+                alive = alive * (~done).to(alive.dtype)
             elapsed = elapsed + steps[:, step]
-            state = step_td.get(self.next_observation_key)
+            state = next_state
         if self.value_module is not None:
             value_td = TensorDict({self.observation_key: state}, batch_size=[flat], device=state.device)
             self.value_module(value_td)
             value = value_td.get(self.value_key).reshape(flat).to(state.dtype)
-            score = score + alive * torch.exp(elapsed * log_discount).nan_to_num(0.0) * value
+            score = score + alive * torch.pow(self.discount, elapsed) * value
         return score.reshape(batch, num)
 
     def _plan(
@@ -337,6 +377,8 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
         best_score = torch.full((batch,), -math.inf, device=observation.device, dtype=observation.dtype)
         best_first = torch.zeros(batch, dtype=torch.long, device=observation.device)
         row = torch.arange(batch, device=observation.device)
+        # The first step depends on the skill only: evaluate it once per skill when that is cheaper.
+        first = self._first_steps(observation) if num_skills < self.num_samples else None
         for _ in range(self.iterations):
             sampled = torch.multinomial(
                 probs.reshape(batch * horizon, num_skills), self.num_samples, replacement=True
@@ -350,7 +392,7 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
                 sequences = torch.cat([prior_seq, sampled], dim=1)
             else:
                 sequences = sampled
-            score = self._rollout_value(observation, sequences, durations)
+            score = self._rollout_value(observation, sequences, durations, first)
             score = torch.nan_to_num(score, nan=low, posinf=-low, neginf=low)
             elite_score, elite_index = score.topk(self.num_elites, dim=1)
             elites = sequences.gather(1, elite_index.unsqueeze(-1).expand(-1, -1, horizon))

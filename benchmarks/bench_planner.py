@@ -1,0 +1,170 @@
+"""Planner benchmark (issue 4): planning latency per environment step, DiscreteMPPIPlanner over TdMpc2Planner.
+
+Both planners search with the same horizon (3), samples (512), elites (64), effective iterations (6; torchrl's
+planner adds 2 when ``action_dim >= 20``, so it is given 4 on dog), temperature (0.5) and the same TD-MPC2 5M
+heads (latent 512, mlp 512, torchrl's factories): the reward head and the Q ensemble (average of two random
+heads) at the terminal state with the policy prior's action. ``TdMpc2Planner`` imagines with its latent
+dynamics MLP and evaluates 24 policy-prior trajectories by default; here it gets none (``num_pi_trajs=0``), which
+only makes it cheaper. ``DiscreteMPPIPlanner`` imagines with a :class:`~torchrl_sileo.RotationWorldModel` of 64
+skills and scores a step with the reward head on the encoded observation and the skill's primitive action
+(what the SILEO agent does). Tasks: walker (d = 24, 6 actions) and dog (223, 38), for 1 and 4 environments
+(torchrl's planner loops over environments; ours plans them in one batch).
+
+Timings are best-of-``repeats``, alternating the planners, on one intra-op thread (the machine is shared).
+
+Usage::
+
+    python benchmarks/bench_planner.py
+    python benchmarks/bench_planner.py --repeats 5 --envs 1 4 16
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import TdMpc2Planner
+from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
+from torchrl.trainers.algorithms.configs.modules import (
+    _make_tdmpc2_policy_prior,
+    _make_tdmpc2_q_ensemble,
+    _make_tdmpc2_world_model,
+)
+
+from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel
+
+TASKS = {"walker": (24, 6), "dog": (223, 38)}
+
+
+class SkillReward(TensorDictModuleBase):
+    """TD-MPC2's reward head on the encoded observation and the skill's primitive action."""
+
+    def __init__(self, world_model, q_ensemble, actions: torch.Tensor) -> None:
+        super().__init__()
+        self.encoder = world_model.encoder
+        self.reward_head = world_model.reward_head
+        self.q_ensemble = q_ensemble
+        self.register_buffer("actions", actions)
+        self.in_keys = ["observation", "skill"]
+        self.out_keys = [("next", "reward")]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        step = TensorDict(
+            {"observation": tensordict["observation"], "action": self.actions[tensordict["skill"]]},
+            batch_size=tensordict.batch_size,
+        )
+        self.reward_head(self.encoder(step))
+        q = self.q_ensemble
+        reward = symlog_two_hot_decode(step["next", "reward_logits"], q.vmin, q.vmax, q.num_bins)
+        return tensordict.set(("next", "reward"), reward)
+
+
+class SkillValue(TensorDictModuleBase):
+    """The Q ensemble at the encoded observation with the policy prior's action, as TdMpc2Planner's bootstrap."""
+
+    def __init__(self, world_model, policy_prior, q_ensemble) -> None:
+        super().__init__()
+        self.encoder = world_model.encoder
+        self.policy_prior = policy_prior
+        self.q_ensemble = q_ensemble
+        self.in_keys = ["observation"]
+        self.out_keys = ["state_value"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        step = TensorDict({"observation": tensordict["observation"]}, batch_size=tensordict.batch_size)
+        self.policy_prior(self.encoder(step))
+        self.q_ensemble.reduce(step, reduction="avg", source="online")
+        return tensordict.set("state_value", step["q_value"])
+
+
+def _race(ours: Callable[[], object], baseline: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """Best-of-``repeats`` times of both, alternating them so a load from elsewhere hits both alike."""
+    times: dict[int, list[float]] = {0: [], 1: []}
+    for _ in range(repeats):
+        for key, fn in enumerate((ours, baseline)):
+            start = time.perf_counter()
+            fn()
+            times[key].append(time.perf_counter() - start)
+    return min(times[0]), min(times[1])
+
+
+def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> None:
+    dim, action_dim = TASKS[task]
+    g = torch.Generator().manual_seed(0)
+    world_model = _make_tdmpc2_world_model(
+        observation_dim=dim, action_dim=action_dim, latent_dim=512, mlp_dim=512
+    )
+    q_ensemble = _make_tdmpc2_q_ensemble(latent_dim=512, action_dim=action_dim)
+    policy_prior = _make_tdmpc2_policy_prior(latent_dim=512, action_dim=action_dim)
+    tdmpc2 = TdMpc2Planner(
+        world_model,
+        policy_prior,
+        q_ensemble,
+        horizon=3,
+        num_samples=512,
+        num_elites=64,
+        num_pi_trajs=0,
+        iterations=6 - 2 * int(action_dim >= 20),
+        temperature=0.5,
+        action_dim=action_dim,
+    )
+    rotations = RotationWorldModel(dim, max_skills=num_skills)
+    rotations.fit_normalization(torch.randn(1024, dim, generator=g))
+    for index in range(num_skills):
+        skew = torch.randn(dim + 1, dim + 1, generator=g)
+        rotations.set_rotation(index, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
+    actions = torch.rand(num_skills, action_dim, generator=g) * 2 - 1
+    ours = DiscreteMPPIPlanner(
+        rotations,
+        SkillReward(world_model, q_ensemble, actions),
+        SkillValue(world_model, policy_prior, q_ensemble),
+        horizon=3,
+        num_samples=512,
+        num_elites=64,
+        iterations=6,
+        temperature=0.5,
+    )
+    assert tdmpc2.iterations == ours.iterations == 6
+    for count in envs:
+        td = TensorDict(
+            {
+                "observation": torch.randn(count, dim, generator=g),
+                "is_init": torch.ones(count, 1, dtype=torch.bool),
+            },
+            [count],
+        )
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            ours_time, base_time = _race(
+                lambda td=td: ours(td.clone()), lambda td=td: tdmpc2(td.clone()), repeats
+            )
+        print(
+            f"plan  {task:6s} d={dim:3d} {count:2d} env(s): DiscreteMPPIPlanner {ours_time * 1e3:8.1f} ms, "
+            f"TdMpc2Planner {base_time * 1e3:8.1f} ms, speed-up {base_time / ours_time:5.2f}x"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--envs", type=int, nargs="*", default=[1, 4])
+    parser.add_argument("--skills", type=int, default=64)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(
+        f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)"
+    )
+    for task in TASKS:
+        bench_task(task, args.envs, args.skills, args.repeats)
+
+
+if __name__ == "__main__":
+    main()
