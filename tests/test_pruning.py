@@ -292,3 +292,53 @@ def test_transform_prune_updates_the_mask():
     summary = pruner.prune(_buffer(tokens))
     assert len(summary.primitives) == 4
     assert env.full_action_spec["action"].mask.nonzero().squeeze(-1).tolist() == sorted(summary.primitives)
+
+
+def test_primitive_transitions_unroll_skill_rollouts():
+    from torchrl.envs import SerialEnv, TransformedEnv
+
+    from tests.test_pruner import WalkEnv
+    from torchrl_sileo.skills.pruner import SkillPruner
+    from torchrl_sileo.skills.pruning import primitive_transitions
+
+    lib = SkillLibrary(2, max_skills=8, max_length=3)
+    a = lib.add_primitive(torch.tensor([0.5, 0.0]), step=0)
+    b = lib.add_primitive(torch.tensor([0.0, -0.5]), step=0)
+    lib.add_composite(lib.add_composite(a, b, step=0), a, step=0)
+    env = TransformedEnv(SerialEnv(2, lambda: WalkEnv(horizon=7)), SkillPruner(lib))
+    torch.manual_seed(0)
+    rollout = env.rollout(6, break_when_any_done=False)
+    prim = primitive_transitions(rollout)
+    assert prim.shape[0] == int(rollout["next", "skill_length"].sum())
+    # Real transitions of the base env: the position moves by the primitive action, one base step each.
+    torch.testing.assert_close(prim["next", "position"] - prim["position"], prim["action"])
+    torch.testing.assert_close(prim["next", "count"] - prim["count"], torch.ones(prim.shape[0], 1))
+    assert {tuple(row) for row in prim["action"].tolist()} == {(0.5, 0.0), (0.0, -0.5)}
+    # Episodes end at the horizon of 7 base steps; the two envs are two trajectories.
+    done_counts = prim["next", "count"][prim["next", "done"].squeeze(-1)].squeeze(-1)
+    assert bool((done_counts == 7).all())
+    assert prim["collector", "traj_ids"].unique().tolist() == [0, 1]
+    # A skill-level buffer prunes directly (repeated pruning from the agent's own replay buffer).
+    summary = prune_skills(lib, rollout, config=PruningConfig(num_primitives=2, min_distance=0.1))
+    assert summary.num_transitions == prim.shape[0] and summary.primitives == []
+
+
+def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
+    pytest.importorskip("dm_control")
+    from torchrl.envs import CatTensors, DMControlEnv, TransformedEnv
+
+    env = TransformedEnv(
+        DMControlEnv("walker", "walk"), CatTensors(["orientations", "height", "velocity"], "observation")
+    )
+    env.set_seed(0)
+    torch.manual_seed(0)
+    rollout = env.rollout(1500, break_when_any_done=False)
+    lib = SkillLibrary(6, max_skills=64, max_length=4)
+    summary = prune_skills(lib, rollout, generator=torch.Generator().manual_seed(0))
+    assert len(summary.primitives) == 16 and summary.not_unique == []
+    # Uniform random actions: 16 medoids spread over the cube, each with more than d + 1 = 25 transitions.
+    counts = torch.bincount(lib.nearest_primitive(rollout["action"].float()), minlength=64)[
+        summary.primitives
+    ]
+    assert bool((counts >= 25).all()) and bool(lib.rotation_unique[summary.primitives].all())
+    assert float(lib.occurrence_entropy()) > 0.9 * torch.log(torch.tensor(float(lib.num_active)))

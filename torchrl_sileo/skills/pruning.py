@@ -43,7 +43,7 @@ from torchrl.trainers import TrainerHookBase
 from torchrl_sileo.skills.clustering import kmedoids
 from torchrl_sileo.skills.library import SkillLibrary
 
-__all__ = ["PruningConfig", "PruningSummary", "SkillPruningHook", "prune_skills"]
+__all__ = ["PruningConfig", "PruningSummary", "SkillPruningHook", "primitive_transitions", "prune_skills"]
 
 logger = logging.getLogger(__name__)
 
@@ -146,6 +146,60 @@ def _as_tensordict(data: Any) -> TensorDictBase:
     return torch.cat([td[cursor:], td[:cursor]]) if cursor else td
 
 
+def primitive_transitions(
+    td: TensorDictBase,
+    *,
+    primitives_key: NestedKey = "primitives",
+    observation_keys: list[NestedKey] | None = None,
+    done_key: NestedKey = "done",
+) -> TensorDictBase:
+    """Unrolls skill-level transitions (as written by ``SkillPruner``) into the primitive transitions they ran.
+
+    ``td`` has batch dims ``(..., T)`` and ``("next", primitives_key)`` of batch ``(..., T, max_length)``
+    recorded with ``record_observations=True``. The result has batch ``(M,)``, in time order, with the
+    observations before (the skill's start for the first primitive, the previous primitive's outcome after
+    that) and after each primitive, its action, its reward, ``("next", done_key)`` on the last primitive of a
+    skill that ended the episode, and ``("collector", "traj_ids")`` (the input's, or one id per leading row)
+    so that trajectories stay apart.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> from torchrl_sileo.skills import SkillLibrary, SkillPruner
+        >>> lib = SkillLibrary(7, max_skills=4, max_length=2)
+        >>> a = lib.add_primitive(torch.full((7,), 0.5), step=0)
+        >>> ab = lib.add_composite(a, a, step=0)
+        >>> rollout = TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(lib)).rollout(3)
+        >>> prim = primitive_transitions(rollout)
+        >>> prim.shape[0] == int(rollout["next", "skill_length"].sum())
+        True
+    """
+    prim = td.get(("next", primitives_key))
+    batch = td.batch_size
+    dim = len(batch)
+    valid = prim.get("valid")
+    if observation_keys is None:
+        observation_keys = [k for k in prim.keys(True, True) if k not in ("action", "reward", "valid")]
+    out = TensorDict(batch_size=prim.batch_size, device=prim.device)
+    for key in observation_keys:
+        after = prim.get(key)
+        before = torch.cat([td.get(key).unsqueeze(dim), after.narrow(dim, 0, after.shape[dim] - 1)], dim)
+        out.set(key, before)
+        out.set(("next", key), after)
+    out.set("action", prim.get("action"))
+    out.set(("next", "reward"), prim.get("reward"))
+    last = valid & ~torch.cat([valid.narrow(dim, 1, valid.shape[dim] - 1), valid.new_zeros(*batch, 1)], dim)
+    done = td.get(("next", done_key)).reshape(*batch, 1) & last
+    out.set(("next", done_key), done.unsqueeze(-1))
+    traj = td.get(("collector", "traj_ids"), None)
+    if traj is None:
+        rows = batch[:-1].numel()
+        traj = torch.arange(rows, device=valid.device).reshape(*batch[:-1], 1).expand(batch)
+    out.set(("collector", "traj_ids"), traj.reshape(batch).unsqueeze(-1).expand(valid.shape))
+    return out.reshape(-1)[valid.reshape(-1)]
+
+
 def _flatten(td: TensorDictBase, done_key: NestedKey) -> tuple[TensorDictBase, torch.Tensor]:
     """Flattens ``(..., T)`` transitions to ``(N,)`` and says which transition continues the previous one."""
     if td.batch_dims == 0:
@@ -224,6 +278,7 @@ def prune_skills(
     reward_key: NestedKey = "reward",
     done_key: NestedKey = "done",
     value_key: NestedKey = "state_value",
+    primitives_key: NestedKey = "primitives",
     generator: torch.Generator | None = None,
 ) -> PruningSummary:
     """Runs SILEO's pruning (Algorithm 1) on a buffer of successive transitions; see the module docstring.
@@ -233,7 +288,9 @@ def prune_skills(
         data: a TensorDict of transitions with a time dimension last (``(T,)`` or ``(B, T)``), holding
             ``observation_key``, ``action_key`` (primitive actions), ``("next", observation_key)`` and, when
             present, ``("next", done_key)``, ``("next", reward_key)`` and ``("collector", "traj_ids")``; or a
-            torchrl ``ReplayBuffer`` of such transitions (read in insertion order).
+            torchrl ``ReplayBuffer`` of such transitions (read in insertion order). Skill-level transitions
+            written by ``SkillPruner`` (with ``("next", primitives_key)``) are first unrolled with
+            :func:`primitive_transitions`.
 
     Keyword Args:
         world_model: optional world model whose accumulators the new skills' transitions feed (skill id ==
@@ -271,7 +328,10 @@ def prune_skills(
         (3, True)
     """
     config = PruningConfig() if config is None else config
-    td, follows = _flatten(_as_tensordict(data), done_key)
+    td = _as_tensordict(data)
+    if ("next", primitives_key) in td.keys(True):
+        td = primitive_transitions(td, primitives_key=primitives_key, done_key=done_key)
+    td, follows = _flatten(td, done_key)
     n = td.shape[0]
     if policy is not None:
         actions = policy(td.select(observation_key).clone()).get(action_key)
