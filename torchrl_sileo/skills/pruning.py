@@ -486,15 +486,45 @@ def _returns_inputs(td, value, config, observation_key, reward_key, value_key, n
 
 
 def _estimated_return(starts: torch.Tensor, length: int, values, config: PruningConfig) -> torch.Tensor:
-    """Mean over the positions ``starts`` (bool ``(N,)``) of ``sum_i gamma^i r_{t+i} + gamma^L V(s_{t+L})``."""
+    """Mean over the start indices ``starts`` of ``sum_i gamma^i r_{t+i} + gamma^L V(s_{t+L})``."""
     reward, v = values
-    n = reward.shape[0]
-    idx = (starts.nonzero().squeeze(-1).unsqueeze(1) + torch.arange(length, device=starts.device)).clamp(
-        max=n - 1
-    )
+    if starts.numel() == 0:
+        return torch.tensor(float("-inf"), dtype=torch.float64)
+    idx = starts.unsqueeze(1) + torch.arange(length, device=starts.device)
     disc = config.discount ** torch.arange(length, dtype=torch.float64, device=starts.device)
     ret = (reward[idx] * disc).sum(1) + config.discount**length * v[idx[:, -1]]
-    return ret.mean() if ret.numel() else torch.tensor(float("-inf"), dtype=torch.float64)
+    return ret.mean()
+
+
+def _continuations(library, a, active, windows, pos):
+    """Candidate composites ``a then b``: the ``b`` whose first primitive follows ``a`` somewhere, whose
+    composite fits in ``max_length`` and does not exist yet. Returns the ``b`` ids, sequences and lengths."""
+    la = int(library.length[a])
+    if la >= library.max_length:
+        return None
+    followers = windows[la + 1][pos, -1]
+    followers = followers[followers >= 0].unique()
+    lengths = library.length[active]
+    ok = (lengths + la <= library.max_length) & torch.isin(library.sequence[active, 0], followers)
+    conts = active[ok]
+    if conts.numel() == 0:
+        return None
+    existing = {
+        tuple(row[:n]) for row, n in zip(library.sequence[active].tolist(), lengths.tolist(), strict=True)
+    }
+    seq_a = library.sequence[a, :la].tolist()
+    rows, bs = [], []
+    for b, seq_b, lb in zip(
+        conts.tolist(), library.sequence[conts].tolist(), library.length[conts].tolist(), strict=True
+    ):
+        seq = seq_a + seq_b[:lb]
+        if tuple(seq) not in existing:
+            rows.append(seq + [-1] * (library.max_length - len(seq)))
+            bs.append(b)
+    if not bs:
+        return None
+    padded = torch.tensor(rows, dtype=torch.long, device=active.device)
+    return bs, padded, (padded >= 0).sum(1)
 
 
 def _split(
@@ -508,40 +538,34 @@ def _split(
         active = library.active_ids()
         occ = occ_all[active]
         threshold = _threshold(occ, config)
-        over = [
-            (float(o), int(a))
-            for o, a in zip(occ, active, strict=True)
-            if o > threshold and int(a) not in split
-        ]
-        if not over:
+        over = (occ > threshold) & ~torch.isin(active, torch.tensor(sorted(split), dtype=torch.long))
+        if not bool(over.any()):
             break
-        a = max(over)[1]
+        a = int(active[over][occ[over].argmax()])
         split.add(a)
-        la = int(library.length[a])
-        conts = active[library.length[active] + la <= library.max_length]
-        seq_a = library.sequence[a, :la]
-        seqs = [torch.cat([seq_a, library.sequence[b, : int(library.length[b])]]) for b in conts.tolist()]
-        fresh = [i for i, seq in enumerate(seqs) if library.find(seq) is None]
-        if not fresh:
+        pos = positions[a].nonzero().squeeze(-1)  # a's unclaimed occurrences
+        found = _continuations(library, a, active, windows, pos) if pos.numel() else None
+        if found is None:
             continue
-        lengths = torch.tensor([seqs[i].numel() for i in fresh], device=conts.device)
-        padded = torch.full((len(fresh), library.max_length), -1, dtype=torch.long, device=conts.device)
-        for row, i in enumerate(fresh):
-            padded[row, : seqs[i].numel()] = seqs[i]
-        # Where each candidate follows one of a's (unclaimed) occurrences.
-        starts = _matches(windows, padded, lengths) & positions[a]
-        counts = starts.sum(1).double()
+        bs, padded, lengths = found
+        # hits[r, i]: candidate r occurs at a's occurrence pos[i].
+        hits = torch.zeros(len(bs), pos.numel(), dtype=torch.bool, device=pos.device)
+        for length in lengths.unique().tolist():
+            rows = (lengths == length).nonzero().squeeze(-1)
+            win = windows[length][pos]
+            hits[rows] = (win.unsqueeze(0) == padded[rows, :length].unsqueeze(1)).all(-1)
         if values is not None:
             score = torch.stack(
-                [_estimated_return(starts[r], int(lengths[r]), values, config) for r in range(len(fresh))]
+                [_estimated_return(pos[hits[r]], int(lengths[r]), values, config) for r in range(len(bs))]
             )
         else:
-            score = counts
+            score = hits.sum(1).double()
         minimum = max(config.min_continuation_fraction * float(occ_all[a]), 1.0)
+        free = torch.ones_like(pos, dtype=torch.bool)
         made = 0
-        for row in score.argsort(descending=True).tolist():
-            # Claims are exclusive: earlier (better ranked) composites take their positions from a first.
-            claim = starts[row] & positions[a]
+        for row in score.argsort(descending=True, stable=True).tolist():
+            # Claims are exclusive: better ranked composites take their positions from a first.
+            claim = hits[row] & free
             count = float(claim.sum())
             if count < minimum:
                 continue
@@ -552,15 +576,16 @@ def _split(
                     f"max_skills={library.max_skills} reached: composite search stopped.", stacklevel=4
                 )
                 return composites, threshold
-            c = library.add_composite(a, int(conts[fresh[row]]), step)
+            c = library.add_composite(a, bs[row], step)
             seq_c = library.sequence[c, : int(library.length[c])]
             if world_model is not None and hasattr(world_model, "set_composite"):
                 world_model.set_composite(c, seq_c)
             library.mark_rotation_unique([c], bool(library.rotation_unique[seq_c].all()))
             composites.append(c)
             made += 1
-            positions[c] = claim
-            positions[a] &= ~claim
+            free &= ~claim
+            positions[c, pos[claim]] = True
+            positions[a, pos[claim]] = False
             occ_all[c] = count
             occ_all[a] -= count
     return composites, threshold

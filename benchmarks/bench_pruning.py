@@ -1,0 +1,167 @@
+"""Benchmark of :func:`torchrl_sileo.skills.prune_skills` on a dog-sized buffer (issue 5).
+
+Data: 50k synthetic transitions with 223-dimensional observations and 38-dimensional actions. The actions follow
+a Markov chain over 16 action centres in ``[-1, 1]^38`` (Gaussian noise 0.3, clipped) in which two centres are
+frequent and mostly followed by one continuation each, so that the composite phase has work to do. Episodes of
+1000 steps. No world model (its accumulators are not fed).
+
+Figures, each against a baseline measured in the same run:
+
+* ``prune_skills`` wall time and peak RSS (fresh subprocess) vs the issue's budget (30 s, 4 GiB), and the share
+  of its time spent in the clustering (``kmedoids`` alone, timed in the same process).
+* the composite phase as the number of skills grows: with the most permissive criterion (``deviation=0``,
+  ``min_continuation_fraction=0``) the library fills up to ``max_skills`` in 16 .. 512; time of the composite
+  phase, as a ratio to the 16-skill case.
+
+Run: ``PYTHONPATH=$PWD python benchmarks/bench_pruning.py [--threads 1]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import resource
+import subprocess
+import sys
+import time
+import warnings
+
+import torch
+from tensordict import TensorDict
+
+from torchrl_sileo.skills import pruning
+from torchrl_sileo.skills.clustering import kmedoids
+from torchrl_sileo.skills.library import SkillLibrary
+from torchrl_sileo.skills.pruning import PruningConfig, prune_skills
+
+logger = logging.getLogger("bench_pruning")
+
+
+def _buffer(n: int = 50_000, obs_dim: int = 223, act_dim: int = 38, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.rand(16, act_dim, generator=g) * 2 - 1
+    trans = torch.ones(16, 16)
+    trans[0, 4] = trans[1, 5] = 60.0  # the frequent centres 0 and 1 are mostly followed by 4 and 5
+    probs = trans / trans.sum(1, keepdim=True)
+    start = torch.ones(16)
+    start[:2] = 12.0
+    tokens = torch.empty(n, dtype=torch.long)
+    tokens[0] = 0
+    jumps = torch.rand(n, generator=g) < 0.5
+    fresh = torch.multinomial(start, n, replacement=True, generator=g)
+    follow = torch.multinomial(probs, n, replacement=True, generator=g)  # (16, n): a draw per state and step
+    for t in range(1, n):
+        tokens[t] = fresh[t] if jumps[t] else follow[tokens[t - 1], t]
+    obs = torch.randn(n + 1, obs_dim, generator=g)
+    actions = (centres[tokens] + 0.3 * torch.randn(n, act_dim, generator=g)).clamp(-1, 1)
+    done = torch.zeros(n, 1, dtype=torch.bool)
+    done[999::1000] = True  # 1000-step episodes, as in DMControl
+    return TensorDict(
+        {
+            "observation": obs[:-1],
+            "action": actions,
+            ("next", "observation"): obs[1:],
+            ("next", "done"): done,
+        },
+        batch_size=[n],
+    )
+
+
+def _prune_once(seed: int) -> dict:
+    data = _buffer()
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    lib = SkillLibrary(38, max_skills=512, max_length=8)
+    t = time.perf_counter()
+    summary = prune_skills(lib, data, generator=torch.Generator().manual_seed(seed))
+    elapsed = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t = time.perf_counter()
+    kmedoids(data["action"], 16, generator=torch.Generator().manual_seed(seed))
+    t_cluster = time.perf_counter() - t
+    return {
+        "time_s": elapsed,
+        "cluster_s": t_cluster,
+        "peak_rss_mib": peak / 1024,
+        "increase_mib": (peak - base) / 1024,
+        "primitives": len(summary.primitives),
+        "composites": len(summary.composites),
+        "entropy": summary.occurrence_entropy,
+    }
+
+
+def _composite_scaling(seed: int) -> list[tuple[int, float, int]]:
+    data = _buffer()
+    spent: list[float] = []
+    original = pruning._split
+
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        out = original(*args, **kwargs)
+        spent.append(time.perf_counter() - t)
+        return out
+
+    pruning._split = timed
+    rows = []
+    config = PruningConfig(deviation=0.0, min_continuation_fraction=0.0)
+    try:
+        for max_skills in (16, 64, 128, 256, 512):
+            lib = SkillLibrary(38, max_skills=max_skills, max_length=8)
+            config.num_primitives = min(16, max_skills)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                prune_skills(lib, data, config=config, generator=torch.Generator().manual_seed(seed))
+            rows.append((max_skills, spent[-1], lib.num_active))
+    finally:
+        pruning._split = original
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--part", default="all", choices=["all", "prune"])
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.part == "prune":
+        sys.stdout.write(json.dumps(_prune_once(args.seed)))
+        return
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    cmd = [
+        sys.executable,
+        __file__,
+        "--part",
+        "prune",
+        "--threads",
+        str(args.threads),
+        "--seed",
+        str(args.seed),
+    ]
+    res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+    logger.info("threads=%d seed=%d; buffer 50k x (223 obs, 38 act)", args.threads, args.seed)
+    logger.info(
+        "prune: %.2f s (%.2f of the 30 s budget), of which clustering alone %.2f s (%.0f%%); peak RSS %.0f MiB "
+        "(%.3f of 4 GiB, +%.0f MiB over the loaded data); %d primitives, %d composites, entropy %.3f",
+        res["time_s"],
+        res["time_s"] / 30,
+        res["cluster_s"],
+        100 * res["cluster_s"] / res["time_s"],
+        res["peak_rss_mib"],
+        res["peak_rss_mib"] / 4096,
+        res["increase_mib"],
+        res["primitives"],
+        res["composites"],
+        res["entropy"],
+    )
+    rows = _composite_scaling(args.seed)
+    base = rows[0][1]
+    for max_skills, spent, active in rows:
+        logger.info(
+            "composite phase, max_skills=%3d: %.2f s (x%.1f vs 16), %d active skills", max_skills, spent,
+            spent / base, active,
+        )  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
