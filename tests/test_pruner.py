@@ -296,3 +296,23 @@ def test_dmcontrol_walker_composite_matches_primitives():
         torch.testing.assert_close(out[key], ref[key], rtol=0, atol=0)
     torch.testing.assert_close(out["reward"], sum(rewards))
     assert int(out["skill_length"]) == 3
+
+
+def test_parallel_workers_see_library_changes_through_shared_memory():
+    lib = _library()
+    lib.share_memory()
+
+    def make_env():
+        return TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(lib))
+
+    env = TransformedEnv(ParallelEnv(2, make_env, mp_start_method="fork"), ActionMask())
+    try:
+        env.reset()
+        new = lib.add_primitive(torch.full((DIM,), 0.125), step=1)  # added after the workers started
+        td = env.reset()
+        assert bool(td["action_mask"][:, new].all())
+        td["action"] = torch.tensor([new, new])
+        out = env.step(td)["next"]
+        torch.testing.assert_close(out["primitives", "action"][:, 0], torch.full((2, DIM), 0.125))
+    finally:
+        env.close()

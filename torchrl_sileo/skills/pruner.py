@@ -50,7 +50,9 @@ class SkillPruner(Transform):
     between resets). A :class:`~torchrl.envs.SerialEnv` or :class:`~torchrl.envs.ParallelEnv` of transformed
     envs rebuilds its specs from the workers' metadata without the mask: append torchrl's
     :class:`~torchrl.envs.transforms.ActionMask` to it so that random actions respect the active skills.
-    An inactive skill index raises a ``ValueError`` at ``step``.
+    An inactive skill index raises a ``ValueError`` at ``step``. Workers of a ``ParallelEnv`` hold copies of
+    the library: call ``library.share_memory()`` before creating it, and the library's in-place updates (adding,
+    retiring, pruning) reach the workers.
     With ``skill_key == action_key`` (the default) the skill index replaces the base action; otherwise the base
     action leaves the action spec and is only written into the base env's input, never at the root of the
     rollout (so it is not moved into the state spec, which would make ``check_env_specs`` expect it at reset).
