@@ -43,7 +43,7 @@ from torchrl.trainers import TrainerHookBase
 from torchrl_sileo.skills.clustering import kmedoids
 from torchrl_sileo.skills.library import SkillLibrary
 
-__all__ = ["PruningConfig", "PruningSummary", "SkillPruningHook", "prune_skills"]
+__all__ = ["PruningConfig", "PruningSummary", "SkillPruningHook", "primitive_transitions", "prune_skills"]
 
 logger = logging.getLogger(__name__)
 
@@ -146,6 +146,60 @@ def _as_tensordict(data: Any) -> TensorDictBase:
     return torch.cat([td[cursor:], td[:cursor]]) if cursor else td
 
 
+def primitive_transitions(
+    td: TensorDictBase,
+    *,
+    primitives_key: NestedKey = "primitives",
+    observation_keys: list[NestedKey] | None = None,
+    done_key: NestedKey = "done",
+) -> TensorDictBase:
+    """Unrolls skill-level transitions (as written by ``SkillPruner``) into the primitive transitions they ran.
+
+    ``td`` has batch dims ``(..., T)`` and ``("next", primitives_key)`` of batch ``(..., T, max_length)``
+    recorded with ``record_observations=True``. The result has batch ``(M,)``, in time order, with the
+    observations before (the skill's start for the first primitive, the previous primitive's outcome after
+    that) and after each primitive, its action, its reward, ``("next", done_key)`` on the last primitive of a
+    skill that ended the episode, and ``("collector", "traj_ids")`` (the input's, or one id per leading row)
+    so that trajectories stay apart.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+        >>> from torchrl_sileo.skills import SkillLibrary, SkillPruner
+        >>> lib = SkillLibrary(7, max_skills=4, max_length=2)
+        >>> a = lib.add_primitive(torch.full((7,), 0.5), step=0)
+        >>> ab = lib.add_composite(a, a, step=0)
+        >>> rollout = TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(lib)).rollout(3)
+        >>> prim = primitive_transitions(rollout)
+        >>> prim.shape[0] == int(rollout["next", "skill_length"].sum())
+        True
+    """
+    prim = td.get(("next", primitives_key))
+    batch = td.batch_size
+    dim = len(batch)
+    valid = prim.get("valid")
+    if observation_keys is None:
+        observation_keys = [k for k in prim.keys(True, True) if k not in ("action", "reward", "valid")]
+    out = TensorDict(batch_size=prim.batch_size, device=prim.device)
+    for key in observation_keys:
+        after = prim.get(key)
+        before = torch.cat([td.get(key).unsqueeze(dim), after.narrow(dim, 0, after.shape[dim] - 1)], dim)
+        out.set(key, before)
+        out.set(("next", key), after)
+    out.set("action", prim.get("action"))
+    out.set(("next", "reward"), prim.get("reward"))
+    last = valid & ~torch.cat([valid.narrow(dim, 1, valid.shape[dim] - 1), valid.new_zeros(*batch, 1)], dim)
+    done = td.get(("next", done_key)).reshape(*batch, 1) & last
+    out.set(("next", done_key), done.unsqueeze(-1))
+    traj = td.get(("collector", "traj_ids"), None)
+    if traj is None:
+        rows = batch[:-1].numel()
+        traj = torch.arange(rows, device=valid.device).reshape(*batch[:-1], 1).expand(batch)
+    out.set(("collector", "traj_ids"), traj.reshape(batch).unsqueeze(-1).expand(valid.shape))
+    return out.reshape(-1)[valid.reshape(-1)]
+
+
 def _flatten(td: TensorDictBase, done_key: NestedKey) -> tuple[TensorDictBase, torch.Tensor]:
     """Flattens ``(..., T)`` transitions to ``(N,)`` and says which transition continues the previous one."""
     if td.batch_dims == 0:
@@ -224,6 +278,7 @@ def prune_skills(
     reward_key: NestedKey = "reward",
     done_key: NestedKey = "done",
     value_key: NestedKey = "state_value",
+    primitives_key: NestedKey = "primitives",
     generator: torch.Generator | None = None,
 ) -> PruningSummary:
     """Runs SILEO's pruning (Algorithm 1) on a buffer of successive transitions; see the module docstring.
@@ -233,7 +288,9 @@ def prune_skills(
         data: a TensorDict of transitions with a time dimension last (``(T,)`` or ``(B, T)``), holding
             ``observation_key``, ``action_key`` (primitive actions), ``("next", observation_key)`` and, when
             present, ``("next", done_key)``, ``("next", reward_key)`` and ``("collector", "traj_ids")``; or a
-            torchrl ``ReplayBuffer`` of such transitions (read in insertion order).
+            torchrl ``ReplayBuffer`` of such transitions (read in insertion order). Skill-level transitions
+            written by ``SkillPruner`` (with ``("next", primitives_key)``) are first unrolled with
+            :func:`primitive_transitions`.
 
     Keyword Args:
         world_model: optional world model whose accumulators the new skills' transitions feed (skill id ==
@@ -271,7 +328,10 @@ def prune_skills(
         (3, True)
     """
     config = PruningConfig() if config is None else config
-    td, follows = _flatten(_as_tensordict(data), done_key)
+    td = _as_tensordict(data)
+    if ("next", primitives_key) in td.keys(True):
+        td = primitive_transitions(td, primitives_key=primitives_key, done_key=done_key)
+    td, follows = _flatten(td, done_key)
     n = td.shape[0]
     if policy is not None:
         actions = policy(td.select(observation_key).clone()).get(action_key)
@@ -426,15 +486,45 @@ def _returns_inputs(td, value, config, observation_key, reward_key, value_key, n
 
 
 def _estimated_return(starts: torch.Tensor, length: int, values, config: PruningConfig) -> torch.Tensor:
-    """Mean over the positions ``starts`` (bool ``(N,)``) of ``sum_i gamma^i r_{t+i} + gamma^L V(s_{t+L})``."""
+    """Mean over the start indices ``starts`` of ``sum_i gamma^i r_{t+i} + gamma^L V(s_{t+L})``."""
     reward, v = values
-    n = reward.shape[0]
-    idx = (starts.nonzero().squeeze(-1).unsqueeze(1) + torch.arange(length, device=starts.device)).clamp(
-        max=n - 1
-    )
+    if starts.numel() == 0:
+        return torch.tensor(float("-inf"), dtype=torch.float64)
+    idx = starts.unsqueeze(1) + torch.arange(length, device=starts.device)
     disc = config.discount ** torch.arange(length, dtype=torch.float64, device=starts.device)
     ret = (reward[idx] * disc).sum(1) + config.discount**length * v[idx[:, -1]]
-    return ret.mean() if ret.numel() else torch.tensor(float("-inf"), dtype=torch.float64)
+    return ret.mean()
+
+
+def _continuations(library, a, active, windows, pos):
+    """Candidate composites ``a then b``: the ``b`` whose first primitive follows ``a`` somewhere, whose
+    composite fits in ``max_length`` and does not exist yet. Returns the ``b`` ids, sequences and lengths."""
+    la = int(library.length[a])
+    if la >= library.max_length:
+        return None
+    followers = windows[la + 1][pos, -1]
+    followers = followers[followers >= 0].unique()
+    lengths = library.length[active]
+    ok = (lengths + la <= library.max_length) & torch.isin(library.sequence[active, 0], followers)
+    conts = active[ok]
+    if conts.numel() == 0:
+        return None
+    existing = {
+        tuple(row[:n]) for row, n in zip(library.sequence[active].tolist(), lengths.tolist(), strict=True)
+    }
+    seq_a = library.sequence[a, :la].tolist()
+    rows, bs = [], []
+    for b, seq_b, lb in zip(
+        conts.tolist(), library.sequence[conts].tolist(), library.length[conts].tolist(), strict=True
+    ):
+        seq = seq_a + seq_b[:lb]
+        if tuple(seq) not in existing:
+            rows.append(seq + [-1] * (library.max_length - len(seq)))
+            bs.append(b)
+    if not bs:
+        return None
+    padded = torch.tensor(rows, dtype=torch.long, device=active.device)
+    return bs, padded, (padded >= 0).sum(1)
 
 
 def _split(
@@ -448,40 +538,34 @@ def _split(
         active = library.active_ids()
         occ = occ_all[active]
         threshold = _threshold(occ, config)
-        over = [
-            (float(o), int(a))
-            for o, a in zip(occ, active, strict=True)
-            if o > threshold and int(a) not in split
-        ]
-        if not over:
+        over = (occ > threshold) & ~torch.isin(active, torch.tensor(sorted(split), dtype=torch.long))
+        if not bool(over.any()):
             break
-        a = max(over)[1]
+        a = int(active[over][occ[over].argmax()])
         split.add(a)
-        la = int(library.length[a])
-        conts = active[library.length[active] + la <= library.max_length]
-        seq_a = library.sequence[a, :la]
-        seqs = [torch.cat([seq_a, library.sequence[b, : int(library.length[b])]]) for b in conts.tolist()]
-        fresh = [i for i, seq in enumerate(seqs) if library.find(seq) is None]
-        if not fresh:
+        pos = positions[a].nonzero().squeeze(-1)  # a's unclaimed occurrences
+        found = _continuations(library, a, active, windows, pos) if pos.numel() else None
+        if found is None:
             continue
-        lengths = torch.tensor([seqs[i].numel() for i in fresh], device=conts.device)
-        padded = torch.full((len(fresh), library.max_length), -1, dtype=torch.long, device=conts.device)
-        for row, i in enumerate(fresh):
-            padded[row, : seqs[i].numel()] = seqs[i]
-        # Where each candidate follows one of a's (unclaimed) occurrences.
-        starts = _matches(windows, padded, lengths) & positions[a]
-        counts = starts.sum(1).double()
+        bs, padded, lengths = found
+        # hits[r, i]: candidate r occurs at a's occurrence pos[i].
+        hits = torch.zeros(len(bs), pos.numel(), dtype=torch.bool, device=pos.device)
+        for length in lengths.unique().tolist():
+            rows = (lengths == length).nonzero().squeeze(-1)
+            win = windows[length][pos]
+            hits[rows] = (win.unsqueeze(0) == padded[rows, :length].unsqueeze(1)).all(-1)
         if values is not None:
             score = torch.stack(
-                [_estimated_return(starts[r], int(lengths[r]), values, config) for r in range(len(fresh))]
+                [_estimated_return(pos[hits[r]], int(lengths[r]), values, config) for r in range(len(bs))]
             )
         else:
-            score = counts
+            score = hits.sum(1).double()
         minimum = max(config.min_continuation_fraction * float(occ_all[a]), 1.0)
+        free = torch.ones_like(pos, dtype=torch.bool)
         made = 0
-        for row in score.argsort(descending=True).tolist():
-            # Claims are exclusive: earlier (better ranked) composites take their positions from a first.
-            claim = starts[row] & positions[a]
+        for row in score.argsort(descending=True, stable=True).tolist():
+            # Claims are exclusive: better ranked composites take their positions from a first.
+            claim = hits[row] & free
             count = float(claim.sum())
             if count < minimum:
                 continue
@@ -492,15 +576,16 @@ def _split(
                     f"max_skills={library.max_skills} reached: composite search stopped.", stacklevel=4
                 )
                 return composites, threshold
-            c = library.add_composite(a, int(conts[fresh[row]]), step)
+            c = library.add_composite(a, bs[row], step)
             seq_c = library.sequence[c, : int(library.length[c])]
             if world_model is not None and hasattr(world_model, "set_composite"):
                 world_model.set_composite(c, seq_c)
             library.mark_rotation_unique([c], bool(library.rotation_unique[seq_c].all()))
             composites.append(c)
             made += 1
-            positions[c] = claim
-            positions[a] &= ~claim
+            free &= ~claim
+            positions[c, pos[claim]] = True
+            positions[a, pos[claim]] = False
             occ_all[c] = count
             occ_all[a] -= count
     return composites, threshold
