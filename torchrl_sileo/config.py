@@ -163,15 +163,22 @@ def seed_steps(cfg: TrainConfig) -> int:
 def register_configs() -> None:
     """Register the schemas; the yaml files in ``configs/`` extend them (``defaults: [<group>_schema]``).
 
-    torchrl registers its own ``logger/wandb`` and ``logger/csv`` nodes when its config package is imported (we
-    use its TD-MPC2 module factories); hydra would validate our ``configs/logger/*.yaml`` of the same names
-    against them, so they are dropped from the store here.
+    torchrl (its config package, imported for the TD-MPC2 module factories) and the hydra launcher plugins
+    register nodes named like our ``configs/logger/*.yaml`` and ``configs/hydra/launcher/*.yaml``; hydra would
+    validate our files against those schemas (a deprecated behaviour that warns or fails), so they are dropped
+    from the store here: our files are complete configs.
     """
-    import torchrl.trainers.algorithms.configs  # noqa: F401  (registers torchrl's nodes first)
+    import torchrl.trainers.algorithms.configs  # noqa: F401  (registers torchrl's nodes)
+    from hydra.core.plugins import Plugins
+
+    Plugins.instance()  # the one-time plugin scan registers the launchers' nodes
 
     cs = ConfigStore.instance()
-    for group, name in (("logger", "wandb.yaml"), ("logger", "csv.yaml"), ("logger", "none.yaml")):
-        cs.repo.get(group, {}).pop(name, None)
+    for name in ("wandb", "csv", "none"):
+        cs.repo.get("logger", {}).pop(f"{name}.yaml", None)
+    launchers = cs.repo.get("hydra", {}).get("launcher", {})
+    for name in ("basic", "joblib", "submitit_local", "submitit_slurm"):
+        launchers.pop(f"{name}.yaml", None)
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(group="task", name="task_schema", node=TaskConfig)
     cs.store(group="agent", name="agent_schema", node=AgentConfig)
