@@ -165,10 +165,8 @@ class SileoAgent:
                     batch_size=sel.batch_size,
                 )  # fmt: skip
             )
-            started = flat.get(("next", self.planner.position_key)).reshape(-1) == 1
-            self.library.record(flat.get("skill")[started & executed])
-            self.library.mark_rotation_unique(torch.arange(self.library.max_skills), False)
-            self.library.mark_rotation_unique(self.rotations.unique.nonzero().flatten())
+            self.library.record(flat.get("skill")[flat.get("skill_start") & executed])
+            self._sync_unique()
         if self.prune_every and step - self.last_prune >= self.prune_every:
             protected = flat.get("skill")[flat.get("skill") >= 0]
             return self.prune(buffer, step, run_dir, protected=protected)
@@ -216,21 +214,31 @@ class SileoAgent:
         return summary.as_dict()
 
     def _sync_rotations(self, summary: PruningSummary) -> None:
-        """Make the dynamics model's slots match the library after a pruning."""
+        """Make the dynamics model's slots match the library after a pruning.
+
+        The pruning fed and solved the new skills in ``prune_rotations``; with two projections their
+        accumulators and the composites are copied into the dynamics model. Retired slots are cleared in both.
+        """
         model, source = self.rotations, self.prune_rotations
         if summary.retired:
             for m in {id(m): m for m in (model, source)}.values():
                 m.reset_skills(summary.retired)
-        if summary.primitives:
-            ids = torch.tensor(summary.primitives)
-            if source is not model:  # two projections: the pruning buffer's statistics seed the dynamics
+        if source is not model:
+            if summary.primitives:
+                ids = torch.tensor(summary.primitives)
                 model.accumulator.B[ids] = source.accumulator.B[ids]
                 model.accumulator.count[ids] = source.accumulator.count[ids]
-            model.solve(ids)
-        for c in summary.composites:
-            model.set_composite(c, self.library.sequence[c, : int(self.library.length[c])])
-        self.library.mark_rotation_unique(torch.arange(self.library.max_skills), False)
-        self.library.mark_rotation_unique(model.unique.nonzero().flatten())
+                model.solve(ids)
+            for c in summary.composites:
+                model.set_composite(c, self.library.sequence[c, : int(self.library.length[c])])
+        self._sync_unique()
+
+    def _sync_unique(self) -> None:
+        """Copy the dynamics model's uniqueness flags to the library's active skills."""
+        ids = self.library.active_ids()
+        unique = self.rotations.unique[ids]
+        self.library.mark_rotation_unique(ids[unique])
+        self.library.mark_rotation_unique(ids[~unique], False)
 
     # ---------------------------------------------------------------------------------------- reporting
     def metrics(self, buffer=None) -> dict[str, float]:

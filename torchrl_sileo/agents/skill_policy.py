@@ -27,10 +27,10 @@ class SkillPolicy(TensorDictModuleBase):
     ``continuous_envs`` (the paper's "boosted" agent) keep planning with TD-MPC2's continuous planner; their
     actions are recast to the nearest primitive skill for the rotation updates.
 
-    Each step writes ``skill_key`` (the skill being executed, ``-1`` before skills exist) and
-    ``primitive_key`` (the primitive skill executed at this step, ``-1`` likewise), and carries the execution
-    state (current skill, position in it) through ``("next", ...)`` keys, for which
-    :meth:`make_tensordict_primer` gives the primer.
+    Each step writes ``skill_key`` (the skill being executed, ``-1`` before skills exist),
+    ``primitive_key`` (the primitive skill executed at this step, ``-1`` likewise) and ``start_key`` (whether
+    the skill started at this step), and carries the execution state (current skill, position in it) through
+    private ``("next", ...)`` keys; :meth:`make_tensordict_primer` gives the primer of all of them.
 
     Args:
         continuous_planner: TD-MPC2's planner (a :class:`~torchrl.modules.TdMpc2Planner`).
@@ -52,6 +52,7 @@ class SkillPolicy(TensorDictModuleBase):
         action_key: NestedKey = "action",
         skill_key: NestedKey = "skill",
         primitive_key: NestedKey = "primitive",
+        start_key: NestedKey = "skill_start",
         is_init_key: NestedKey = "is_init",
     ) -> None:
         super().__init__()
@@ -66,22 +67,25 @@ class SkillPolicy(TensorDictModuleBase):
         self.action_key = action_key
         self.skill_key = skill_key
         self.primitive_key = primitive_key
+        self.start_key = start_key
         self.is_init_key = is_init_key
         self.current_key = "_sileo_current_skill"
         self.position_key = "_sileo_skill_position"
         self.planning_time = 0.0
         self.plans = 0
         self.in_keys = [*continuous_planner.in_keys, self.current_key, self.position_key]
-        self.out_keys = [action_key, skill_key, primitive_key, ("next", self.current_key), ("next", self.position_key)]
+        self.out_keys = [action_key, skill_key, primitive_key, start_key]
 
     def make_tensordict_primer(self) -> Compose:
         """Primers of both planners' warm starts, of the execution state and of the skill outputs (``-1``)."""
         state = {key: Unbounded(shape=(1,), dtype=torch.long) for key in (self.current_key, self.position_key)}
         outputs = {key: Unbounded(shape=(), dtype=torch.long) for key in (self.skill_key, self.primitive_key)}
+        started = {self.start_key: Unbounded(shape=(), dtype=torch.bool)}
         return Compose(
             self.continuous_planner.make_tensordict_primer(),
             self.skill_planner.make_tensordict_primer(),
             TensorDictPrimer({**state, **outputs}, default_value=-1, expand_specs=True),
+            TensorDictPrimer(started, default_value=0, expand_specs=True),
         )
 
     def _pass_through(self, td: TensorDictBase, keys: list[NestedKey]) -> None:
@@ -100,6 +104,7 @@ class SkillPolicy(TensorDictModuleBase):
             minus_one = torch.full((num,), -1, dtype=torch.long, device=td.device)
             td.set(self.skill_key, minus_one)
             td.set(self.primitive_key, minus_one.clone())
+            td.set(self.start_key, torch.zeros(num, dtype=torch.bool, device=td.device))
             td.set(("next", self.current_key), minus_one[:, None].clone())
             td.set(("next", self.position_key), torch.zeros_like(minus_one[:, None]))
             self._pass_through(td, planner_state)
@@ -147,6 +152,7 @@ class SkillPolicy(TensorDictModuleBase):
         td.set(self.action_key, action)
         td.set(self.skill_key, current)
         td.set(self.primitive_key, primitive)
+        td.set(self.start_key, need | continuous)
         td.set(("next", self.current_key), current[:, None])
         td.set(("next", self.position_key), (position + 1)[:, None])
         td.set(("next", self.skill_planner.prev_logits_key), next_logits)

@@ -442,6 +442,8 @@ def _build(library, td, labels, new_primitives, world_model, observation_key) ->
             batch_size=[int(mine.sum())],
         )
         world_model.observe(batch)
+        if hasattr(world_model, "solve"):
+            world_model.solve(new)  # BUILD: the new skills get their rotations now, composites may use them
     counts = torch.bincount(labels[mine], minlength=library.max_skills)[new]
     obs_dim = td.get(observation_key).shape[-1]
     unique = counts >= obs_dim + 1  # d + 1 points on S^d span its ambient space (paper section 3.1)
