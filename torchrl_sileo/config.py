@@ -80,7 +80,9 @@ class AgentConfig:
     discount_min: float = 0.95  # discount_min
     discount_max: float = 0.995  # discount_max
     buffer_size: int = 1_000_000  # buffer_size (transitions)
-    batched_planner: bool = True  # ours: plan the envs of a batch at once (False: torchrl's planner)
+    # ours, not in the official config: True plans the envs of a batch at once, runs only the two sampled
+    # Q-functions of the value rules and uses a one-exp Mish (same algorithm); False is torchrl's TD-MPC2 as is.
+    optimized: bool = True
 
 
 @dataclass

@@ -2,7 +2,16 @@
 
 from __future__ import annotations
 
+from torchrl_sileo.agents.fast_mish import FastMish
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules, tdmpc2_discount
+from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
 
-__all__ = ["BatchedTdMpc2Planner", "TdMpc2Agent", "make_tdmpc2_modules", "tdmpc2_discount"]
+__all__ = [
+    "BatchedTdMpc2Planner",
+    "FastMish",
+    "SampledPairTdMpc2Loss",
+    "TdMpc2Agent",
+    "make_tdmpc2_modules",
+    "tdmpc2_discount",
+]

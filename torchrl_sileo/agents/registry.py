@@ -40,12 +40,12 @@ def build_tdmpc2(cfg: TrainConfig, observation_dim: int, action_dim: int, discou
         observation_dim=observation_dim, action_dim=action_dim, latent_dim=m.latent_dim, enc_dim=m.enc_dim,
         num_enc_layers=m.num_enc_layers, mlp_dim=m.mlp_dim, num_q=m.num_q, simnorm_dim=m.simnorm_dim,
         num_bins=m.num_bins, vmin=m.vmin, vmax=m.vmax, dropout=m.dropout, log_std_min=m.log_std_min,
-        log_std_max=m.log_std_max, device=cfg.device,
+        log_std_max=m.log_std_max, fast_mish=a.optimized, device=cfg.device,
     )  # fmt: skip
     return TdMpc2Agent(
         *modules, horizon=a.horizon, discount=discount, num_samples=a.num_samples, num_elites=a.num_elites,
         num_pi_trajs=a.num_pi_trajs, iterations=a.iterations, min_std=a.min_std, max_std=a.max_std,
         temperature=a.temperature, rho=a.rho, consistency_coef=a.consistency_coef, reward_coef=a.reward_coef,
         value_coef=a.value_coef, entropy_coef=a.entropy_coef, lr=a.lr, enc_lr_scale=a.enc_lr_scale,
-        grad_clip_norm=a.grad_clip_norm, tau=a.tau, batched_planner=a.batched_planner,
+        grad_clip_norm=a.grad_clip_norm, tau=a.tau, optimized=a.optimized,
     )  # fmt: skip

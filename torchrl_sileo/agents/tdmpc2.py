@@ -19,6 +19,7 @@ from torchrl.trainers.algorithms.configs import (
 from torchrl.trainers.algorithms.tdmpc2 import TdMpc2OptimizationStepper
 
 from torchrl_sileo.agents.fast_mish import use_fast_mish
+from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
 
 
@@ -124,8 +125,9 @@ class TdMpc2Agent:
             in the official agent.
         grad_clip_norm: gradient-norm clip of each optimiser step.
         tau: Polyak factor of the target Q-functions.
-        batched_planner: plan a batch of environments at once (:class:`BatchedTdMpc2Planner`) or one by one
-            (torchrl's :class:`~torchrl.modules.TdMpc2Planner`).
+        optimized: use :class:`BatchedTdMpc2Planner` and :class:`SampledPairTdMpc2Loss` (same algorithm, less
+            work); ``False`` uses torchrl's :class:`~torchrl.modules.TdMpc2Planner` and
+            :class:`~torchrl.objectives.TdMpc2Loss` as they are.
 
     Examples:
         >>> wm, pi, qs = make_tdmpc2_modules(observation_dim=5, action_dim=2, latent_dim=16, enc_dim=16,
@@ -159,19 +161,20 @@ class TdMpc2Agent:
         enc_lr_scale: float = 0.3,
         grad_clip_norm: float = 20.0,
         tau: float = 0.01,
-        batched_planner: bool = True,
+        optimized: bool = True,
     ) -> None:
         if not (math.isfinite(lr) and lr > 0):
             raise ValueError(f"lr must be positive, got {lr}.")
         if not (math.isfinite(grad_clip_norm) and grad_clip_norm > 0):
             raise ValueError(f"grad_clip_norm must be positive, got {grad_clip_norm}.")
-        planner_cls = BatchedTdMpc2Planner if batched_planner else TdMpc2Planner
+        planner_cls = BatchedTdMpc2Planner if optimized else TdMpc2Planner
+        loss_cls = SampledPairTdMpc2Loss if optimized else TdMpc2Loss
         self.planner = planner_cls(
             world_model, policy_prior, q_ensemble, horizon=horizon, discount=discount, num_samples=num_samples,
             num_elites=num_elites, num_pi_trajs=num_pi_trajs, iterations=iterations, min_std=min_std,
             max_std=max_std, temperature=temperature,
         )  # fmt: skip
-        self.loss = TdMpc2Loss(
+        self.loss = loss_cls(
             world_model, policy_prior, q_ensemble, horizon=horizon, discount=discount, rho=rho,
             consistency_coef=consistency_coef, reward_coef=reward_coef, value_coef=value_coef,
             entropy_coef=entropy_coef, scale_tau=tau,

@@ -1,0 +1,149 @@
+"""End-to-end checks of recipes/train.py and its configs at a tiny size."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from torchrl_sileo.agents.trainer import EVAL_COLUMNS, OnlineTrainer
+from torchrl_sileo.config import DMC_TASKS, register_configs
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN = [sys.executable, str(ROOT / "recipes" / "train.py")]
+ENV = {
+    **os.environ,
+    "PYTHONPATH": str(ROOT),
+    "OMP_NUM_THREADS": "1",
+    "WANDB_MODE": "offline",
+    "MUJOCO_GL": "egl",
+}
+FAST = ["budget=tiny", "progress=false", "eval_episodes=1"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _compose(*overrides: str):
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return OmegaConf.to_object(compose("train", overrides=list(overrides)))
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_defaults_are_the_published_settings():
+    cfg = _compose()
+    a, m = cfg.agent, cfg.model
+    assert (cfg.task.action_repeat, cfg.task.episode_length, cfg.eval_episodes) == (2, 500, 10)
+    assert (a.horizon, a.num_samples, a.num_elites, a.num_pi_trajs, a.iterations) == (3, 512, 64, 24, 6)
+    assert (a.temperature, a.min_std, a.max_std, a.batch_size) == (0.5, 0.05, 2.0, 256)
+    assert (a.consistency_coef, a.reward_coef, a.value_coef, a.rho) == (20.0, 0.1, 0.1, 0.5)
+    assert (a.lr, a.enc_lr_scale, a.grad_clip_norm, a.tau) == (3e-4, 0.3, 20.0, 0.01)
+    assert (m.num_bins, m.vmin, m.vmax, m.simnorm_dim, m.num_q, m.dropout) == (101, -10.0, 10.0, 8, 5, 0.01)
+    assert (m.latent_dim, m.mlp_dim) == (512, 512)  # 5M
+    one = _compose("model=1M").model
+    assert (one.latent_dim, one.mlp_dim, one.enc_dim, one.num_q) == (128, 384, 256, 2)
+    big = _compose("model=19M").model
+    assert (big.latent_dim, big.mlp_dim, big.enc_dim, big.num_enc_layers) == (768, 1024, 1024, 3)
+
+
+@pytest.mark.parametrize("task", sorted(DMC_TASKS))
+def test_each_task_trains_and_evaluates(task, tmp_path):
+    cfg = _compose(f"task={task}", *FAST, "steps=8", "seed_steps=6", "task.episode_length=5",
+                   "checkpoint_every=0", "eval_every=8", "eval_at_start=false", f"run_dir={tmp_path}")  # fmt: skip
+    trainer = OnlineTrainer(cfg)
+    trainer.train()
+    assert trainer.updates == 6 + 2  # the pre-training burst, then one update per agent step
+    assert len(trainer.buffer) == 8
+    (row,) = _rows(tmp_path / "eval.csv")
+    assert list(row) == EVAL_COLUMNS and list(row)[:2] == ["step", "reward"]  # published columns first
+    assert int(row["step"]) == 8 * 2 and int(row["agent_step"]) == 8  # env steps include the action repeat
+    if task.startswith("dog"):  # 38 action dims: TD-MPC2 adds two planner iterations
+        assert trainer.agent.planner.iterations == cfg.agent.iterations + 2
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("task.name=cheetah-fly", "task.name must be one of"),
+        ("steps=-5", "steps must be non-negative, got -5"),
+        ("agent.horizon=0", "agent.horizon must be a positive integer, got 0"),
+        ("agent.num_elites=600", "agent.num_elites must be <= agent.num_samples"),
+    ],
+)
+def test_bad_values_fail_at_start(override, match, tmp_path):
+    cfg = _compose("logger=none", override, f"run_dir={tmp_path}")
+    with pytest.raises(ValueError, match=match):
+        OnlineTrainer(cfg)
+    assert not (tmp_path / "checkpoint").exists()
+
+
+@pytest.mark.parametrize("override", ["task=cheetah-fly", "agent.horizn=3", "steps=many"])
+def test_unknown_keys_and_options_fail_at_composition(override):
+    with pytest.raises(ConfigCompositionException):
+        _compose(override)
+
+
+def test_multirun_two_seeds_with_local_launcher(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    try:
+        from train import main
+    finally:
+        sys.path.pop(0)
+    monkeypatch.setattr(sys, "argv", ["train.py", "-m", "seed=1,2", "hydra/launcher=basic", *FAST, "steps=8",
+                                      "seed_steps=6", "eval_every=8", "eval_at_start=false", "checkpoint_every=0",
+                                      f"hydra.sweep.dir={tmp_path}"])  # fmt: skip
+    main()
+    runs = sorted(tmp_path.glob("walker-walk/tdmpc2-tiny/seed*/eval.csv"))
+    assert [p.parent.name for p in runs] == ["seed1", "seed2"]
+    assert [_rows(p)[0]["seed"] for p in runs] == ["1", "2"]
+    assert _rows(runs[0])[0]["reward"] != _rows(runs[1])[0]["reward"]  # two seeds, two runs
+
+
+def test_resume_after_kill_continues_the_step_count(tmp_path, caplog):
+    args = [*FAST, "steps=60", "seed_steps=10", "checkpoint_every=5", "eval_every=0", f"run_dir={tmp_path}",
+            "resume=true"]  # fmt: skip
+    proc = subprocess.Popen([*TRAIN, *args, f"hydra.run.dir={tmp_path}/hydra"], env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    state = tmp_path / "checkpoint" / "state.pt"
+    deadline = time.monotonic() + 180
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if state.exists() and torch.load(state, weights_only=False)["step"] >= 20:
+                break
+            time.sleep(0.2)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    killed = torch.load(state, weights_only=False)
+    assert 20 <= killed["step"] < 60, "the run must be killed mid-way"
+    trainer = OnlineTrainer(_compose(*args))
+    assert (trainer.step, trainer.updates, len(trainer.buffer)) == (
+        killed["step"],
+        killed["updates"],
+        killed["step"],
+    )
+    trainer.train()
+    final = torch.load(state, weights_only=False)
+    assert final["step"] == 60 and len(trainer.buffer) == 60  # every transition kept across the kill
+    assert final["updates"] == 10 + (60 - 10)  # no update lost or repeated
+    assert final["agent"]["stepper"]["update_count"] == final["updates"]
