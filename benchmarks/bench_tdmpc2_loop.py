@@ -1,0 +1,179 @@
+"""Seconds per TD-MPC2 plan, per update and per training-loop step: ours vs torchrl 0.15's own, in one run.
+
+Both sides build the same networks from the same seed. "torchrl" is ``TdMpc2Planner`` + ``TdMpc2Loss`` +
+``TdMpc2OptimizationStepper`` with torchrl's modules as they are (``nn.Mish``), and for the loop its
+``TdMpc2Trainer``; "ours" is the recipe's agent (``BatchedTdMpc2Planner``, ``SampledPairTdMpc2Loss``,
+``FastMish``) and its ``OnlineTrainer``. Settings are the published ones (512 samples, 6 iterations, batch 256,
+horizon 3). Measurements alternate between the two sides; medians are reported, with the ratio torchrl / ours.
+
+    python benchmarks/bench_tdmpc2_loop.py                    # walker and dog, 1M and 5M, short
+    python benchmarks/bench_tdmpc2_loop.py --reps 5 --loop-steps 40 --envs 1 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+from torchrl_sileo.agents import TdMpc2Agent, make_tdmpc2_modules  # noqa: E402
+
+SIZES = {
+    "1M": {"latent_dim": 128, "mlp_dim": 384, "num_q": 2},
+    "5M": {"latent_dim": 512, "mlp_dim": 512, "num_q": 5},
+}
+TASKS = {"walker-walk": (24, 6), "dog-run": (223, 38)}
+log = logging.getLogger("bench")
+
+
+def _agent(task: str, size: str, optimized: bool) -> TdMpc2Agent:
+    obs_dim, act_dim = TASKS[task]
+    torch.manual_seed(0)
+    modules = make_tdmpc2_modules(
+        observation_dim=obs_dim, action_dim=act_dim, fast_mish=optimized, **SIZES[size]
+    )
+    return TdMpc2Agent(*modules, optimized=optimized)
+
+
+def _plan_input(task: str, envs: int) -> TensorDict:
+    obs_dim, act_dim = TASKS[task]
+    return TensorDict(
+        {"observation": torch.randn(envs, obs_dim), "is_init": torch.zeros(envs, 1, dtype=torch.bool),
+         "_tdmpc2_prev_mean": torch.zeros(envs, 3, act_dim)},
+        batch_size=[envs],
+    )  # fmt: skip
+
+
+def _update_batch(task: str) -> TensorDict:
+    obs_dim, act_dim = TASKS[task]
+    return TensorDict(
+        {"observation": torch.randn(256, 3, obs_dim), "action": torch.rand(256, 3, act_dim) * 2 - 1,
+         "next": {"observation": torch.randn(256, 3, obs_dim), "reward": torch.rand(256, 3, 1),
+                  "terminated": torch.zeros(256, 3, 1, dtype=torch.bool)}},
+        batch_size=[256, 3],
+    )  # fmt: skip
+
+
+def _timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def bench_components(task: str, size: str, envs: int, reps: int) -> dict[str, float]:
+    """Median seconds per plan (``envs`` envs) and per update for torchrl and ours."""
+    agents = {"torchrl": _agent(task, size, False), "ours": _agent(task, size, True)}
+    td, batch = _plan_input(task, envs), _update_batch(task)
+    times: dict[str, list[float]] = {f"{k}_{side}": [] for k in ("plan", "update") for side in agents}
+    with set_exploration_type(ExplorationType.RANDOM):
+        for rep in range(reps + 1):  # the first round warms up
+            for side, agent in agents.items():
+                plan = _timed(lambda agent=agent: agent.planner(td.clone()))
+                update = _timed(lambda agent=agent: agent.update(batch))
+                if rep:
+                    times[f"plan_{side}"].append(plan)
+                    times[f"update_{side}"].append(update)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def _torchrl_trainer(task: str, size: str, seed_steps: int, steps: int):
+    """torchrl's own TdMpc2Trainer on the same env, networks and settings."""
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
+    from torchrl.trainers.algorithms.tdmpc2 import TdMpc2Trainer
+
+    from torchrl_sileo.envs import make_dmc_env
+
+    agent = _agent(task, size, False)
+    env = make_dmc_env(task)
+    env.append_transform(agent.planner.make_tensordict_primer())
+    env.set_seed(0)
+    collector = Collector(env, agent.planner, frames_per_batch=1, total_frames=seed_steps + steps,
+                          init_random_frames=seed_steps)  # fmt: skip
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(seed_steps + steps + 1),
+        sampler=SliceSampler(
+            slice_len=3, traj_key=("collector", "traj_ids"), strict_length=True, output_layout="batch_time"
+        ),  # fmt: skip
+    )
+    return TdMpc2Trainer(
+        collector=collector, total_frames=seed_steps + steps, loss_module=agent.loss, planner=agent.planner,
+        optimization_stepper=agent.stepper, replay_buffer=buffer, batch_size=256, frame_skip=1,
+        seed_pretrain_steps=seed_steps, progress_bar=False, clip_norm=20.0, save_trainer_interval=10**9,
+        log_interval=10**9,
+    )  # fmt: skip
+
+
+def _our_trainer(task: str, size: str, seed_steps: int, steps: int, envs: int, run_dir: str):
+    from torchrl_sileo.agents.trainer import OnlineTrainer
+    from torchrl_sileo.config import AgentConfig, LoggerConfig, ModelConfig, TaskConfig, TrainConfig
+
+    cfg = TrainConfig(
+        task=TaskConfig(name=task), agent=AgentConfig(), model=ModelConfig(size=size, **SIZES[size]),
+        logger=LoggerConfig(backend="none"), steps=seed_steps + steps, seed_steps=seed_steps, num_envs=envs,
+        eval_every=0, checkpoint_every=0, run_dir=run_dir, progress=False, seed=0,
+    )  # fmt: skip
+    return OnlineTrainer(cfg)
+
+
+def bench_loop(task: str, size: str, seed_steps: int, steps: int, envs: int) -> dict[str, float]:
+    """Env steps per second of the whole loop (seed phase, pre-training burst, then plan + update per step)."""
+    with tempfile.TemporaryDirectory() as run_dir:
+        theirs = _torchrl_trainer(task, size, seed_steps, steps)
+        ours = _our_trainer(task, size, seed_steps, steps, envs, run_dir)
+        t_theirs = _timed(theirs.train)
+        t_ours = _timed(ours.train)
+    frames = 2 * (seed_steps + steps)  # env steps (action repeat 2)
+    return {"loop_torchrl": frames / t_theirs, "loop_ours": frames / t_ours}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS))
+    parser.add_argument("--sizes", nargs="+", default=list(SIZES))
+    parser.add_argument("--envs", nargs="+", type=int, default=[1], help="envs planned per call")
+    parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument(
+        "--loop-steps", type=int, default=20, help="agent steps after the seed phase (0: skip)"
+    )
+    parser.add_argument("--loop-seed-steps", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    torch.set_num_threads(args.threads)
+    log.info("torch %s, %d threads", torch.__version__, torch.get_num_threads())
+    log.info(
+        "%-12s %-3s %4s | %20s | %20s", "task", "sz", "envs", "plan s torchrl/ours", "update s torchrl/ours"
+    )
+    for task in args.tasks:
+        for size in args.sizes:
+            for envs in args.envs:
+                r = bench_components(task, size, envs, args.reps)
+                log.info("%-12s %-3s %4d | %6.3f %6.3f %5.2fx | %6.3f %6.3f %5.2fx", task, size, envs,
+                         r["plan_torchrl"], r["plan_ours"], r["plan_torchrl"] / r["plan_ours"],
+                         r["update_torchrl"], r["update_ours"], r["update_torchrl"] / r["update_ours"])  # fmt: skip
+    if args.loop_steps:
+        for size in args.sizes:
+            r = bench_loop("walker-walk", size, args.loop_seed_steps, args.loop_steps, 1)
+            log.info("loop walker-walk %s, 1 env, %d+%d agent steps: env steps/s torchrl %.2f, ours %.2f: %.2fx",
+                     size, args.loop_seed_steps, args.loop_steps, r["loop_torchrl"], r["loop_ours"],
+                     r["loop_ours"] / r["loop_torchrl"])  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
