@@ -8,7 +8,7 @@ the place in the official TD-MPC2 code it comes from (``tdmpc2/config.yaml``, ``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
@@ -53,6 +53,29 @@ class ModelConfig:
 
 
 @dataclass
+class SkillsConfig:
+    """SILEO's skills (paper, sections 3.2 and 4); read by the ``sileo*`` agents only."""
+
+    pretrain_steps: int = 100_000  # TD-MPC2 pre-training before the first pruning (paper: a fraction of the run)
+    prune_every: int = 50_000  # the paper's pruning frequency, agent steps (0: prune once)
+    prune_buffer_size: int = 50_000  # the paper's size of the buffer considered, transitions
+    num_primitives: int = 16  # K-medoids clusters (paper 4.2: 16 primitives)
+    max_skills: int = 512  # library capacity (paper 4.2: at most 512 skills)
+    max_length: int = 8  # longest composite, primitive steps
+    composites: bool = True  # False: the ablation without composite skills (paper 4.2)
+    threshold: str = "mean_std"  # overuse rule: mean_std (Algorithm 1) or median_mad
+    deviation: float = 2.0  # the paper's accepted deviation: occurrences > mean + 2 std
+    min_frequency: float = 0.01  # criterion: a cluster's share of the buffer
+    min_distance: float = 0.1  # criterion: distance of a new medoid to the closest existing primitive
+    min_continuation_fraction: float = 0.1  # a composite a-then-b must cover this share of a's occurrences
+    sphere_map: str = "stereographic"  # sphere map of the rotation dynamics (paper A.1.1)
+    prune_sphere_map: str | None = None  # walker "two projections" ablation: the pruning buffer's map
+    resolve_every: int = 64  # re-solve a skill's rotation after this many new transitions
+    forgetting: float = 1.0  # decay of the rotation accumulators per transition
+    continuous_envs: int = 0  # boosted agent: envs that keep TD-MPC2's continuous planner (paper 4.2: 2 of 4)
+
+
+@dataclass
 class AgentConfig:
     """Planner, loss and optimiser settings of TD-MPC2 (all from tdmpc2/config.yaml)."""
 
@@ -83,6 +106,7 @@ class AgentConfig:
     # ours, not in the official config: True plans the envs of a batch at once, runs only the two sampled
     # Q-functions of the value rules and uses a one-exp Mish (same algorithm); False is torchrl's TD-MPC2 as is.
     optimized: bool = True
+    skills: SkillsConfig = field(default_factory=SkillsConfig)  # ours: SILEO's skills (sileo agents only)
 
 
 @dataclass
@@ -149,6 +173,29 @@ def validate(cfg: TrainConfig) -> None:
           "one of 'wandb', 'csv', 'none'")  # fmt: skip
     check("task.episode_length", cfg.task.episode_length, cfg.task.episode_length > cfg.agent.horizon,
           f"> agent.horizon ({cfg.agent.horizon})")  # fmt: skip
+    if cfg.agent.name.startswith("sileo"):
+        _validate_skills(cfg, check)
+
+
+def _validate_skills(cfg: TrainConfig, check) -> None:
+    sk = cfg.agent.skills
+    for name in ("num_primitives", "max_skills", "pretrain_steps", "prune_buffer_size", "resolve_every"):
+        value = getattr(sk, name)
+        check(f"agent.skills.{name}", value, isinstance(value, int) and value > 0, "a positive integer")
+    check("agent.skills.num_primitives", sk.num_primitives, sk.num_primitives <= sk.max_skills,
+          f"<= agent.skills.max_skills ({sk.max_skills})")  # fmt: skip
+    check("agent.skills.pretrain_steps", sk.pretrain_steps, sk.pretrain_steps < cfg.steps,
+          f"< steps ({cfg.steps}), so that skills are used at all")  # fmt: skip
+    check("agent.skills.pretrain_steps", sk.pretrain_steps, sk.pretrain_steps >= seed_steps(cfg),
+          f">= the seed steps ({seed_steps(cfg)}), so that the policy has trained")  # fmt: skip
+    check("agent.skills.prune_every", sk.prune_every, sk.prune_every >= 0, "non-negative")
+    check("agent.skills.max_length", sk.max_length, sk.max_length >= 2, ">= 2")
+    maps = ("stereographic", "geodesic")
+    check("agent.skills.sphere_map", sk.sphere_map, sk.sphere_map in maps, f"one of {maps}")
+    check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map in (None, *maps),
+          f"null or one of {maps}")  # fmt: skip
+    check("agent.skills.continuous_envs", sk.continuous_envs, 0 <= sk.continuous_envs < cfg.num_envs,
+          f"in [0, num_envs = {cfg.num_envs})")  # fmt: skip
 
 
 def _get(cfg: Any, dotted: str) -> Any:

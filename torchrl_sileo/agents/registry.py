@@ -9,8 +9,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import torch
+
+from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.config import TrainConfig
+from torchrl_sileo.skills.pruning import PruningConfig
 
 AGENTS: dict[str, Callable[..., Any]] = {}
 
@@ -48,4 +52,29 @@ def build_tdmpc2(cfg: TrainConfig, observation_dim: int, action_dim: int, discou
         temperature=a.temperature, rho=a.rho, consistency_coef=a.consistency_coef, reward_coef=a.reward_coef,
         value_coef=a.value_coef, entropy_coef=a.entropy_coef, lr=a.lr, enc_lr_scale=a.enc_lr_scale,
         grad_clip_norm=a.grad_clip_norm, tau=a.tau, optimized=a.optimized,
+    )  # fmt: skip
+
+
+@register_agent("sileo")
+@register_agent("sileo_boosted")
+def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discount: float) -> SileoAgent:
+    """SILEO on TD-MPC2: the ``tdmpc2`` agent plus the skills of ``cfg.agent.skills``.
+
+    ``sileo_boosted`` is the same agent with ``skills.continuous_envs`` of its envs (the last ones) planning
+    with TD-MPC2's continuous planner.
+    """
+    a, sk = cfg.agent, cfg.agent.skills
+    pruning = PruningConfig(
+        num_primitives=sk.num_primitives, min_frequency=sk.min_frequency, min_distance=sk.min_distance,
+        threshold=sk.threshold, deviation=sk.deviation, min_continuation_fraction=sk.min_continuation_fraction,
+        discount=discount, composites=sk.composites,
+    )  # fmt: skip
+    continuous = torch.arange(cfg.num_envs) >= cfg.num_envs - sk.continuous_envs
+    return SileoAgent(
+        build_tdmpc2(cfg, observation_dim, action_dim, discount), observation_dim, action_dim,
+        pretrain_steps=sk.pretrain_steps, prune_every=sk.prune_every, prune_buffer_size=sk.prune_buffer_size,
+        pruning=pruning, max_skills=sk.max_skills, max_length=sk.max_length, sphere_map=sk.sphere_map,
+        prune_sphere_map=sk.prune_sphere_map, resolve_every=sk.resolve_every, forgetting=sk.forgetting,
+        continuous_envs=continuous, horizon=a.horizon, num_samples=a.num_samples, num_elites=a.num_elites,
+        iterations=a.iterations, temperature=a.temperature, discount=discount, seed=cfg.seed,
     )  # fmt: skip

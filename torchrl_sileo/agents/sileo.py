@@ -16,14 +16,13 @@ A short composition of the package's modules:
 
 Variants: ``continuous_envs`` (the paper's boosted agent plans half of its envs with TD-MPC2's continuous
 planner, their actions recast to the nearest skill for the rotation updates); ``composites=False`` (no
-composite skills); ``prune_sphere_map`` different from ``sphere_map`` (the walker "two projections" ablation:
+composite skills, set in ``pruning``); ``prune_sphere_map`` different from ``sphere_map`` (the walker "two projections" ablation:
 rotations are built from the pruning buffer under one sphere map and updated online under the other).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 from pathlib import Path
 
 import torch
@@ -55,7 +54,6 @@ class SileoAgent:
         prune_every: agent steps between prunings after the first (0: prune once).
         prune_buffer_size: transitions of the buffer considered by a pruning (the paper's third knob).
         pruning: the :class:`~torchrl_sileo.skills.PruningConfig` (primitives, criterion, accepted deviation).
-        composites: create composite skills when pruning.
         max_skills, max_length: the library's capacity and longest composite.
         sphere_map: the sphere map of the rotation dynamics; ``prune_sphere_map`` the one of the pruning
             buffer (the same by default).
@@ -87,7 +85,6 @@ class SileoAgent:
         prune_every: int = 0,
         prune_buffer_size: int = 50_000,
         pruning: PruningConfig | None = None,
-        composites: bool = True,
         max_skills: int = 512,
         max_length: int = 8,
         sphere_map: str = "stereographic",
@@ -117,7 +114,6 @@ class SileoAgent:
         self.pretrain_steps = pretrain_steps
         self.prune_every = prune_every
         self.prune_buffer_size = prune_buffer_size
-        self.composites = composites
         self.seed = seed
         wm, pi, qs = tdmpc2.loss.world_model, tdmpc2.loss.policy_prior, tdmpc2.loss.q_ensemble
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
@@ -188,8 +184,6 @@ class SileoAgent:
             for model in {id(m): m for m in (self.rotations, self.prune_rotations)}.values():
                 model.fit_normalization(observations)
         config = self.pruning
-        if not self.composites:
-            config = PruningConfig(**{**config.__dict__, "min_continuation_fraction": math.inf})
         generator = torch.Generator().manual_seed(self.seed + step)
         with torch.no_grad():
             summary = prune_skills(
@@ -242,7 +236,11 @@ class SileoAgent:
 
     # ---------------------------------------------------------------------------------------- reporting
     def metrics(self, buffer=None) -> dict[str, float]:
-        """Skills, composites, occurrence entropy, planner time and (given a buffer) one-step model error."""
+        """Skills, composites, occurrence entropy, seconds per skill plan and the one-step model error.
+
+        The model error is the mean squared error of the rotations' one-step predictions on the buffer's last
+        2048 executed primitive steps (nan before skills exist), also as a ratio to predicting no change.
+        """
         lib = self.library
         out = {
             "skills/primitives": float(lib.is_primitive.sum()),
@@ -250,15 +248,15 @@ class SileoAgent:
             "skills/occurrence_entropy": float(lib.occurrence_entropy()),
             "skills/planner_time_s": self.planner.planning_time / max(self.planner.plans, 1),
         }
+        out["skills/model_error"] = out["skills/model_error_vs_no_change"] = float("nan")
         if buffer is not None and bool(self.planner.skills_enabled):
             data = _recent(buffer, 2048).reshape(-1)
             data = data[data.get("primitive") >= 0]
-            usable = self.rotations.usable_mask[data.get("primitive")] if data.numel() else data.get("primitive")
-            data = data[usable] if data.numel() else data
+            data = data[self.rotations.usable_mask[data.get("primitive")]]
             if data.numel():
                 pred = self.rotations.predict(data.get("observation"), data.get("primitive"))
-                err = (pred - data.get(("next", "observation"))).pow(2).mean(-1).mean()
-                base = (data.get("observation") - data.get(("next", "observation"))).pow(2).mean(-1).mean()
+                err = (pred - data.get(("next", "observation"))).pow(2).mean()
+                base = (data.get("observation") - data.get(("next", "observation"))).pow(2).mean()
                 out["skills/model_error"] = float(err)
                 out["skills/model_error_vs_no_change"] = float(err / base.clamp_min(1e-12))
         return out

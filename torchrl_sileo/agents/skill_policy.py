@@ -25,7 +25,8 @@ class SkillPolicy(TensorDictModuleBase):
     are then emitted one per environment step, so the env, the collector and the replay buffer keep TD-MPC2's
     primitive transitions and a composite of duration ``L`` spans ``L`` steps. The environments flagged in
     ``continuous_envs`` (the paper's "boosted" agent) keep planning with TD-MPC2's continuous planner; their
-    actions are recast to the nearest primitive skill for the rotation updates.
+    actions are recast to the nearest primitive skill for the rotation updates. While no skill is usable (no
+    rotation is unique yet) every environment acts that way.
 
     Each step writes ``skill_key`` (the skill being executed, ``-1`` before skills exist),
     ``primitive_key`` (the primitive skill executed at this step, ``-1`` likewise) and ``start_key`` (whether
@@ -121,6 +122,9 @@ class SkillPolicy(TensorDictModuleBase):
         device = td.device
         continuous = self.continuous_envs.to(device)
         continuous = continuous if continuous.numel() == num else torch.zeros(num, dtype=torch.bool, device=device)
+        if not bool(self.skill_planner.world_model.usable_mask.any()):
+            # no skill has a unique rotation yet: keep acting with the continuous planner until one has
+            continuous = torch.ones(num, dtype=torch.bool, device=device)
         current = td.get(self.current_key).reshape(num).clone()
         position = td.get(self.position_key).reshape(num).clone()
         is_init = td.get(self.is_init_key).reshape(num).to(torch.bool)

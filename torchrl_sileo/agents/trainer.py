@@ -126,6 +126,7 @@ class OnlineTrainer:
             for data in collector:
                 self._store(data)
                 self.step += cfg.num_envs
+                self._after_collect(data)
                 timings["collect"] += time.perf_counter() - tic
                 tic = time.perf_counter()
                 metrics = self._update() if self.step >= self.seed_steps else None
@@ -162,6 +163,16 @@ class OnlineTrainer:
         self.buffer.extend(data)
         self._max_episode = int(data["episode"].max())
 
+    def _after_collect(self, data: TensorDictBase) -> dict[str, float] | None:
+        """The agent's own per-batch work, if it has any (SILEO: rotation updates and pruning)."""
+        hook = getattr(self.agent, "after_collect", None)
+        if hook is None:
+            return None
+        pruned = hook(data, self.step, self.buffer, self.run_dir)
+        if pruned:
+            self._log(pruned)
+        return pruned
+
     def _update(self) -> dict[str, float]:
         pretrain = self.updates < self.seed_steps
         n = self.seed_steps - self.updates if pretrain else self.cfg.num_envs
@@ -194,6 +205,11 @@ class OnlineTrainer:
                              f"{returns.std():.2f}", f"{self.wall_time:.1f}"])  # fmt: skip
         log.info("eval at %d env steps: return %.1f +- %.1f", env_step, self.last_eval, returns.std())
         self._log({"eval/episode_reward": self.last_eval, "eval/episode_reward_std": float(returns.std())})
+        agent_metrics = getattr(self.agent, "metrics", None)
+        if agent_metrics is not None:
+            metrics = agent_metrics(self.buffer)
+            self._log(metrics)
+            _append_csv(self.run_dir / "skills.csv", {"step": env_step, "agent_step": self.step, **metrics})
         return self.last_eval
 
     # --- checkpoints ----------------------------------------------------------------------------------------
@@ -236,6 +252,16 @@ class OnlineTrainer:
             return
         for name, value in metrics.items():
             self.logger.log_scalar(name, value, step=self.step * self.cfg.task.action_repeat)
+
+
+def _append_csv(path: Path, row: dict[str, float]) -> None:
+    """Append ``row`` to a CSV file, writing the header first when the file is new."""
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
 
 
 def _make_logger(cfg: TrainConfig, run_dir: Path):

@@ -68,6 +68,7 @@ class PruningConfig:
         discount: discount of the estimated return of a composite when a value module is given.
         min_age: skills younger than this many steps are never retired.
         retire_unused: retire active skills that do not occur in the buffer.
+        composites: split overused skills into composites (``False``: the paper's ablation without them).
         kmedoids_kwargs: extra keyword arguments of :func:`~torchrl_sileo.skills.kmedoids`.
     """
 
@@ -81,6 +82,7 @@ class PruningConfig:
     discount: float = 0.99
     min_age: int = 0
     retire_unused: bool = True
+    composites: bool = True
     kmedoids_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -405,7 +407,10 @@ def _prune(
     retired = _retire(library, occ_all, new_primitives, protected, config, step)
 
     values = _returns_inputs(td, value, config, observation_key, reward_key, value_key, n)
-    composites, threshold = _split(library, windows, positions, occ_all, values, config, step, world_model)
+    if config.composites:
+        composites, threshold = _split(library, windows, positions, occ_all, values, config, step, world_model)
+    else:
+        composites, threshold = [], _threshold(occ_all[library.active_ids()], config)
     active = library.active_ids()
     library.set_occurrences(active, occ_all[active].to(library.occurrences.dtype))
     summary = PruningSummary(
