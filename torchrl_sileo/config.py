@@ -56,7 +56,9 @@ class ModelConfig:
 class SkillsConfig:
     """SILEO's skills (paper, sections 3.2 and 4); read by the ``sileo*`` agents only."""
 
-    pretrain_steps: int = 100_000  # TD-MPC2 pre-training before the first pruning (paper: a fraction of the run)
+    pretrain_steps: int = (
+        100_000  # TD-MPC2 pre-training before the first pruning (paper: a fraction of the run)
+    )
     prune_every: int = 50_000  # the paper's pruning frequency, agent steps (0: prune once)
     prune_buffer_size: int = 50_000  # the paper's size of the buffer considered, transitions
     num_primitives: int = 16  # K-medoids clusters (paper 4.2: 16 primitives)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from functools import partial
 
 from torchrl.envs import (
@@ -13,6 +14,7 @@ from torchrl.envs import (
     ParallelEnv,
     SerialEnv,
     StepCounter,
+    Transform,
     TransformedEnv,
 )
 from torchrl.envs.libs.dm_control import DMControlEnv
@@ -21,12 +23,19 @@ from torchrl_sileo.config import DMC_TASKS
 
 
 def make_dmc_env(
-    task: str, *, action_repeat: int = 2, episode_length: int = 500, from_pixels: bool = False
+    task: str,
+    *,
+    action_repeat: int = 2,
+    episode_length: int = 500,
+    from_pixels: bool = False,
+    primer: Transform | None = None,
 ) -> EnvBase:
     """One DMControl task with its observations concatenated under ``"observation"``.
 
     Actions are repeated ``action_repeat`` times (rewards summed) and episodes are cut at ``episode_length`` agent
-    steps; ``is_init`` marks the first step of each episode for the planner's warm start.
+    steps; ``is_init`` marks the first step of each episode for the planner's warm start. A copy of ``primer``
+    (a policy's ``make_tensordict_primer()``) is appended last: inside each worker of a batched env, so that the
+    policy's warm-start keys are part of the workers' shared data.
 
     >>> env = make_dmc_env("walker-walk")
     >>> env.observation_spec["observation"].shape, env.action_spec.shape
@@ -43,6 +52,8 @@ def make_dmc_env(
         StepCounter(max_steps=episode_length),
         InitTracker(),
     )
+    if primer is not None:
+        transforms.append(copy.deepcopy(primer))
     return TransformedEnv(env, transforms)
 
 

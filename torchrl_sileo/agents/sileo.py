@@ -119,7 +119,9 @@ class SileoAgent:
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
         model_kwargs = {"normalization": "fixed", "resolve_every": resolve_every, "forgetting": forgetting,
                         "max_composite_length": max_length}  # fmt: skip
-        self.rotations = RotationWorldModel(observation_dim, max_skills, sphere_map=sphere_map, **model_kwargs)
+        self.rotations = RotationWorldModel(
+            observation_dim, max_skills, sphere_map=sphere_map, **model_kwargs
+        )
         self.prune_rotations = (
             self.rotations
             if prune_sphere_map in (None, sphere_map)
@@ -131,7 +133,9 @@ class SileoAgent:
             self.rotations, self.skill_reward, self.skill_value, horizon=horizon, discount=discount,
             num_samples=num_samples, num_elites=num_elites, iterations=iterations, temperature=temperature,
         )  # fmt: skip
-        self.planner = SkillPolicy(tdmpc2.planner, self.skill_planner, self.library, continuous_envs=continuous_envs)
+        self.planner = SkillPolicy(
+            tdmpc2.planner, self.skill_planner, self.library, continuous_envs=continuous_envs
+        )
         self.last_prune = 0
         self.last_summary: PruningSummary | None = None
 
@@ -140,7 +144,9 @@ class SileoAgent:
         """One TD-MPC2 update on real primitive transitions."""
         return self.tdmpc2.update(batch)
 
-    def after_collect(self, data: TensorDictBase, step: int, buffer, run_dir: Path | None = None) -> dict | None:
+    def after_collect(
+        self, data: TensorDictBase, step: int, buffer, run_dir: Path | None = None
+    ) -> dict | None:
         """Called by the trainer after each collected batch: online rotation updates and pruning.
 
         Returns the pruning summary's scalars when a pruning ran, else ``None``.
@@ -156,8 +162,11 @@ class SileoAgent:
             sel = flat[executed]
             self.rotations.observe(
                 TensorDict(
-                    {"observation": sel.get("observation"), "skill": sel.get("primitive"),
-                     ("next", "observation"): sel.get(("next", "observation"))},
+                    {
+                        "observation": sel.get("observation"),
+                        "skill": sel.get("primitive"),
+                        ("next", "observation"): sel.get(("next", "observation")),
+                    },
                     batch_size=sel.batch_size,
                 )  # fmt: skip
             )
@@ -176,7 +185,9 @@ class SileoAgent:
             action = pi(TensorDict({pi.in_keys[0]: latent}, batch_size=td.batch_size)).get("action")
         return td.set("action", action)
 
-    def prune(self, buffer, step: int, run_dir: Path | None = None, *, first: bool = False, protected=None) -> dict:
+    def prune(
+        self, buffer, step: int, run_dir: Path | None = None, *, first: bool = False, protected=None
+    ) -> dict:
         """Run Algorithm 1 on the last ``prune_buffer_size`` transitions of ``buffer`` (see the module doc)."""
         data = _recent(buffer, self.prune_buffer_size)
         observations = data.get("observation").reshape(-1, data.get("observation").shape[-1])
@@ -284,12 +295,19 @@ class SileoAgent:
 
 
 def _recent(buffer, size: int) -> TensorDictBase:
-    """The last ``size`` transitions of a torchrl replay buffer in insertion order, time last: ``(T,)`` or ``(E, T)``."""
+    """The last transitions of a torchrl ``LazyTensorStorage`` buffer in insertion order, time last.
+
+    A 1-D storage gives ``(T,)`` with ``T = min(size, len)``; a 2-D ``(time, env)`` storage (several envs) gives
+    ``(E, T)`` with ``T * E`` about ``size``.
+    """
     storage = buffer.storage
-    length = len(storage)
-    capacity = storage.max_size
-    cursor = getattr(buffer._writer, "_cursor", length) % capacity if length == capacity else length
-    count = min(size, length)
-    index = (cursor - count + torch.arange(count)) % max(length, 1)
-    data = storage[index]
-    return data.transpose(0, 1) if data.batch_dims == 2 else data
+    full = storage._storage
+    per_row = full.shape[1 : storage.ndim].numel()
+    rows, capacity = len(storage) // per_row, full.shape[0]
+    count = min(-(-size // per_row), rows)
+    if rows < capacity:
+        index = torch.arange(rows - count, rows)
+    else:
+        index = (buffer._writer._cursor % capacity - count + torch.arange(count)) % capacity
+    data = full[index]
+    return data.transpose(0, 1) if storage.ndim == 2 else data

@@ -125,7 +125,9 @@ class SkillValue(TensorDictModuleBase):
         pi_td = TensorDict({self.policy_prior.in_keys[0]: z}, batch_size=z.shape[:-1])
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             action = self.policy_prior(pi_td).get("action")
-        q_td = TensorDict({self.q_ensemble.in_keys[0]: z, self.q_ensemble.in_keys[1]: action}, batch_size=z.shape[:-1])
+        q_td = TensorDict(
+            {self.q_ensemble.in_keys[0]: z, self.q_ensemble.in_keys[1]: action}, batch_size=z.shape[:-1]
+        )
         self.q_ensemble.reduce(q_td, reduction="avg", source="online")
         tensordict.set(self.value_key, q_td.get(self.q_ensemble.q_value_key))
         return tensordict

@@ -79,7 +79,9 @@ class SkillPolicy(TensorDictModuleBase):
 
     def make_tensordict_primer(self) -> Compose:
         """Primers of both planners' warm starts, of the execution state and of the skill outputs (``-1``)."""
-        state = {key: Unbounded(shape=(1,), dtype=torch.long) for key in (self.current_key, self.position_key)}
+        state = {
+            key: Unbounded(shape=(1,), dtype=torch.long) for key in (self.current_key, self.position_key)
+        }
         outputs = {key: Unbounded(shape=(), dtype=torch.long) for key in (self.skill_key, self.primitive_key)}
         started = {self.start_key: Unbounded(shape=(), dtype=torch.bool)}
         return Compose(
@@ -121,7 +123,9 @@ class SkillPolicy(TensorDictModuleBase):
         lib = self.library
         device = td.device
         continuous = self.continuous_envs.to(device)
-        continuous = continuous if continuous.numel() == num else torch.zeros(num, dtype=torch.bool, device=device)
+        continuous = (
+            continuous if continuous.numel() == num else torch.zeros(num, dtype=torch.bool, device=device)
+        )
         if not bool(self.skill_planner.world_model.usable_mask.any()):
             # no skill has a unique rotation yet: keep acting with the continuous planner until one has
             continuous = torch.ones(num, dtype=torch.bool, device=device)

@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
@@ -55,14 +55,10 @@ class OnlineTrainer:
         _seed_everything(cfg.seed)
         task = cfg.task
         env_kwargs = {"action_repeat": task.action_repeat, "episode_length": task.episode_length}
-        self.env = (
-            make_dmc_env(task.name, **env_kwargs)
-            if cfg.num_envs == 1
-            else make_batched_env(task.name, cfg.num_envs, parallel=True, **env_kwargs)
-        )
-        self.env.set_seed(cfg.seed)
-        observation_dim = self.env.observation_spec["observation"].shape[-1]
-        action_dim = self.env.action_spec.shape[-1]
+        probe = make_dmc_env(task.name, **env_kwargs)
+        observation_dim = probe.observation_spec["observation"].shape[-1]
+        action_dim = probe.action_spec.shape[-1]
+        probe.close()
         a = cfg.agent
         self.discount = (
             a.discount
@@ -70,11 +66,14 @@ class OnlineTrainer:
             else tdmpc2_discount(task.episode_length, a.discount_denom, a.discount_min, a.discount_max)
         )
         self.agent = make_agent(cfg, observation_dim, action_dim, self.discount)
-        self.env.append_transform(self.agent.planner.make_tensordict_primer())
-        self.eval_env = TransformedEnv(
-            make_batched_env(task.name, cfg.eval_episodes, parallel=False, **env_kwargs),
-            self.agent.planner.make_tensordict_primer(),
+        env_kwargs["primer"] = self.agent.planner.make_tensordict_primer()
+        self.env = (
+            make_dmc_env(task.name, **env_kwargs)
+            if cfg.num_envs == 1
+            else make_batched_env(task.name, cfg.num_envs, parallel=True, **env_kwargs)
         )
+        self.env.set_seed(cfg.seed)
+        self.eval_env = make_batched_env(task.name, cfg.eval_episodes, parallel=False, **env_kwargs)
         self.eval_env.set_seed(cfg.seed + 10_000)
         self.seed_steps = seed_steps(cfg)
         state = (

@@ -1,0 +1,183 @@
+"""The SILEO agent: its modules against known answers, and the train recipe's sileo configs end to end."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
+
+from torchrl_sileo.agents.sileo import SileoAgent, _recent
+from torchrl_sileo.agents.skill_heads import SkillReward
+from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
+from torchrl_sileo.agents.trainer import OnlineTrainer
+from torchrl_sileo.config import DMC_TASKS, register_configs
+from torchrl_sileo.skills.pruning import PruningConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+AGENTS = ["sileo", "sileo_boosted", "sileo_two_projections"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _compose(*overrides: str):
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return OmegaConf.to_object(compose("train", overrides=list(overrides)))
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _tiny_agent(**kwargs) -> SileoAgent:
+    modules = make_tdmpc2_modules(
+        observation_dim=5, action_dim=2, latent_dim=16, enc_dim=16, mlp_dim=16, num_q=2
+    )
+    tdmpc2 = TdMpc2Agent(*modules, num_samples=16, num_elites=4, num_pi_trajs=2, iterations=1)
+    return SileoAgent(tdmpc2, 5, 2, pretrain_steps=10, max_skills=16, num_samples=16, num_elites=4,
+                      iterations=1, pruning=PruningConfig(num_primitives=2), **kwargs)  # fmt: skip
+
+
+def test_skill_reward_is_tdmpc2_reward_for_primitives_and_discounted_tail_for_composites():
+    agent = _tiny_agent()
+    lib = agent.library
+    a = lib.add_primitive(torch.tensor([0.5, -0.5]), step=0)
+    b = lib.add_primitive(torch.tensor([-1.0, 1.0]), step=0)
+    ab = lib.add_composite(a, lib.add_composite(b, b, step=0), step=0)  # a, b, b: 3 steps
+    wm, qs = agent.tdmpc2.loss.world_model, agent.tdmpc2.loss.q_ensemble
+    torch.manual_seed(0)
+    for p in wm.reward_head.parameters():  # TD-MPC2 zero-initialises the head: make it informative
+        p.data.normal_()
+    reward = SkillReward(wm, lib, qs, discount=0.9)
+    x, x_next = torch.randn(2, 5), torch.randn(2, 5)
+    td = TensorDict({"observation": x, "skill": torch.tensor([a, ab]), ("next", "observation"): x_next}, [2])
+    out = reward(td)["next", "reward"]
+
+    def head(obs, action):
+        z = wm.encoder(TensorDict({"observation": obs}, [obs.shape[0]]))["latent"]
+        logits = wm.reward_head(TensorDict({"latent": z, "action": action}, [obs.shape[0]]))[
+            "next", "reward_logits"
+        ]
+        return symlog_two_hot_decode(logits, qs.vmin, qs.vmax, qs.num_bins)
+
+    expected_primitive = head(x[:1], lib.primitive_action[[a]])
+    expected_composite = head(x[1:], lib.primitive_action[[a]]) + (0.9 + 0.81) * head(
+        x_next[1:], lib.primitive_action[[b]]
+    )
+    torch.testing.assert_close(out[0], expected_primitive[0])
+    torch.testing.assert_close(out[1], expected_composite[0])
+
+
+def test_policy_executes_a_composite_primitive_by_primitive_then_replans():
+    agent = _tiny_agent()
+    lib, policy = agent.library, agent.planner
+    a = lib.add_primitive(torch.tensor([0.5, -0.5]), step=0)
+    b = lib.add_primitive(torch.tensor([-1.0, 1.0]), step=0)
+    ab = lib.add_composite(a, b, step=0)
+    agent.rotations.fit_normalization(torch.randn(50, 5))
+    for k in (a, b):
+        agent.rotations.set_rotation(k, torch.eye(6))
+    agent.rotations.set_composite(ab, [a, b])
+    policy.skills_enabled.fill_(True)
+    primer_td = TensorDict(
+        {"observation": torch.randn(5), "is_init": torch.zeros(1, dtype=torch.bool),
+         "_tdmpc2_prev_mean": torch.zeros(3, 2), "_sileo_prev_logits": torch.zeros(3, 16),
+         "_sileo_current_skill": torch.tensor([ab]), "_sileo_skill_position": torch.tensor([0])},
+        batch_size=[],
+    )  # fmt: skip
+    td = policy(primer_td.clone())
+    assert td["skill"] == ab and td["primitive"] == a and not td["skill_start"]
+    torch.testing.assert_close(td["action"], lib.primitive_action[a])
+    assert td["next", "_sileo_skill_position"] == 1
+    td2 = primer_td.clone().update({"_sileo_skill_position": torch.tensor([1])})
+    td2 = policy(td2)
+    assert td2["primitive"] == b and td2["skill"] == ab
+    torch.testing.assert_close(td2["action"], lib.primitive_action[b])
+    td3 = policy(primer_td.clone().update({"_sileo_skill_position": torch.tensor([2])}))  # ab finished
+    assert td3["skill_start"] and td3["skill"] in (a, b, ab)
+    assert td3["next", "_sileo_skill_position"] == 1
+
+
+def test_bad_configs_fail_at_start(tmp_path):
+    fast = ["budget=tiny", f"run_dir={tmp_path}"]
+    with pytest.raises(ValueError, match=r"agent.skills.num_primitives must be <= agent.skills.max_skills"):
+        OnlineTrainer(
+            _compose("agent=sileo", *fast, "agent.skills.num_primitives=40", "agent.skills.max_skills=32")
+        )
+    with pytest.raises(ValueError, match=r"agent.skills.pretrain_steps must be < steps"):
+        OnlineTrainer(_compose("agent=sileo", *fast, "agent.skills.pretrain_steps=500"))
+    with pytest.raises(ValueError, match=r"agent.skills.sphere_map must be one of"):
+        OnlineTrainer(
+            _compose("agent=sileo", *fast, "agent.skills.pretrain_steps=40", "agent.skills.sphere_map=cube")
+        )
+
+
+def _sileo_run(tmp_path: Path, agent: str, task: str = "walker-walk", *extra: str):
+    return _compose(
+        f"agent={agent}", f"task={task}", "budget=tiny", "progress=false", "steps=48", "seed_steps=16",
+        "task.episode_length=12", "eval_every=48", "eval_at_start=false", "checkpoint_every=0",
+        "agent.skills.pretrain_steps=32", "agent.skills.prune_every=8", "agent.skills.num_primitives=3",
+        "agent.skills.max_skills=16", "agent.skills.max_length=3", f"run_dir={tmp_path}", *extra,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("agent", AGENTS)
+@pytest.mark.parametrize("task", sorted(DMC_TASKS))
+def test_every_sileo_config_on_every_task_prunes_and_plans(agent, task, tmp_path):
+    trainer = OnlineTrainer(_sileo_run(tmp_path, agent, task))
+    trainer.train()
+    sk = trainer.agent
+    assert bool(sk.planner.skills_enabled) and sk.library.num_active >= 1
+    assert sk.last_prune >= 32
+    (row,) = _rows(tmp_path / "skills.csv")
+    assert float(row["skills/primitives"]) >= 1
+    assert any((tmp_path / "skills").glob("graph_*.png"))
+    stored = _recent(trainer.buffer, 10_000)  # time last: (T,) or (envs, T)
+    num_envs = trainer.cfg.num_envs
+    primitive = stored["primitive"]
+    assert primitive.shape[-1] == 48 // num_envs
+    assert (primitive[..., -16 // num_envs :] >= 0).all()  # the last steps executed skills
+    assert (primitive[..., : 16 // num_envs] == -1).all()  # the seed phase did not
+
+
+def test_sileo_run_is_bit_for_bit_repeatable(tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        trainer = OnlineTrainer(_sileo_run(tmp_path / name, "sileo"))
+        trainer.train()
+        runs.append(trainer)
+    a, b = runs
+    assert _rows(tmp_path / "a" / "eval.csv")[0]["reward"] == _rows(tmp_path / "b" / "eval.csv")[0]["reward"]
+    for key, value in a.agent.library.state_dict().items():
+        assert torch.equal(value, b.agent.library.state_dict()[key]), key
+    torch.testing.assert_close(a.agent.rotations.rotations, b.agent.rotations.rotations, rtol=0, atol=0)
+    assert torch.equal(a.buffer[:]["action"], b.buffer[:]["action"])
+
+
+def test_resume_through_a_pruning_continues(tmp_path):
+    cfg = _sileo_run(tmp_path, "sileo", "walker-walk", "checkpoint_every=40")
+    cfg.steps = 40
+    first = OnlineTrainer(cfg)
+    first.train()
+    assert bool(first.agent.planner.skills_enabled)
+    library = {k: v.clone() for k, v in first.agent.library.state_dict().items()}
+    cfg.steps, cfg.resume = 48, True
+    second = OnlineTrainer(cfg)
+    assert second.step == 40 and bool(second.agent.planner.skills_enabled)
+    for key, value in library.items():
+        assert torch.equal(second.agent.library.state_dict()[key], value), key
+    second.train()
+    assert second.step == 48 and len(second.buffer) == 48
