@@ -342,3 +342,13 @@ def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
     ]
     assert bool((counts >= 25).all()) and bool(lib.rotation_unique[summary.primitives].all())
     assert float(lib.occurrence_entropy()) > 0.9 * torch.log(torch.tensor(float(lib.num_active)))
+
+
+def test_existing_or_duplicate_medoids_are_not_new_skills():
+    # Only 3 distinct actions (exact duplicates) but 16 clusters asked for.
+    tokens = torch.randint(3, (300,), generator=torch.Generator().manual_seed(7))
+    lib = SkillLibrary(2, max_skills=32, max_length=4)
+    first = prune_skills(lib, _buffer(tokens, noise=0.0), config=PruningConfig(min_frequency=0.0))
+    assert len(first.primitives) == 3
+    again = prune_skills(lib, _buffer(tokens, seed=1, noise=0.0), config=PruningConfig(min_frequency=0.0))
+    assert again.primitives == [] and lib.is_primitive.sum() == 3

@@ -5,7 +5,8 @@ One call of :func:`prune_skills` on a buffer of successive transitions:
 1. **Actions**: those stored with the observations, or ``policy(observation)`` when a policy is given.
 2. **CLUSTER**: :func:`~torchrl_sileo.skills.kmedoids` into ``num_primitives`` medoids.
 3. **Criterion** (the paper's two): a medoid becomes a primitive skill when its cluster holds at least
-   ``min_frequency`` of the transitions and it lies at least ``min_distance`` from the closest active primitive.
+   ``min_frequency`` of the transitions and it lies at least ``min_distance`` from the closest active primitive
+   (and is not one of them).
 4. **EXTRACT + BUILD**: every transition is labelled with its nearest active primitive; the transitions of each
    new primitive feed the world model's accumulator of that skill (skill id == world-model slot), which gives its
    rotation. A skill with fewer transitions than a unique rotation needs is kept, marked not unique, with a
@@ -370,9 +371,13 @@ def _prune(
     res = kmedoids(actions, min(config.num_primitives, n), generator=generator, **config.kmedoids_kwargs)
     freq = torch.bincount(res.labels, minlength=res.medoids.shape[0]).double() / n
     accepted = freq >= config.min_frequency
-    if bool(library.is_primitive.any()) and config.min_distance > 0:
+    # A medoid equal to an existing primitive, or to an earlier medoid (duplicate points), is never a new skill.
+    same = (res.medoids.unsqueeze(1) == res.medoids.unsqueeze(0)).all(-1).tril(-1).any(1)
+    accepted &= ~same
+    if bool(library.is_primitive.any()):
         existing = library.primitive_action[library.is_primitive]
-        accepted &= torch.cdist(res.medoids, existing).min(1).values >= config.min_distance
+        nearest = torch.cdist(res.medoids, existing).min(1).values
+        accepted &= (nearest >= config.min_distance) & (nearest > 0)
     new_primitives: list[int] = []
     for medoid in res.medoids[accepted]:
         if library.num_active >= library.max_skills or not _has_free_slot(library):
