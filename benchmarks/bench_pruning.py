@@ -11,7 +11,7 @@ Figures, each against a baseline measured in the same run:
   of its time spent in the clustering (``kmedoids`` alone, timed in the same process).
 * the composite phase as the number of skills grows: with the most permissive criterion (``deviation=0``,
   ``min_continuation_fraction=0``) the library fills up to ``max_skills`` in 16 .. 512; time of the composite
-  phase, as a ratio to the 16-skill case.
+  phase and its time per composite, as a ratio to the 64-slot case (16 slots leave no room for composites).
 
 Run: ``PYTHONPATH=$PWD python benchmarks/bench_pruning.py [--threads 1]``
 """
@@ -124,6 +124,7 @@ def main() -> None:
     parser.add_argument("--part", default="all", choices=["all", "prune"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    logging.getLogger("torchrl_sileo").setLevel(logging.WARNING)
     if args.part == "prune":
         sys.stdout.write(json.dumps(_prune_once(args.seed)))
         return
@@ -155,11 +156,14 @@ def main() -> None:
         res["entropy"],
     )
     rows = _composite_scaling(args.seed)
-    base = rows[0][1]
+    # With 16 slots the library is full after the primitives: the per-composite baseline is the 64-slot run.
+    base = rows[1][1] / (rows[1][2] - 16)
     for max_skills, spent, active in rows:
+        made = active - 16
+        per = spent / made if made else float("nan")
         logger.info(
-            "composite phase, max_skills=%3d: %.2f s (x%.1f vs 16), %d active skills", max_skills, spent,
-            spent / base, active,
+            "composite phase, max_skills=%3d: %.2f s, %d composites, %.1f ms per composite (x%.2f vs 64 slots)",
+            max_skills, spent, made, 1000 * per, per / base,
         )  # fmt: skip
 
 
