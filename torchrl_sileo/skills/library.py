@@ -374,8 +374,10 @@ class SkillLibrary(nn.Module):
         for n, x, y in zip(graph["nodes"], xs, ys, strict=True):
             ax.annotate(str(n["id"]), (x, y), fontsize=6, ha="center", va="center", zorder=3)
         ax.set_xticks(range(len(roots)), [str(r) for r in roots], fontsize=7)
+        longest = max(n["length"] for n in graph["nodes"])
+        ax.set_yticks([-(k - 1) for k in range(1, longest + 1)], [str(k) for k in range(1, longest + 1)])
         ax.set_xlabel("root primitive")
-        ax.set_ylabel("-(length - 1)")
+        ax.set_ylabel("length (primitive steps)")
         ax.set_title(title or f"skill graph: {len(graph['nodes'])} skills")
         path = Path(path)
         fig.savefig(path, dpi=120, bbox_inches="tight")
