@@ -316,3 +316,13 @@ def test_parallel_workers_see_library_changes_through_shared_memory():
         torch.testing.assert_close(out["primitives", "action"][:, 0], torch.full((2, DIM), 0.125))
     finally:
         env.close()
+
+
+def test_without_recorded_observations():
+    env = TransformedEnv(WalkEnv(), SkillPruner(_library(2), record_observations=False))
+    check_env_specs(env)
+    td = env.reset()
+    td["action"] = torch.tensor(3)
+    prim = env.step(td)["next", "primitives"]
+    assert set(prim.keys()) == {"action", "reward", "valid"}
+    assert prim["valid"].tolist() == [True, True, False]
