@@ -354,18 +354,40 @@ def prune_skills(
     backup = {k: v.clone() for k, v in library.state_dict().items()}
     try:
         return _prune(
-            library, td, follows, actions, world_model, value, config, step, protected,
-            observation_key, reward_key, value_key, generator,
-        )  # fmt: skip
+            library,
+            td,
+            follows,
+            actions,
+            world_model,
+            value,
+            config,
+            step,
+            protected,
+            observation_key,
+            reward_key,
+            value_key,
+            generator,
+        )
     except BaseException:
         library.load_state_dict(backup)
         raise
 
 
 def _prune(
-    library, td, follows, actions, world_model, value, config, step, protected, observation_key, reward_key,
-    value_key, generator,
-) -> PruningSummary:  # fmt: skip
+    library: SkillLibrary,
+    td: TensorDictBase,
+    follows: torch.Tensor,
+    actions: torch.Tensor,
+    world_model: Any,
+    value: Callable[[TensorDictBase], TensorDictBase] | None,
+    config: PruningConfig,
+    step: int,
+    protected: torch.Tensor | None,
+    observation_key: NestedKey,
+    reward_key: NestedKey,
+    value_key: NestedKey,
+    generator: torch.Generator | None,
+) -> PruningSummary:
     n = actions.shape[0]
     # CLUSTER + criterion
     res = kmedoids(actions, min(config.num_primitives, n), generator=generator, **config.kmedoids_kwargs)
@@ -409,7 +431,7 @@ def _prune(
 
     retired = _retire(library, occ_all, new_primitives, protected, config, step)
 
-    values = _returns_inputs(td, value, config, observation_key, reward_key, value_key, n)
+    values = _returns_inputs(td, value, observation_key, reward_key, value_key, n)
     composites, threshold = _split(library, windows, positions, occ_all, values, config, step, world_model)
     active = library.active_ids()
     library.set_occurrences(active, occ_all[active].to(library.occurrences.dtype))
@@ -431,7 +453,14 @@ def _has_free_slot(library: SkillLibrary) -> bool:
     return bool((~library.active & ~library._referenced()).any())
 
 
-def _build(library, td, labels, new_primitives, world_model, observation_key) -> list[int]:
+def _build(
+    library: SkillLibrary,
+    td: TensorDictBase,
+    labels: torch.Tensor,
+    new_primitives: list[int],
+    world_model: Any,
+    observation_key: NestedKey,
+) -> list[int]:
     """Feeds the new skills' transitions to the world model; returns the skills without a unique rotation."""
     if not new_primitives:
         return []
@@ -461,7 +490,14 @@ def _build(library, td, labels, new_primitives, world_model, observation_key) ->
     return not_unique
 
 
-def _retire(library, occ_all, new_primitives, protected, config, step) -> list[int]:
+def _retire(
+    library: SkillLibrary,
+    occ_all: torch.Tensor,
+    new_primitives: list[int],
+    protected: torch.Tensor | None,
+    config: PruningConfig,
+    step: int,
+) -> list[int]:
     if not config.retire_unused:
         return []
     candidates = library.active & (occ_all == 0) & (step - library.created_step >= config.min_age)
@@ -478,7 +514,14 @@ def _retire(library, occ_all, new_primitives, protected, config, step) -> list[i
     return ids.tolist()
 
 
-def _returns_inputs(td, value, config, observation_key, reward_key, value_key, n):
+def _returns_inputs(
+    td: TensorDictBase,
+    value: Callable[[TensorDictBase], TensorDictBase] | None,
+    observation_key: NestedKey,
+    reward_key: NestedKey,
+    value_key: NestedKey,
+    n: int,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Rewards ``(N,)`` and the value of each transition's next observation ``(N,)``, or ``None``."""
     if value is None:
         return None
@@ -490,7 +533,9 @@ def _returns_inputs(td, value, config, observation_key, reward_key, value_key, n
     return reward.double(), v.double()
 
 
-def _estimated_return(starts: torch.Tensor, length: int, values, config: PruningConfig) -> torch.Tensor:
+def _estimated_return(
+    starts: torch.Tensor, length: int, values: tuple[torch.Tensor, torch.Tensor], config: PruningConfig
+) -> torch.Tensor:
     """Mean over the start indices ``starts`` of ``sum_i gamma^i r_{t+i} + gamma^L V(s_{t+L})``."""
     reward, v = values
     if starts.numel() == 0:
@@ -501,7 +546,9 @@ def _estimated_return(starts: torch.Tensor, length: int, values, config: Pruning
     return ret.mean()
 
 
-def _continuations(library, a, active, windows, pos):
+def _continuations(
+    library: SkillLibrary, a: int, active: torch.Tensor, windows: dict[int, torch.Tensor], pos: torch.Tensor
+) -> tuple[list[int], torch.Tensor, torch.Tensor] | None:
     """Candidate composites ``a then b``: the ``b`` whose first primitive follows ``a`` somewhere, whose
     composite fits in ``max_length`` and does not exist yet. Returns the ``b`` ids, sequences and lengths."""
     la = int(library.length[a])
@@ -533,7 +580,14 @@ def _continuations(library, a, active, windows, pos):
 
 
 def _split(
-    library, windows, positions, occ_all, values, config, step, world_model
+    library: SkillLibrary,
+    windows: dict[int, torch.Tensor],
+    positions: torch.Tensor,
+    occ_all: torch.Tensor,
+    values: tuple[torch.Tensor, torch.Tensor] | None,
+    config: PruningConfig,
+    step: int,
+    world_model: Any,
 ) -> tuple[list[int], float]:
     """The composite phase of Algorithm 1; returns the new composites and the last threshold."""
     composites: list[int] = []
