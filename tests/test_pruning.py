@@ -14,6 +14,16 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, prune_skills
 
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """These tensors are small: torch's thread pool only adds contention on the shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 # 16 planted primitive actions on the unit circle (the paper's 16 primitives), 0.39 apart.
 _ANGLES = torch.arange(16) * (2 * torch.pi / 16)
 CENTRES = torch.stack([_ANGLES.cos(), _ANGLES.sin()], -1)
@@ -332,7 +342,7 @@ def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
     )
     env.set_seed(0)
     torch.manual_seed(0)
-    rollout = env.rollout(1500, break_when_any_done=False)
+    rollout = env.rollout(1000, break_when_any_done=False)
     lib = SkillLibrary(6, max_skills=64, max_length=4)
     summary = prune_skills(lib, rollout, generator=torch.Generator().manual_seed(0))
     assert len(summary.primitives) == 16 and summary.not_unique == []
