@@ -149,3 +149,24 @@ def test_bad_options():
         kmedoids(x, 4, max_iter=0)
     with pytest.raises(ValueError, match="num_samples"):
         kmedoids(x, 4, num_samples=0)
+
+
+def test_swap_deltas_match_brute_force():
+    from torchrl_sileo.skills.clustering import _nearest_two, _swap_deltas
+
+    x = _mixture(60, 3, 4)
+    dist = torch.cdist(x.double(), x.double())
+    for k in (1, 2, 5):
+        medoids = torch.arange(k) * 7
+        dn, ds, near = _nearest_two(dist[:, medoids])
+        onehot = (near.unsqueeze(1) == torch.arange(k)).double()
+        removal = (ds - dn) @ onehot
+        delta = _swap_deltas(dist, dn, ds, onehot, removal)  # every point as a candidate
+        loss = dist[:, medoids].min(1).values.sum()
+        brute = torch.empty(60, k, dtype=torch.float64)
+        for c in range(60):
+            for m in range(k):
+                swapped = medoids.clone()
+                swapped[m] = c
+                brute[c, m] = dist[:, swapped].min(1).values.sum() - loss
+        torch.testing.assert_close(delta, brute, rtol=0, atol=1e-9)

@@ -99,6 +99,20 @@ def _nearest_two(dmed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.
     return vals[:, 0], vals[:, 1], idx[:, 0]
 
 
+def _swap_deltas(
+    dc: torch.Tensor, dn: torch.Tensor, ds: torch.Tensor, onehot: torch.Tensor, removal: torch.Tensor
+) -> torch.Tensor:
+    """FasterPAM's loss change ``(B, k)`` when candidate ``c`` (row of ``dc = d(c, .)``) replaces medoid ``m``.
+
+    ``dn``/``ds``: distances of every point to its nearest and second nearest medoid, ``onehot`` ``(n, k)``
+    the nearest medoid of each point, ``removal`` ``(k,)`` the removal losses. Exact in float64.
+    """
+    dc, dn, ds = dc.double(), dn.double(), ds.double()
+    shared = (dc - dn).clamp(max=0.0).sum(1, keepdim=True)  # points that move to c whichever m goes
+    own = (torch.maximum(torch.minimum(dc, ds), dn) - ds) @ onehot  # correction for the points of m
+    return removal + shared + own
+
+
 def _fasterpam(
     dist: torch.Tensor, medoids: torch.Tensor, max_iter: int, block_size: int
 ) -> tuple[torch.Tensor, int]:
@@ -123,15 +137,11 @@ def _fasterpam(
         pos = end % n
         cycles += int(pos == 0)
         since_swap += cand.shape[0]
-        dc = dist[cand]  # (B, n): the matrix is symmetric, row c holds d(c, o)
-        dn64 = dn.double()
-        acc = (dc - dn).clamp(max=0.0).double().sum(1)  # (B,)
-        term = (torch.maximum(torch.minimum(dc, ds), dn) - ds).double()
-        delta = removal + acc.unsqueeze(1) + term @ onehot  # (B, k)
+        delta = _swap_deltas(dist[cand], dn, ds, onehot, removal)  # the matrix is symmetric: row c is d(c, .)
         delta = delta.masked_fill(is_medoid[cand].unsqueeze(1), float("inf")).flatten()
         best = delta.argmin()
         # One host sync per block: whether to swap decides what the next block sees.
-        if bool(delta[best] < -1e-12 * dn64.sum().clamp(min=1.0)):
+        if bool(delta[best] < -1e-12 * dn.double().sum().clamp(min=1.0)):
             b, m = divmod(int(best), k)
             c = cand[b]
             is_medoid[medoids[m]] = False
