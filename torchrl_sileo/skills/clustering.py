@@ -16,8 +16,8 @@ Algorithm (Schubert & Rousseeuw, "Fast and eager k-medoids clustering", Informat
   an ``O(n)`` evaluation per candidate instead of PAM's ``O(n k)``. Candidates are scanned cyclically in blocks
   of ``block_size`` (the block's ``delta`` is one matrix product, which keeps GPUs busy); the best improving swap
   of a block is applied at once (eagerly) and the scan continues with the next block. The search stops when a
-  full cycle over the points finds no improving swap, or after ``max_iter`` cycles. Deltas are accumulated in
-  float64 so that rounding can never make the search cycle.
+  full cycle over the points finds no swap gaining more than 1e-6 of the loss, or after ``max_iter`` cycles.
+  Deltas are accumulated in float64, so rounding can never make the search cycle.
 * **Sampling** (CLARA, Kaufman & Rousseeuw 1990): when ``n > sample_size``, the swaps run on ``num_samples``
   random subsets of ``sample_size`` points (each subset contains the best medoids found so far), every point of
   the full set is then assigned to the subset's medoids in chunks, and the medoids with the lowest full loss are
@@ -105,11 +105,11 @@ def _swap_deltas(
     """FasterPAM's loss change ``(B, k)`` when candidate ``c`` (row of ``dc = d(c, .)``) replaces medoid ``m``.
 
     ``dn``/``ds``: distances of every point to its nearest and second nearest medoid, ``onehot`` ``(n, k)``
-    the nearest medoid of each point, ``removal`` ``(k,)`` the removal losses. Exact in float64.
+    the nearest medoid of each point, ``removal`` ``(k,)`` the removal losses. Per-point terms are in the
+    distances' dtype (an error of at most one ulp each), sums in float64.
     """
-    dc, dn, ds = dc.double(), dn.double(), ds.double()
-    shared = (dc - dn).clamp(max=0.0).sum(1, keepdim=True)  # points that move to c whichever m goes
-    own = (torch.maximum(torch.minimum(dc, ds), dn) - ds) @ onehot  # correction for the points of m
+    shared = (dc - dn).clamp(max=0.0).sum(1, keepdim=True, dtype=torch.float64)  # points that move to c
+    own = (torch.maximum(torch.minimum(dc, ds), dn) - ds).double() @ onehot  # correction for m's points
     return removal + shared + own
 
 
@@ -141,7 +141,9 @@ def _fasterpam(
         delta = delta.masked_fill(is_medoid[cand].unsqueeze(1), float("inf")).flatten()
         best = delta.argmin()
         # One host sync per block: whether to swap decides what the next block sees.
-        if bool(delta[best] < -1e-12 * dn.double().sum().clamp(min=1.0)):
+        # A swap must gain more than 1e-6 of the loss: float32 rounding of the per-point terms (at most one
+        # ulp, ~6e-8 relative, each) can then never make the search cycle.
+        if bool(delta[best] < -1e-6 * dn.double().sum().clamp(min=1.0)):
             b, m = divmod(int(best), k)
             c = cand[b]
             is_medoid[medoids[m]] = False
