@@ -362,3 +362,35 @@ def test_existing_or_duplicate_medoids_are_not_new_skills():
     assert len(first.primitives) == 3
     again = prune_skills(lib, _buffer(tokens, seed=1, noise=0.0), config=PruningConfig(min_frequency=0.0))
     assert again.primitives == [] and lib.is_primitive.sum() == 3
+
+
+class _RecordingWorldModel:
+    """Stands in for the RotationWorldModel: records what pruning feeds it."""
+
+    def __init__(self):
+        self.observed, self.composites = [], {}
+
+    def observe(self, td):
+        self.observed.append(td.clone())
+
+    def set_composite(self, slot, sequence):
+        self.composites[slot] = sequence.tolist()
+
+
+def test_world_model_gets_the_new_skills_transitions():
+    tokens = _dominant_tokens(n_other=20)
+    data = _buffer(tokens)
+    lib = SkillLibrary(2, max_skills=64, max_length=4)
+    model = _RecordingWorldModel()
+    summary = prune_skills(lib, data, world_model=model, generator=torch.Generator().manual_seed(0))
+    (fed,) = model.observed
+    # Every transition belongs to a new primitive here: all are fed, each under its nearest primitive's id.
+    assert fed.shape[0] == data.shape[0]
+    torch.testing.assert_close(fed["observation"], data["observation"])
+    torch.testing.assert_close(fed["next", "observation"], data["next", "observation"])
+    assert torch.equal(fed["skill"], lib.nearest_primitive(data["action"]))
+    assert set(fed["skill"].tolist()) == set(summary.primitives)
+    assert model.composites == {c: lib.sequence[c, : int(lib.length[c])].tolist() for c in summary.composites}
+    # A second call with no new primitive feeds nothing more.
+    prune_skills(lib, data, world_model=model, config=PruningConfig(min_distance=0.1))
+    assert len(model.observed) == 1
