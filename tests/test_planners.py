@@ -285,6 +285,12 @@ def test_done_inside_imagination_stops_rewards_and_value():
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         chosen = planner(TensorDict({"observation": torch.zeros(4, 2)}, [4]))["skill"]
     assert chosen.tolist() == [1, 1, 1, 1]  # 0.6 * 3 + 5 beats 1 (+ nothing after done)
+    greedy = DiscreteMPPIPlanner(
+        world_model, reward, value, num_skills=2, discount=0.0, num_samples=32, num_elites=4
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        chosen = greedy(TensorDict({"observation": torch.zeros(4, 2)}, [4]))["skill"]
+    assert chosen.tolist() == [0, 0, 0, 0]  # discount 0: only the first reward (1 > 0.6) counts
 
 
 def test_prior_sequences_are_evaluated():

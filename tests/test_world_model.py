@@ -321,3 +321,27 @@ def test_imagined_env_specs_and_rollout():
     torch.testing.assert_close(rollout["next", "observation"], expected)
     torch.testing.assert_close(rollout["next", "reward"], -expected.norm(dim=-1, keepdim=True))
     torch.testing.assert_close(rollout["observation"][:, 1:], rollout["next", "observation"][:, :-1])
+
+
+def test_planner_rolls_out_the_imagined_env():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_sileo import DiscreteMPPIPlanner
+
+    generator = torch.Generator().manual_seed(9)
+    model = _planted(4, 3, generator)  # slots 3..5 undefined
+    goal = torch.tensor([1.0, -1.0, 0.5, 0.0])
+    reward = TensorDictModule(
+        lambda x: -(x - goal).norm(dim=-1, keepdim=True),
+        in_keys=[("next", "observation")],
+        out_keys=[("next", "reward")],
+    )
+    env = ImaginedSkillEnv(model, reward, batch_size=[4])
+    planner = DiscreteMPPIPlanner(model, reward, horizon=1, num_samples=32, num_elites=4)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(3, planner, tensordict=TensorDict({"observation": torch.zeros(4, 4)}, [4]))
+    assert rollout.shape == (4, 3) and bool((rollout["skill"] < 3).all())
+    # horizon 1, no value: the greedy skill, by enumeration of the three usable ones
+    candidates = torch.stack([model.predict(rollout["observation"], torch.full((4, 3), k)) for k in range(3)])
+    greedy = (candidates - goal).norm(dim=-1).argmin(0)
+    assert torch.equal(rollout["skill"], greedy)
