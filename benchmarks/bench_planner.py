@@ -157,12 +157,13 @@ def main() -> None:
     parser.add_argument("--envs", type=int, nargs="*", default=[1, 4])
     parser.add_argument("--skills", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--tasks", nargs="*", choices=list(TASKS), default=list(TASKS))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(
         f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)"
     )
-    for task in TASKS:
+    for task in args.tasks:
         bench_task(task, args.envs, args.skills, args.repeats)
 
 

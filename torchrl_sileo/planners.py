@@ -250,7 +250,12 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
         """
         modules = [m for m in (self.world_model, self.reward_module, self.value_module) if m is not None]
         training = [(m, m.training) for root in modules for m in root.modules()]
-        checks = [(m, m.validate_inputs) for root in modules for m in root.modules() if hasattr(m, "validate_inputs")]
+        checks = [
+            (m, m.validate_inputs)
+            for root in modules
+            for m in root.modules()
+            if hasattr(m, "validate_inputs")
+        ]
         try:
             for module in modules:
                 module.eval()
