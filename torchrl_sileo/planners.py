@@ -54,7 +54,8 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
     The first skill of the plan is returned under ``skill_key``: while exploring
     (``ExplorationType.RANDOM``, or training mode outside of any exploration context) it is the first skill of
     an elite drawn with the MPPI weights, otherwise that of the best sequence found in all iterations. All
-    environments of a batch are planned at once, and the search loop has no host synchronisation. The first
+    environments of a batch are planned at once, and the planner adds no host synchronisation to its search loop
+    (the world model may: :class:`~torchrl_sileo.RotationWorldModel`'s sphere maps check finiteness). The first
     imagined step depends only on the skill: with fewer skills than samples it is evaluated once per skill (for
     every slot, masked or not) and gathered in each iteration, so the world model, reward and done modules must
     be deterministic functions of their inputs (they are put in eval mode while planning).

@@ -89,8 +89,9 @@ class RotationWorldModel(TensorDictModuleBase):
         observation_key: defaults to ``"observation"``; the prediction is written under
             ``("next", observation_key)``.
         skill_key: defaults to ``"skill"``.
-        validate_inputs: whether :meth:`forward` checks its inputs (one host synchronisation per call). The
-            planner turns it off inside its search loop. Defaults to ``True``.
+        validate_inputs: whether :meth:`forward` checks its inputs (one host synchronisation per call, besides
+            the finiteness checks of the geometry's sphere maps). The planner turns it off inside its search
+            loop. Defaults to ``True``.
         dtype: ``torch.float32`` (default) or ``torch.float64``.
         device: device of the buffers.
 
@@ -246,7 +247,7 @@ class RotationWorldModel(TensorDictModuleBase):
         Gathering one ``n x n`` rotation per sample copies ``N n^2`` floats, which is memory-bound and dominates
         at large ``d``. Instead the samples form a sparse ``(N, K n)`` matrix holding ``y_i`` in the columns of
         skill ``k_i``, multiplied by the ``(K n, n)`` stack of transposed rotations: ``N n^2`` multiply-adds,
-        each rotation read in place, static shapes (no host synchronisation).
+        the stack read once, static shapes (no host synchronisation).
         """
         num, n = y.shape
         columns = (skill.unsqueeze(-1) * n + torch.arange(n, device=y.device)).reshape(-1)
