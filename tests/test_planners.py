@@ -430,8 +430,7 @@ def test_planner_drives_dmcontrol_walker_through_a_collector():
 
     calls = []
 
-    def policy(td):  # the planner, recording the warm-start state it reads and writes
-        planner(td)
+    def record(module, args, td):  # the warm-start state each planner call reads and writes
         calls.append(
             (
                 td["is_init"].clone(),
@@ -439,11 +438,11 @@ def test_planner_drives_dmcontrol_walker_through_a_collector():
                 td["next", "_sileo_prev_logits"].clone(),
             )
         )
-        return td
 
+    planner.register_forward_hook(record)
     collector = Collector(
         make_env,
-        policy,
+        planner,
         frames_per_batch=25,
         total_frames=50,
         exploration_type=ExplorationType.DETERMINISTIC,
