@@ -465,3 +465,24 @@ def test_planner_drives_dmcontrol_walker_through_a_collector():
         score += 0.99**step * x[..., 14]
     best = sequences[score.argmax(-1), 0]
     assert (best == data["skill"]).float().mean() >= 0.9
+
+
+@pytest.mark.parametrize("temperature", [0.0, 0.5])
+def test_non_finite_imagined_rewards_are_never_preferred(temperature):
+    shifts = torch.tensor([[-1.0], [0.0], [1.0]])
+    world_model = TensorDictModule(
+        lambda x, k: x + shifts[k], in_keys=["observation", "skill"], out_keys=[("next", "observation")]
+    )
+    # reward x, except left of -0.5 where the reward model breaks down (nan; torch.topk would rank nan first)
+    reward = TensorDictModule(
+        lambda x: torch.where(x < -0.5, float("nan"), x),
+        in_keys=[("next", "observation")],
+        out_keys=[("next", "reward")],
+    )
+    planner = DiscreteMPPIPlanner(
+        world_model, reward, num_skills=3, horizon=2, num_samples=32, num_elites=4, temperature=temperature
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = planner(TensorDict({"observation": torch.zeros(3, 1)}, [3]))
+    assert out["skill"].tolist() == [2, 2, 2]  # right, right; never left into nan
+    assert bool(torch.isfinite(out["next", "_sileo_prev_logits"]).all())

@@ -384,7 +384,7 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
         best_first = torch.zeros(batch, dtype=torch.long, device=observation.device)
         row = torch.arange(batch, device=observation.device)
         # The first step depends on the skill only: evaluate it once per skill when that is cheaper.
-        first = self._first_steps(observation) if num_skills < self.num_samples else None
+        first_steps = self._first_steps(observation) if num_skills < self.num_samples else None
         for _ in range(self.iterations):
             sampled = torch.multinomial(
                 probs.reshape(batch * horizon, num_skills), self.num_samples, replacement=True
@@ -398,11 +398,14 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
                 sequences = torch.cat([prior_seq, sampled], dim=1)
             else:
                 sequences = sampled
-            score = self._rollout_value(observation, sequences, durations, first)
+            score = self._rollout_value(observation, sequences, durations, first_steps)
             score = torch.nan_to_num(score, nan=low, posinf=-low, neginf=low)
             elite_score, elite_index = score.topk(self.num_elites, dim=1)
             elites = sequences.gather(1, elite_index.unsqueeze(-1).expand(-1, -1, horizon))
-            weights = torch.softmax(self.temperature * (elite_score - elite_score[:, :1]), dim=1)
+            gap = elite_score - elite_score[:, :1]  # -inf where a non-finite score overflowed
+            weights = torch.softmax(
+                torch.where(torch.isfinite(gap), self.temperature * gap, -math.inf), dim=1
+            )
             frequency = torch.zeros_like(probs).scatter_add_(
                 2, elites.transpose(1, 2), weights.unsqueeze(1).expand(batch, horizon, -1)
             )
@@ -412,11 +415,11 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
             best_first = torch.where(improved, elites[:, 0, 0], best_first)
         if explore:
             chosen = torch.multinomial(weights, 1).squeeze(1)
-            first = elites[row, chosen, 0]
+            skill = elites[row, chosen, 0]
         else:
-            first = best_first
+            skill = best_first
         tiny = torch.finfo(probs.dtype).tiny
-        return first, probs.clamp_min(tiny).log()
+        return skill, probs.clamp_min(tiny).log()
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
