@@ -2,9 +2,59 @@
 
 from __future__ import annotations
 
+from torchrl_sileo.geometry import (
+    RotationAccumulator,
+    chordal_distance,
+    compose,
+    from_sphere,
+    geodesic_distance,
+    invert,
+    match_skills,
+    pairwise_geodesic_distance,
+    project_to_so,
+    random_rotation,
+    rotation_angles,
+    sphere_map,
+    task_distance,
+    to_sphere,
+    wahba,
+)
+from torchrl_sileo.objectives import GeodesicLoss
+from torchrl_sileo.planners import DiscreteMPPIPlanner
+from torchrl_sileo.skills.clustering import KMedoidsResult, kmedoids
+from torchrl_sileo.skills.library import SkillLibrary
+from torchrl_sileo.skills.pruner import SkillPruner
+from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, SkillPruningHook, prune_skills
+from torchrl_sileo.world_model import ImaginedSkillEnv, RotationWorldModel
+
 __version__ = "0.1.0"
 
-from torchrl_sileo.skills.clustering import KMedoidsResult, kmedoids  # noqa: F401
-from torchrl_sileo.skills.library import SkillLibrary  # noqa: F401
-from torchrl_sileo.skills.pruner import SkillPruner  # noqa: F401
-from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, SkillPruningHook, prune_skills  # noqa: F401
+__all__ = [
+    "DiscreteMPPIPlanner",
+    "GeodesicLoss",
+    "ImaginedSkillEnv",
+    "KMedoidsResult",
+    "PruningConfig",
+    "PruningSummary",
+    "RotationAccumulator",
+    "RotationWorldModel",
+    "SkillLibrary",
+    "SkillPruner",
+    "SkillPruningHook",
+    "chordal_distance",
+    "compose",
+    "from_sphere",
+    "geodesic_distance",
+    "invert",
+    "kmedoids",
+    "match_skills",
+    "pairwise_geodesic_distance",
+    "project_to_so",
+    "prune_skills",
+    "random_rotation",
+    "rotation_angles",
+    "sphere_map",
+    "task_distance",
+    "to_sphere",
+    "wahba",
+]
