@@ -137,9 +137,12 @@ def test_repeated_pruning_retires_unused_but_not_protected():
         lib, _buffer(later, seed=3), config=config, step=10, protected=torch.tensor([old[3]])
     )
     assert sorted(summary.retired) == [old[2]]
-    assert bool(lib.active[old[3]]) and not bool(lib.active[old[2]])
+    assert bool(lib.active[old[3]])  # protected
     assert len(summary.primitives) == 2  # the medoids near 0 and 1 are too close to existing skills
     assert sorted(_nearest_ids(lib, [4, 5])) == sorted(summary.primitives)
+    # Retirement runs first: the slot it freed holds one of the new skills, with its new action.
+    assert old[2] in summary.primitives
+    assert float(torch.cdist(lib.primitive_action[old[2]].view(1, 2), CENTRES[[4, 5]]).min()) < 0.05
     # Too young to retire: nothing goes.
     young = prune_skills(
         lib, _buffer(later, seed=4), config=PruningConfig(num_primitives=4, min_age=50), step=11
@@ -337,6 +340,8 @@ def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
     pytest.importorskip("dm_control")
     from torchrl.envs import CatTensors, DMControlEnv, TransformedEnv
 
+    from torchrl_sileo import RotationWorldModel
+
     env = TransformedEnv(
         DMControlEnv("walker", "walk"), CatTensors(["orientations", "height", "velocity"], "observation")
     )
@@ -344,8 +349,18 @@ def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
     torch.manual_seed(0)
     rollout = env.rollout(1000, break_when_any_done=False)
     lib = SkillLibrary(6, max_skills=64, max_length=4)
-    summary = prune_skills(lib, rollout, generator=torch.Generator().manual_seed(0))
+    model = RotationWorldModel(24, max_skills=64)
+    summary = prune_skills(lib, rollout, world_model=model, generator=torch.Generator().manual_seed(0))
     assert len(summary.primitives) == 16 and summary.not_unique == []
+    # Each primitive got a unique rotation in SO(25) from its transitions.
+    prims = torch.tensor(summary.primitives)
+    assert bool(model.unique[prims].all()) and bool(model.defined[prims].all())
+    rot = model.rotations[prims].double()
+    torch.testing.assert_close(
+        rot @ rot.transpose(-1, -2), torch.eye(25, dtype=torch.float64).expand(16, 25, 25), atol=1e-4, rtol=0
+    )
+    assert bool((torch.linalg.det(rot) > 0).all())
+    assert float((rot - torch.eye(25, dtype=torch.float64)).abs().amax()) > 1e-3  # learned, not the identity
     # Uniform random actions: 16 medoids spread over the cube, each with more than d + 1 = 25 transitions.
     counts = torch.bincount(lib.nearest_primitive(rollout["action"].float()), minlength=64)[
         summary.primitives
@@ -364,33 +379,93 @@ def test_existing_or_duplicate_medoids_are_not_new_skills():
     assert again.primitives == [] and lib.is_primitive.sum() == 3
 
 
-class _RecordingWorldModel:
-    """Stands in for the RotationWorldModel: records what pruning feeds it."""
+def _rotation_world(tokens: torch.Tensor, seed: int = 0):
+    """A buffer whose transitions follow one planted rotation per action centre (observations of size 3)."""
+    from torchrl_sileo import RotationWorldModel
+    from torchrl_sileo.geometry import random_rotation
 
-    def __init__(self):
-        self.observed, self.composites = [], {}
+    torch.manual_seed(seed)
+    teacher = RotationWorldModel(3, max_skills=16, normalization="none")
+    for k in range(16):
+        teacher.set_rotation(k, random_rotation(4, dtype=torch.float32))
+    data = _buffer(tokens, seed=seed)
+    data["next", "observation"] = teacher.predict(data["observation"], tokens)
+    return data, teacher
 
-    def observe(self, td):
-        self.observed.append(td.clone())
 
-    def set_composite(self, slot, sequence):
-        self.composites[slot] = sequence.tolist()
+def test_world_model_learns_the_planted_rotations():
+    from torchrl_sileo import RotationWorldModel
 
-
-def test_world_model_gets_the_new_skills_transitions():
     tokens = _dominant_tokens(n_other=20)
-    data = _buffer(tokens)
+    data, teacher = _rotation_world(tokens)
     lib = SkillLibrary(2, max_skills=64, max_length=4)
-    model = _RecordingWorldModel()
-    summary = prune_skills(lib, data, world_model=model, generator=torch.Generator().manual_seed(0))
-    (fed,) = model.observed
-    # Every transition belongs to a new primitive here: all are fed, each under its nearest primitive's id.
-    assert fed.shape[0] == data.shape[0]
-    torch.testing.assert_close(fed["observation"], data["observation"])
-    torch.testing.assert_close(fed["next", "observation"], data["next", "observation"])
-    assert torch.equal(fed["skill"], lib.nearest_primitive(data["action"]))
-    assert set(fed["skill"].tolist()) == set(summary.primitives)
-    assert model.composites == {c: lib.sequence[c, : int(lib.length[c])].tolist() for c in summary.composites}
-    # A second call with no new primitive feeds nothing more.
-    prune_skills(lib, data, world_model=model, config=PruningConfig(min_distance=0.1))
-    assert len(model.observed) == 1
+    student = RotationWorldModel(3, max_skills=64, normalization="none")
+    summary = prune_skills(lib, data, world_model=student, generator=torch.Generator().manual_seed(0))
+    assert summary.not_unique == []
+    slots = _nearest_ids(lib, list(range(16)))
+    for token, slot in enumerate(slots):
+        torch.testing.assert_close(student.rotations[slot], teacher.rotations[token], atol=1e-3, rtol=0)
+    assert bool(student.unique[slots].all()) and bool(lib.rotation_unique[slots].all())
+    # The composite "0 then 1" predicts what its primitives predict one after the other.
+    ab = lib.find(slots[:2])
+    assert ab in summary.composites and int(student.duration[ab]) == 2 and bool(lib.rotation_unique[ab])
+    x = torch.randn(10, 3)
+    chained = teacher.predict(
+        teacher.predict(x, torch.zeros(10, dtype=torch.long)), torch.ones(10, dtype=torch.long)
+    )
+    torch.testing.assert_close(student.predict(x, torch.full((10,), ab)), chained, atol=1e-3, rtol=1e-3)
+    for c in summary.composites:  # every composite's slot is the product of its primitives
+        assert (
+            student.composite[c, : int(lib.length[c])].tolist()
+            == lib.sequence[c, : int(lib.length[c])].tolist()
+        )
+
+
+def test_reused_slot_starts_empty_in_the_world_model():
+    from torchrl_sileo import RotationWorldModel
+
+    tokens = torch.randint(4, (400,), generator=torch.Generator().manual_seed(3))
+    data, teacher = _rotation_world(tokens)
+    lib = SkillLibrary(2, max_skills=8, max_length=4)
+    student = RotationWorldModel(3, max_skills=8, normalization="none")
+    prune_skills(lib, data, world_model=student, config=PruningConfig(num_primitives=4))
+    (old,) = _nearest_ids(lib, [3])
+    # Later experience no longer uses action 3 but a new action 6, whose skill takes the freed slot.
+    later = torch.tensor([0, 1, 2, 6]).repeat(100)
+    data2, _ = _rotation_world(later)
+    summary = prune_skills(
+        lib, data2, world_model=student, config=PruningConfig(num_primitives=4, min_distance=0.1)
+    )
+    assert summary.retired == [old] and summary.primitives == [old]
+    torch.testing.assert_close(student.rotations[old], teacher.rotations[6], atol=1e-3, rtol=0)
+
+
+def test_mismatched_world_model_is_refused():
+    from torchrl_sileo import RotationWorldModel
+
+    data, _ = _rotation_world(torch.randint(4, (100,), generator=torch.Generator().manual_seed(0)))
+    lib = SkillLibrary(2, max_skills=8, max_length=4)
+    for model, match in [
+        (RotationWorldModel(3, max_skills=16), "max_skills=8"),
+        (RotationWorldModel(5, max_skills=8), "observation_dim=3"),
+        (RotationWorldModel(3, max_skills=8, max_composite_length=2), "max_composite_length"),
+    ]:
+        before = {k: v.clone() for k, v in model.state_dict().items()}
+        with pytest.raises(ValueError, match=match):
+            prune_skills(lib, data, world_model=model)
+        assert lib.num_active == 0
+        assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
+
+
+def test_composite_over_a_retired_primitive_still_occurs():
+    lib = SkillLibrary(2, max_skills=16, max_length=4)
+    a = lib.add_primitive(CENTRES[0], step=0)
+    b = lib.add_primitive(CENTRES[1], step=0)
+    ab = lib.add_composite(a, b, step=0)
+    lib.retire([a])  # a is no longer offered on its own, but ab still executes it
+    tokens = torch.tensor([0, 1, 5] * 100)
+    summary = prune_skills(
+        lib, _buffer(tokens), config=PruningConfig(num_primitives=3, min_distance=0.1), step=1
+    )
+    assert ab not in summary.retired and bool(lib.active[ab])
+    assert float(lib.occurrences[ab]) == 100

@@ -5,16 +5,17 @@ One call of :func:`prune_skills` on a buffer of successive transitions:
 1. **Actions**: those stored with the observations, or ``policy(observation)`` when a policy is given.
 2. **CLUSTER**: :func:`~torchrl_sileo.skills.kmedoids` into ``num_primitives`` medoids.
 3. **Criterion** (the paper's two): a medoid becomes a primitive skill when its cluster holds at least
-   ``min_frequency`` of the transitions and it lies at least ``min_distance`` from the closest active primitive
-   (and is not one of them).
-4. **EXTRACT + BUILD**: every transition is labelled with its nearest active primitive; the transitions of each
-   new primitive feed the world model's accumulator of that skill (skill id == world-model slot), which gives its
-   rotation. A skill with fewer transitions than a unique rotation needs is kept, marked not unique, with a
-   warning.
-5. **Occurrences** of every active skill are counted in the buffer's trajectories (a composite occurs where its
-   primitive sequence does, within one trajectory).
-6. **Retirement** (repeated pruning): active skills that did not occur in the buffer, are at least ``min_age``
-   steps old and are not ``protected`` (executing, or in the planner's plan) are retired.
+   ``min_frequency`` of the transitions and it lies at least ``min_distance`` from the closest live primitive
+   (active, or retired but still executed by an active composite), and is not one of them.
+4. **Retirement** (repeated pruning), before anything is added so that freed slots take the new skills: active
+   skills that do not occur in the buffer (counted with the accepted medoids' transitions set apart), are at
+   least ``min_age`` steps old and are not ``protected`` (executing, or in the planner's plan) are retired.
+5. **EXTRACT + BUILD**: the accepted medoids become primitives; every transition is labelled with its nearest
+   live primitive; with a world model, each new primitive's slot is reset, fed its transitions and solved,
+   which gives its rotation. A skill without enough transitions for a unique rotation is kept, marked not
+   unique, with a warning.
+6. **Occurrences** of every active skill are counted in the buffer's trajectories: where its primitive sequence
+   starts within one trajectory, less the positions its composites claimed (older composites claim first).
 7. **Composites**: while a not yet split skill ``a`` occurs more than the threshold (``mean + deviation * std``
    of the occurrences, or ``median + deviation * MAD``), each continuation ``b`` (a skill that follows ``a``)
    gives ``c = a then b`` when ``c`` occurs at least ``min_continuation_fraction`` of ``a``'s occurrences. With
@@ -34,7 +35,7 @@ import logging
 import math
 import warnings
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -43,6 +44,9 @@ from torchrl.trainers import TrainerHookBase
 
 from torchrl_sileo.skills.clustering import kmedoids
 from torchrl_sileo.skills.library import SkillLibrary
+
+if TYPE_CHECKING:
+    from torchrl_sileo.world_model import RotationWorldModel
 
 __all__ = ["PruningConfig", "PruningSummary", "SkillPruningHook", "primitive_transitions", "prune_skills"]
 
@@ -268,7 +272,7 @@ def prune_skills(
     library: SkillLibrary,
     data: TensorDictBase | Any,
     *,
-    world_model: Any = None,
+    world_model: RotationWorldModel | None = None,
     policy: Callable[[TensorDictBase], TensorDictBase] | None = None,
     value: Callable[[TensorDictBase], TensorDictBase] | None = None,
     config: PruningConfig | None = None,
@@ -294,9 +298,10 @@ def prune_skills(
             :func:`primitive_transitions`.
 
     Keyword Args:
-        world_model: optional world model whose accumulators the new skills' transitions feed (skill id ==
-            slot); it must offer ``observe(td)`` reading ``observation_key``, ``"skill"`` and
-            ``("next", observation_key)``.
+        world_model: optional :class:`~torchrl_sileo.RotationWorldModel` (same ``max_skills``, skill id ==
+            slot): the new primitives' slots are reset, fed their transitions and solved; new composites get
+            the product of their primitives' rotations. Uniqueness is then the world model's. Restored with
+            the library on error.
         policy: optional TensorDict module writing ``action_key`` from ``observation_key``; its actions are
             clustered instead of the stored ones.
         value: optional TensorDict module writing ``value_key`` from ``observation_key``; ranks composites by
@@ -350,8 +355,23 @@ def prune_skills(
         )
     if protected is not None:
         protected = library._check_ids(torch.as_tensor(protected), "protected", allow_padding=True).flatten()
+    if world_model is not None:
+        obs_dim = td.get(observation_key).shape[-1]
+        if world_model.max_skills != library.max_skills or world_model.observation_dim != obs_dim:
+            raise ValueError(
+                f"world_model must have max_skills={library.max_skills} (the library's) and observation_dim="
+                f"{obs_dim} (the data's), got {world_model.max_skills} and {world_model.observation_dim}."
+            )
+        if world_model.max_composite_length < library.max_length:
+            raise ValueError(
+                f"world_model.max_composite_length must be >= the library's max_length={library.max_length}, "
+                f"got {world_model.max_composite_length}."
+            )
 
     backup = {k: v.clone() for k, v in library.state_dict().items()}
+    model_backup = (
+        None if world_model is None else {k: v.clone() for k, v in world_model.state_dict().items()}
+    )
     try:
         return _prune(
             library,
@@ -370,6 +390,8 @@ def prune_skills(
         )
     except BaseException:
         library.load_state_dict(backup)
+        if model_backup is not None:
+            world_model.load_state_dict(model_backup)
         raise
 
 
@@ -378,7 +400,7 @@ def _prune(
     td: TensorDictBase,
     follows: torch.Tensor,
     actions: torch.Tensor,
-    world_model: Any,
+    world_model: RotationWorldModel | None,
     value: Callable[[TensorDictBase], TensorDictBase] | None,
     config: PruningConfig,
     step: int,
@@ -396,13 +418,22 @@ def _prune(
     # A medoid equal to an existing primitive, or to an earlier medoid (duplicate points), is never a new skill.
     same = (res.medoids.unsqueeze(1) == res.medoids.unsqueeze(0)).all(-1).tril(-1).any(1)
     accepted &= ~same
-    if bool(library.is_primitive.any()):
-        existing = library.primitive_action[library.is_primitive]
-        nearest = torch.cdist(res.medoids, existing).min(1).values
+    live = _live_primitives(library)
+    if live.numel():
+        nearest = torch.cdist(res.medoids, library.primitive_action[live]).min(1).values
         accepted &= (nearest >= config.min_distance) & (nearest > 0)
+    candidates = res.medoids[accepted]
+
+    # Retirement (repeated pruning) comes first, so that the slots it frees can take the new skills: the
+    # existing skills' occurrences are counted with the candidates' transitions set apart.
+    retired: list[int] = []
+    if bool(library.active.any()) and config.retire_unused:
+        _, occ_all = _occurrences(library, _label(library, actions, candidates), follows)
+        retired = _retire(library, occ_all, protected, config, step)
+
     new_primitives: list[int] = []
-    for medoid in res.medoids[accepted]:
-        if library.num_active >= library.max_skills or not _has_free_slot(library):
+    for medoid in candidates:
+        if not _has_free_slot(library):
             warnings.warn(
                 f"max_skills={library.max_skills} reached: remaining medoids dropped.", stacklevel=3
             )
@@ -412,24 +443,9 @@ def _prune(
         raise ValueError("no primitive skill: no cluster met the criterion and the library has none.")
 
     # EXTRACT + BUILD: label transitions with their nearest primitive; new skills' transitions feed the model.
-    labels = library.nearest_primitive(actions)
+    labels = _label(library, actions)
     not_unique = _build(library, td, labels, new_primitives, world_model, observation_key)
-
-    # Occurrences of every active skill in the buffer's trajectories: the positions where its sequence starts,
-    # less those claimed by its composites (c = a then b claims the positions of a that b follows).
-    windows = {length: _windows(labels, follows, length) for length in range(1, library.max_length + 1)}
-    active = library.active_ids()
-    positions = torch.zeros(library.max_skills, n, dtype=torch.bool, device=labels.device)
-    positions[active] = _matches(windows, library.sequence[active], library.length[active])
-    composites_by_age = active[library.parent[active] >= 0]
-    composites_by_age = composites_by_age[library.created_step[composites_by_age].argsort(stable=True)]
-    for c in composites_by_age.tolist():
-        parent = int(library.parent[c])
-        positions[c] &= positions[parent]
-        positions[parent] &= ~positions[c]
-    occ_all = positions.sum(1).double()
-
-    retired = _retire(library, occ_all, new_primitives, protected, config, step)
+    (windows, positions), occ_all = _occurrences(library, labels, follows)
 
     values = _returns_inputs(td, value, observation_key, reward_key, value_key, n)
     composites, threshold = _split(library, windows, positions, occ_all, values, config, step, world_model)
@@ -449,6 +465,59 @@ def _prune(
     return summary
 
 
+def _occurrences(
+    library: SkillLibrary, labels: torch.Tensor, follows: torch.Tensor
+) -> tuple[tuple[dict[int, torch.Tensor], torch.Tensor], torch.Tensor]:
+    """Where each active skill occurs in the labelled trajectories, and how often.
+
+    A skill occurs where its primitive sequence starts, less the positions claimed by its composites
+    (``c = a then b`` claims the positions of ``a`` that ``b`` follows; older composites claim first).
+    Returns the windows by length, the ``(max_skills, N)`` positions and the ``(max_skills,)`` counts.
+    """
+    n = labels.shape[0]
+    windows = {length: _windows(labels, follows, length) for length in range(1, library.max_length + 1)}
+    # Retired skills still referenced by active composites are counted too: they are those composites' parents.
+    active = library.active_ids()
+    live = (library.active | library._referenced()).nonzero().squeeze(-1)
+    positions = torch.zeros(library.max_skills, n, dtype=torch.bool, device=labels.device)
+    positions[live] = _matches(windows, library.sequence[live], library.length[live])
+    composites = active[library.parent[active] >= 0]
+    for c in composites[library.created_step[composites].argsort(stable=True)].tolist():
+        parent = int(library.parent[c])
+        positions[c] &= positions[parent]
+        positions[parent] &= ~positions[c]
+    return (windows, positions), positions.sum(1).double()
+
+
+def _live_primitives(library: SkillLibrary) -> torch.Tensor:
+    """Ids of the primitives that can still be executed: active, or retired but part of an active composite."""
+    live = (library.parent < 0) & (library.length == 1) & (library.active | library._referenced())
+    return live.nonzero().squeeze(-1)
+
+
+def _label(
+    library: SkillLibrary, actions: torch.Tensor, candidates: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The nearest live primitive of each action: active, or retired but still executed by an active composite.
+
+    With ``candidates`` (medoids not added yet), actions nearest to a candidate get ``-3``, which no skill
+    sequence matches.
+    """
+    ids = _live_primitives(library)
+    reference = library.primitive_action[ids]
+    if candidates is not None:
+        reference = torch.cat([reference, candidates])
+    if reference.shape[0] == 0:
+        return torch.full((actions.shape[0],), -3, dtype=torch.long, device=actions.device)
+    nearest = torch.cdist(actions, reference).argmin(1)
+    apart = torch.full_like(nearest, -3)
+    return (
+        torch.where(nearest < ids.numel(), ids[nearest.clamp(max=max(ids.numel() - 1, 0))], apart)
+        if ids.numel()
+        else apart
+    )
+
+
 def _has_free_slot(library: SkillLibrary) -> bool:
     return bool((~library.active & ~library._referenced()).any())
 
@@ -458,33 +527,43 @@ def _build(
     td: TensorDictBase,
     labels: torch.Tensor,
     new_primitives: list[int],
-    world_model: Any,
+    world_model: RotationWorldModel | None,
     observation_key: NestedKey,
 ) -> list[int]:
-    """Feeds the new skills' transitions to the world model; returns the skills without a unique rotation."""
+    """Feeds the new skills' transitions to the world model and solves their rotations; marks which are
+    unique and returns the others."""
     if not new_primitives:
         return []
     new = torch.tensor(new_primitives, device=labels.device)
     mine = torch.isin(labels, new)
-    if world_model is not None and bool(mine.any()):
-        batch = TensorDict(
-            {
-                observation_key: td.get(observation_key)[mine],
-                "skill": labels[mine],
-                ("next", observation_key): td.get(("next", observation_key))[mine],
-            },
-            batch_size=[int(mine.sum())],
-        )
-        world_model.observe(batch)
     counts = torch.bincount(labels[mine], minlength=library.max_skills)[new]
-    obs_dim = td.get(observation_key).shape[-1]
-    unique = counts >= obs_dim + 1  # d + 1 points on S^d span its ambient space (paper section 3.1)
+    if world_model is not None:
+        slots = new.to(world_model.rotations.device)
+        world_model.reset_skills(slots)  # a reused slot starts empty
+        if bool(mine.any()):
+            obs_key = world_model.observation_key
+            batch = TensorDict(
+                {
+                    obs_key: td.get(observation_key)[mine],
+                    world_model.skill_key: labels[mine],
+                    ("next", obs_key): td.get(("next", observation_key))[mine],
+                },
+                batch_size=[int(mine.sum())],
+            )
+            world_model.observe(batch)
+            world_model.solve(slots)
+        unique = world_model.unique[slots].to(new.device)
+        reason = "too few or too degenerate transitions for a unique rotation"
+    else:
+        obs_dim = td.get(observation_key).shape[-1]
+        unique = counts >= obs_dim + 1  # d + 1 points on S^d span its ambient space (paper section 3.1)
+        reason = f"fewer than {obs_dim + 1} transitions"
     library.mark_rotation_unique(new[unique])
     not_unique = new[~unique].tolist()
     if not_unique:
         warnings.warn(
-            f"skills {not_unique} have fewer than {obs_dim + 1} transitions ({counts[~unique].tolist()}): their "
-            "rotations are not unique yet and they are marked so.",
+            f"skills {not_unique} ({counts[~unique].tolist()} transitions) have {reason}: their rotations are "
+            "not unique yet and they are marked so.",
             stacklevel=4,
         )
     return not_unique
@@ -493,16 +572,12 @@ def _build(
 def _retire(
     library: SkillLibrary,
     occ_all: torch.Tensor,
-    new_primitives: list[int],
     protected: torch.Tensor | None,
     config: PruningConfig,
     step: int,
 ) -> list[int]:
-    if not config.retire_unused:
-        return []
+    """Retires the active skills that did not occur, are old enough and are not protected."""
     candidates = library.active & (occ_all == 0) & (step - library.created_step >= config.min_age)
-    if new_primitives:
-        candidates[torch.tensor(new_primitives, device=candidates.device)] = False
     if protected is not None:
         candidates[protected[protected >= 0]] = False
     ids = candidates.nonzero().squeeze(-1)
@@ -587,7 +662,7 @@ def _split(
     values: tuple[torch.Tensor, torch.Tensor] | None,
     config: PruningConfig,
     step: int,
-    world_model: Any,
+    world_model: RotationWorldModel | None,
 ) -> tuple[list[int], float]:
     """The composite phase of Algorithm 1; returns the new composites and the last threshold."""
     composites: list[int] = []
@@ -637,9 +712,14 @@ def _split(
                 return composites, threshold
             c = library.add_composite(a, bs[row], step)
             seq_c = library.sequence[c, : int(library.length[c])]
-            if world_model is not None and hasattr(world_model, "set_composite"):
-                world_model.set_composite(c, seq_c)
-            library.mark_rotation_unique([c], bool(library.rotation_unique[seq_c].all()))
+            unique = bool(library.rotation_unique[seq_c].all())
+            if world_model is not None:
+                world_model.reset_skills([c])
+                # The rotation is the product of the primitives' rotations, once they all have one.
+                if bool(world_model.defined[seq_c.to(world_model.defined.device)].all()):
+                    world_model.set_composite(c, seq_c)
+                unique = bool(world_model.unique[c])
+            library.mark_rotation_unique([c], unique)
             composites.append(c)
             made += 1
             free &= ~claim
