@@ -3,15 +3,18 @@
 Data: 50k synthetic transitions with 223-dimensional observations and 38-dimensional actions. The actions follow
 a Markov chain over 16 action centres in ``[-1, 1]^38`` (Gaussian noise 0.3, clipped) in which two centres are
 frequent and mostly followed by one continuation each, so that the composite phase has work to do. Episodes of
-1000 steps. No world model (its accumulators are not fed).
+1000 steps.
 
 Figures, each against a baseline measured in the same run:
 
-* ``prune_skills`` wall time and peak RSS (fresh subprocess) vs the issue's budget (30 s, 4 GiB), and the share
-  of its time spent in the clustering (``kmedoids`` alone, timed in the same process).
+* ``prune_skills`` wall time and peak RSS (fresh subprocess each) vs the issue's budget (30 s, 4 GiB), with a
+  ``RotationWorldModel(223, max_skills=512)`` fed and solved, and without one; and the share of its time spent
+  in the clustering (``kmedoids`` alone, timed in the same process).
 * the composite phase as the number of skills grows: with the most permissive criterion (``deviation=0``,
   ``min_continuation_fraction=0``) the library fills up to ``max_skills`` in 16 .. 512; time of the composite
   phase and its time per composite, as a ratio to the 64-slot case (16 slots leave no room for composites).
+  Without a world model: ``RotationWorldModel.set_composite`` refreshes every composite's product, which would
+  dominate this measurement.
 
 Run: ``PYTHONPATH=$PWD python benchmarks/bench_pruning.py [--threads 1]``
 """
@@ -34,6 +37,7 @@ from torchrl_sileo.skills import pruning
 from torchrl_sileo.skills.clustering import kmedoids
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, prune_skills
+from torchrl_sileo.world_model import RotationWorldModel
 
 logger = logging.getLogger("bench_pruning")
 
@@ -68,12 +72,13 @@ def _buffer(n: int = 50_000, obs_dim: int = 223, act_dim: int = 38, seed: int = 
     )
 
 
-def _prune_once(seed: int) -> dict:
+def _prune_once(seed: int, with_model: bool) -> dict:
     data = _buffer()
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     lib = SkillLibrary(38, max_skills=512, max_length=8)
+    model = RotationWorldModel(223, max_skills=512) if with_model else None
     t = time.perf_counter()
-    summary = prune_skills(lib, data, generator=torch.Generator().manual_seed(seed))
+    summary = prune_skills(lib, data, world_model=model, generator=torch.Generator().manual_seed(seed))
     elapsed = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t = time.perf_counter()
@@ -86,6 +91,7 @@ def _prune_once(seed: int) -> dict:
         "increase_mib": (peak - base) / 1024,
         "primitives": len(summary.primitives),
         "composites": len(summary.composites),
+        "unique": 0 if model is None else int(model.unique[lib.active].sum()),
         "entropy": summary.occurrence_entropy,
     }
 
@@ -121,40 +127,44 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--part", default="all", choices=["all", "prune"])
+    parser.add_argument("--part", default="all", choices=["all", "prune", "prune_model"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     logging.getLogger("torchrl_sileo").setLevel(logging.WARNING)
-    if args.part == "prune":
-        sys.stdout.write(json.dumps(_prune_once(args.seed)))
+    if args.part in ("prune", "prune_model"):
+        sys.stdout.write(json.dumps(_prune_once(args.seed, args.part == "prune_model")))
         return
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    cmd = [
-        sys.executable,
-        __file__,
-        "--part",
-        "prune",
-        "--threads",
-        str(args.threads),
-        "--seed",
-        str(args.seed),
-    ]
-    res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
     logger.info("threads=%d seed=%d; buffer 50k x (223 obs, 38 act)", args.threads, args.seed)
-    logger.info(
-        "prune: %.2f s (%.2f of the 30 s budget), of which clustering alone %.2f s (%.0f%%); peak RSS %.0f MiB "
-        "(%.3f of 4 GiB, +%.0f MiB over the loaded data); %d primitives, %d composites, entropy %.3f",
-        res["time_s"],
-        res["time_s"] / 30,
-        res["cluster_s"],
-        100 * res["cluster_s"] / res["time_s"],
-        res["peak_rss_mib"],
-        res["peak_rss_mib"] / 4096,
-        res["increase_mib"],
-        res["primitives"],
-        res["composites"],
-        res["entropy"],
-    )
+    for part in ("prune_model", "prune"):
+        cmd = [
+            sys.executable,
+            __file__,
+            "--part",
+            part,
+            "--threads",
+            str(args.threads),
+            "--seed",
+            str(args.seed),
+        ]
+        res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+        logger.info(
+            "%s: %.2f s (%.2f of the 30 s budget), of which clustering alone %.2f s (%.0f%%); peak RSS %.0f MiB "
+            "(%.3f of 4 GiB, +%.0f MiB over the loaded data); %d primitives, %d composites, %d unique rotations, "
+            "entropy %.3f",
+            "prune + RotationWorldModel(223, 512)" if part == "prune_model" else "prune, no world model",
+            res["time_s"],
+            res["time_s"] / 30,
+            res["cluster_s"],
+            100 * res["cluster_s"] / res["time_s"],
+            res["peak_rss_mib"],
+            res["peak_rss_mib"] / 4096,
+            res["increase_mib"],
+            res["primitives"],
+            res["composites"],
+            res["unique"],
+            res["entropy"],
+        )
     rows = _composite_scaling(args.seed)
     # With 16 slots the library is full after the primitives: the per-composite baseline is the 64-slot run.
     base = rows[1][1] / (rows[1][2] - 16)
