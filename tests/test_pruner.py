@@ -21,6 +21,16 @@ from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruner import SkillPruner
 
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """These tensors are small: torch's thread pool only adds contention on the shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 DIM = 7  # ContinuousActionVecMockEnv's action size
 
 
@@ -316,3 +326,13 @@ def test_parallel_workers_see_library_changes_through_shared_memory():
         torch.testing.assert_close(out["primitives", "action"][:, 0], torch.full((2, DIM), 0.125))
     finally:
         env.close()
+
+
+def test_without_recorded_observations():
+    env = TransformedEnv(WalkEnv(), SkillPruner(_library(2), record_observations=False))
+    check_env_specs(env)
+    td = env.reset()
+    td["action"] = torch.tensor(3)
+    prim = env.step(td)["next", "primitives"]
+    assert set(prim.keys()) == {"action", "reward", "valid"}
+    assert prim["valid"].tolist() == [True, True, False]

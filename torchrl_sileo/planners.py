@@ -54,7 +54,8 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
     The first skill of the plan is returned under ``skill_key``: while exploring
     (``ExplorationType.RANDOM``, or training mode outside of any exploration context) it is the first skill of
     an elite drawn with the MPPI weights, otherwise that of the best sequence found in all iterations. All
-    environments of a batch are planned at once, and the search loop has no host synchronisation. The first
+    environments of a batch are planned at once, and the planner adds no host synchronisation to its search loop
+    (the world model may: :class:`~torchrl_sileo.RotationWorldModel`'s sphere maps check finiteness). The first
     imagined step depends only on the skill: with fewer skills than samples it is evaluated once per skill (for
     every slot, masked or not) and gathered in each iteration, so the world model, reward and done modules must
     be deterministic functions of their inputs (they are put in eval mode while planning).
@@ -250,7 +251,12 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
         """
         modules = [m for m in (self.world_model, self.reward_module, self.value_module) if m is not None]
         training = [(m, m.training) for root in modules for m in root.modules()]
-        checks = [(m, m.validate_inputs) for m in modules if hasattr(m, "validate_inputs")]
+        checks = [
+            (m, m.validate_inputs)
+            for root in modules
+            for m in root.modules()
+            if hasattr(m, "validate_inputs")
+        ]
         try:
             for module in modules:
                 module.eval()
@@ -378,7 +384,7 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
         best_first = torch.zeros(batch, dtype=torch.long, device=observation.device)
         row = torch.arange(batch, device=observation.device)
         # The first step depends on the skill only: evaluate it once per skill when that is cheaper.
-        first = self._first_steps(observation) if num_skills < self.num_samples else None
+        first_steps = self._first_steps(observation) if num_skills < self.num_samples else None
         for _ in range(self.iterations):
             sampled = torch.multinomial(
                 probs.reshape(batch * horizon, num_skills), self.num_samples, replacement=True
@@ -392,11 +398,14 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
                 sequences = torch.cat([prior_seq, sampled], dim=1)
             else:
                 sequences = sampled
-            score = self._rollout_value(observation, sequences, durations, first)
+            score = self._rollout_value(observation, sequences, durations, first_steps)
             score = torch.nan_to_num(score, nan=low, posinf=-low, neginf=low)
             elite_score, elite_index = score.topk(self.num_elites, dim=1)
             elites = sequences.gather(1, elite_index.unsqueeze(-1).expand(-1, -1, horizon))
-            weights = torch.softmax(self.temperature * (elite_score - elite_score[:, :1]), dim=1)
+            gap = elite_score - elite_score[:, :1]  # -inf where a non-finite score overflowed
+            weights = torch.softmax(
+                torch.where(torch.isfinite(gap), self.temperature * gap, -math.inf), dim=1
+            )
             frequency = torch.zeros_like(probs).scatter_add_(
                 2, elites.transpose(1, 2), weights.unsqueeze(1).expand(batch, horizon, -1)
             )
@@ -406,11 +415,11 @@ class DiscreteMPPIPlanner(TensorDictModuleBase):
             best_first = torch.where(improved, elites[:, 0, 0], best_first)
         if explore:
             chosen = torch.multinomial(weights, 1).squeeze(1)
-            first = elites[row, chosen, 0]
+            skill = elites[row, chosen, 0]
         else:
-            first = best_first
+            skill = best_first
         tiny = torch.finfo(probs.dtype).tiny
-        return first, probs.clamp_min(tiny).log()
+        return skill, probs.clamp_min(tiny).log()
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
