@@ -90,6 +90,17 @@ def test_dominant_action_yields_its_composite():
     assert summary.occurrence_entropy == pytest.approx(float(lib.occurrence_entropy()))
 
 
+def test_composites_switch_off_for_the_ablation():
+    tokens = _dominant_tokens()
+    lib = SkillLibrary(2, max_skills=64, max_length=4)
+    config = PruningConfig(composites=False)
+    summary = prune_skills(lib, _buffer(tokens), config=config, generator=torch.Generator().manual_seed(0))
+    a, b = _nearest_ids(lib, [0, 1])
+    assert summary.composites == [] and lib.find([a, b]) is None
+    assert not bool((lib.active & (lib.parent >= 0)).any())
+    assert float(lib.occurrences[a]) > summary.threshold  # still overused: nothing split it
+
+
 def test_composites_respect_trajectory_boundaries():
     # Each trajectory is a single pair (0, 1) followed by a done: 0 -> 1 holds inside, 1 -> 0 never does.
     tokens = torch.tensor([0, 1] * 300 + list(range(2, 16)) * 20)

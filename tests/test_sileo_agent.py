@@ -134,9 +134,14 @@ def _sileo_run(tmp_path: Path, agent: str, task: str = "walker-walk", *extra: st
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("agent", AGENTS)
-@pytest.mark.parametrize("task", sorted(DMC_TASKS))
-def test_every_sileo_config_on_every_task_prunes_and_plans(agent, task, tmp_path):
+# Every agent config on walker-walk, every task with the sileo agent, and the boosted agent on dog-run (its
+# task in the paper): the full cross product would cost about 15 x 20 s of CI time.
+RUNS = [(agent, "walker-walk") for agent in AGENTS] + [("sileo", task) for task in sorted(DMC_TASKS)
+        if task != "walker-walk"] + [("sileo_boosted", "dog-run")]  # fmt: skip
+
+
+@pytest.mark.parametrize(("agent", "task"), RUNS)
+def test_sileo_configs_prune_and_plan(agent, task, tmp_path):
     trainer = OnlineTrainer(_sileo_run(tmp_path, agent, task))
     trainer.train()
     sk = trainer.agent
@@ -180,4 +185,4 @@ def test_resume_through_a_pruning_continues(tmp_path):
     for key, value in library.items():
         assert torch.equal(second.agent.library.state_dict()[key], value), key
     second.train()
-    assert second.step == 48 and len(second.buffer) == 48
+    assert second.step == 48 and len(second.buffer) == second.capacity  # the first run's capacity is kept

@@ -451,7 +451,9 @@ def _prune(
 
     values = _returns_inputs(td, value, observation_key, reward_key, value_key, n)
     if config.composites:
-        composites, threshold = _split(library, windows, positions, occ_all, values, config, step, world_model)
+        composites, threshold = _split(
+            library, windows, positions, occ_all, values, config, step, world_model
+        )
     else:
         composites, threshold = [], _threshold(occ_all[library.active_ids()], config)
     active = library.active_ids()
