@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from torchrl_sileo.agents.fast_mish import FastMish
+from torchrl_sileo.agents.sileo import SileoAgent
+from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
+from torchrl_sileo.agents.skill_policy import SkillPolicy
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules, tdmpc2_discount
 from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
@@ -11,6 +14,10 @@ __all__ = [
     "BatchedTdMpc2Planner",
     "FastMish",
     "SampledPairTdMpc2Loss",
+    "SileoAgent",
+    "SkillPolicy",
+    "SkillReward",
+    "SkillValue",
     "TdMpc2Agent",
     "make_tdmpc2_modules",
     "tdmpc2_discount",
