@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # before dm_control is imported: headless rendering for eval_video
+
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -147,3 +149,12 @@ def test_resume_after_kill_continues_the_step_count(tmp_path, caplog):
     assert final["step"] == 60 and len(trainer.buffer) == 60  # every transition kept across the kill
     assert final["updates"] == 10 + (60 - 10)  # no update lost or repeated
     assert final["agent"]["stepper"]["update_count"] == final["updates"]
+
+
+def test_eval_video(tmp_path):
+    cfg = _compose(*FAST, "steps=6", "seed_steps=4", "task.episode_length=5", "checkpoint_every=0", "eval_every=6",
+                   "eval_at_start=false", "eval_video=true", "logger=csv", f"run_dir={tmp_path}")  # fmt: skip
+    OnlineTrainer(cfg).train()
+    video = torch.load(tmp_path / "videos" / "eval_12.pt")
+    assert video.dtype == torch.uint8 and video.shape[:2] == (5, 3)  # one frame per agent step, RGB
+    assert video.float().std() > 0

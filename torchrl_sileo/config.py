@@ -110,7 +110,9 @@ class TrainConfig:
     eval_every: int = 50_000  # eval_freq, agent steps
     eval_at_start: bool = True  # the official trainer also evaluates at step 0
     eval_episodes: int = 10  # eval_episodes (run as one batch of envs)
-    eval_video: bool = False  # save_video (off by default here: no GPU rendering on CPU)
+    eval_video: bool = (
+        False  # save_video (official default true; off here): first eval episode, 64x64 (MUJOCO_GL)
+    )
     checkpoint_every: int = 10_000  # ours: agent steps between checkpoints (0: only at the end)
     resume: bool = False  # continue from <run_dir>/checkpoint if present
     run_dir: str = "."  # outputs; hydra's run dir by default

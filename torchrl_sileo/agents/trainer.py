@@ -72,7 +72,9 @@ class OnlineTrainer:
         self.agent = make_agent(cfg, observation_dim, action_dim, self.discount)
         self.env.append_transform(self.agent.planner.make_tensordict_primer())
         self.eval_env = TransformedEnv(
-            make_batched_env(task.name, cfg.eval_episodes, parallel=False, **env_kwargs),
+            make_batched_env(
+                task.name, cfg.eval_episodes, parallel=False, from_pixels=cfg.eval_video, **env_kwargs
+            ),
             self.agent.planner.make_tensordict_primer(),
         )
         self.eval_env.set_seed(cfg.seed + 10_000)
@@ -184,6 +186,12 @@ class OnlineTrainer:
                 cfg.task.episode_length, self.agent.planner, break_when_any_done=False, auto_reset=True
             )
         returns = rollout["next", "reward"].sum(dim=(1, 2)).cpu().numpy()
+        if cfg.eval_video:  # the first eval episode, uint8 [T, C, H, W]
+            video = rollout["pixels"][0].permute(0, 3, 1, 2).contiguous()
+            (self.run_dir / "videos").mkdir(exist_ok=True)
+            torch.save(video, self.run_dir / "videos" / f"eval_{env_step}.pt")
+            if self.logger is not None:
+                self.logger.log_video("eval/video", video.unsqueeze(0), step=env_step)
         self.last_eval = float(returns.mean())
         new = not path.exists()
         with path.open("a", newline="") as f:
