@@ -4,7 +4,8 @@ Both sides build the same networks from the same seed. "torchrl" is ``TdMpc2Plan
 ``TdMpc2OptimizationStepper`` with torchrl's modules as they are (``nn.Mish``), and for the loop its
 ``TdMpc2Trainer``; "ours" is the recipe's agent (``BatchedTdMpc2Planner``, ``SampledPairTdMpc2Loss``,
 ``FastMish``) and its ``OnlineTrainer``. Settings are the published ones (512 samples, 6 iterations, batch 256,
-horizon 3). Measurements alternate between the two sides; medians are reported, with the ratio torchrl / ours.
+horizon 3). Measurements alternate between the two sides; medians of CPU seconds are reported, with the ratio
+torchrl / ours (loop: env steps per CPU second).
 
     python benchmarks/bench_tdmpc2_loop.py                    # walker and dog, 1M and 5M, short
     python benchmarks/bench_tdmpc2_loop.py --reps 5 --loop-steps 40 --envs 1 4
@@ -67,9 +68,11 @@ def _update_batch(task: str) -> TensorDict:
 
 
 def _timed(fn) -> float:
-    start = time.perf_counter()
+    """CPU seconds of this process: on a shared machine, unlike wall time, they do not count the time others
+    hold the cores (use --threads 1, so that CPU time is compute time)."""
+    start = time.process_time()
     fn()
-    return time.perf_counter() - start
+    return time.process_time() - start
 
 
 def bench_components(task: str, size: str, envs: int, reps: int) -> dict[str, float]:
@@ -170,7 +173,7 @@ def main() -> None:
     if args.loop_steps:
         for size in args.sizes:
             r = bench_loop("walker-walk", size, args.loop_seed_steps, args.loop_steps, 1)
-            log.info("loop walker-walk %s, 1 env, %d+%d agent steps: env steps/s torchrl %.2f, ours %.2f: %.2fx",
+            log.info("loop walker-walk %s, 1 env, %d+%d agent steps: env steps/CPU-s torchrl %.2f, ours %.2f: %.2fx",
                      size, args.loop_seed_steps, args.loop_steps, r["loop_torchrl"], r["loop_ours"],
                      r["loop_ours"] / r["loop_torchrl"])  # fmt: skip
 

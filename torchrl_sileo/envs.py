@@ -21,7 +21,12 @@ from torchrl_sileo.config import DMC_TASKS
 
 
 def make_dmc_env(
-    task: str, *, action_repeat: int = 2, episode_length: int = 500, from_pixels: bool = False
+    task: str,
+    *,
+    action_repeat: int = 2,
+    episode_length: int = 500,
+    from_pixels: bool = False,
+    device: str = "cpu",
 ) -> EnvBase:
     """One DMControl task with its observations concatenated under ``"observation"``.
 
@@ -35,7 +40,9 @@ def make_dmc_env(
     if task not in DMC_TASKS:
         raise ValueError(f"task must be one of {sorted(DMC_TASKS)}, got {task!r}.")
     domain, name = DMC_TASKS[task]
-    env = DMControlEnv(domain, name, frame_skip=action_repeat, from_pixels=from_pixels, pixels_only=False)
+    env = DMControlEnv(
+        domain, name, frame_skip=action_repeat, from_pixels=from_pixels, pixels_only=False, device=device
+    )
     keys = [k for k in env.observation_spec.keys() if k != "pixels"]
     transforms = Compose(
         DoubleToFloat(),

@@ -54,7 +54,11 @@ class OnlineTrainer:
             torch.set_num_threads(cfg.num_threads)
         _seed_everything(cfg.seed)
         task = cfg.task
-        env_kwargs = {"action_repeat": task.action_repeat, "episode_length": task.episode_length}
+        env_kwargs = {
+            "action_repeat": task.action_repeat,
+            "episode_length": task.episode_length,
+            "device": cfg.device,
+        }
         self.env = (
             make_dmc_env(task.name, **env_kwargs)
             if cfg.num_envs == 1
