@@ -11,11 +11,6 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import TdMpc2Planner, TdMpc2QEnsemble
 from torchrl.objectives import TdMpc2Loss
-from torchrl.trainers.algorithms.configs import (
-    TdMpc2PolicyPriorConfig,
-    TdMpc2QEnsembleConfig,
-    TdMpc2WorldModelConfig,
-)
 from torchrl.trainers.algorithms.tdmpc2 import TdMpc2OptimizationStepper
 
 from torchrl_sileo.agents.fast_mish import use_fast_mish
@@ -64,6 +59,13 @@ def make_tdmpc2_modules(
     >>> qs.num_q, wm.encoder.out_keys
     (2, ['latent'])
     """
+    # Imported here: torchrl's config package registers hydra ConfigStore nodes as a side effect of import.
+    from torchrl.trainers.algorithms.configs import (
+        TdMpc2PolicyPriorConfig,
+        TdMpc2QEnsembleConfig,
+        TdMpc2WorldModelConfig,
+    )
+
     for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim),
                         ("num_enc_layers", num_enc_layers), ("num_q", num_q)):  # fmt: skip
         if value <= 0:
