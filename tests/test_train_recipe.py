@@ -83,6 +83,18 @@ def test_each_task_trains_and_evaluates(task, tmp_path):
         assert trainer.agent.planner.iterations == cfg.agent.iterations + 2
 
 
+def test_several_envs_are_planned_as_one_batch(tmp_path):
+    cfg = _compose(*FAST, "num_envs=2", "steps=12", "seed_steps=6", "task.episode_length=4", "checkpoint_every=0",
+                   "eval_every=0", f"run_dir={tmp_path}")  # fmt: skip
+    trainer = OnlineTrainer(cfg)
+    trainer.train()
+    assert (trainer.step, trainer.updates, len(trainer.buffer)) == (12, 12, 12)
+    sample = trainer.buffer.sample()
+    assert sample.shape == (cfg.agent.batch_size, cfg.agent.horizon)
+    episode, step = sample["episode"], sample["step_count"].squeeze(-1)
+    assert (episode == episode[:, :1]).all() and (step.diff(dim=1) == 1).all()  # slices never cross episodes
+
+
 @pytest.mark.parametrize(
     ("override", "match"),
     [

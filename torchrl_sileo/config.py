@@ -106,7 +106,7 @@ class TrainConfig:
     seed: int = 1  # seed
     steps: int = 10_000_000  # steps: agent steps (x action repeat = env steps)
     seed_steps: int | None = None  # None: max(1000, 5 * episode_length) as tdmpc2/envs/__init__.py
-    num_envs: int = 1  # ours: training envs stepped together (multi-process when > 1)
+    num_envs: int = 1  # ours: training envs stepped together and planned as one batch
     eval_every: int = 50_000  # eval_freq, agent steps
     eval_at_start: bool = True  # the official trainer also evaluates at step 0
     eval_episodes: int = 10  # eval_episodes (run as one batch of envs)

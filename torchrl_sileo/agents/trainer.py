@@ -62,7 +62,9 @@ class OnlineTrainer:
         self.env = (
             make_dmc_env(task.name, **env_kwargs)
             if cfg.num_envs == 1
-            else make_batched_env(task.name, cfg.num_envs, parallel=True, **env_kwargs)
+            # In-process: torchrl 0.15's ParallelEnv rejects the planner's ("next", "_tdmpc2_prev_mean") output
+            # (KeyError in step_and_maybe_reset); stepping MuJoCo costs little next to planning.
+            else make_batched_env(task.name, cfg.num_envs, parallel=False, **env_kwargs)
         )
         self.env.set_seed(cfg.seed)
         observation_dim = self.env.observation_spec["observation"].shape[-1]
