@@ -103,6 +103,7 @@ class OnlineTrainer:
         self.updates = 0
         self.episode_offset = 0  # makes episode ids unique across resumed collectors
         self.last_eval = math.nan
+        self.eval_step = -1  # agent step of the last evaluation
         self.wall_time = 0.0
         self.capacity = capacity
         if state:
@@ -125,10 +126,11 @@ class OnlineTrainer:
         bar = tqdm(
             total=cfg.steps, initial=self.step, unit="step", disable=not cfg.progress, dynamic_ncols=True
         )
-        start, start_step = time.perf_counter() - self.wall_time, self.step
+        session_start, start_step, wall_before = time.perf_counter(), self.step, self.wall_time
         timings = {"collect": 0.0, "update": 0.0}
-        if self.step == 0 and cfg.eval_every and cfg.eval_at_start:
-            self.evaluate()
+        due = self.step % cfg.eval_every < cfg.num_envs if cfg.eval_every else False
+        if due and self.eval_step != self.step and (self.step > 0 or cfg.eval_at_start):
+            self.evaluate()  # at start, or an evaluation that a kill interrupted
         try:
             tic = time.perf_counter()
             for data in collector:
@@ -138,8 +140,9 @@ class OnlineTrainer:
                 tic = time.perf_counter()
                 metrics = self._update() if self.step >= self.seed_steps else None
                 timings["update"] += time.perf_counter() - tic
-                self.wall_time = time.perf_counter() - start
-                sps = cfg.task.action_repeat * (self.step - start_step) / max(self.wall_time, 1e-9)
+                session = time.perf_counter() - session_start
+                self.wall_time = wall_before + session
+                sps = cfg.task.action_repeat * (self.step - start_step) / max(session, 1e-9)
                 bar.update(cfg.num_envs)
                 bar.set_postfix(env_sps=f"{sps:.1f}", eval=f"{self.last_eval:.1f}", refresh=False)
                 if (
@@ -149,10 +152,10 @@ class OnlineTrainer:
                 ):
                     self._log({**{f"train/{k}": v for k, v in metrics.items()}, "time/env_sps": sps,
                                **{f"time/{k}_s": v for k, v in timings.items()}})  # fmt: skip
+                if cfg.checkpoint_every and self.step % cfg.checkpoint_every < cfg.num_envs:
+                    self.save()  # before evaluating: a kill during a long evaluation loses no training
                 if cfg.eval_every and self.step % cfg.eval_every < cfg.num_envs:
                     self.evaluate()
-                if cfg.checkpoint_every and self.step % cfg.checkpoint_every < cfg.num_envs:
-                    self.save()
                 if self.step >= cfg.steps:
                     break
                 tic = time.perf_counter()
@@ -175,9 +178,11 @@ class OnlineTrainer:
         n = self.seed_steps - self.updates if pretrain else self.cfg.num_envs
         if pretrain:
             log.info("pre-training on seed data: %d updates", n)
-        for _ in range(n):
+        for i in range(n):
             out = self.agent.update(self.buffer.sample().to(self.cfg.device))
             self.updates += 1
+            if pretrain and (i + 1) % 500 == 0:
+                log.info("pre-training: %d / %d updates", i + 1, n)
         return {k: float(v) for k, v in out.items()}
 
     # --- evaluation -----------------------------------------------------------------------------------------
@@ -198,7 +203,7 @@ class OnlineTrainer:
             torch.save(video, self.run_dir / "videos" / f"eval_{env_step}.pt")
             if self.logger is not None:
                 self.logger.log_video("eval/video", video.unsqueeze(0), step=env_step)
-        self.last_eval = float(returns.mean())
+        self.last_eval, self.eval_step = float(returns.mean()), self.step
         new = not path.exists()
         with path.open("a", newline="") as f:
             writer = csv.writer(f)
@@ -224,6 +229,7 @@ class OnlineTrainer:
             "updates": self.updates,
             "episode_offset": getattr(self, "_max_episode", self.episode_offset - 1) + 1,
             "last_eval": self.last_eval,
+            "eval_step": self.eval_step,
             "wall_time": self.wall_time,
             "rng": _rng_state(),
             "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
@@ -242,6 +248,7 @@ class OnlineTrainer:
         self.episode_offset, self.last_eval, self.wall_time = (
             state["episode_offset"], state["last_eval"], state["wall_time"],
         )  # fmt: skip
+        self.eval_step = state.get("eval_step", -1)
         _set_rng_state(state["rng"])
         log.info("resumed from %s at agent step %d (%d updates)", self.ckpt_dir, self.step, self.updates)
 
