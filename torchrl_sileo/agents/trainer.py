@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
@@ -102,6 +102,7 @@ class OnlineTrainer:
         self.step = 0  # agent steps, summed over envs
         self.updates = 0
         self.episode_offset = 0  # makes episode ids unique across resumed collectors
+        self.max_episode = -1  # largest episode id stored
         self.last_eval = math.nan
         self.eval_step = -1  # agent step of the last evaluation
         self.wall_time = 0.0
@@ -171,7 +172,7 @@ class OnlineTrainer:
         data = data.exclude("collector", ("next", "collector"))
         data.set("episode", episode)
         self.buffer.extend(data)
-        self._max_episode = int(data["episode"].max())
+        self.max_episode = data["episode"].max()  # a tensor: no device sync per step
 
     def _update(self) -> dict[str, float]:
         pretrain = self.updates < self.seed_steps
@@ -227,7 +228,7 @@ class OnlineTrainer:
             "step": self.step,
             "capacity": self.capacity,
             "updates": self.updates,
-            "episode_offset": getattr(self, "_max_episode", self.episode_offset - 1) + 1,
+            "episode_offset": int(self.max_episode) + 1,
             "last_eval": self.last_eval,
             "eval_step": self.eval_step,
             "wall_time": self.wall_time,
@@ -249,6 +250,7 @@ class OnlineTrainer:
             state["episode_offset"], state["last_eval"], state["wall_time"],
         )  # fmt: skip
         self.eval_step = state.get("eval_step", -1)
+        self.max_episode = self.episode_offset - 1
         _set_rng_state(state["rng"])
         log.info("resumed from %s at agent step %d (%d updates)", self.ckpt_dir, self.step, self.updates)
 
@@ -293,8 +295,3 @@ def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
-
-
-def env_of(trainer: OnlineTrainer) -> EnvBase:
-    """The training env (for tests and tools)."""
-    return trainer.env
