@@ -170,3 +170,25 @@ def test_eval_video(tmp_path):
     video = torch.load(tmp_path / "videos" / "eval_12.pt")
     assert video.dtype == torch.uint8 and video.shape[:2] == (5, 3)  # one frame per agent step, RGB
     assert video.float().std() > 0
+
+
+def test_resume_inside_the_pretraining_burst(tmp_path, monkeypatch):
+    """A run that dies in the pre-training burst resumes from its last in-burst checkpoint and finishes it."""
+    args = [*FAST, "steps=24", "seed_steps=20", "checkpoint_every=5", "eval_every=0", f"run_dir={tmp_path}",
+            "resume=true"]  # fmt: skip
+    trainer = OnlineTrainer(_compose(*args))
+    update = trainer.agent.update
+
+    def dies_after_12(batch):
+        if trainer.updates == 12:
+            raise KeyboardInterrupt
+        return update(batch)
+
+    monkeypatch.setattr(trainer.agent, "update", dies_after_12)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train()
+    saved = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
+    assert (saved["step"], saved["updates"]) == (20, 10)
+    resumed = OnlineTrainer(_compose(*args))
+    resumed.train()
+    assert (resumed.step, resumed.updates) == (24, 20 + 4)

@@ -129,6 +129,8 @@ class OnlineTrainer:
         )
         session_start, start_step, wall_before = time.perf_counter(), self.step, self.wall_time
         timings = {"collect": 0.0, "update": 0.0}
+        if self.seed_steps <= self.step and self.updates < self.seed_steps:
+            self._update()  # finish a pre-training burst that a kill interrupted
         due = self.step % cfg.eval_every < cfg.num_envs if cfg.eval_every else False
         if due and self.eval_step != self.step and (self.step > 0 or cfg.eval_at_start):
             self.evaluate()  # at start, or an evaluation that a kill interrupted
@@ -184,6 +186,8 @@ class OnlineTrainer:
             self.updates += 1
             if pretrain and (i + 1) % 500 == 0:
                 log.info("pre-training: %d / %d updates", i + 1, n)
+            if pretrain and self.cfg.checkpoint_every and self.updates % self.cfg.checkpoint_every == 0:
+                self.save()  # the burst is long on a CPU: a kill in it loses at most checkpoint_every updates
         return {k: float(v) for k, v in out.items()}
 
     # --- evaluation -----------------------------------------------------------------------------------------
