@@ -25,10 +25,11 @@ from omegaconf import OmegaConf
 os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from torchrl_sileo.plotting import plot_learning_curves  # noqa: E402
+
 from torchrl_sileo.agents.trainer import OnlineTrainer  # noqa: E402
 from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
-from torchrl_sileo.plotting import plot_learning_curves  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +70,13 @@ def main(cfg: DemoConfig) -> None:
     for name, overrides in cfg.runs.items():
         run_cfg = hydra.compose(
             "train",
-            overrides=[f"task={cfg.task}", f"seed={cfg.seed}", *cfg.common, *overrides, f"run_dir={out / name}"],
+            overrides=[
+                f"task={cfg.task}",
+                f"seed={cfg.seed}",
+                *cfg.common,
+                *overrides,
+                f"run_dir={out / name}",
+            ],
         )
         train_cfg: TrainConfig = OmegaConf.to_object(run_cfg)
         log.info("training %s for %d agent steps", name, train_cfg.steps)

@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # before dm_control is imported: headless rendering for eval_video
+
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -81,6 +83,18 @@ def test_each_task_trains_and_evaluates(task, tmp_path):
         assert trainer.agent.planner.iterations == cfg.agent.iterations + 2
 
 
+def test_several_envs_are_planned_as_one_batch(tmp_path):
+    cfg = _compose(*FAST, "num_envs=2", "steps=12", "seed_steps=6", "task.episode_length=4", "checkpoint_every=0",
+                   "eval_every=0", f"run_dir={tmp_path}")  # fmt: skip
+    trainer = OnlineTrainer(cfg)
+    trainer.train()
+    assert (trainer.step, trainer.updates, len(trainer.buffer)) == (12, 12, 12)
+    sample = trainer.buffer.sample()
+    assert sample.shape == (cfg.agent.batch_size, cfg.agent.horizon)
+    episode, step = sample["episode"], sample["step_count"].squeeze(-1)
+    assert (episode == episode[:, :1]).all() and (step.diff(dim=1) == 1).all()  # slices never cross episodes
+
+
 @pytest.mark.parametrize(
     ("override", "match"),
     [
@@ -147,3 +161,34 @@ def test_resume_after_kill_continues_the_step_count(tmp_path, caplog):
     assert final["step"] == 60 and len(trainer.buffer) == 60  # every transition kept across the kill
     assert final["updates"] == 10 + (60 - 10)  # no update lost or repeated
     assert final["agent"]["stepper"]["update_count"] == final["updates"]
+
+
+def test_eval_video(tmp_path):
+    cfg = _compose(*FAST, "steps=6", "seed_steps=4", "task.episode_length=5", "checkpoint_every=0", "eval_every=6",
+                   "eval_at_start=false", "eval_video=true", "logger=csv", f"run_dir={tmp_path}")  # fmt: skip
+    OnlineTrainer(cfg).train()
+    video = torch.load(tmp_path / "videos" / "eval_12.pt")
+    assert video.dtype == torch.uint8 and video.shape[:2] == (5, 3)  # one frame per agent step, RGB
+    assert video.float().std() > 0
+
+
+def test_resume_inside_the_pretraining_burst(tmp_path, monkeypatch):
+    """A run that dies in the pre-training burst resumes from its last in-burst checkpoint and finishes it."""
+    args = [*FAST, "steps=24", "seed_steps=20", "checkpoint_every=5", "eval_every=0", f"run_dir={tmp_path}",
+            "resume=true"]  # fmt: skip
+    trainer = OnlineTrainer(_compose(*args))
+    update = trainer.agent.update
+
+    def dies_after_12(batch):
+        if trainer.updates == 12:
+            raise KeyboardInterrupt
+        return update(batch)
+
+    monkeypatch.setattr(trainer.agent, "update", dies_after_12)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train()
+    saved = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
+    assert (saved["step"], saved["updates"]) == (20, 10)
+    resumed = OnlineTrainer(_compose(*args))
+    resumed.train()
+    assert (resumed.step, resumed.updates) == (24, 20 + 4)

@@ -2,6 +2,16 @@
 
 from __future__ import annotations
 
+from torchrl_sileo.agents import (
+    BatchedTdMpc2Planner,
+    SileoAgent,
+    SkillPolicy,
+    SkillReward,
+    SkillValue,
+    TdMpc2Agent,
+    make_tdmpc2_modules,
+)
+from torchrl_sileo.factoring import FactoringResult, factor_rotation
 from torchrl_sileo.geometry import (
     RotationAccumulator,
     chordal_distance,
@@ -30,15 +40,9 @@ from torchrl_sileo.world_model import ImaginedSkillEnv, RotationWorldModel
 __version__ = "0.1.0"
 
 __all__ = [
-    "KMedoidsResult",
-    "PruningConfig",
-    "PruningSummary",
-    "SkillLibrary",
-    "SkillPruner",
-    "SkillPruningHook",
-    "kmedoids",
-    "prune_skills",
+    "BatchedTdMpc2Planner",
     "DiscreteMPPIPlanner",
+    "FactoringResult",
     "GeodesicLoss",
     "ImaginedSkillEnv",
     "KMedoidsResult",
@@ -46,15 +50,22 @@ __all__ = [
     "PruningSummary",
     "RotationAccumulator",
     "RotationWorldModel",
+    "SileoAgent",
     "SkillLibrary",
+    "SkillPolicy",
     "SkillPruner",
     "SkillPruningHook",
+    "SkillReward",
+    "SkillValue",
+    "TdMpc2Agent",
     "chordal_distance",
     "compose",
+    "factor_rotation",
     "from_sphere",
     "geodesic_distance",
     "invert",
     "kmedoids",
+    "make_tdmpc2_modules",
     "match_skills",
     "pairwise_geodesic_distance",
     "project_to_so",

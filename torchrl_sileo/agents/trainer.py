@@ -16,7 +16,6 @@ from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
-from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
@@ -54,7 +53,11 @@ class OnlineTrainer:
             torch.set_num_threads(cfg.num_threads)
         _seed_everything(cfg.seed)
         task = cfg.task
-        env_kwargs = {"action_repeat": task.action_repeat, "episode_length": task.episode_length}
+        env_kwargs = {
+            "action_repeat": task.action_repeat,
+            "episode_length": task.episode_length,
+            "device": cfg.device,
+        }
         probe = make_dmc_env(task.name, **env_kwargs)
         observation_dim = probe.observation_spec["observation"].shape[-1]
         action_dim = probe.action_spec.shape[-1]
@@ -66,6 +69,8 @@ class OnlineTrainer:
             else tdmpc2_discount(task.episode_length, a.discount_denom, a.discount_min, a.discount_max)
         )
         self.agent = make_agent(cfg, observation_dim, action_dim, self.discount)
+        # The primer goes inside each env (and each ParallelEnv worker), so the planners' warm-start keys are
+        # part of the workers' shared data.
         env_kwargs["primer"] = self.agent.planner.make_tensordict_primer()
         self.env = (
             make_dmc_env(task.name, **env_kwargs)
@@ -73,7 +78,9 @@ class OnlineTrainer:
             else make_batched_env(task.name, cfg.num_envs, parallel=True, **env_kwargs)
         )
         self.env.set_seed(cfg.seed)
-        self.eval_env = make_batched_env(task.name, cfg.eval_episodes, parallel=False, **env_kwargs)
+        self.eval_env = make_batched_env(
+            task.name, cfg.eval_episodes, parallel=False, from_pixels=cfg.eval_video, **env_kwargs
+        )
         self.eval_env.set_seed(cfg.seed + 10_000)
         self.seed_steps = seed_steps(cfg)
         state = (
@@ -93,7 +100,9 @@ class OnlineTrainer:
         self.step = 0  # agent steps, summed over envs
         self.updates = 0
         self.episode_offset = 0  # makes episode ids unique across resumed collectors
+        self.max_episode = -1  # largest episode id stored
         self.last_eval = math.nan
+        self.eval_step = -1  # agent step of the last evaluation
         self.wall_time = 0.0
         self.capacity = capacity
         if state:
@@ -116,10 +125,13 @@ class OnlineTrainer:
         bar = tqdm(
             total=cfg.steps, initial=self.step, unit="step", disable=not cfg.progress, dynamic_ncols=True
         )
-        start, start_step = time.perf_counter() - self.wall_time, self.step
+        session_start, start_step, wall_before = time.perf_counter(), self.step, self.wall_time
         timings = {"collect": 0.0, "update": 0.0}
-        if self.step == 0 and cfg.eval_every and cfg.eval_at_start:
-            self.evaluate()
+        if self.seed_steps <= self.step and self.updates < self.seed_steps:
+            self._update()  # finish a pre-training burst that a kill interrupted
+        due = self.step % cfg.eval_every < cfg.num_envs if cfg.eval_every else False
+        if due and self.eval_step != self.step and (self.step > 0 or cfg.eval_at_start):
+            self.evaluate()  # at start, or an evaluation that a kill interrupted
         try:
             tic = time.perf_counter()
             for data in collector:
@@ -130,8 +142,9 @@ class OnlineTrainer:
                 tic = time.perf_counter()
                 metrics = self._update() if self.step >= self.seed_steps else None
                 timings["update"] += time.perf_counter() - tic
-                self.wall_time = time.perf_counter() - start
-                sps = cfg.task.action_repeat * (self.step - start_step) / max(self.wall_time, 1e-9)
+                session = time.perf_counter() - session_start
+                self.wall_time = wall_before + session
+                sps = cfg.task.action_repeat * (self.step - start_step) / max(session, 1e-9)
                 bar.update(cfg.num_envs)
                 bar.set_postfix(env_sps=f"{sps:.1f}", eval=f"{self.last_eval:.1f}", refresh=False)
                 if (
@@ -141,10 +154,10 @@ class OnlineTrainer:
                 ):
                     self._log({**{f"train/{k}": v for k, v in metrics.items()}, "time/env_sps": sps,
                                **{f"time/{k}_s": v for k, v in timings.items()}})  # fmt: skip
+                if cfg.checkpoint_every and self.step % cfg.checkpoint_every < cfg.num_envs:
+                    self.save()  # before evaluating: a kill during a long evaluation loses no training
                 if cfg.eval_every and self.step % cfg.eval_every < cfg.num_envs:
                     self.evaluate()
-                if cfg.checkpoint_every and self.step % cfg.checkpoint_every < cfg.num_envs:
-                    self.save()
                 if self.step >= cfg.steps:
                     break
                 tic = time.perf_counter()
@@ -160,7 +173,7 @@ class OnlineTrainer:
         data = data.exclude("collector", ("next", "collector"))
         data.set("episode", episode)
         self.buffer.extend(data)
-        self._max_episode = int(data["episode"].max())
+        self.max_episode = data["episode"].max()  # a tensor: no device sync per step
 
     def _after_collect(self, data: TensorDictBase) -> dict[str, float] | None:
         """The agent's own per-batch work, if it has any (SILEO: rotation updates and pruning)."""
@@ -177,9 +190,13 @@ class OnlineTrainer:
         n = self.seed_steps - self.updates if pretrain else self.cfg.num_envs
         if pretrain:
             log.info("pre-training on seed data: %d updates", n)
-        for _ in range(n):
+        for i in range(n):
             out = self.agent.update(self.buffer.sample().to(self.cfg.device))
             self.updates += 1
+            if pretrain and (i + 1) % 500 == 0:
+                log.info("pre-training: %d / %d updates", i + 1, n)
+            if pretrain and self.cfg.checkpoint_every and self.updates % self.cfg.checkpoint_every == 0:
+                self.save()  # the burst is long on a CPU: a kill in it loses at most checkpoint_every updates
         return {k: float(v) for k, v in out.items()}
 
     # --- evaluation -----------------------------------------------------------------------------------------
@@ -194,7 +211,13 @@ class OnlineTrainer:
                 cfg.task.episode_length, self.agent.planner, break_when_any_done=False, auto_reset=True
             )
         returns = rollout["next", "reward"].sum(dim=(1, 2)).cpu().numpy()
-        self.last_eval = float(returns.mean())
+        if cfg.eval_video:  # the first eval episode, uint8 [T, C, H, W]
+            video = rollout["pixels"][0].permute(0, 3, 1, 2).contiguous()
+            (self.run_dir / "videos").mkdir(exist_ok=True)
+            torch.save(video, self.run_dir / "videos" / f"eval_{env_step}.pt")
+            if self.logger is not None:
+                self.logger.log_video("eval/video", video.unsqueeze(0), step=env_step)
+        self.last_eval, self.eval_step = float(returns.mean()), self.step
         new = not path.exists()
         with path.open("a", newline="") as f:
             writer = csv.writer(f)
@@ -223,8 +246,9 @@ class OnlineTrainer:
             "step": self.step,
             "capacity": self.capacity,
             "updates": self.updates,
-            "episode_offset": getattr(self, "_max_episode", self.episode_offset - 1) + 1,
+            "episode_offset": int(self.max_episode) + 1,
             "last_eval": self.last_eval,
+            "eval_step": self.eval_step,
             "wall_time": self.wall_time,
             "rng": _rng_state(),
             "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
@@ -243,6 +267,8 @@ class OnlineTrainer:
         self.episode_offset, self.last_eval, self.wall_time = (
             state["episode_offset"], state["last_eval"], state["wall_time"],
         )  # fmt: skip
+        self.eval_step = state.get("eval_step", -1)
+        self.max_episode = self.episode_offset - 1
         _set_rng_state(state["rng"])
         log.info("resumed from %s at agent step %d (%d updates)", self.ckpt_dir, self.step, self.updates)
 
@@ -297,8 +323,3 @@ def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
-
-
-def env_of(trainer: OnlineTrainer) -> EnvBase:
-    """The training env (for tests and tools)."""
-    return trainer.env
