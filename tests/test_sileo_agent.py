@@ -77,8 +77,9 @@ def test_skill_reward_is_tdmpc2_reward_for_primitives_and_discounted_tail_for_co
     expected_composite = head(x[1:], lib.primitive_action[[a]]) + (0.9 + 0.81) * head(
         x_next[1:], lib.primitive_action[[b]]
     )
-    torch.testing.assert_close(out[0], expected_primitive[0])
-    torch.testing.assert_close(out[1], expected_composite[0])
+    # float32 heads evaluated on batches of different sizes: agree to float32 round-off
+    torch.testing.assert_close(out[0], expected_primitive[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out[1], expected_composite[0], rtol=1e-5, atol=1e-5)
 
 
 def test_policy_executes_a_composite_primitive_by_primitive_then_replans():
