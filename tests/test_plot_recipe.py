@@ -2,16 +2,10 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-from plot import curve, plot, read_reference  # noqa: E402
-
-sys.path.pop(0)
+from torchrl_sileo.plotting import curve, plot_learning_curves, read_reference
 
 
 def test_curve_mean_and_spread_over_common_steps():
@@ -38,7 +32,7 @@ def test_plot_writes_a_png(tmp_path):
         run.mkdir()
         (run / "eval.csv").write_text(f"step,reward,seed\n0,30.0,{seed}\n10000,{last},{seed}\n")
     out = tmp_path / "curves.png"
-    plot("walker-walk", {"ours": str(tmp_path / "seed*")}, out)
+    plot_learning_curves("walker-walk", {"ours": str(tmp_path / "seed*")}, out, random=45.0)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="task must be one of"):
-        plot("cheetah-fly", {"ours": str(tmp_path / "seed*")}, out)
+        plot_learning_curves("cheetah-fly", {"ours": str(tmp_path / "seed*")}, out)
