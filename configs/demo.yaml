@@ -18,6 +18,7 @@ common:
   - seed_steps=500
   - eval_every=500
   - checkpoint_every=0
+  - num_threads=1          # one core for torch: the env steps in the other
 runs:
   tdmpc2: [agent=tdmpc2]
   sileo: [agent=sileo, agent.skills.pretrain_steps=1000, agent.skills.prune_every=500,
