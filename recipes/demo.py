@@ -25,11 +25,10 @@ from omegaconf import OmegaConf
 os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from torchrl_sileo.plotting import plot_learning_curves  # noqa: E402
-
 from torchrl_sileo.agents.trainer import OnlineTrainer  # noqa: E402
 from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
+from torchrl_sileo.plotting import plot_learning_curves  # noqa: E402
 
 log = logging.getLogger(__name__)
 
