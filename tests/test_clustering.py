@@ -8,15 +8,6 @@ import torch
 from torchrl_sileo.skills.clustering import kmedoids
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tensors are small: torch's thread pool only adds contention on the shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _planted(n_per: int, centres: torch.Tensor, noise: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     labels = torch.arange(centres.shape[0]).repeat_interleave(n_per)

@@ -26,15 +26,6 @@ from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel
 from torchrl_sileo.geometry import random_rotation
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors: intra-op threads only add contention on the shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _rotation_world(num_skills: int, n: int, generator: torch.Generator, angle: float = 0.7):
     """K rotations of S^(n-1) near the identity, a goal point, and the modules of the rotation world."""
     skew = torch.randn(num_skills, n, n, generator=generator, dtype=torch.float64)

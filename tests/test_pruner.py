@@ -21,16 +21,6 @@ from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruner import SkillPruner
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tensors are small: torch's thread pool only adds contention on the shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 DIM = 7  # ContinuousActionVecMockEnv's action size
 
 

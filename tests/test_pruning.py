@@ -14,16 +14,6 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, prune_skills
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These tensors are small: torch's thread pool only adds contention on the shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 # 16 planted primitive actions on the unit circle (the paper's 16 primitives), 0.39 apart.
 _ANGLES = torch.arange(16) * (2 * torch.pi / 16)
 CENTRES = torch.stack([_ANGLES.cos(), _ANGLES.sin()], -1)

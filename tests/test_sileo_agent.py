@@ -2,44 +2,22 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
+from tests.test_train_recipe import _compose, _rows
 from torchrl_sileo.agents.sileo import SileoAgent, _recent
 from torchrl_sileo.agents.skill_heads import SkillReward
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.agents.trainer import OnlineTrainer
-from torchrl_sileo.config import DMC_TASKS, register_configs
+from torchrl_sileo.config import DMC_TASKS
 from torchrl_sileo.skills.pruning import PruningConfig
 
-ROOT = Path(__file__).resolve().parents[1]
 AGENTS = ["sileo", "sileo_boosted", "sileo_two_projections"]
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def _compose(*overrides: str):
-    register_configs()
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        return OmegaConf.to_object(compose("train", overrides=list(overrides)))
-
-
-def _rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
 
 
 def _tiny_agent(**kwargs) -> SileoAgent:

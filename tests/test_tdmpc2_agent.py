@@ -16,15 +16,6 @@ OBS, ACT, H = 7, 3, 3
 SEARCH = {"num_samples": 48, "num_elites": 6, "num_pi_trajs": 5, "iterations": 3}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors on a shared 2-core machine: one thread avoids OpenMP waits (10x on these sizes)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _modules(num_q: int = 3, fast_mish: bool = True):
     torch.manual_seed(0)
     modules = make_tdmpc2_modules(observation_dim=OBS, action_dim=ACT, latent_dim=16, enc_dim=32, mlp_dim=32,

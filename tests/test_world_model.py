@@ -14,15 +14,6 @@ from torchrl_sileo.geometry import geodesic_distance, random_rotation
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors: intra-op threads only add contention on the shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _observations(count: int, dim: int, generator: torch.Generator, dtype=torch.float32) -> torch.Tensor:
     """DMControl-like observations: some coordinates of order 1, some "velocities" of order 10."""
     scale = torch.ones(dim, dtype=dtype)
