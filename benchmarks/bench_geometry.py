@@ -20,9 +20,9 @@ from __future__ import annotations
 import argparse
 import platform
 import time
-from collections.abc import Callable
 
 import torch
+from _timing import race
 
 from torchrl_sileo.geometry import (
     RotationAccumulator,
@@ -33,21 +33,10 @@ from torchrl_sileo.geometry import (
 )
 
 
-def _race(ours: Callable[[], object], baseline: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """Best-of-``repeats`` times of both, alternating them so a load from elsewhere hits both alike."""
-    times: dict[int, list[float]] = {0: [], 1: []}
-    for _ in range(repeats):
-        for key, fn in enumerate((ours, baseline)):
-            start = time.perf_counter()
-            fn()
-            times[key].append(time.perf_counter() - start)
-    return min(times[0]), min(times[1])
-
-
 def bench_solve(num: int, n: int, repeats: int) -> None:
     g = torch.Generator().manual_seed(0)
     b = torch.randn(num, n, n, generator=g)
-    ours, svd = _race(lambda: solve_wahba(b), lambda: torch.linalg.svd(b), repeats)
+    ours, svd = race(lambda: solve_wahba(b), lambda: torch.linalg.svd(b), repeats)
     print(
         f"solve      {num} x SO({n}) from B: solve_wahba {ours:.3f} s, bare torch.linalg.svd {svd:.3f} s, "
         f"ratio {ours / svd:.2f} (goal <= 1.3)"
@@ -63,7 +52,7 @@ def bench_accumulate(num_actions: int, n: int, transitions: int, repeats: int) -
     per = transitions // num_actions
     x = torch.randn(num_actions, per, n, generator=g)
     y = torch.randn(num_actions, per, n, generator=g)
-    ours, mm = _race(lambda: acc.add(actions, before, after), lambda: y.mT @ x, repeats)
+    ours, mm = race(lambda: acc.add(actions, before, after), lambda: y.mT @ x, repeats)
     flops = 2 * transitions * n * n
     mm_flops = 2 * num_actions * per * n * n
     ours_rate, mm_rate = flops / ours / 1e9, mm_flops / mm / 1e9

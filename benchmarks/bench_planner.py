@@ -22,10 +22,9 @@ from __future__ import annotations
 
 import argparse
 import platform
-import time
-from collections.abc import Callable
 
 import torch
+from _timing import race
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -83,17 +82,6 @@ class SkillValue(TensorDictModuleBase):
         return tensordict.set("state_value", step["q_value"])
 
 
-def _race(ours: Callable[[], object], baseline: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """Best-of-``repeats`` times of both, alternating them so a load from elsewhere hits both alike."""
-    times: dict[int, list[float]] = {0: [], 1: []}
-    for _ in range(repeats):
-        for key, fn in enumerate((ours, baseline)):
-            start = time.perf_counter()
-            fn()
-            times[key].append(time.perf_counter() - start)
-    return min(times[0]), min(times[1])
-
-
 def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> None:
     dim, action_dim = TASKS[task]
     g = torch.Generator().manual_seed(0)
@@ -140,7 +128,7 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> Non
             [count],
         )
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            ours_time, base_time = _race(
+            ours_time, base_time = race(
                 lambda td=td: ours(td.clone()), lambda td=td: tdmpc2(td.clone()), repeats
             )
         print(

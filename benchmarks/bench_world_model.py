@@ -24,10 +24,10 @@ from __future__ import annotations
 import argparse
 import math
 import platform
-import time
 from collections.abc import Callable
 
 import torch
+from _timing import race
 from tensordict import TensorDict
 from torchrl.trainers.algorithms.configs.modules import _make_tdmpc2_world_model
 
@@ -35,17 +35,6 @@ from torchrl_sileo import RotationWorldModel
 from torchrl_sileo.geometry import random_rotation, wahba
 
 TASKS = {"walker": (24, 6), "humanoid": (67, 21), "dog": (223, 38)}
-
-
-def _race(ours: Callable[[], object], baseline: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """Best-of-``repeats`` times of both, alternating them so a load from elsewhere hits both alike."""
-    times: dict[int, list[float]] = {0: [], 1: []}
-    for _ in range(repeats):
-        for key, fn in enumerate((ours, baseline)):
-            start = time.perf_counter()
-            fn()
-            times[key].append(time.perf_counter() - start)
-    return min(times[0]), min(times[1])
 
 
 def _loop(fn: Callable[[], object], calls: int) -> Callable[[], None]:
@@ -94,11 +83,11 @@ def _bench_predict_task(
         [batch],
     )
     with torch.no_grad():
-        ours, mlp = _race(
+        ours, mlp = race(
             _loop(lambda: model(ours_td), calls), _loop(lambda: dynamics(mlp_td), calls), repeats
         )
         model.validate_inputs = False
-        unchecked, _ = _race(_loop(lambda: model(ours_td), calls), lambda: None, repeats)
+        unchecked, _ = race(_loop(lambda: model(ours_td), calls), lambda: None, repeats)
         model.validate_inputs = True
     goal = {"walker": ">= 100x", "dog": ">= 10x"}.get(task, "")
     print(
@@ -153,7 +142,7 @@ def _bench_observe_dim(
         for _ in range(baseline_steps):
             wahba(pool_before, pool_after)
 
-    ours_time, base_time = _race(ours, baseline, repeats)
+    ours_time, base_time = race(ours, baseline, repeats)
     per_ours = ours_time / transitions
     per_base = base_time / baseline_steps
     print(
