@@ -56,6 +56,10 @@ def random_return(task: str, episodes: int, seed: int, episode_length: int) -> f
     return float(rollout["next", "reward"].sum(dim=(1, 2)).mean())
 
 
+def _fmt(value: str | None) -> str:
+    return "-" if value is None else f"{float(value):.2f}"
+
+
 def _last(path: Path) -> dict[str, str]:
     with path.open() as f:
         rows = list(csv.DictReader(f))
@@ -91,8 +95,8 @@ def main(cfg: DemoConfig) -> None:
         skills = _last(trainer.run_dir / "skills.csv") if (trainer.run_dir / "skills.csv").exists() else {}
         lines.append(
             f"{name:<10}{row.get('step', '-'):>10}{float(row.get('reward', 'nan')):>10.1f}"
-            f"{skills.get('skills/primitives', '-'):>12}{skills.get('skills/composites', '-'):>12}"
-            f"{skills.get('skills/model_error_vs_no_change', '-'):>26}"
+            f"{_fmt(skills.get('skills/primitives')):>12}{_fmt(skills.get('skills/composites')):>12}"
+            f"{_fmt(skills.get('skills/model_error_vs_no_change')):>26}"
         )
     lines.append(f"{'random':<10}{'-':>10}{random:>10.1f}")
     print("\n".join(lines))

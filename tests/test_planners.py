@@ -398,9 +398,11 @@ def test_planner_drives_dmcontrol_walker_through_a_collector():
 
     issued = []
 
-    def make_env():
+    def make_env():  # seeded: the physics' initial states (and so this check) are the same on every run
+        base = DMControlEnv("walker", "walk")
+        base.set_seed(0)
         return TransformedEnv(
-            DMControlEnv("walker", "walk"),
+            base,
             Compose(
                 CatTensors(["orientations", "height", "velocity"], "observation"),
                 DoubleToFloat(),
