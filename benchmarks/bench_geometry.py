@@ -73,6 +73,8 @@ def bench_pairwise(num: int, n: int, sample: int) -> None:
         eig.angle().square().sum().sqrt()
     naive_per_pair = (time.perf_counter() - start) / sample
     pairs = num * num
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one intra-op thread: the pairs run on one Python thread per core
     start = time.perf_counter()
     pairwise_geodesic_distance(a, b)
     ours = time.perf_counter() - start
@@ -84,6 +86,7 @@ def bench_pairwise(num: int, n: int, sample: int) -> None:
     )
     start = time.perf_counter()
     mean, std = task_distance(a, b)
+    torch.set_num_threads(threads)
     print(
         f"task       Gale-Shapley task distance {num} vs {num} skills, n = {n}: {time.perf_counter() - start:.1f} s "
         f"(distance {float(mean):.2f} +- {float(std):.2f})"

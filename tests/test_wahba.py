@@ -208,3 +208,24 @@ class TestRotationAccumulator:
         other.load_state_dict(acc.state_dict())
         torch.testing.assert_close(other.B, acc.B)
         torch.testing.assert_close(other.count, acc.count)
+
+
+def test_determinant_sign_survives_a_thread_count_change():
+    # torch 2.13.0+cpu: batched det of 224 x 224 matrices goes wrong after set_num_threads(1) then (2); the
+    # solver must still return rotations (det +1) that match the planted ones.
+    g = _gen(9)
+    n = 224
+    r = random_rotation(n, (4,), generator=g, dtype=torch.float64)
+    before = torch.randn(4, 2 * n, n, generator=g, dtype=torch.float64)
+    after = before @ r.mT
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        torch.set_num_threads(1)
+        torch.set_num_threads(2)
+        r_hat = wahba(before, after)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.linalg.matrix_norm(r_hat - r).max() < 1e-8
+    dets = torch.stack([torch.linalg.det(x) for x in r_hat])
+    torch.testing.assert_close(dets, torch.ones(4, dtype=torch.float64))

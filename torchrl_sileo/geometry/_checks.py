@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["check_finite", "check_rotation", "check_square", "rotation_tolerance"]
+__all__ = ["check_finite", "check_rotation", "check_square", "orthogonal_det", "rotation_tolerance"]
 
 
 def check_finite(x: torch.Tensor, name: str) -> None:
@@ -29,6 +29,23 @@ def check_square(x: torch.Tensor, name: str, *, min_size: int = 2) -> int:
     return n
 
 
+def orthogonal_det(q: torch.Tensor) -> torch.Tensor:
+    """Determinants (+-1) of orthogonal matrices, re-done one matrix at a time where the batched one is off.
+
+    torch 2.13.0+cpu's batched ``det`` of 224 x 224 matrices returns garbage (about 1e-54) after
+    ``torch.set_num_threads`` has been changed and set back to 2 threads, while single-matrix ``det`` stays right;
+    an orthogonal matrix's determinant must be +-1, so a batched value off by more than 1e-2 is recomputed.
+    """
+    det = torch.linalg.det(q)
+    off = (det.abs() - 1).abs() > 1e-2
+    if q.ndim > 2 and bool(off.any()):
+        flat, bad = det.reshape(-1).clone(), off.reshape(-1).nonzero().flatten()
+        mats = q.reshape(-1, *q.shape[-2:])
+        flat[bad] = torch.stack([torch.linalg.det(mats[i]) for i in bad.tolist()])
+        det = flat.reshape(det.shape)
+    return det
+
+
 def rotation_tolerance(dtype: torch.dtype) -> float:
     """Largest accepted ``max |R^T R - I|`` for a matrix to count as a rotation: 1e-3 below float64, else 1e-6."""
     return 1e-6 if dtype == torch.float64 else 1e-3
@@ -50,6 +67,6 @@ def check_rotation(r: torch.Tensor, name: str) -> int:
             f"{name} is not a rotation: max |R^T R - I| = {float(err):.3g} > {tol:g} (shape {tuple(r.shape)}); "
             "use project_to_so for the nearest rotation."
         )
-    if r.numel() and bool((torch.linalg.det(r.detach()) < 0).any()):
+    if r.numel() and bool((orthogonal_det(r.detach()) < 0).any()):
         raise ValueError(f"{name} holds a reflection (determinant -1), not a rotation in SO(n).")
     return n

@@ -12,6 +12,7 @@ of 1e-4, where the arccos of the symmetric part's eigenvalues returns 0.
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
@@ -136,8 +137,9 @@ def pairwise_geodesic_distance(
 
     Pairs are processed in chunks of ``chunk_size`` so at most ``chunk_size`` difference and Gram matrices exist
     at once (never ``m * k`` matrices). Each chunk is one batched matmul and one batched symmetric eigenvalue
-    solve; chunks run on ``num_workers`` threads (default ``torch.get_num_threads()``), since LAPACK's batched
-    eigensolver uses one core per matrix. No gradients are tracked.
+    solve. LAPACK's batched eigensolver uses one core per matrix, so with ``torch.set_num_threads(1)`` the chunks
+    run on ``num_workers`` Python threads (default: one per CPU core), about twice as fast on 2 cores; with more
+    intra-op threads they run one after the other. No gradients are tracked.
 
     Examples:
         >>> import torch
@@ -171,7 +173,9 @@ def pairwise_geodesic_distance(
             out[start:stop] = _geodesic_from_difference(a[ia[start:stop]] - b[ib[start:stop]])
 
     starts = range(0, m * k, chunk_size)
-    workers = num_workers or torch.get_num_threads()
+    # Several workers only with one intra-op thread: MKL's threaded LAPACK called from several Python threads at
+    # once reports parameter errors (seen here with 2 workers x 2 torch threads).
+    workers = (num_workers or os.cpu_count() or 1) if torch.get_num_threads() == 1 else 1
     if workers <= 1 or a.device.type != "cpu" or len(starts) == 1:
         for start in starts:
             work(start)

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
-from torchrl_sileo.geometry._checks import check_finite, check_square
+from torchrl_sileo.geometry._checks import check_finite, check_square, orthogonal_det
 from torchrl_sileo.geometry.wahba import solve_wahba
 
 __all__ = ["compose", "invert", "project_to_so", "random_rotation"]
@@ -88,7 +88,7 @@ def random_rotation(
     z = torch.randn(*batch_shape, n, n, generator=generator, dtype=dtype, device=device)
     q, r = torch.linalg.qr(z)
     q = q * torch.diagonal(r, dim1=-2, dim2=-1).sign()[..., None, :]
-    det_sign = torch.linalg.det(q).sign()
+    det_sign = orthogonal_det(q).sign()
     flip = torch.ones(*batch_shape, n, dtype=dtype, device=q.device)
     flip[..., 0] = det_sign
     return q * flip[..., None, :]

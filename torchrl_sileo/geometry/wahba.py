@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from torchrl_sileo.geometry._checks import check_finite, check_square
+from torchrl_sileo.geometry._checks import check_finite, check_square, orthogonal_det
 
 __all__ = ["RotationAccumulator", "solve_wahba", "wahba"]
 
@@ -49,7 +49,7 @@ def solve_wahba(b: torch.Tensor, *, rtol: float | None = None) -> tuple[torch.Te
     check_finite(b, "b")
     u, s, vh = torch.linalg.svd(b)
     r0 = u @ vh
-    sign = torch.linalg.det(r0).sign()
+    sign = orthogonal_det(r0).sign()
     # U diag(1, ..., 1, sign) V^T = U V^T - (1 - sign) u_n v_n^T
     r = r0 - ((1 - sign)[..., None, None] * u[..., :, -1:]) @ vh[..., -1:, :]
     if rtol is None:
