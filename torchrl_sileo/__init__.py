@@ -35,11 +35,20 @@ from torchrl_sileo.skills.clustering import KMedoidsResult, kmedoids
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruner import SkillPruner
 from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, SkillPruningHook, prune_skills
+from torchrl_sileo.transfer import (
+    BasisChange,
+    SkillSet,
+    SkillTransfer,
+    estimate_basis_change,
+    match_skill_sets,
+    substitute_skills,
+)
 from torchrl_sileo.world_model import ImaginedSkillEnv, RotationWorldModel
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "BasisChange",
     "BatchedTdMpc2Planner",
     "DiscreteMPPIPlanner",
     "FactoringResult",
@@ -56,16 +65,20 @@ __all__ = [
     "SkillPruner",
     "SkillPruningHook",
     "SkillReward",
+    "SkillSet",
+    "SkillTransfer",
     "SkillValue",
     "TdMpc2Agent",
     "chordal_distance",
     "compose",
+    "estimate_basis_change",
     "factor_rotation",
     "from_sphere",
     "geodesic_distance",
     "invert",
     "kmedoids",
     "make_tdmpc2_modules",
+    "match_skill_sets",
     "match_skills",
     "pairwise_geodesic_distance",
     "project_to_so",
@@ -73,6 +86,7 @@ __all__ = [
     "random_rotation",
     "rotation_angles",
     "sphere_map",
+    "substitute_skills",
     "task_distance",
     "to_sphere",
     "wahba",

@@ -229,14 +229,33 @@ class RotationWorldModel(TensorDictModuleBase):
     def _denormalize(self, z: torch.Tensor) -> torch.Tensor:
         return z * self.scale + self.loc
 
+    def embed(self, observation: torch.Tensor) -> torch.Tensor:
+        """The points ``p(z)`` on S^d that the rotations act on: normalised, then sphere-mapped.
+
+        Args:
+            observation: ``(..., d)``.
+
+        Returns:
+            ``(..., d + 1)`` unit vectors, in the model's dtype.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_sileo import RotationWorldModel
+            >>> model = RotationWorldModel(3, max_skills=2, normalization="none")
+            >>> model.embed(torch.zeros(2, 3))    # the origin maps to the south pole
+            tensor([[ 0.,  0.,  0., -1.],
+                    [ 0.,  0.,  0., -1.]])
+        """
+        x = observation.to(self.rotations.dtype)
+        return self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
+
     def predict(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """Predicted next observation, shape of ``observation``, for skill indices of its leading shape.
 
         No input checks: :meth:`forward` does them.
         """
         batch_shape = observation.shape[:-1]
-        x = observation.reshape(-1, self.observation_dim).to(self.rotations.dtype)
-        y = self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
+        y = self.embed(observation.reshape(-1, self.observation_dim))
         y_next = self._rotate(y, skill.reshape(-1))
         x_next = self._denormalize(self._sphere.from_sphere(y_next, scale=self.sphere_scale))
         return x_next.reshape(*batch_shape, self.observation_dim).to(observation.dtype)
@@ -410,8 +429,7 @@ class RotationWorldModel(TensorDictModuleBase):
         x_next = after.reshape(-1, self.observation_dim).to(self.rotations.dtype)
         if self.normalization == "running":
             self._update_statistics(torch.cat([x, x_next]))
-        y = self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
-        y_next = self._sphere.to_sphere(self._normalize(x_next), scale=self.sphere_scale)
+        y, y_next = self.embed(x), self.embed(x_next)
         self.accumulator.add(skill, y, y_next, weights)
         self.pending.add_(torch.bincount(skill, minlength=self.max_skills))
         if self.resolve_every is not None:

@@ -109,6 +109,24 @@ class OnlineTrainer:
             self._load(state)
         self.logger = _make_logger(cfg, self.run_dir)
 
+    @classmethod
+    def from_checkpoint(cls, run_dir: str | Path, **overrides) -> OnlineTrainer:
+        """The trainer of a finished or interrupted run, restored from ``<run_dir>/checkpoint``.
+
+        The run's saved config is used, with ``overrides`` (top-level fields, e.g. ``eval_episodes=10``).
+
+        Raises:
+            ValueError: if ``run_dir`` holds no checkpoint.
+        """
+        path = Path(run_dir) / "checkpoint" / "state.pt"
+        if not path.exists():
+            raise ValueError(f"run_dir must hold a checkpoint of the train recipe, found no {path}.")
+        saved = torch.load(path, weights_only=False)["config"]
+        cfg = OmegaConf.merge(
+            OmegaConf.structured(TrainConfig), saved, {**overrides, "run_dir": str(run_dir), "resume": True}
+        )
+        return cls(OmegaConf.to_object(cfg))
+
     # --- loop -----------------------------------------------------------------------------------------------
     def train(self) -> None:
         """Run until ``cfg.steps`` agent steps, evaluating and checkpointing on the way."""
@@ -206,11 +224,8 @@ class OnlineTrainer:
         cfg = self.cfg
         env_step = self.step * cfg.task.action_repeat
         path = self.run_dir / "eval.csv"
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            rollout = self.eval_env.rollout(
-                cfg.task.episode_length, self.agent.planner, break_when_any_done=False, auto_reset=True
-            )
-        returns = rollout["next", "reward"].sum(dim=(1, 2)).cpu().numpy()
+        returns, rollout = evaluate_returns(self.eval_env, self.agent.planner, cfg.task.episode_length)
+        returns = returns.cpu().numpy()
         if cfg.eval_video:  # the first eval episode, uint8 [T, C, H, W]
             video = rollout["pixels"][0].permute(0, 3, 1, 2).contiguous()
             (self.run_dir / "videos").mkdir(exist_ok=True)
@@ -277,6 +292,17 @@ class OnlineTrainer:
             return
         for name, value in metrics.items():
             self.logger.log_scalar(name, value, step=self.step * self.cfg.task.action_repeat)
+
+
+def evaluate_returns(env, policy, episode_length: int) -> tuple[torch.Tensor, TensorDictBase]:
+    """One episode in each env of the batched ``env`` with the deterministic ``policy``.
+
+    Returns:
+        The ``(num_envs,)`` episode returns and the rollout (batch ``(num_envs, episode_length)``).
+    """
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(episode_length, policy, break_when_any_done=False, auto_reset=True)
+    return rollout["next", "reward"].sum(dim=(1, 2)), rollout
 
 
 def _append_csv(path: Path, row: dict[str, float]) -> None:

@@ -1,0 +1,286 @@
+"""Skill transfer between tasks: basis change, matching and substitution of skills (paper, 3.3 and 4.4).
+
+Two agents that learned skills on two tasks (a *reference* task and the *current* one) each hold rotations
+acting on their own embedding of observations on the sphere, ``p_ref(o)`` and ``p_cur(o)``. Section 3.3
+compares them in three steps, each a function here:
+
+1. :func:`estimate_basis_change` approximates one embedding by the other: the rotation ``I`` with
+   ``I p_ref(o) ~ p_cur(o)`` over shared observations (Wahba's problem again). Agents that embed observations
+   the same way (same normalisation and sphere map) get the identity.
+2. :func:`match_skill_sets` expresses the reference rotations in the current basis, ``I R I^T``, matches them to
+   the current ones by Gale–Shapley on the geodesic distance (or the optimal assignment), and reports the task
+   distance as mean ± std of the matched distances (Table 1's "action distance").
+3. :func:`substitute_skills` replaces each matched current skill by its reference partner (the paper's
+   "substituting the actions of the current task with their equivalent in the previous task"): its control
+   (the primitive's action) and/or its dynamics (the accumulated Wahba statistics, conjugated by ``I``, so the
+   rotation becomes ``I R I^T`` and online updates continue from the reference's data; a planted reference
+   rotation without statistics is moved as is). Composites built on a
+   substituted primitive follow.
+
+A skill set is anything with a ``rotations`` :class:`~torchrl_sileo.RotationWorldModel` and a ``library``
+:class:`~torchrl_sileo.SkillLibrary` sharing slots: a :class:`~torchrl_sileo.SileoAgent`, or a
+:class:`SkillSet`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Protocol
+
+import torch
+
+from torchrl_sileo.geometry import match_skills, wahba
+from torchrl_sileo.skills.library import SkillLibrary
+from torchrl_sileo.world_model import RotationWorldModel
+
+__all__ = [
+    "BasisChange",
+    "SkillSet",
+    "SkillTransfer",
+    "estimate_basis_change",
+    "match_skill_sets",
+    "substitute_skills",
+]
+
+_SUBSTITUTE = ("both", "actions", "rotations")
+
+
+class HasSkills(Protocol):
+    """A skill set: rotations and a library whose slots agree (:class:`SkillSet`, ``SileoAgent``)."""
+
+    rotations: RotationWorldModel
+    library: SkillLibrary
+
+
+class SkillSet(NamedTuple):
+    """The rotations and the library of one task's skills, slot ``k`` of one being skill ``k`` of the other."""
+
+    rotations: RotationWorldModel
+    library: SkillLibrary
+
+
+class BasisChange(NamedTuple):
+    """``rotation``: ``I`` in SO(n) with ``I p_ref(o) ~ p_cur(o)``; ``residual``: the mean angle (radians)
+    left between ``I p_ref(o)`` and ``p_cur(o)`` over the observations used (0 for the same embedding)."""
+
+    rotation: torch.Tensor
+    residual: torch.Tensor
+
+
+class SkillTransfer(NamedTuple):
+    """A matching of current skills to reference skills.
+
+    ``pairs[i] = (current skill id, reference skill id)``, sorted by current id; ``distances[i]`` their geodesic
+    distance in the current basis; ``mean`` and ``std`` the task distance (Table 1); ``basis`` the basis change;
+    ``dimension`` the observation dimension d (the rotations are in SO(d + 1)).
+    """
+
+    pairs: torch.Tensor
+    distances: torch.Tensor
+    mean: torch.Tensor
+    std: torch.Tensor
+    basis: BasisChange
+    dimension: int
+
+
+def estimate_basis_change(reference_points: torch.Tensor, current_points: torch.Tensor) -> BasisChange:
+    """The rotation that best maps one embedding of observations onto another (paper, 3.3 and A.4).
+
+    Args:
+        reference_points: ``(N, n)`` unit vectors, the reference agent's embedding ``p_ref(o_i)``.
+        current_points: ``(N, n)`` unit vectors, the current agent's embedding ``p_cur(o_i)`` of the same
+            observations.
+
+    Returns:
+        A :class:`BasisChange`.
+
+    Raises:
+        ValueError: on mismatched shapes, non-finite values, or points that do not determine a unique rotation
+            (fewer than ``n - 1`` in general position).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_sileo.geometry import random_rotation
+        >>> g = torch.Generator().manual_seed(0)
+        >>> basis = random_rotation(5, generator=g, dtype=torch.float64)
+        >>> points = torch.nn.functional.normalize(torch.randn(20, 5, generator=g, dtype=torch.float64), dim=-1)
+        >>> change = estimate_basis_change(points, points @ basis.T)
+        >>> torch.allclose(change.rotation, basis), float(change.residual) < 1e-6
+        (True, True)
+    """
+    for name, points in (("reference_points", reference_points), ("current_points", current_points)):
+        if points.ndim != 2:
+            raise ValueError(f"{name} must have shape (N, n), got {tuple(points.shape)}.")
+    if reference_points.shape != current_points.shape:
+        raise ValueError(
+            f"reference_points and current_points must have the same shape, got "
+            f"{tuple(reference_points.shape)} and {tuple(current_points.shape)}."
+        )
+    num, n = reference_points.shape
+    rotation, unique = wahba(reference_points, current_points, return_unique=True)
+    if not bool(unique):
+        raise ValueError(
+            f"the basis change is not unique: {num} observations in general position are too few for a "
+            f"rotation of S^{n - 1} (at least {n - 1} are needed)."
+        )
+    cosine = ((reference_points @ rotation.mT) * current_points).sum(-1).clamp(-1.0, 1.0)
+    return BasisChange(rotation, torch.arccos(cosine).mean())
+
+
+def _usable_primitives(skills: HasSkills, name: str) -> torch.Tensor:
+    ids = skills.library.primitive_ids()
+    ids = ids[skills.rotations.usable_mask[ids]]
+    if ids.numel() == 0:
+        raise ValueError(
+            f"{name} has no primitive skill with a usable rotation: a primitive needs at least "
+            f"{skills.rotations.observation_dim} transitions in general position for a unique rotation "
+            f"(prune first, or train longer)."
+        )
+    return ids
+
+
+def _same_embedding(a: RotationWorldModel, b: RotationWorldModel) -> bool:
+    return (
+        a.sphere_map_name == b.sphere_map_name
+        and a.sphere_scale == b.sphere_scale
+        and a.normalization == b.normalization
+        and torch.equal(a.loc, b.loc.to(a.loc))
+        and torch.equal(a.scale, b.scale.to(a.scale))
+    )
+
+
+def match_skill_sets(
+    current: HasSkills,
+    reference: HasSkills,
+    observations: torch.Tensor | None = None,
+    *,
+    method: str = "gale_shapley",
+) -> SkillTransfer:
+    """Match the current task's primitive skills to the reference task's, in a common basis.
+
+    Only primitives whose rotation is usable (defined and unique) take part, as in the paper's section 4.4.
+    Every skill of the smaller set is matched; with ``"gale_shapley"`` the current skills propose when the
+    sets have the same size (see :func:`~torchrl_sileo.geometry.match_skills`).
+
+    Args:
+        current: the current task's skill set (an object with ``rotations`` and ``library``).
+        reference: the reference task's skill set.
+        observations: ``(N, d)`` observations embedded by both to estimate the basis change (for instance
+            from both replay buffers). ``None`` is allowed only when the two embed observations the same way;
+            the basis change is then the identity.
+
+    Keyword Args:
+        method: ``"gale_shapley"`` (the paper's) or ``"optimal"``.
+
+    Returns:
+        A :class:`SkillTransfer`.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_sileo import RotationWorldModel, SkillLibrary
+        >>> from torchrl_sileo.geometry import random_rotation
+        >>> def skill_set(rotations):
+        ...     model = RotationWorldModel(3, max_skills=4, normalization="none")
+        ...     library = SkillLibrary(2, max_skills=4)
+        ...     for r in rotations:
+        ...         model.set_rotation(library.add_primitive(torch.randn(2), step=0), r)
+        ...     return SkillSet(model, library)
+        >>> rotations = random_rotation(4, (3,), generator=torch.Generator().manual_seed(0))
+        >>> current, reference = skill_set(rotations), skill_set(rotations[[2, 0, 1]])
+        >>> transfer = match_skill_sets(current, reference)
+        >>> transfer.pairs.tolist(), float(transfer.mean) < 1e-3
+        ([[0, 1], [1, 2], [2, 0]], True)
+    """
+    cur, ref = current.rotations, reference.rotations
+    if cur.sphere_dim != ref.sphere_dim:
+        raise ValueError(
+            f"the two skill sets act on observations of different sizes ({cur.observation_dim} and "
+            f"{ref.observation_dim}); a transfer needs the same observation space."
+        )
+    n = cur.sphere_dim
+    if observations is None:
+        if not _same_embedding(cur, ref):
+            raise ValueError(
+                "observations are needed to estimate the basis change: the two skill sets embed observations "
+                "differently (normalisation or sphere map)."
+            )
+        eye = torch.eye(n, dtype=cur.rotations.dtype, device=cur.rotations.device)
+        basis = BasisChange(eye, torch.zeros((), dtype=eye.dtype, device=eye.device))
+    else:
+        if observations.ndim != 2 or observations.shape[-1] != cur.observation_dim:
+            raise ValueError(
+                f"observations must have shape (N, {cur.observation_dim}), got {tuple(observations.shape)}."
+            )
+        if not bool(torch.isfinite(observations).all()):
+            raise ValueError("observations must be finite, got nan or inf values.")
+        basis = estimate_basis_change(ref.embed(observations).to(cur.rotations), cur.embed(observations))
+    current_ids = _usable_primitives(current, "current")
+    reference_ids = _usable_primitives(reference, "reference")
+    i = basis.rotation
+    moved = i @ ref.rotations[reference_ids].to(i) @ i.mT
+    matching = match_skills(cur.rotations[current_ids], moved, method)
+    pairs = torch.stack([current_ids[matching.pairs[:, 0]], reference_ids[matching.pairs[:, 1]]], dim=1)
+    distances = matching.distances
+    std = distances.std() if distances.numel() > 1 else distances.new_zeros(())
+    return SkillTransfer(pairs, distances, distances.mean(), std, basis, cur.observation_dim)
+
+
+def substitute_skills(
+    current: HasSkills, reference: HasSkills, transfer: SkillTransfer, *, substitute: str = "both"
+) -> None:
+    """Replace each matched current skill by its reference partner, in place.
+
+    Args:
+        current: the current skill set (changed).
+        reference: the reference skill set (read only).
+        transfer: the matching of :func:`match_skill_sets` between these two sets.
+
+    Keyword Args:
+        substitute: ``"both"`` (default: the partner's action and dynamics), ``"actions"`` (the primitive's
+            action only; the current rotation stays) or ``"rotations"`` (the dynamics only: the accumulated
+            statistics ``I B I^T`` and their rotation ``I R I^T``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_sileo import RotationWorldModel, SkillLibrary
+        >>> from torchrl_sileo.geometry import random_rotation
+        >>> def skill_set(rotations, actions):
+        ...     model = RotationWorldModel(3, max_skills=4, normalization="none")
+        ...     library = SkillLibrary(2, max_skills=4)
+        ...     for r, a in zip(rotations, actions):
+        ...         model.set_rotation(library.add_primitive(a, step=0), r)
+        ...     return SkillSet(model, library)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> current = skill_set(random_rotation(4, (2,), generator=g), torch.zeros(2, 2))
+        >>> reference = skill_set(random_rotation(4, (2,), generator=g), torch.ones(2, 2))
+        >>> transfer = match_skill_sets(current, reference)
+        >>> substitute_skills(current, reference, transfer)
+        >>> current.library.primitive_action[:2].tolist()
+        [[1.0, 1.0], [1.0, 1.0]]
+    """
+    if substitute not in _SUBSTITUTE:
+        raise ValueError(f"substitute must be one of {list(_SUBSTITUTE)}, got {substitute!r}.")
+    cur, ref = current.rotations, reference.rotations
+    pairs = transfer.pairs
+    if pairs.ndim != 2 or pairs.shape[-1] != 2 or pairs.numel() == 0:
+        raise ValueError(f"transfer.pairs must have shape (p, 2) with p > 0, got {tuple(pairs.shape)}.")
+    c, r = pairs[:, 0], pairs[:, 1]
+    for name, skills, ids in (("current", current, c), ("reference", reference, r)):
+        if not bool(skills.library.is_primitive[ids].all()):
+            raise ValueError(f"transfer.pairs must name primitive skills of {name}, got {ids.tolist()}.")
+    if substitute in ("both", "actions"):
+        current.library.primitive_action[c] = reference.library.primitive_action[r].to(
+            current.library.primitive_action
+        )
+    if substitute in ("both", "rotations"):
+        i = transfer.basis.rotation.to(cur.accumulator.B)
+        cur.accumulator.B[c] = i @ ref.accumulator.B[r].to(i) @ i.mT
+        cur.accumulator.count[c] = ref.accumulator.count[r].to(cur.accumulator.count)
+        fitted = ref.accumulator.count[r] > 0
+        cur.solve(c[fitted])
+        # planted reference rotations (set_rotation, no statistics) are moved directly
+        planted = (i @ ref.rotations[r[~fitted]].to(i) @ i.mT).to(cur.rotations)
+        for skill, rotation in zip(c[~fitted].tolist(), planted, strict=True):
+            cur.set_rotation(skill, rotation)
+        unique = cur.unique[c]
+        current.library.mark_rotation_unique(c[unique])
+        current.library.mark_rotation_unique(c[~unique], False)
