@@ -10,7 +10,7 @@ defaults:
 seed: 1
 method: gale_shapley
 substitute: both
-eval_episodes: 10
+eval_episodes: 10        # episodes of the uncoupled and coupled evaluations (the train list has its own)
 basis_observations: 4096
 train:
   - agent=sileo
@@ -21,6 +21,7 @@ train:
   - seed_steps=500
   - eval_every=1500
   - eval_at_start=false
+  - eval_episodes=2
   - checkpoint_every=1000
   - num_threads=1
   - task.episode_length=250

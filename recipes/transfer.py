@@ -40,6 +40,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from torchrl_sileo.agents import SileoAgent  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa: E402
 from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
+from torchrl_sileo.envs import make_batched_env  # noqa: E402
 from torchrl_sileo.transfer import match_skill_sets, substitute_skills  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -84,12 +85,11 @@ CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "con
 def trained_agent(task: str, run: str | None, overrides: list[str], out: Path, cfg: TransferConfig):
     """The trainer of a finished SILEO run on ``task``: loaded from ``run``, or trained (or resumed) in ``out``."""
     if run is not None:
-        trainer = OnlineTrainer.from_checkpoint(run, eval_episodes=cfg.eval_episodes, progress=False)
+        trainer = OnlineTrainer.from_checkpoint(run, progress=False)
     else:
         composed = hydra.compose(
             "train",
-            overrides=[f"task={task}", f"seed={cfg.seed}", *overrides, f"eval_episodes={cfg.eval_episodes}",
-                       f"run_dir={out / task}", "resume=true"],
+            overrides=[f"task={task}", f"seed={cfg.seed}", *overrides, f"run_dir={out / task}", "resume=true"],
         )  # fmt: skip
         train_cfg: TrainConfig = OmegaConf.to_object(composed)
         trainer = OnlineTrainer(train_cfg)
@@ -114,11 +114,19 @@ def buffer_observations(trainer: OnlineTrainer, count: int) -> torch.Tensor:
     return observation.reshape(-1, observation.shape[-1])
 
 
-def evaluate(trainer: OnlineTrainer, seed: int) -> torch.Tensor:
-    """Returns of ``eval_episodes`` deterministic episodes, with the env and planner seeds fixed by ``seed``."""
-    trainer.eval_env.set_seed(seed + 10_000)
+def evaluate(trainer: OnlineTrainer, episodes: int, seed: int) -> torch.Tensor:
+    """Returns of ``episodes`` deterministic episodes of the run's task (one batch of envs), with the env and
+    planner seeds fixed by ``seed``."""
+    task = trainer.cfg.task
+    env = make_batched_env(
+        task.name, episodes, parallel=False, action_repeat=task.action_repeat,
+        episode_length=task.episode_length, device=trainer.cfg.device,
+        primer=trainer.agent.planner.make_tensordict_primer(),
+    )  # fmt: skip
+    env.set_seed(seed + 10_000)
     torch.manual_seed(seed)
-    returns, _ = evaluate_returns(trainer.eval_env, trainer.agent.planner, trainer.cfg.task.episode_length)
+    returns, _ = evaluate_returns(env, trainer.agent.planner, task.episode_length)
+    env.close()
     return returns.double()
 
 
@@ -136,9 +144,9 @@ def transfer_row(label: str, pair: PairConfig, cfg: TransferConfig, out: Path) -
         "%s: %d skills matched, action distance %.3f +- %.3f, basis residual %.4f rad", label,
         transfer.pairs.shape[0], transfer.mean, transfer.std, transfer.basis.residual,
     )  # fmt: skip
-    uncoupled = evaluate(current, cfg.seed)
+    uncoupled = evaluate(current, cfg.eval_episodes, cfg.seed)
     substitute_skills(current.agent, reference.agent, transfer, substitute=cfg.substitute)
-    coupled = evaluate(current, cfg.seed)
+    coupled = evaluate(current, cfg.eval_episodes, cfg.seed)
     decrease = float(coupled.mean() - uncoupled.mean())
     return {
         "agent": label,

@@ -219,7 +219,7 @@ def test_transfer_recipe_on_two_tiny_runs_writes_the_table(tmp_path):
     from torchrl_sileo.agents.trainer import OnlineTrainer
 
     current, reference = (
-        OnlineTrainer.from_checkpoint(tmp_path / task, eval_episodes=2, progress=False)
+        OnlineTrainer.from_checkpoint(tmp_path / task, progress=False)
         for task in ("walker-walk", "walker-run")
     )
     torch.manual_seed(1)
@@ -227,9 +227,9 @@ def test_transfer_recipe_on_two_tiny_runs_writes_the_table(tmp_path):
     transfer = match_skill_sets(current.agent, reference.agent, observations)
     assert float(transfer.mean) == pytest.approx(mean, rel=1e-5)
     assert float(transfer.std) == pytest.approx(std, rel=1e-5, abs=1e-7)
-    uncoupled = recipe.evaluate(current, 1)
+    uncoupled = recipe.evaluate(current, 2, 1)
     substitute_skills(current.agent, reference.agent, transfer)
-    coupled = recipe.evaluate(current, 1)
+    coupled = recipe.evaluate(current, 2, 1)
     assert float(uncoupled.mean()) == pytest.approx(float(row["uncoupled_return"]), rel=1e-6)
     assert float(coupled.mean()) == pytest.approx(float(row["coupled_return"]), rel=1e-6)
     assert float(row["reward_decrease"]) == pytest.approx(float(coupled.mean() - uncoupled.mean()), rel=1e-6)
