@@ -9,7 +9,10 @@ For each pair of ``configs/transfer.yaml`` (a current task and a reference task)
    agent's primitive skills to the reference agent's by Gale–Shapley on the geodesic distance (or the optimal
    assignment) and take the task distance, mean ± std of the matched distances;
 3. evaluate the current agent as trained ("uncoupled"), substitute the matched reference skills into it
-   ("coupled") and evaluate it again on the same episodes (same env and planner seeds);
+   ("coupled") and evaluate it again on the same episodes (same env and planner seeds); with
+   ``continue_steps > 0`` both go on training first, as copies of the current run in ``<output>/<pair>/
+   uncoupled`` and ``.../coupled`` (the same checkpoint and random state), and are evaluated after it: the
+   impact of the coupling on training;
 4. print the table in the paper's format, Agent | Action distance | dimension | Reward decrease, and write it
    as ``table.md`` and ``table.csv`` (with the returns, the basis-change residual and the budgets).
 
@@ -24,6 +27,7 @@ import csv
 import logging
 import math
 import os
+import shutil
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +53,7 @@ COLUMNS = [
     "agent", "current_task", "reference_task", "action_distance_mean", "action_distance_std", "matched",
     "dimension", "reward_decrease", "reward_decrease_pct", "uncoupled_return", "uncoupled_std",
     "coupled_return", "coupled_std", "episodes", "basis_residual", "method", "substitute", "current_steps",
-    "reference_steps",
+    "continue_steps", "reference_steps",
 ]  # fmt: skip
 
 
@@ -73,6 +77,9 @@ class TransferConfig:
     substitute: str = "both"  # both | actions | rotations (see torchrl_sileo.transfer.substitute_skills)
     eval_episodes: int = 10  # episodes of each evaluation, uncoupled and coupled
     basis_observations: int = 4096  # observations (half from each buffer) for the basis change
+    continue_steps: int = (
+        0  # > 0: train copies of the current run, coupled and not, this many more agent steps
+    )
     train: list[str] = field(default_factory=list)  # train overrides of the runs trained here
     pairs: dict[str, PairConfig] = field(default_factory=dict)  # {agent label: pair}
 
@@ -114,6 +121,13 @@ def buffer_observations(trainer: OnlineTrainer, count: int) -> torch.Tensor:
     return observation.reshape(-1, observation.shape[-1])
 
 
+def continued(trainer: OnlineTrainer, run_dir: Path, steps: int) -> OnlineTrainer:
+    """A copy of the run in ``run_dir`` (its checkpoint), set to train ``steps`` more agent steps."""
+    shutil.rmtree(run_dir, ignore_errors=True)
+    shutil.copytree(trainer.ckpt_dir, run_dir / "checkpoint")
+    return OnlineTrainer.from_checkpoint(run_dir, steps=trainer.step + steps, progress=False)
+
+
 def evaluate(trainer: OnlineTrainer, episodes: int, seed: int) -> torch.Tensor:
     """Returns of ``episodes`` deterministic episodes of the run's task (one batch of envs), with the env and
     planner seeds fixed by ``seed``."""
@@ -144,9 +158,19 @@ def transfer_row(label: str, pair: PairConfig, cfg: TransferConfig, out: Path) -
         "%s: %d skills matched, action distance %.3f +- %.3f, basis residual %.4f rad", label,
         transfer.pairs.shape[0], transfer.mean, transfer.std, transfer.basis.residual,
     )  # fmt: skip
-    uncoupled = evaluate(current, cfg.eval_episodes, cfg.seed)
-    substitute_skills(current.agent, reference.agent, transfer, substitute=cfg.substitute)
-    coupled = evaluate(current, cfg.eval_episodes, cfg.seed)
+    if cfg.continue_steps:
+        # one after the other: each copy restores the checkpoint's random state when it is built
+        baseline = continued(current, out / label / "uncoupled", cfg.continue_steps)
+        baseline.train()
+        uncoupled = evaluate(baseline, cfg.eval_episodes, cfg.seed)
+        coupled_run = continued(current, out / label / "coupled", cfg.continue_steps)
+        substitute_skills(coupled_run.agent, reference.agent, transfer, substitute=cfg.substitute)
+        coupled_run.train()
+    else:
+        uncoupled = evaluate(current, cfg.eval_episodes, cfg.seed)
+        substitute_skills(current.agent, reference.agent, transfer, substitute=cfg.substitute)
+        coupled_run = current
+    coupled = evaluate(coupled_run, cfg.eval_episodes, cfg.seed)
     decrease = float(coupled.mean() - uncoupled.mean())
     return {
         "agent": label,
@@ -169,6 +193,7 @@ def transfer_row(label: str, pair: PairConfig, cfg: TransferConfig, out: Path) -
         "method": cfg.method,
         "substitute": cfg.substitute,
         "current_steps": current.step,
+        "continue_steps": cfg.continue_steps,
         "reference_steps": reference.step,
     }
 
@@ -194,6 +219,8 @@ def main(cfg: TransferConfig) -> None:
             raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}.")
     if not cfg.pairs:
         raise ValueError("pairs must name at least one (current, reference) task pair.")
+    if cfg.continue_steps < 0:
+        raise ValueError(f"continue_steps must be >= 0, got {cfg.continue_steps}.")
     if cfg.eval_episodes < 2:
         raise ValueError(f"eval_episodes must be >= 2 (a spread is reported), got {cfg.eval_episodes}.")
     out = Path(HydraConfig.get().runtime.output_dir)

@@ -228,6 +228,7 @@ def test_transfer_recipe_on_two_tiny_runs_writes_the_table(tmp_path):
     assert float(transfer.mean) == pytest.approx(mean, rel=1e-5)
     assert float(transfer.std) == pytest.approx(std, rel=1e-5, abs=1e-7)
     uncoupled = recipe.evaluate(current, 2, 1)
+    current_before = current.agent.library.primitive_action.clone()
     substitute_skills(current.agent, reference.agent, transfer)
     coupled = recipe.evaluate(current, 2, 1)
     assert float(uncoupled.mean()) == pytest.approx(float(row["uncoupled_return"]), rel=1e-6)
@@ -235,6 +236,28 @@ def test_transfer_recipe_on_two_tiny_runs_writes_the_table(tmp_path):
     assert float(row["reward_decrease"]) == pytest.approx(float(coupled.mean() - uncoupled.mean()), rel=1e-6)
     c, r = transfer.pairs[:, 0], transfer.pairs[:, 1]
     assert torch.equal(current.agent.library.primitive_action[c], reference.agent.library.primitive_action[r])
+
+    # given runs, and training on after the coupling: the same distance, two continued copies
+    runs = [f"pairs.walker.current_run={tmp_path / 'walker-walk'}",
+            f"pairs.walker.reference_run={tmp_path / 'walker-run'}"]  # fmt: skip
+    again = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "transfer.py"), f"hydra.run.dir={tmp_path / 'again'}",
+         "eval_episodes=2", "basis_observations=512", "continue_steps=16", *runs],
+        capture_output=True, text=True, timeout=400, env=env,
+    )  # fmt: skip
+    assert again.returncode == 0, again.stderr[-3000:]
+    with (tmp_path / "again" / "table.csv").open() as f:
+        (row2,) = list(csv.DictReader(f))
+    assert float(row2["action_distance_mean"]) == pytest.approx(mean, rel=1e-5)
+    assert (row2["current_steps"], row2["continue_steps"]) == ("160", "16")
+    states = {
+        name: torch.load(tmp_path / "again" / "walker" / name / "checkpoint" / "state.pt", weights_only=False)
+        for name in ("uncoupled", "coupled")
+    }
+    assert states["uncoupled"]["step"] == states["coupled"]["step"] == 176
+    actions = {name: state["agent"]["library"]["primitive_action"] for name, state in states.items()}
+    assert torch.equal(actions["uncoupled"][c], current_before[c])
+    assert not torch.equal(actions["coupled"][c], actions["uncoupled"][c])
 
 
 def test_from_checkpoint_names_a_missing_checkpoint(tmp_path):
