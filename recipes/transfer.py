@@ -7,7 +7,8 @@ For each pair of ``configs/transfer.yaml`` (a current task and a reference task)
    already holds the budget);
 2. estimate the basis change between their embeddings of observations (both replay buffers), match the current
    agent's primitive skills to the reference agent's by Gale–Shapley on the geodesic distance (or the optimal
-   assignment) and take the task distance, mean ± std of the matched distances;
+   assignment) and take the task distance, mean ± std of the matched distances (and, as a chance level, that
+   of two sets of Haar-random rotations of the same sizes);
 3. evaluate the current agent as trained ("uncoupled"), substitute the matched reference skills into it
    ("coupled") and evaluate it again on the same episodes (same env and planner seeds); with
    ``continue_steps > 0`` both go on training first, as copies of the current run in ``<output>/<pair>/
@@ -45,15 +46,16 @@ from torchrl_sileo.agents import SileoAgent  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa: E402
 from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
+from torchrl_sileo.geometry import random_rotation, task_distance  # noqa: E402
 from torchrl_sileo.transfer import match_skill_sets, substitute_skills  # noqa: E402
 
 log = logging.getLogger(__name__)
 
 COLUMNS = [
     "agent", "current_task", "reference_task", "action_distance_mean", "action_distance_std", "matched",
-    "dimension", "reward_decrease", "reward_decrease_pct", "uncoupled_return", "uncoupled_std",
-    "coupled_return", "coupled_std", "episodes", "basis_residual", "method", "substitute", "current_steps",
-    "continue_steps", "reference_steps",
+    "dimension", "chance_distance_mean", "chance_distance_std", "reward_decrease", "reward_decrease_pct",
+    "uncoupled_return", "uncoupled_std", "coupled_return", "coupled_std", "episodes", "basis_residual", "method",
+    "substitute", "current_steps", "continue_steps", "reference_steps",
 ]  # fmt: skip
 
 
@@ -121,6 +123,18 @@ def buffer_observations(trainer: OnlineTrainer, count: int) -> torch.Tensor:
     return observation.reshape(-1, observation.shape[-1])
 
 
+def chance_distance(
+    current: OnlineTrainer, reference: OnlineTrainer, cfg: TransferConfig
+) -> tuple[float, float]:
+    """The task distance between two sets of Haar-random rotations of the same sizes: the chance level."""
+    sizes = [int(t.agent.library.is_primitive.sum()) for t in (current, reference)]
+    g = torch.Generator().manual_seed(cfg.seed)
+    n = current.agent.rotations.sphere_dim
+    a, b = (random_rotation(n, (k,), generator=g, dtype=torch.float64) for k in sizes)
+    mean, std = task_distance(a, b, cfg.method)
+    return float(mean), float(std)
+
+
 def continued(trainer: OnlineTrainer, run_dir: Path, steps: int) -> OnlineTrainer:
     """A copy of the run in ``run_dir`` (its checkpoint), set to train ``steps`` more agent steps."""
     shutil.rmtree(run_dir, ignore_errors=True)
@@ -154,9 +168,10 @@ def transfer_row(label: str, pair: PairConfig, cfg: TransferConfig, out: Path) -
         [buffer_observations(t, cfg.basis_observations // 2) for t in (current, reference)]
     )
     transfer = match_skill_sets(current.agent, reference.agent, observations, method=cfg.method)
+    chance, chance_std = chance_distance(current, reference, cfg)
     log.info(
-        "%s: %d skills matched, action distance %.3f +- %.3f, basis residual %.4f rad", label,
-        transfer.pairs.shape[0], transfer.mean, transfer.std, transfer.basis.residual,
+        "%s: %d skills matched, action distance %.3f +- %.3f (random rotations: %.3f), basis residual %.4f rad",
+        label, transfer.pairs.shape[0], transfer.mean, transfer.std, chance, transfer.basis.residual,
     )  # fmt: skip
     if cfg.continue_steps:
         # one after the other: each copy restores the checkpoint's random state when it is built
@@ -180,6 +195,8 @@ def transfer_row(label: str, pair: PairConfig, cfg: TransferConfig, out: Path) -
         "action_distance_std": float(transfer.std),
         "matched": transfer.pairs.shape[0],
         "dimension": transfer.dimension,
+        "chance_distance_mean": chance,
+        "chance_distance_std": chance_std,
         "reward_decrease": decrease,
         "reward_decrease_pct": 100.0 * decrease / abs(float(uncoupled.mean()))
         if uncoupled.mean()

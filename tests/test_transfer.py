@@ -15,7 +15,13 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_sileo import RotationWorldModel, SkillLibrary
-from torchrl_sileo.geometry import from_sphere, geodesic_distance, pairwise_geodesic_distance, random_rotation
+from torchrl_sileo.geometry import (
+    from_sphere,
+    geodesic_distance,
+    match_skills,
+    pairwise_geodesic_distance,
+    random_rotation,
+)
 from torchrl_sileo.transfer import SkillSet, estimate_basis_change, match_skill_sets, substitute_skills
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -227,6 +233,13 @@ def test_transfer_recipe_on_two_tiny_runs_writes_the_table(tmp_path):
     transfer = match_skill_sets(current.agent, reference.agent, observations)
     assert float(transfer.mean) == pytest.approx(mean, rel=1e-5)
     assert float(transfer.std) == pytest.approx(std, rel=1e-5, abs=1e-7)
+    chance = recipe.chance_distance(current, reference, recipe.TransferConfig())
+    assert chance == pytest.approx((float(row["chance_distance_mean"]), float(row["chance_distance_std"])))
+    sizes = [int(t.agent.library.is_primitive.sum()) for t in (current, reference)]
+    g = torch.Generator().manual_seed(1)
+    haar = [random_rotation(25, (k,), generator=g, dtype=torch.float64) for k in sizes]
+    assert chance[0] == pytest.approx(float(match_skills(*haar).distances.mean()))
+    assert chance[0] > mean  # the learned skills of two walker tasks are closer than chance
     uncoupled = recipe.evaluate(current, 2, 1)
     current_before = current.agent.library.primitive_action.clone()
     substitute_skills(current.agent, reference.agent, transfer)
