@@ -32,6 +32,7 @@ import shutil
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import hydra
 import torch
@@ -83,7 +84,8 @@ class TransferConfig:
         0  # > 0: train copies of the current run, coupled and not, this many more agent steps
     )
     train: list[str] = field(default_factory=list)  # train overrides of the runs trained here
-    pairs: dict[str, PairConfig] = field(default_factory=dict)  # {agent label: pair}
+    # {agent label: PairConfig fields}; typed Any so that `+pairs.NAME={...}` can add a pair from the command line
+    pairs: dict[str, Any] = field(default_factory=dict)
 
 
 register_configs()
@@ -241,7 +243,11 @@ def main(cfg: TransferConfig) -> None:
     if cfg.eval_episodes < 2:
         raise ValueError(f"eval_episodes must be >= 2 (a spread is reported), got {cfg.eval_episodes}.")
     out = Path(HydraConfig.get().runtime.output_dir)
-    rows = [transfer_row(label, pair, cfg, out) for label, pair in cfg.pairs.items()]
+    pairs = {
+        label: OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PairConfig), pair))
+        for label, pair in cfg.pairs.items()
+    }
+    rows = [transfer_row(label, pair, cfg, out) for label, pair in pairs.items()]
     table = markdown_table(rows)
     print(table)
     (out / "table.md").write_text(table + "\n")
