@@ -13,6 +13,9 @@ defaults:
 hydra:
   run:
     dir: outputs/${task.name}/${agent.name}-${model.size}/seed${seed}
+  # A sweep's runs: <task>/<agent>-<size>/<setting>/seed<seed>, where <setting> is key=value of the swept knobs
+  # (torchrl_sileo/config.py::sweep_setting_dirname), so settings never share a folder; with only seeds swept:
+  # <task>/<agent>-<size>/seed<seed>.
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${task.name}/${agent.name}-${model.size}/seed${seed}
+    subdir: ${task.name}/${agent.name}-${model.size}/${sweep_setting:${hydra.sweep.dir},${hydra.overrides.task},${hydra.sweeper.params}}/seed${seed}

@@ -5,15 +5,18 @@ Config groups live in ``configs/`` (task, agent, model, logger, budget, hydra/la
 
     python recipes/train.py task=walker-walk model=1M budget=demo            # CPU demo, minutes
     python recipes/train.py -m task=dog-run seed=1,2,3 hydra/launcher=joblib  # sweep
+    python recipes/train.py -m +sweep=pruning hydra/launcher=submitit_slurm  # seeds x the pruning knobs
     python recipes/train.py task=walker-walk resume=true                      # continue a killed run
 """
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 os.environ.setdefault("WANDB_MODE", "offline")
@@ -28,9 +31,15 @@ CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "con
 
 @hydra.main(config_path=CONFIG_DIR, config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> float:
-    """Compose, validate and run; returns the last evaluation return (for sweepers)."""
+    """Compose, validate and run; returns the last evaluation return (for sweepers).
+
+    The runs of one multirun share a wandb group, the sweep dir's name, unless ``logger.group`` is set.
+    """
+    hydra_cfg = HydraConfig.get()
     if cfg.run_dir == ".":
-        cfg.run_dir = HydraConfig.get().runtime.output_dir
+        cfg.run_dir = hydra_cfg.runtime.output_dir
+    if cfg.logger.group is None and hydra_cfg.mode == RunMode.MULTIRUN:
+        cfg.logger.group = Path(hydra_cfg.sweep.dir).name
     train_cfg: TrainConfig = OmegaConf.to_object(cfg)
     trainer = OnlineTrainer(train_cfg)
     trainer.train()

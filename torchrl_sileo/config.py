@@ -8,11 +8,14 @@ the place in the official TD-MPC2 code it comes from (``tdmpc2/config.yaml``, ``
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, OmegaConf
 
 DMC_TASKS = {
     "walker-walk": ("walker", "walk"),
@@ -118,6 +121,7 @@ class LoggerConfig:
     backend: str = "wandb"  # wandb | csv | none
     project: str | None = None  # wandb project; None keeps wandb offline (config.yaml wandb_project)
     entity: str | None = None  # wandb entity (config.yaml wandb_entity)
+    group: str | None = None  # wandb group; None: in a hydra multirun, the sweep dir's name (one per sweep)
     log_every: int = 1000  # agent steps between training-metric logs
 
 
@@ -175,6 +179,9 @@ def validate(cfg: TrainConfig) -> None:
     check("model.num_q", cfg.model.num_q, cfg.model.num_q >= 2, ">= 2")
     check("logger.backend", cfg.logger.backend, cfg.logger.backend in ("wandb", "csv", "none"),
           "one of 'wandb', 'csv', 'none'")  # fmt: skip
+    group = cfg.logger.group
+    check("logger.group", group, group is None or (isinstance(group, str) and 0 < len(group) <= 128),
+          "null or a string of 1 to 128 characters (wandb's limit)")  # fmt: skip
     check("task.episode_length", cfg.task.episode_length, cfg.task.episode_length > cfg.agent.horizon,
           f"> agent.horizon ({cfg.agent.horizon})")  # fmt: skip
     if cfg.agent.name.startswith("sileo"):
@@ -213,6 +220,64 @@ def seed_steps(cfg: TrainConfig) -> int:
     return cfg.seed_steps if cfg.seed_steps is not None else max(1000, 5 * cfg.task.episode_length)
 
 
+# Overrides left out of a sweep run's folder name: in the path already (seed, task, agent, model size) or
+# without effect on what a run computes.
+SWEEP_DIR_EXCLUDED = frozenset({
+    "seed", "task", "task.name", "agent", "agent.name", "model", "model.size", "sweep", "logger", "logger.backend",
+    "logger.project", "logger.entity", "logger.group", "logger.log_every", "progress", "run_dir", "resume",
+    "device", "num_threads",
+})  # fmt: skip
+_MAX_DIRNAME = 200  # a file name holds at most 255 bytes
+
+
+def sweep_setting_dirname(sweep_dir: str, overrides: Sequence[str], params: dict | None = None) -> str:
+    """The folder name of a sweep run's setting: its overrides of the swept keys, seed and
+    :data:`SWEEP_DIR_EXCLUDED` left out (``"."`` when nothing but those is swept).
+
+    The swept keys are those of ``hydra.sweeper.params`` and the sweep overrides (``key=a,b``) of the
+    multirun's command line, read from ``<sweep_dir>/multirun.yaml`` (hydra's sweepers write it before the first
+    job); without that file, every override but the excluded ones counts. Keys are sorted, ``key=value`` joined
+    by commas, as ``hydra.job.override_dirname``; a name longer than 200 characters is cut and ends with a hash
+    of the whole, so two settings never share a folder. Registered as the ``sweep_setting`` resolver of
+    ``configs/train.yaml``'s ``hydra.sweep.subdir``.
+
+    Args:
+        sweep_dir: ``hydra.sweep.dir``.
+        overrides: the job's overrides (``hydra.overrides.task``), one value per key.
+        params: ``hydra.sweeper.params``.
+
+    Examples:
+        >>> import tempfile
+        >>> from omegaconf import OmegaConf
+        >>> sweep = tempfile.mkdtemp()
+        >>> OmegaConf.save({"hydra": {"overrides": {"task": ["seed=1,2", "budget=tiny"]}}}, f"{sweep}/multirun.yaml")
+        >>> sweep_setting_dirname(sweep, ["seed=2", "agent.skills.deviation=3.0", "budget=tiny"],
+        ...                       {"agent.skills.deviation": "1.0,3.0"})
+        'agent.skills.deviation=3.0'
+        >>> sweep_setting_dirname(sweep, ["seed=2", "budget=tiny"])
+        '.'
+        >>> sweep_setting_dirname("/no/multirun.yaml", ["seed=2", "budget=tiny"])
+        'budget=tiny'
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    master = Path(sweep_dir) / "multirun.yaml"
+    swept = None  # unknown: every override counts
+    if master.exists():
+        command_line = parser.parse_overrides(list(OmegaConf.load(master).hydra.overrides.task))
+        swept = set(params or {}) | {o.key_or_group for o in command_line if o.is_sweep_override()}
+    items = []
+    for override in parser.parse_overrides(list(overrides)):
+        key = override.key_or_group
+        if key not in SWEEP_DIR_EXCLUDED and (swept is None or key in swept):
+            items.append(f"{key}={override.get_value_element_as_str()}".replace("/", "_"))
+    name = ",".join(sorted(items)) or "."
+    if len(name) > _MAX_DIRNAME:
+        name = f"{name[: _MAX_DIRNAME - 13]}-{hashlib.sha1(name.encode()).hexdigest()[:12]}"
+    return name
+
+
 def register_configs() -> None:
     """Register the schemas; the yaml files in ``configs/`` extend them (``defaults: [<group>_schema]``).
 
@@ -226,6 +291,7 @@ def register_configs() -> None:
 
     Plugins.instance()  # the one-time plugin scan registers the launchers' nodes
 
+    OmegaConf.register_new_resolver("sweep_setting", sweep_setting_dirname, replace=True)
     cs = ConfigStore.instance()
     for name in ("wandb", "csv", "none"):
         cs.repo.get("logger", {}).pop(f"{name}.yaml", None)

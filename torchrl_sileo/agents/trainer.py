@@ -303,7 +303,7 @@ def _make_logger(cfg: TrainConfig, run_dir: Path):
 
         logger = WandbLogger(
             name, offline=cfg.logger.project is None, save_dir=str(run_dir), project=cfg.logger.project,
-            entity=cfg.logger.entity,
+            entity=cfg.logger.entity, group=cfg.logger.group,
         )  # fmt: skip
     logger.log_hparams(OmegaConf.to_container(OmegaConf.structured(cfg)))
     return logger
