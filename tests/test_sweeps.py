@@ -14,6 +14,7 @@ from wandb.proto import wandb_internal_pb2
 from tests.test_train_recipe import ENV, TRAIN, _compose, _rows
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.config import sweep_setting_dirname
+from torchrl_sileo.plotting import summarize_sweep
 
 # A SILEO run that prunes, at the size of tests/test_sileo_agent.py's runs.
 TINY_SILEO = ["budget=tiny", "progress=false", "steps=48", "seed_steps=16", "task.episode_length=12",
@@ -70,6 +71,13 @@ def test_two_point_pruning_sweep_with_the_local_launcher(tmp_path):
         assert int(row["agent_step"]) == 48
         assert float(_rows(run / "skills.csv")[-1]["skills/primitives"]) >= 1  # it pruned
         assert _wandb_run_group(run) == "pruning-test"  # the sweep dir's name
+    summary = summarize_sweep(sweep, skills=True)  # recipes/plot.py sweep
+    assert [(r["agent.skills.deviation"], r["seeds"]) for r in summary.rows] == [("1.0", 1), ("3.0", 1)]
+    assert [r["reward_mean"] for r in summary.rows] == [
+        float(_rows(run / "eval.csv")[-1]["reward"]) for run in runs
+    ]
+    ends = [_rows(run / "skills.csv")[-1] for run in runs]
+    assert [r["composites_mean"] for r in summary.rows] == [float(e["skills/composites"]) for e in ends]
 
 
 def test_an_explicit_group_reaches_wandb(tmp_path):

@@ -13,10 +13,14 @@ import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDict
 from torch import nn
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["SkillLibrary"]
 
@@ -341,47 +345,75 @@ class SkillLibrary(nn.Module):
         return text
 
     def draw(self, path: str | Path, *, title: str | None = None) -> Path:
-        """Draws the skill graph to a PNG: primitives on top, composites under their root primitive (the first
-        primitive they execute) one row per extra step, nodes sized by occurrences, parent links solid and
-        continuation links dashed."""
+        """Draws the skill graph of the active skills to the PNG ``path`` (see :meth:`draw_graph`)."""
+        path = Path(path)
+        self.draw_graph(self.skill_graph(), path, title=title)
+        return path
+
+    @staticmethod
+    def draw_graph(graph: dict, path: str | Path | None = None, *, title: str | None = None) -> Figure:
+        """Draws a :meth:`skill_graph` (or its JSON, loaded): primitives on top, composites under their root
+        primitive (the first primitive they execute) one row per extra step, nodes sized by occurrences, parent
+        links solid and continuation links dashed. Returns the figure, also written to the PNG ``path`` if given.
+
+        Examples:
+            >>> import json, torch
+            >>> lib = SkillLibrary(2, max_skills=8, max_length=4)
+            >>> a = lib.add_primitive(torch.tensor([1.0, 0.0]), step=0)
+            >>> b = lib.add_primitive(torch.tensor([0.0, 1.0]), step=0)
+            >>> c = lib.add_composite(a, b, step=10)
+            >>> fig = SkillLibrary.draw_graph(json.loads(lib.to_json()))
+            >>> len(fig.axes[0].lines)  # c's parent and continuation links
+            2
+        """
         from matplotlib.figure import Figure
 
-        graph = self.skill_graph()
-        if not graph["nodes"]:
+        nodes, edges = graph.get("nodes"), graph.get("edges")
+        if not isinstance(nodes, list) or not isinstance(edges, list):
+            raise ValueError(f"graph must hold lists 'nodes' and 'edges', got keys {sorted(graph)}.")
+        if not nodes:
             raise ValueError("the library has no active skill to draw.")
-        roots = sorted({node["sequence"][0] for node in graph["nodes"]})
+        keys = {"id", "kind", "length", "sequence", "occurrences"}
+        for node in nodes:
+            if not isinstance(node, dict) or not keys <= set(node):
+                raise ValueError(f"graph nodes must have the keys {sorted(keys)}, got {node!r}.")
+        ids = {node["id"] for node in nodes}
+        for edge in edges:
+            if not isinstance(edge, dict) or edge.get("source") not in ids or edge.get("target") not in ids:
+                raise ValueError(f"graph edges must link two of its nodes' ids, got {edge!r}.")
+        roots = sorted({node["sequence"][0] for node in nodes})
         column = {r: j for j, r in enumerate(roots)}
         per_cell: dict[tuple[int, int], list[int]] = {}
-        for node in graph["nodes"]:
+        for node in nodes:
             per_cell.setdefault((node["sequence"][0], node["length"]), []).append(node["id"])
         pos = {}
         for (root, length), members in per_cell.items():
             for j, i in enumerate(members):
                 offset = (j - (len(members) - 1) / 2) / max(len(members), 1) * 0.8
                 pos[i] = (column[root] + offset, -(length - 1))
-        occ = torch.tensor([node["occurrences"] for node in graph["nodes"]])
+        occ = torch.tensor([node["occurrences"] for node in nodes])
         sizes = 30 + 400 * occ / occ.max().clamp(min=1e-12)
-        fig = Figure(figsize=(max(6, 0.8 * len(roots)), 4 + 0.6 * max(n["length"] for n in graph["nodes"])))
+        fig = Figure(figsize=(max(6, 0.8 * len(roots)), 4 + 0.6 * max(n["length"] for n in nodes)))
         ax = fig.add_subplot()
-        for edge in graph["edges"]:
+        for edge in edges:
             (x0, y0), (x1, y1) = pos[edge["source"]], pos[edge["target"]]
             style = "-" if edge["kind"] == "parent" else "--"
             ax.plot([x0, x1], [y0, y1], style, color="0.6", lw=0.8, zorder=1)
-        xs = [pos[n["id"]][0] for n in graph["nodes"]]
-        ys = [pos[n["id"]][1] for n in graph["nodes"]]
-        colours = ["tab:blue" if n["kind"] == "primitive" else "tab:orange" for n in graph["nodes"]]
+        xs = [pos[n["id"]][0] for n in nodes]
+        ys = [pos[n["id"]][1] for n in nodes]
+        colours = ["tab:blue" if n["kind"] == "primitive" else "tab:orange" for n in nodes]
         ax.scatter(xs, ys, s=sizes.tolist(), c=colours, zorder=2, edgecolors="k", linewidths=0.5)
-        for n, x, y in zip(graph["nodes"], xs, ys, strict=True):
+        for n, x, y in zip(nodes, xs, ys, strict=True):
             ax.annotate(str(n["id"]), (x, y), fontsize=6, ha="center", va="center", zorder=3)
         ax.set_xticks(range(len(roots)), [str(r) for r in roots], fontsize=7)
-        longest = max(n["length"] for n in graph["nodes"])
+        longest = max(n["length"] for n in nodes)
         ax.set_yticks([-(k - 1) for k in range(1, longest + 1)], [str(k) for k in range(1, longest + 1)])
         ax.set_xlabel("root primitive")
         ax.set_ylabel("length (primitive steps)")
-        ax.set_title(title or f"skill graph: {len(graph['nodes'])} skills")
-        path = Path(path)
-        fig.savefig(path, dpi=120, bbox_inches="tight")
-        return path
+        ax.set_title(title or f"skill graph: {len(nodes)} skills")
+        if path is not None:
+            fig.savefig(Path(path), dpi=120, bbox_inches="tight")
+        return fig
 
     def extra_repr(self) -> str:
         return f"action_dim={self.action_dim}, max_skills={self.max_skills}, max_length={self.max_length}"
