@@ -238,7 +238,7 @@ def sweep_setting_dirname(sweep_dir: str, overrides: Sequence[str], params: dict
     multirun's command line, read from ``<sweep_dir>/multirun.yaml`` (hydra's sweepers write it before the first
     job); without that file, every override but the excluded ones counts. Keys are sorted, ``key=value`` joined
     by commas, as ``hydra.job.override_dirname``; a name longer than 200 characters is cut and ends with a hash
-    of the whole, so two settings never share a folder. Registered as the ``sweep_setting`` resolver of
+    of the whole, so two settings never share a folder. The ``sweep_setting`` resolver of
     ``configs/train.yaml``'s ``hydra.sweep.subdir``.
 
     Args:
@@ -278,6 +278,11 @@ def sweep_setting_dirname(sweep_dir: str, overrides: Sequence[str], params: dict
     return name
 
 
+# At import, not in register_configs: a launcher's job process (submitit, joblib) unpickles the task function,
+# which imports this module, and resolves hydra.sweep.subdir there without running the recipe's module code.
+OmegaConf.register_new_resolver("sweep_setting", sweep_setting_dirname, replace=True)
+
+
 def register_configs() -> None:
     """Register the schemas; the yaml files in ``configs/`` extend them (``defaults: [<group>_schema]``).
 
@@ -291,7 +296,6 @@ def register_configs() -> None:
 
     Plugins.instance()  # the one-time plugin scan registers the launchers' nodes
 
-    OmegaConf.register_new_resolver("sweep_setting", sweep_setting_dirname, replace=True)
     cs = ConfigStore.instance()
     for name in ("wandb", "csv", "none"):
         cs.repo.get("logger", {}).pop(f"{name}.yaml", None)
