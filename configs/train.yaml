@@ -18,4 +18,4 @@ hydra:
   # <task>/<agent>-<size>/seed<seed>.
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${task.name}/${agent.name}-${model.size}/${sweep_setting:${hydra.sweep.dir},${hydra.overrides.task},${hydra.sweeper.params}}/seed${seed}
+    subdir: ${task.name}/${agent.name}-${model.size}/${sweep_setting:${hydra.sweep.dir},${hydra.overrides.task},${oc.select:hydra.sweeper.params,null}}/seed${seed}

@@ -235,8 +235,8 @@ def sweep_setting_dirname(sweep_dir: str, overrides: Sequence[str], params: dict
     :data:`SWEEP_DIR_EXCLUDED` left out (``"."`` when nothing but those is swept).
 
     The swept keys are those of ``hydra.sweeper.params`` and the sweep overrides (``key=a,b``) of the
-    multirun's command line, read from ``<sweep_dir>/multirun.yaml`` (hydra's sweepers write it before the first
-    job); without that file, every override but the excluded ones counts. Keys are sorted, ``key=value`` joined
+    multirun's command line, read from ``<sweep_dir>/multirun.yaml`` (hydra's basic sweeper writes it before the
+    first job); without that file, every override but the excluded ones counts. Keys are sorted, ``key=value`` joined
     by commas, as ``hydra.job.override_dirname``; a name longer than 200 characters is cut and ends with a hash
     of the whole, so two settings never share a folder. The ``sweep_setting`` resolver of
     ``configs/train.yaml``'s ``hydra.sweep.subdir``.
