@@ -28,6 +28,7 @@ from matplotlib.figure import Figure
 from torchrl_sileo.skills.library import SkillLibrary
 
 __all__ = [
+    "X_COLUMNS",
     "SweepSummary",
     "curve",
     "plot_learning_curves",
