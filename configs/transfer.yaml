@@ -38,6 +38,9 @@ pairs:
   walker:
     current: walker-walk
     reference: walker-run
+    current_run: null     # a trained run's folder; null: trained here, in <output dir>/<task>
+    reference_run: null
+    train: []             # extra train overrides for this pair
 
 hydra:
   run:

@@ -16,10 +16,14 @@ pairs:
   dog:
     current: dog-walk
     reference: dog-run
+    current_run: null
+    reference_run: null
     train: [steps=100000, agent.skills.pretrain_steps=25000]
   humanoid:
     current: humanoid-walk
     reference: humanoid-run
+    current_run: null
+    reference_run: null
     train: [steps=200000, agent.skills.pretrain_steps=50000]
 
 hydra:
