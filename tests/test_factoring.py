@@ -3,8 +3,9 @@ import itertools
 import pytest
 import torch
 
-from torchrl_sileo.factoring import factor_rotation
-from torchrl_sileo.geometry import geodesic_distance, random_rotation
+from torchrl_sileo import RotationWorldModel
+from torchrl_sileo.factoring import factor_rotation, fit_target_rotation, sequence_rotation
+from torchrl_sileo.geometry import geodesic_distance, random_rotation, to_sphere
 
 
 def _small_skills(k: int, n: int, scale: float, g: torch.Generator) -> torch.Tensor:
@@ -73,3 +74,56 @@ def test_bad_input():
         factor_rotation(torch.eye(3), skills, mask=torch.zeros(2, dtype=torch.bool))
     with pytest.raises(ValueError, match="target is not a rotation"):
         factor_rotation(2 * torch.eye(3), skills)
+
+
+def test_sequence_rotation_is_the_product_first_skill_first():
+    g = torch.Generator().manual_seed(3)
+    skills = random_rotation(5, (4,), generator=g, dtype=torch.float64)
+    for sequence in ([], [2], [0, 3, 3, 1]):
+        torch.testing.assert_close(sequence_rotation(skills, sequence), _product(skills, sequence))
+    x = torch.randn(5, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(
+        sequence_rotation(skills, torch.tensor([1, 2])) @ x, skills[2] @ (skills[1] @ x)
+    )
+    with pytest.raises(ValueError, match=r"sequence must hold skill indices in \[0, 4\), got \[1, 4\]"):
+        sequence_rotation(skills, [1, 4])
+    with pytest.raises(ValueError, match=r"skills must have shape \(K, n, n\), got \(5, 5\)"):
+        sequence_rotation(skills[0], [0])
+
+
+def test_fitted_target_is_the_planted_product_in_the_models_embedding():
+    g = torch.Generator().manual_seed(4)
+    model = RotationWorldModel(6, max_skills=5, normalization="fixed", dtype=torch.float64)
+    model.fit_normalization(torch.randn(256, 6, generator=g, dtype=torch.float64) * 7 + 3)
+    skills = _small_skills(5, 7, 0.3, g)
+    for k in range(5):
+        model.set_rotation(k, skills[k])
+    planted = [4, 0, 0, 2]
+    start = torch.randn(12, 6, generator=g, dtype=torch.float64) * 7 + 3
+    goal = start
+    for k in planted:  # the world model's own 4-step prediction: goal observations in observation space
+        goal = model.predict(goal, torch.full((12,), k))
+    target, unique = fit_target_rotation(start, goal, model)
+    assert bool(unique)
+    torch.testing.assert_close(target, _product(skills, planted), atol=1e-9, rtol=0)
+    assert factor_rotation(target, skills, max_length=4, beam_width=125).sequence == planted
+    # without an embedding the inputs are sphere points; mapped without the model's normalisation, they give
+    # another (wrong) rotation
+    unnormalised, _ = fit_target_rotation(to_sphere(start), to_sphere(goal))
+    assert float(geodesic_distance(unnormalised, target)) > 0.1
+    on_sphere, _ = fit_target_rotation(model.to_sphere(start), model.to_sphere(goal))
+    torch.testing.assert_close(on_sphere, target)
+
+
+def test_fitted_target_needs_enough_pairs_and_matching_shapes():
+    g = torch.Generator().manual_seed(5)
+    r = random_rotation(5, generator=g, dtype=torch.float64)
+    points = to_sphere(torch.randn(3, 4, generator=g, dtype=torch.float64))  # 3 directions of R^5: rank 3 < 4
+    _, unique = fit_target_rotation(points, points @ r.mT)
+    assert not bool(unique)
+    with pytest.raises(
+        ValueError, match=r"start and goal must both have shape \(N, d\), got \(3, 5\) and \(2, 5\)"
+    ):
+        fit_target_rotation(points, points[:2])
+    with pytest.raises(ValueError, match=r"start and goal must both have shape \(N, d\), got \(5,\)"):
+        fit_target_rotation(points[0], points[0])

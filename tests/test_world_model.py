@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel
-from torchrl_sileo.geometry import geodesic_distance, random_rotation
+from torchrl_sileo.geometry import geodesic_distance, random_rotation, sphere_map
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -336,3 +336,20 @@ def test_planner_rolls_out_the_imagined_env():
     candidates = torch.stack([model.predict(rollout["observation"], torch.full((4, 3), k)) for k in range(3)])
     greedy = (candidates - goal).norm(dim=-1).argmin(0)
     assert torch.equal(rollout["skill"], greedy)
+
+
+@pytest.mark.parametrize("sphere", ["stereographic", "geodesic"])
+def test_sphere_embedding_is_the_one_predict_rotates(sphere):
+    g = torch.Generator().manual_seed(11)
+    model = _planted(5, 2, g, torch.float64, sphere_map=sphere)
+    x = _observations(16, 5, g, torch.float64)
+    y = model.to_sphere(x)
+    torch.testing.assert_close(y.norm(dim=-1), torch.ones(16, dtype=torch.float64))
+    torch.testing.assert_close(model.from_sphere(y), x)
+    # normalisation first: the embedding of the normalisation's mean is the sphere map of the origin
+    origin = model.to_sphere(model.loc[None])
+    torch.testing.assert_close(origin, sphere_map(sphere).to_sphere(torch.zeros(1, 5, dtype=torch.float64)))
+    skill = torch.tensor([0, 1] * 8)
+    torch.testing.assert_close(
+        model.predict(x, skill), model.from_sphere((model.rotations[skill] @ y[..., None])[..., 0])
+    )

@@ -11,7 +11,7 @@ from torchrl_sileo.agents import (
     TdMpc2Agent,
     make_tdmpc2_modules,
 )
-from torchrl_sileo.factoring import FactoringResult, factor_rotation
+from torchrl_sileo.factoring import FactoringResult, factor_rotation, fit_target_rotation, sequence_rotation
 from torchrl_sileo.geometry import (
     RotationAccumulator,
     chordal_distance,
@@ -61,6 +61,7 @@ __all__ = [
     "chordal_distance",
     "compose",
     "factor_rotation",
+    "fit_target_rotation",
     "from_sphere",
     "geodesic_distance",
     "invert",
@@ -72,6 +73,7 @@ __all__ = [
     "prune_skills",
     "random_rotation",
     "rotation_angles",
+    "sequence_rotation",
     "sphere_map",
     "task_distance",
     "to_sphere",

@@ -229,16 +229,38 @@ class RotationWorldModel(TensorDictModuleBase):
     def _denormalize(self, z: torch.Tensor) -> torch.Tensor:
         return z * self.scale + self.loc
 
+    def to_sphere(self, observation: torch.Tensor) -> torch.Tensor:
+        """The model's embedding of observations ``(..., d)``: normalised, then sphere-mapped to ``(..., d + 1)``.
+
+        These are the points the rotations act on (and the points to fit a task's rotation from, paper 3.4).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_sileo import RotationWorldModel
+            >>> model = RotationWorldModel(3, max_skills=2)
+            >>> model.fit_normalization(torch.randn(100, 3) * 5 + 2)
+            >>> x = torch.randn(4, 3)
+            >>> y = model.to_sphere(x)
+            >>> y.shape, torch.allclose(y.norm(dim=-1), torch.ones(4))
+            (torch.Size([4, 4]), True)
+            >>> torch.allclose(model.from_sphere(y), x, atol=1e-4)
+            True
+        """
+        x = observation.to(self.rotations.dtype)
+        return self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
+
+    def from_sphere(self, points: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`to_sphere`: sphere points ``(..., d + 1)`` back to observations ``(..., d)``."""
+        return self._denormalize(self._sphere.from_sphere(points, scale=self.sphere_scale))
+
     def predict(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """Predicted next observation, shape of ``observation``, for skill indices of its leading shape.
 
         No input checks: :meth:`forward` does them.
         """
         batch_shape = observation.shape[:-1]
-        x = observation.reshape(-1, self.observation_dim).to(self.rotations.dtype)
-        y = self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
-        y_next = self._rotate(y, skill.reshape(-1))
-        x_next = self._denormalize(self._sphere.from_sphere(y_next, scale=self.sphere_scale))
+        y = self.to_sphere(observation.reshape(-1, self.observation_dim))
+        x_next = self.from_sphere(self._rotate(y, skill.reshape(-1)))
         return x_next.reshape(*batch_shape, self.observation_dim).to(observation.dtype)
 
     def _rotate(self, y: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
@@ -410,8 +432,8 @@ class RotationWorldModel(TensorDictModuleBase):
         x_next = after.reshape(-1, self.observation_dim).to(self.rotations.dtype)
         if self.normalization == "running":
             self._update_statistics(torch.cat([x, x_next]))
-        y = self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
-        y_next = self._sphere.to_sphere(self._normalize(x_next), scale=self.sphere_scale)
+        y = self.to_sphere(x)
+        y_next = self.to_sphere(x_next)
         self.accumulator.add(skill, y, y_next, weights)
         self.pending.add_(torch.bincount(skill, minlength=self.max_skills))
         if self.resolve_every is not None:

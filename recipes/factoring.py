@@ -1,0 +1,645 @@
+"""Factoring-based planning (paper, section 3.4): how close does a short sequence of skills get to a task's rotation?
+
+The paper leaves "factoring-based long-horizon planning" to future work. This notebook-like script runs its
+simplest form, :func:`torchrl_sileo.factor_rotation` (a beam search on the geodesic distance), in two worlds.
+
+1. **Synthetic rotation world** (``synthetic.*``). ``num_skills`` random skill rotations in SO(n), each at
+   geodesic distance ``skill_angle`` from the identity, held by a :class:`~torchrl_sileo.RotationWorldModel`.
+   Targets: products of planted random sequences of length 1..L ("planted"), the same times a random rotation
+   ``noise_angle`` from the identity ("noisy"), and Haar-random rotations ("random"). As in section 3.4 a
+   target is not given but fitted: standard-normal start observations are mapped onto the sphere, moved by the
+   target rotation, mapped back and perturbed by ``observation_noise`` (the goal observations), and the target
+   is Wahba's solution on the matched pairs (:func:`~torchrl_sileo.factoring.fit_target_rotation`). Each fitted
+   target is factored with every beam width, by a hill climber (best single-position substitution from random
+   sequences of each length, ``hill_restarts`` restarts; the paper's "(reversed) hill-climber"), and by the best
+   of as many random sequences of the planted length as the widest beam evaluates. Reported: how often the
+   planted sequence is recovered, and the distance reached as a fraction of the identity's distance.
+2. **Walker** (``walker.*``). The skill rotations of a SILEO agent trained on walker-walk (``walker.run``, or a
+   small run trained here in a few minutes), and targets fitted from its replay buffer: the start region is
+   ``window`` consecutive observations of an episode, the goal region the observations ``L`` agent steps later,
+   both in the world model's own embedding (its normalisation, then its sphere map). Each target is factored
+   over the model's usable skills (primitives and composites). Reported: the geodesic distance reached against
+   the identity's and the best single skill's, and the ``L``-step prediction error (normalised observation
+   space, in-sample) of applying the factored sequence to the start observations, against "no change", the
+   fitted target rotation itself, the best single skill and the skills the agent actually executed. A planted
+   check factors products of random sequences of walker's own primitives, given and fitted from buffer states.
+
+Prints the tables and writes them with the figure (``factoring.md``, ``factoring.png``, ``synthetic.csv``) to the
+hydra run directory::
+
+    python recipes/factoring.py                                   # synthetic + a small walker run, CPU minutes
+    python recipes/factoring.py walker.run=outputs/walker-walk/sileo-1M/seed1   # a trained SILEO run
+    python recipes/factoring.py walker.enabled=false synthetic.dim=10           # synthetic only, seconds
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf
+
+os.environ.setdefault("WANDB_MODE", "offline")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from torchrl_sileo import RotationWorldModel  # noqa: E402
+from torchrl_sileo.agents.trainer import OnlineTrainer  # noqa: E402
+from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
+from torchrl_sileo.factoring import factor_rotation, fit_target_rotation, sequence_rotation  # noqa: E402
+from torchrl_sileo.geometry import geodesic_distance, project_to_so, random_rotation  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SyntheticConfig:
+    dim: int = 25
+    num_skills: int = 16
+    skill_angle: float = 1.0
+    max_length: int = 4
+    targets_per_length: int = 16
+    random_targets: int = 16
+    noise_angle: float = 0.1
+    points: int = 48
+    observation_noise: float = 0.01
+    beam_widths: list[int] = field(default_factory=lambda: [1, 4, 16, 64])
+    hill_restarts: int = 4
+
+
+@dataclass
+class WalkerConfig:
+    enabled: bool = True
+    run: str | None = None
+    lengths: list[int] = field(default_factory=lambda: [1, 2, 3, 4])
+    window: int = 32
+    max_length: int = 4
+    beam_width: int = 64
+    planted_per_length: int = 16
+    train: list[str] = field(default_factory=list)
+
+
+@dataclass
+class FactoringConfig:
+    seed: int = 0
+    plot: bool = True
+    num_threads: int = 1
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    walker: WalkerConfig = field(default_factory=WalkerConfig)
+
+
+register_configs()
+ConfigStore.instance().store(name="factoring_schema", node=FactoringConfig)
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs")
+KINDS = ("planted", "noisy", "random")
+
+
+# ------------------------------------------------------------------------------------------- search baselines
+def hill_climb(
+    target: torch.Tensor, skills: torch.Tensor, max_length: int, restarts: int, generator: torch.Generator
+) -> tuple[list[int], float, int]:
+    """Best-improvement local search over sequences of each length 1..max_length, from random sequences.
+
+    A move replaces the skill at one position; all ``length * K`` moves are scored at once (``suffix @ R_k @
+    prefix``) and the best is taken while it lowers the geodesic distance. Returns the best sequence found
+    (the empty one if none beats the identity), its distance and the number of sequences scored.
+    """
+    num, n = skills.shape[0], skills.shape[-1]
+    eye = torch.eye(n, dtype=skills.dtype)
+    best_sequence, best, scored = [], float(geodesic_distance(eye, target)), 0
+    for length in range(1, max_length + 1):
+        for _ in range(restarts):
+            sequence = torch.randint(num, (length,), generator=generator)
+            current = float(geodesic_distance(sequence_rotation(skills, sequence), target))
+            scored += 1
+            while True:
+                prefix = [sequence_rotation(skills, sequence[:i]) for i in range(length)]
+                suffix = [sequence_rotation(skills, sequence[i + 1 :]) for i in range(length)]
+                candidates = torch.stack([suffix[i] @ skills @ prefix[i] for i in range(length)])
+                distance = geodesic_distance(candidates, target).flatten()
+                scored += distance.numel()
+                move = int(distance.argmin())
+                if float(distance[move]) >= current - 1e-12:
+                    break
+                sequence[move // num], current = move % num, float(distance[move])
+            if current < best:
+                best_sequence, best = sequence.tolist(), current
+    return best_sequence, best, scored
+
+
+def beam_evaluations(num_skills: int, max_length: int, beam_width: int) -> int:
+    """Sequences scored by :func:`factor_rotation`: ``min(beam_width, K ** (depth - 1)) * K`` per depth."""
+    return sum(min(beam_width, num_skills**depth) * num_skills for depth in range(max_length))
+
+
+def best_random_sequence(
+    target: torch.Tensor, skills: torch.Tensor, length: int, count: int, generator: torch.Generator
+) -> float:
+    """The smallest distance to ``target`` among ``count`` uniformly random sequences of ``length`` skills."""
+    index = torch.randint(skills.shape[0], (count, length), generator=generator)
+    product = skills[index[:, 0]]
+    for step in range(1, length):
+        product = skills[index[:, step]] @ product
+    return float(geodesic_distance(product, target).min())
+
+
+# ----------------------------------------------------------------------------------------- synthetic world
+def skill_rotations(n: int, angle: float, count: int, generator: torch.Generator) -> torch.Tensor:
+    """``count`` rotations ``exp(A)``, ``A`` skew with ``|A|_F = angle``: at geodesic distance ``angle``."""
+    a = torch.randn(count, n, n, generator=generator, dtype=torch.float64)
+    a = a - a.mT
+    return torch.linalg.matrix_exp(a * (angle / a.norm(dim=(-2, -1), keepdim=True)))
+
+
+def run_synthetic(cfg: SyntheticConfig, generator: torch.Generator) -> list[dict]:
+    """Fit, factor and score every target of the synthetic world; one record per target."""
+    n, num = cfg.dim, cfg.num_skills
+    skills = skill_rotations(n, cfg.skill_angle, num, generator)
+    world = RotationWorldModel(
+        n - 1, num, normalization="none", sphere_scale=math.sqrt(n - 1), dtype=torch.float64
+    )
+    for k in range(num):
+        world.set_rotation(k, skills[k])
+    eye = torch.eye(n, dtype=torch.float64)
+    budget = beam_evaluations(num, cfg.max_length, max(cfg.beam_widths))
+    jobs = [
+        (kind, length)
+        for length in range(1, cfg.max_length + 1)
+        for kind in KINDS[:2]
+        for _ in range(cfg.targets_per_length)
+    ]
+    jobs += [("random", cfg.max_length)] * cfg.random_targets
+    records = []
+    for kind, length in jobs:
+        planted = torch.randint(num, (length,), generator=generator).tolist() if kind != "random" else []
+        if kind == "random":
+            truth = random_rotation(n, generator=generator, dtype=torch.float64)
+        else:
+            truth = sequence_rotation(skills, planted)
+        if kind == "noisy":
+            truth = skill_rotations(n, cfg.noise_angle, 1, generator)[0] @ truth
+        start = torch.randn(cfg.points, n - 1, generator=generator, dtype=torch.float64)
+        goal = world.from_sphere(world.to_sphere(start) @ truth.mT)
+        goal = goal + cfg.observation_noise * torch.randn(
+            goal.shape, generator=generator, dtype=torch.float64
+        )
+        target, unique = fit_target_rotation(start, goal, world)
+        record = {
+            "kind": kind,
+            "length": length,
+            "planted": planted,
+            "unique": bool(unique),
+            "identity": float(geodesic_distance(eye, target)),
+            "fit_error": float(geodesic_distance(target, truth)),
+            "truth_distance": float(geodesic_distance(sequence_rotation(skills, planted), target)),
+        }
+        for width in cfg.beam_widths:
+            result = factor_rotation(target, skills, max_length=cfg.max_length, beam_width=width)
+            record[f"beam{width}"] = result.distance
+            record[f"beam{width}_recovered"] = result.sequence == planted
+        sequence, distance, scored = hill_climb(target, skills, cfg.max_length, cfg.hill_restarts, generator)
+        record.update(hill=distance, hill_recovered=sequence == planted, hill_scored=scored)
+        record["random_sequences"] = best_random_sequence(target, skills, length, budget, generator)
+        records.append(record)
+    return records
+
+
+def synthetic_tables(cfg: SyntheticConfig, records: list[dict]) -> str:
+    """Markdown tables: recovery rate of the planted sequence, and distance reached / identity distance."""
+    widths = cfg.beam_widths
+    groups = defaultdict(list)
+    for r in records:
+        groups[r["kind"], r["length"]].append(r)
+
+    def mean(rows, key):
+        return sum(float(r[key]) for r in rows) / len(rows)
+
+    evaluations = ", ".join(f"{w}: {beam_evaluations(cfg.num_skills, cfg.max_length, w)}" for w in widths)
+    hill = mean(records, "hill_scored")
+    lines = [
+        f"Synthetic world: K = {cfg.num_skills} skills in SO({cfg.dim}) at distance {cfg.skill_angle} from the "
+        f"identity; targets fitted from {cfg.points} matched points (goal noise {cfg.observation_noise}); "
+        f"noisy targets {cfg.noise_angle} off the planted product; searches up to {cfg.max_length} skills. "
+        f"Sequences scored per target: beam {evaluations}; hill climb {hill:.0f} on average; random sequences "
+        f"{beam_evaluations(cfg.num_skills, cfg.max_length, max(widths))}.",
+        "",
+        "Planted sequence recovered (fraction of targets):",
+        "",
+        "| targets | length | n | " + " | ".join(f"beam {w}" for w in widths) + " | hill climb |",
+        "|---" * (4 + len(widths)) + "|",
+    ]
+    for (kind, length), rows in sorted(groups.items()):
+        if kind == "random":
+            continue
+        rates = [mean(rows, f"beam{w}_recovered") for w in widths] + [mean(rows, "hill_recovered")]
+        lines.append(f"| {kind} | {length} | {len(rows)} | " + " | ".join(f"{x:.2f}" for x in rates) + " |")
+    lines += [
+        "",
+        "Geodesic distance to the fitted target (mean; in parentheses, as a fraction of the identity's):",
+        "",
+        "| targets | length | identity | fit error | planted seq. | "
+        + " | ".join(f"beam {w}" for w in widths)
+        + " | hill climb | random seq. |",
+        "|---" * (7 + len(widths)) + "|",
+    ]
+    for (kind, length), rows in sorted(groups.items()):
+        ident = mean(rows, "identity")
+        cells = [f"{ident:.3f}", f"{mean(rows, 'fit_error'):.3f}"]
+        keys = (["truth_distance"] if kind != "random" else []) + [f"beam{w}" for w in widths]
+        keys += ["hill", "random_sequences"]
+        values = {key: mean(rows, key) for key in keys}
+        cells.append(f"{values['truth_distance']:.3f}" if kind != "random" else "-")
+        cells += [f"{values[k]:.3f} ({values[k] / ident:.2f})" for k in keys if k != "truth_distance"]
+        lines.append(f"| {kind} | {length} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------ walker
+def load_or_train(cfg: WalkerConfig, out: Path, seed: int) -> OnlineTrainer:
+    """The trainer of ``cfg.run`` restored from its checkpoint (agent and replay buffer), or a new run."""
+    if cfg.run is not None:
+        state = torch.load(Path(cfg.run) / "checkpoint" / "state.pt", weights_only=False, map_location="cpu")
+        train_cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"])
+        train_cfg.resume, train_cfg.run_dir, train_cfg.device = True, str(cfg.run), "cpu"
+        train_cfg.logger.backend = "none"
+        log.info("restoring %s", cfg.run)
+        return OnlineTrainer(OmegaConf.to_object(train_cfg))
+    composed = hydra.compose(
+        "train", overrides=["task=walker-walk", f"seed={seed}", *cfg.train, f"run_dir={out / 'walker_run'}"]
+    )
+    train_cfg = OmegaConf.to_object(composed)
+    if train_cfg.agent.name == "tdmpc2":
+        raise ValueError("walker.train must train a SILEO agent (agent=sileo...), got agent=tdmpc2.")
+    log.info("training a SILEO agent on walker-walk for %d agent steps", train_cfg.steps)
+    trainer = OnlineTrainer(train_cfg)
+    trainer.train()
+    return trainer
+
+
+def buffer_windows(data, length: int, window: int) -> list[dict[str, torch.Tensor]]:
+    """Windows of ``window`` consecutive starts whose observation ``length`` agent steps later is stored.
+
+    ``data`` is a time-ordered ``(T,)`` TensorDict of transitions. A start ``t`` counts when the transitions
+    ``t .. t + length - 1`` chain (same episode, each next observation the following observation); its goal is
+    the next observation of ``t + length - 1``. Each window holds ``start``, ``goal`` and the ``(window,
+    length)`` executed ``primitive`` indices (-1 where TD-MPC2's continuous planner acted).
+    """
+    obs, nxt = data["observation"], data["next", "observation"]
+    episode, primitive = data["episode"], data["primitive"]
+    chained = (episode[1:] == episode[:-1]) & (nxt[:-1] == obs[1:]).all(-1)
+    count = obs.shape[0] - length + 1
+    valid = torch.ones(max(count, 0), dtype=torch.bool)
+    for step in range(length - 1):
+        valid &= chained[step : step + count]
+    windows, run = [], []
+    for t in range(count):
+        if not bool(valid[t]):
+            run = []
+            continue
+        run.append(t)
+        if len(run) == window:
+            index = torch.tensor(run)
+            steps = index[:, None] + torch.arange(length)
+            windows.append(
+                {"start": obs[index], "goal": nxt[index + length - 1], "primitive": primitive[steps]}
+            )
+            run = []
+    return windows
+
+
+def rollout(model: RotationWorldModel, start: torch.Tensor, skills: torch.Tensor) -> torch.Tensor:
+    """Apply skill ``skills[:, j]`` (``(N, J)`` indices) at step ``j`` to each start observation."""
+    state = start
+    for j in range(skills.shape[1]):
+        state = model.predict(state, skills[:, j])
+    return state
+
+
+def factor_on_points(
+    start: torch.Tensor,
+    goal: torch.Tensor,
+    skills: torch.Tensor,
+    mask: torch.Tensor,
+    max_length: int,
+    width: int,
+) -> list[int]:
+    """Beam search like :func:`factor_rotation`, scored by Wahba's cost on matched sphere points instead.
+
+    ``sum_i |R start_i - goal_i|^2 = const - 2 <R, B>`` with ``B = sum_i goal_i start_i^T``: only the directions
+    the start points occupy count, where the geodesic distance to a fitted target weighs all ``n`` alike.
+    """
+    profile = goal.double().mT @ start.double()
+    allowed = mask.nonzero().flatten()
+    beam = torch.eye(skills.shape[-1], dtype=skills.dtype)[None]
+    sequences = torch.zeros(1, 0, dtype=torch.long)
+    best, best_sequence = -float(torch.trace(profile)), []
+    for _ in range(max_length):
+        products = skills[allowed][None] @ beam[:, None]
+        cost = -(products * profile).sum((-2, -1)).flatten()
+        keep = torch.argsort(cost)[:width]
+        beam = products.flatten(0, 1)[keep]
+        sequences = torch.cat(
+            [sequences[keep // allowed.numel()], allowed[keep % allowed.numel(), None]], dim=1
+        )
+        if float(cost[keep[0]]) < best:
+            best, best_sequence = float(cost[keep[0]]), sequences[0].tolist()
+    return best_sequence
+
+
+def walker_target(
+    model: RotationWorldModel, skills: torch.Tensor, window: dict[str, torch.Tensor], cfg: WalkerConfig
+) -> dict:
+    """Fit one buffer window's target, factor it, and score every way of predicting its goal observations."""
+    usable = model.usable_mask
+    start, goal, executed = window["start"], window["goal"], window["primitive"]
+    num, length = executed.shape
+    target, unique = fit_target_rotation(start, goal, model)
+    target = project_to_so(target.double())
+    single = geodesic_distance(skills[usable], target)
+    best_single = usable.nonzero().flatten()[single.argmin()].expand(num, 1)
+    result = factor_rotation(
+        target, skills, max_length=cfg.max_length, beam_width=cfg.beam_width, mask=usable
+    )
+    sequence = torch.tensor(result.sequence, dtype=torch.long).expand(num, -1)
+    on_points = factor_on_points(
+        model.to_sphere(start), model.to_sphere(goal), skills, usable, cfg.max_length, cfg.beam_width
+    )
+    fitted = model.from_sphere(model.to_sphere(start) @ target.to(model.rotations.dtype).mT)
+    known = bool((executed >= 0).all()) and bool(usable[executed.clamp_min(0)].all())
+
+    def error(prediction: torch.Tensor) -> float:
+        return float(((prediction - goal) / model.scale).norm(dim=-1).mean())
+
+    return {
+        "length": length,
+        "unique": bool(unique),
+        "identity": float(geodesic_distance(torch.eye(target.shape[-1], dtype=target.dtype), target)),
+        "single": float(single.min()),
+        "factored": result.distance,
+        "steps": float(model.duration[sequence[0]].sum()),
+        "error_no_change": error(start),
+        "error_target": error(fitted),
+        "error_factored": error(rollout(model, start, sequence)),
+        "error_single": error(rollout(model, start, best_single)),
+        "error_points": error(
+            rollout(model, start, torch.tensor(on_points, dtype=torch.long).expand(num, -1))
+        ),
+        "error_executed": error(rollout(model, start, executed)) if known else math.nan,
+    }
+
+
+def run_walker(cfg: WalkerConfig, trainer: OnlineTrainer, generator: torch.Generator) -> dict:
+    """Factor the buffer's fitted targets over the walker agent's skills, and the planted check."""
+    model: RotationWorldModel = trainer.agent.rotations
+    usable = model.usable_mask
+    primitives = usable & ~model.is_composite
+    if int(primitives.sum()) == 0:
+        raise ValueError("the walker agent has no usable primitive skill: train it longer (walker.train).")
+    skills = project_to_so(model.rotations.double())
+    n = skills.shape[-1]
+    eye = torch.eye(n, dtype=torch.float64)
+    data = trainer.buffer[:]
+    rows = [data] if data.batch_dims == 1 else list(data.transpose(0, 1).unbind(0))
+    targets = [
+        walker_target(model, skills, window, cfg)
+        for length in cfg.lengths
+        for row in rows
+        for window in buffer_windows(row, length, cfg.window)
+    ]
+    planted = []
+    ids = primitives.nonzero().flatten()
+    states = data["observation"].reshape(-1, n - 1)
+    for length in range(1, cfg.max_length + 1):
+        for _ in range(cfg.planted_per_length):
+            sequence = ids[torch.randint(ids.numel(), (length,), generator=generator)].tolist()
+            truth = sequence_rotation(skills, sequence)
+            start = states[torch.randperm(states.shape[0], generator=generator)[: 2 * cfg.window]]
+            goal = model.from_sphere(model.to_sphere(start) @ truth.to(model.rotations.dtype).mT)
+            fitted = project_to_so(fit_target_rotation(start, goal, model)[0].double())
+            row = {"length": length, "fit_error": float(geodesic_distance(fitted, truth))}
+            for name, target in (("given", truth), ("fitted", fitted)):
+                result = factor_rotation(
+                    target, skills, max_length=cfg.max_length, beam_width=cfg.beam_width, mask=primitives
+                )
+                row[name] = result.sequence == sequence
+                row[f"{name}_distance"] = result.distance
+            planted.append(row)
+    return {
+        "targets": targets,
+        "planted": planted,
+        "usable": int(usable.sum()),
+        "primitives": int(primitives.sum()),
+        "skill_identity": geodesic_distance(skills[usable], eye).tolist(),
+        "steps": trainer.step,
+    }
+
+
+def walker_tables(cfg: WalkerConfig, result: dict) -> str:
+    """Markdown tables of the walker targets and of the planted check."""
+
+    def mean(rows, key):
+        values = [r[key] for r in rows if not math.isnan(float(r[key]))]
+        return sum(float(v) for v in values) / len(values) if values else math.nan
+
+    identity = result["skill_identity"]
+    lines = [
+        f"Walker-walk SILEO agent after {result['steps']} agent steps: {result['usable']} usable skills "
+        f"({result['primitives']} primitives), geodesic distance from the identity {min(identity):.2f} to "
+        f"{max(identity):.2f}. Targets fitted from {cfg.window} matched buffer pairs L agent steps apart; beam "
+        f"width {cfg.beam_width}, up to {cfg.max_length} skills.",
+        "",
+        "Geodesic distance to the fitted target (identity, best single skill, factored sequence), the primitive "
+        "steps of the factored sequence, and the mean L-step prediction error of the goal observations "
+        "(normalised observation space, in-sample): no change, the fitted target rotation, the factored "
+        "sequence, the best single skill, the sequence found by scoring Wahba's cost on the matched points "
+        "instead, and the skills the agent executed (where it executed skills: number of windows).",
+        "",
+        "| L | targets | unique | identity | best single | factored | steps | error: no change | fitted target |"
+        " factored | best single | factored on points | executed skills |",
+        "|---" * 13 + "|",
+    ]
+    for length in cfg.lengths:
+        rows = [r for r in result["targets"] if r["length"] == length]
+        if not rows:
+            lines.append(f"| {length} | 0 |" + " - |" * 11)
+            continue
+        executed = sum(not math.isnan(r["error_executed"]) for r in rows)
+        cells = [f"{mean(rows, 'unique'):.2f}"] + [
+            f"{mean(rows, k):.3f}" for k in ("identity", "single", "factored")
+        ]
+        cells.append(f"{mean(rows, 'steps'):.1f}")
+        cells += [
+            f"{mean(rows, k):.3f}"
+            for k in ("error_no_change", "error_target", "error_factored", "error_single", "error_points")
+        ]
+        cells.append(f"{mean(rows, 'error_executed'):.3f} ({executed})" if executed else "-")
+        lines.append(f"| {length} | {len(rows)} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Planted check on walker's primitives (fraction recovered; mean distance reached):",
+        "",
+        "| length | n | given target | fitted target | fit error | distance (given) | distance (fitted) |",
+        "|---" * 7 + "|",
+    ]
+    for length in range(1, cfg.max_length + 1):
+        rows = [r for r in result["planted"] if r["length"] == length]
+        lines.append(
+            f"| {length} | {len(rows)} | {mean(rows, 'given'):.2f} | {mean(rows, 'fitted'):.2f} | "
+            f"{mean(rows, 'fit_error'):.2e} | {mean(rows, 'given_distance'):.2e} | "
+            f"{mean(rows, 'fitted_distance'):.2e} |"
+        )
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------------ figure
+def plot(path: Path, cfg: FactoringConfig, synthetic: list[dict], walker: dict | None) -> None:
+    """Four panels: synthetic recovery and distance against length; walker distances and prediction errors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
+    lengths = list(range(1, cfg.synthetic.max_length + 1))
+
+    def curve(kind, key):
+        return [
+            sum(float(r[key]) for r in rs) / len(rs)
+            for rs in (
+                [r for r in synthetic if r["kind"] == kind and r["length"] == length] for length in lengths
+            )
+        ]
+
+    ax = axes[0, 0]
+    for width in cfg.synthetic.beam_widths:
+        ax.plot(lengths, curve("planted", f"beam{width}_recovered"), "o-", label=f"beam {width}")
+    ax.plot(lengths, curve("planted", "hill_recovered"), "s--", color="k", label="hill climb")
+    if walker is not None:
+        walker_rate = [
+            sum(r["fitted"] for r in rs) / len(rs)
+            for rs in ([r for r in walker["planted"] if r["length"] == length] for length in lengths)
+        ]
+        ax.plot(
+            lengths,
+            walker_rate,
+            "^:",
+            color="tab:red",
+            label=f"walker primitives, beam {cfg.walker.beam_width}",
+        )
+    ax.set(
+        xlabel="planted sequence length",
+        ylabel="planted sequence recovered",
+        ylim=(-0.05, 1.05),
+        title="Synthetic: recovery of planted sequences (fitted targets)",
+        xticks=lengths,
+    )
+    ax.legend(fontsize=8)
+
+    ax = axes[0, 1]
+    widest = max(cfg.synthetic.beam_widths)
+    for kind, color in (("planted", "tab:blue"), ("noisy", "tab:orange")):
+        ident = curve(kind, "identity")
+        for key, style, name in (
+            (f"beam{widest}", "o-", f"beam {widest}"),
+            ("hill", "s--", "hill climb"),
+            ("random_sequences", "x:", "random sequences"),
+        ):
+            ratio = [v / i for v, i in zip(curve(kind, key), ident, strict=True)]
+            ax.plot(lengths, ratio, style, color=color, label=f"{kind}: {name}")
+    randoms = [r for r in synthetic if r["kind"] == "random"]
+    if randoms:
+        ratio = sum(r[f"beam{widest}"] / r["identity"] for r in randoms) / len(randoms)
+        ax.axhline(ratio, color="gray", ls="-.", label=f"random targets: beam {widest}")
+    ax.set(
+        xlabel="planted sequence length",
+        ylabel="distance reached / identity's distance",
+        title="Synthetic: how close the search gets",
+        xticks=lengths,
+        ylim=(0, None),
+    )
+    ax.legend(fontsize=7)
+
+    if walker is not None:
+        rows = walker["targets"]
+        ls = [length for length in cfg.walker.lengths if any(r["length"] == length for r in rows)]
+
+        def wmean(length, key):
+            values = [r[key] for r in rows if r["length"] == length and not math.isnan(r[key])]
+            return sum(values) / len(values) if values else math.nan
+
+        for ax, keys, ylabel, title in (
+            (
+                axes[1, 0],
+                [("identity", "identity"), ("single", "best single skill"), ("factored", "factored")],
+                "geodesic distance to the fitted target",
+                "Walker: distance reached",
+            ),
+            (
+                axes[1, 1],
+                [
+                    ("error_no_change", "no change"),
+                    ("error_target", "fitted target"),
+                    ("error_factored", "factored sequence"),
+                    ("error_single", "best single skill"),
+                    ("error_points", "factored on points"),
+                    ("error_executed", "executed skills"),
+                ],
+                "L-step prediction error (normalised obs.)",
+                "Walker: predicting the goal observations",
+            ),
+        ):
+            bar = 0.8 / len(keys)
+            for i, (key, name) in enumerate(keys):
+                ax.bar(
+                    [x + (i - (len(keys) - 1) / 2) * bar for x in ls],
+                    [wmean(x, key) for x in ls],
+                    bar,
+                    label=name,
+                )
+            ax.set(xlabel="L (agent steps from start to goal)", ylabel=ylabel, title=title, xticks=ls)
+            ax.legend(fontsize=8)
+    else:
+        for ax in axes[1]:
+            ax.set_axis_off()
+    fig.suptitle("Factoring target rotations into skills (paper, section 3.4)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+@hydra.main(config_path=CONFIG_DIR, config_name="factoring", version_base="1.3")
+def main(cfg: FactoringConfig) -> None:
+    cfg = OmegaConf.to_object(cfg)
+    out = Path(HydraConfig.get().runtime.output_dir)
+    torch.set_num_threads(cfg.num_threads)
+    generator = torch.Generator().manual_seed(cfg.seed)
+    log.info("synthetic world: %d skills in SO(%d)", cfg.synthetic.num_skills, cfg.synthetic.dim)
+    synthetic = run_synthetic(cfg.synthetic, generator)
+    with (out / "synthetic.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(synthetic[0]))
+        writer.writeheader()
+        writer.writerows({**r, "planted": " ".join(map(str, r["planted"]))} for r in synthetic)
+    report = [synthetic_tables(cfg.synthetic, synthetic)]
+    walker = None
+    if cfg.walker.enabled:
+        trainer = load_or_train(cfg.walker, out, cfg.seed)
+        walker = run_walker(cfg.walker, trainer, generator)
+        report.append(walker_tables(cfg.walker, walker))
+    text = "\n\n".join(report)
+    print(text)
+    (out / "factoring.md").write_text(text + "\n")
+    if cfg.plot:
+        plot(out / "factoring.png", cfg, synthetic, walker)
+        log.info("wrote %s", out / "factoring.png")
+
+
+if __name__ == "__main__":
+    main()

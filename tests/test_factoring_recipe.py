@@ -1,0 +1,86 @@
+"""recipes/factoring.py: the synthetic world's known answers, the hill climber and the buffer windows."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_sileo.factoring import factor_rotation, sequence_rotation
+from torchrl_sileo.geometry import geodesic_distance
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = importlib.util.spec_from_file_location("factoring_recipe", ROOT / "recipes" / "factoring.py")
+recipe = importlib.util.module_from_spec(SPEC)
+sys.modules[SPEC.name] = recipe
+SPEC.loader.exec_module(recipe)
+
+
+def test_synthetic_world_recovers_planted_sequences(tmp_path):
+    # K = 4 skills, up to 3: a beam of 16 = 4 ** 2 is exhaustive; noiseless goal observations
+    subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "factoring.py"), "walker.enabled=false", "synthetic.dim=6",
+         "synthetic.num_skills=4", "synthetic.max_length=3", "synthetic.targets_per_length=3",
+         "synthetic.random_targets=3", "synthetic.points=12", "synthetic.observation_noise=0",
+         "synthetic.noise_angle=0.1", "synthetic.beam_widths=[1,16]", "synthetic.hill_restarts=2",
+         f"hydra.run.dir={tmp_path}"],
+        capture_output=True, text=True, timeout=120, check=True,
+    )  # fmt: skip
+    with (tmp_path / "synthetic.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["kind"] for r in rows].count("planted") == 9 and [r["kind"] for r in rows].count("random") == 3
+    for r in rows:
+        assert r["unique"] == "True"
+        assert float(r["fit_error"]) < 1e-8  # noiseless: the fitted target is the planted product
+        # the exhaustive beam is optimal over all sequences: no baseline beats it
+        best = float(r["beam16"])
+        for baseline in ("beam1", "hill", "random_sequences"):
+            assert best <= float(r[baseline]) + 1e-9
+        if r["kind"] == "planted":
+            assert r["beam16_recovered"] == "True" and best < 1e-8
+            assert float(r["truth_distance"]) < 1e-8
+        elif r["kind"] == "noisy":  # the product is 0.1 from the target: nothing closer than that in general
+            assert float(r["truth_distance"]) == pytest.approx(0.1, abs=1e-8)
+            assert best <= 0.1 + 1e-9
+        else:
+            assert best > 1.0 and r["beam16_recovered"] == "False"
+    assert (tmp_path / "factoring.png").stat().st_size > 0
+    assert "| planted | 3 | 3 |" in (tmp_path / "factoring.md").read_text()
+
+
+def test_hill_climber_finds_planted_length_one_and_never_beats_the_exhaustive_beam():
+    g = torch.Generator().manual_seed(0)
+    skills = recipe.skill_rotations(6, 0.8, 5, g)
+    torch.testing.assert_close(geodesic_distance(skills, torch.eye(6, dtype=torch.float64)),
+                               torch.full((5,), 0.8, dtype=torch.float64))  # fmt: skip
+    sequence, distance, scored = recipe.hill_climb(skills[3], skills, 1, 1, g)
+    assert sequence == [3] and distance < 1e-9 and scored in (1 + 5, 1 + 5 * 2)  # start, (a move,) a check
+    for _ in range(3):
+        target = sequence_rotation(skills, torch.randint(5, (3,), generator=g))
+        _, distance, _ = recipe.hill_climb(target, skills, 3, 2, g)
+        assert distance >= factor_rotation(target, skills, max_length=3, beam_width=25).distance - 1e-12
+    assert recipe.beam_evaluations(5, 3, 25) == 5 + 25 + 125
+    assert recipe.beam_evaluations(5, 3, 4) == 5 + 20 + 20
+
+
+def test_buffer_windows_pair_observations_of_one_episode_length_steps_apart():
+    # two episodes of 6 steps, observation t of episode e is (e, t); the next observation is (e, t + 1)
+    obs = torch.tensor([[e, t] for e in range(2) for t in range(6)], dtype=torch.float32)
+    data = TensorDict(
+        {"observation": obs, "episode": obs[:, 0].long(), "primitive": torch.arange(12),
+         ("next", "observation"): obs + torch.tensor([0.0, 1.0])},
+        [12],
+    )  # fmt: skip
+    windows = recipe.buffer_windows(data, 3, 2)
+    # starts 0..3 of each episode chain three transitions; windows of 2 consecutive starts: 2 per episode
+    assert len(windows) == 4
+    torch.testing.assert_close(windows[1]["start"], torch.tensor([[0.0, 2.0], [0.0, 3.0]]))
+    torch.testing.assert_close(windows[1]["goal"], torch.tensor([[0.0, 5.0], [0.0, 6.0]]))
+    assert windows[2]["primitive"].tolist() == [[6, 7, 8], [7, 8, 9]]
+    assert len(recipe.buffer_windows(data, 6, 1)) == 2 and recipe.buffer_windows(data, 7, 1) == []
