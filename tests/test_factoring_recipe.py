@@ -7,11 +7,13 @@ import importlib.util
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
 from tensordict import TensorDict
 
+from torchrl_sileo import RotationWorldModel
 from torchrl_sileo.factoring import factor_rotation, sequence_rotation
 from torchrl_sileo.geometry import geodesic_distance
 
@@ -84,3 +86,36 @@ def test_buffer_windows_pair_observations_of_one_episode_length_steps_apart():
     torch.testing.assert_close(windows[1]["goal"], torch.tensor([[0.0, 5.0], [0.0, 6.0]]))
     assert windows[2]["primitive"].tolist() == [[6, 7, 8], [7, 8, 9]]
     assert len(recipe.buffer_windows(data, 6, 1)) == 2 and recipe.buffer_windows(data, 7, 1) == []
+
+
+def test_walker_part_on_a_planted_buffer_fits_and_factors_the_executed_skills():
+    # a world model with 3 planted skills and a buffer it generated itself: episode e executes skill e at every
+    # step, so the pairs of a window L steps apart are moved by R_e^L, exactly
+    g = torch.Generator().manual_seed(1)
+    model = RotationWorldModel(4, max_skills=4, normalization="fixed", dtype=torch.float64)
+    model.fit_normalization(torch.randn(64, 4, generator=g, dtype=torch.float64) * 3 + 1)
+    skills = recipe.skill_rotations(5, 0.4, 3, g)
+    for k in range(3):
+        model.set_rotation(k, skills[k])
+    episodes = []
+    for e in range(3):
+        obs = [torch.randn(4, generator=g, dtype=torch.float64) * 3 + 1]
+        for _ in range(24):
+            obs.append(model.predict(obs[-1][None], torch.tensor([e]))[0])
+        obs = torch.stack(obs)
+        episodes.append(TensorDict(
+            {"observation": obs[:-1], ("next", "observation"): obs[1:], "episode": torch.full((24,), e),
+             "primitive": torch.full((24,), e)}, [24]))  # fmt: skip
+    trainer = SimpleNamespace(agent=SimpleNamespace(rotations=model), buffer=torch.cat(episodes), step=72)
+    cfg = recipe.WalkerConfig(lengths=[1, 2], window=8, max_length=2, beam_width=9, planted_per_length=3)
+    result = recipe.run_walker(cfg, trainer, g)
+    # per L: 3 episodes x (24 - L + 1) starts, in windows of 8 consecutive starts
+    assert [r["length"] for r in result["targets"]] == [1] * 9 + [2] * 6
+    for r in result["targets"]:
+        assert r["unique"] and r["factored"] < 1e-8 and r["identity"] > 0.3
+        for key in ("error_target", "error_factored", "error_points", "error_executed"):
+            assert r[key] < 1e-8, key
+        assert r["error_no_change"] > 0.1 and r["steps"] == r["length"]
+    assert result["usable"] == result["primitives"] == 3
+    assert all(row["given"] and row["fitted"] for row in result["planted"])
+    assert "| 2 | 6 | 1.00 |" in recipe.walker_tables(cfg, result)
