@@ -102,6 +102,31 @@ CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "con
 KINDS = ("planted", "noisy", "random")
 
 
+def validate(cfg: FactoringConfig) -> None:
+    """Raise a ``ValueError`` naming the first setting out of range, before anything runs."""
+    s, w = cfg.synthetic, cfg.walker
+    checks = {
+        "synthetic.dim": (s.dim, s.dim >= 3, ">= 3"),
+        "synthetic.num_skills": (s.num_skills, s.num_skills >= 1, ">= 1"),
+        "synthetic.max_length": (s.max_length, s.max_length >= 1, ">= 1"),
+        "synthetic.points": (s.points, s.points >= 2, ">= 2"),
+        "synthetic.skill_angle": (s.skill_angle, s.skill_angle > 0, "> 0"),
+        "synthetic.beam_widths": (
+            s.beam_widths,
+            len(s.beam_widths) > 0 and min(s.beam_widths) >= 1,
+            "all >= 1",
+        ),
+        "synthetic.hill_restarts": (s.hill_restarts, s.hill_restarts >= 1, ">= 1"),
+        "walker.lengths": (w.lengths, len(w.lengths) > 0 and min(w.lengths) >= 1, "all >= 1"),
+        "walker.window": (w.window, w.window >= 2, ">= 2"),
+        "walker.max_length": (w.max_length, w.max_length >= 1, ">= 1"),
+        "walker.beam_width": (w.beam_width, w.beam_width >= 1, ">= 1"),
+    }
+    for name, (value, ok, rule) in checks.items():
+        if not ok:
+            raise ValueError(f"{name} must be {rule}, got {value!r}.")
+
+
 # ------------------------------------------------------------------------------------------- search baselines
 def hill_climb(
     target: torch.Tensor, skills: torch.Tensor, max_length: int, restarts: int, generator: torch.Generator
@@ -271,16 +296,16 @@ def load_or_train(cfg: WalkerConfig, out: Path, seed: int) -> OnlineTrainer:
         train_cfg.resume, train_cfg.run_dir, train_cfg.device = True, str(cfg.run), "cpu"
         train_cfg.logger.backend = "none"
         log.info("restoring %s", cfg.run)
-        return OnlineTrainer(OmegaConf.to_object(train_cfg))
-    composed = hydra.compose(
-        "train", overrides=["task=walker-walk", f"seed={seed}", *cfg.train, f"run_dir={out / 'walker_run'}"]
-    )
-    train_cfg = OmegaConf.to_object(composed)
-    if train_cfg.agent.name == "tdmpc2":
-        raise ValueError("walker.train must train a SILEO agent (agent=sileo...), got agent=tdmpc2.")
-    log.info("training a SILEO agent on walker-walk for %d agent steps", train_cfg.steps)
-    trainer = OnlineTrainer(train_cfg)
-    trainer.train()
+        trainer = OnlineTrainer(OmegaConf.to_object(train_cfg))
+    else:
+        overrides = ["task=walker-walk", f"seed={seed}", *cfg.train, f"run_dir={out / 'walker_run'}"]
+        trainer = OnlineTrainer(OmegaConf.to_object(hydra.compose("train", overrides=overrides)))
+        log.info("training a SILEO agent on walker-walk for %d agent steps", trainer.cfg.steps)
+        trainer.train()
+    if not isinstance(getattr(trainer.agent, "rotations", None), RotationWorldModel):
+        raise ValueError(
+            f"walker.run / walker.train must give a SILEO agent (agent=sileo...), got agent={trainer.cfg.agent.name}."
+        )
     return trainer
 
 
@@ -590,7 +615,7 @@ def plot(path: Path, cfg: FactoringConfig, synthetic: list[dict], walker: dict |
                     ("error_factored", "factored sequence"),
                     ("error_single", "best single skill"),
                     ("error_points", "factored on points"),
-                    ("error_executed", "executed skills"),
+                    ("error_executed", "executed skills (where skills ran)"),
                 ],
                 "L-step prediction error (normalised obs.)",
                 "Walker: predicting the goal observations",
@@ -605,7 +630,8 @@ def plot(path: Path, cfg: FactoringConfig, synthetic: list[dict], walker: dict |
                     label=name,
                 )
             ax.set(xlabel="L (agent steps from start to goal)", ylabel=ylabel, title=title, xticks=ls)
-            ax.legend(fontsize=8)
+            ax.set_ylim(0, ax.get_ylim()[1] * 1.3)  # room for the legend above the bars
+            ax.legend(fontsize=8, ncol=3, loc="upper center")
     else:
         for ax in axes[1]:
             ax.set_axis_off()
@@ -618,6 +644,7 @@ def plot(path: Path, cfg: FactoringConfig, synthetic: list[dict], walker: dict |
 @hydra.main(config_path=CONFIG_DIR, config_name="factoring", version_base="1.3")
 def main(cfg: FactoringConfig) -> None:
     cfg = OmegaConf.to_object(cfg)
+    validate(cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
     torch.set_num_threads(cfg.num_threads)
     generator = torch.Generator().manual_seed(cfg.seed)

@@ -119,3 +119,18 @@ def test_walker_part_on_a_planted_buffer_fits_and_factors_the_executed_skills():
     assert result["usable"] == result["primitives"] == 3
     assert all(row["given"] and row["fitted"] for row in result["planted"])
     assert "| 2 | 6 | 1.00 |" in recipe.walker_tables(cfg, result)
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "value", "match"),
+    [
+        ("synthetic", "dim", 2, r"synthetic.dim must be >= 3, got 2"),
+        ("synthetic", "beam_widths", [], r"synthetic.beam_widths must be all >= 1, got \[\]"),
+        ("walker", "window", 1, r"walker.window must be >= 2, got 1"),
+    ],
+)
+def test_bad_settings_fail_before_running(section, key, value, match):
+    cfg = recipe.FactoringConfig()
+    setattr(getattr(cfg, section), key, value)
+    with pytest.raises(ValueError, match=match):
+        recipe.validate(cfg)
