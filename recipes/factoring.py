@@ -212,7 +212,7 @@ def run_synthetic(cfg: SyntheticConfig, generator: torch.Generator) -> list[dict
         if kind == "noisy":
             truth = skill_rotations(n, cfg.noise_angle, 1, generator)[0] @ truth
         start = torch.randn(cfg.points, n - 1, generator=generator, dtype=torch.float64)
-        goal = world.from_sphere(world.to_sphere(start) @ truth.mT)
+        goal = world.unembed(world.embed(start) @ truth.mT)
         goal = goal + cfg.observation_noise * torch.randn(
             goal.shape, generator=generator, dtype=torch.float64
         )
@@ -395,9 +395,9 @@ def walker_target(
     )
     sequence = torch.tensor(result.sequence, dtype=torch.long).expand(num, -1)
     on_points = factor_on_points(
-        model.to_sphere(start), model.to_sphere(goal), skills, usable, cfg.max_length, cfg.beam_width
+        model.embed(start), model.embed(goal), skills, usable, cfg.max_length, cfg.beam_width
     )
-    fitted = model.from_sphere(model.to_sphere(start) @ target.to(model.rotations.dtype).mT)
+    fitted = model.unembed(model.embed(start) @ target.to(model.rotations.dtype).mT)
     known = bool((executed >= 0).all()) and bool(usable[executed.clamp_min(0)].all())
 
     def error(prediction: torch.Tensor) -> float:
@@ -447,7 +447,7 @@ def run_walker(cfg: WalkerConfig, trainer: OnlineTrainer, generator: torch.Gener
             sequence = ids[torch.randint(ids.numel(), (length,), generator=generator)].tolist()
             truth = sequence_rotation(skills, sequence)
             start = states[torch.randperm(states.shape[0], generator=generator)[: 2 * cfg.window]]
-            goal = model.from_sphere(model.to_sphere(start) @ truth.to(model.rotations.dtype).mT)
+            goal = model.unembed(model.embed(start) @ truth.to(model.rotations.dtype).mT)
             fitted = project_to_so(fit_target_rotation(start, goal, model)[0].double())
             row = {"length": length, "fit_error": float(geodesic_distance(fitted, truth))}
             for name, target in (("given", truth), ("fitted", fitted)):

@@ -111,7 +111,7 @@ def test_fitted_target_is_the_planted_product_in_the_models_embedding():
     # another (wrong) rotation
     unnormalised, _ = fit_target_rotation(to_sphere(start), to_sphere(goal))
     assert float(geodesic_distance(unnormalised, target)) > 0.1
-    on_sphere, _ = fit_target_rotation(model.to_sphere(start), model.to_sphere(goal))
+    on_sphere, _ = fit_target_rotation(model.embed(start), model.embed(goal))
     torch.testing.assert_close(on_sphere, target)
 
 

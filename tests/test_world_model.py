@@ -339,17 +339,17 @@ def test_planner_rolls_out_the_imagined_env():
 
 
 @pytest.mark.parametrize("sphere", ["stereographic", "geodesic"])
-def test_sphere_embedding_is_the_one_predict_rotates(sphere):
+def test_unembed_inverts_embed_and_predict_goes_through_both(sphere):
     g = torch.Generator().manual_seed(11)
     model = _planted(5, 2, g, torch.float64, sphere_map=sphere)
     x = _observations(16, 5, g, torch.float64)
-    y = model.to_sphere(x)
+    y = model.embed(x)
     torch.testing.assert_close(y.norm(dim=-1), torch.ones(16, dtype=torch.float64))
-    torch.testing.assert_close(model.from_sphere(y), x)
+    torch.testing.assert_close(model.unembed(y), x)
     # normalisation first: the embedding of the normalisation's mean is the sphere map of the origin
-    origin = model.to_sphere(model.loc[None])
+    origin = model.embed(model.loc[None])
     torch.testing.assert_close(origin, sphere_map(sphere).to_sphere(torch.zeros(1, 5, dtype=torch.float64)))
     skill = torch.tensor([0, 1] * 8)
     torch.testing.assert_close(
-        model.predict(x, skill), model.from_sphere((model.rotations[skill] @ y[..., None])[..., 0])
+        model.predict(x, skill), model.unembed((model.rotations[skill] @ y[..., None])[..., 0])
     )

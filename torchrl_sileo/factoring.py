@@ -23,7 +23,7 @@ __all__ = ["FactoringResult", "factor_rotation", "fit_target_rotation", "sequenc
 
 
 class _SphereEmbedding(Protocol):
-    def to_sphere(self, observation: torch.Tensor) -> torch.Tensor: ...
+    def embed(self, observation: torch.Tensor) -> torch.Tensor: ...
 
 
 class FactoringResult(NamedTuple):
@@ -149,7 +149,7 @@ def fit_target_rotation(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The rotation ``S`` of a task or sub-task, ``S p(start_i) ~ p(goal_i)`` in least squares (paper, 3.4).
 
-    ``p`` is the sphere embedding of ``embedding`` (a :class:`~torchrl_sileo.RotationWorldModel`: its
+    ``p`` is ``embedding.embed`` (of a :class:`~torchrl_sileo.RotationWorldModel`: its
     normalisation, then its sphere map), so ``S`` lives where the model's skill rotations do and can be
     factored into them with :func:`factor_rotation`. Without ``embedding``, ``start`` and ``goal`` are taken
     as points of the sphere already. ``S`` solves Wahba's problem on the matched pairs; it is unique once the
@@ -158,7 +158,7 @@ def fit_target_rotation(
     Args:
         start: ``(N, d)`` observations of the start region.
         goal: ``(N, d)`` matched observations of the goal region.
-        embedding: object with a ``to_sphere(observation)`` method; ``None`` for sphere points.
+        embedding: object with an ``embed(observation)`` method (to S^d); ``None`` for sphere points.
         weights: optional non-negative ``(N,)`` weights of the pairs.
 
     Returns:
@@ -183,6 +183,6 @@ def fit_target_rotation(
         raise ValueError(
             f"start and goal must both have shape (N, d), got {tuple(start.shape)} and {tuple(goal.shape)}."
         )
-    before = start if embedding is None else embedding.to_sphere(start)
-    after = goal if embedding is None else embedding.to_sphere(goal)
+    before = start if embedding is None else embedding.embed(start)
+    after = goal if embedding is None else embedding.embed(goal)
     return wahba(before, after, weights, return_unique=True)
