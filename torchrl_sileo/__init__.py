@@ -11,7 +11,7 @@ from torchrl_sileo.agents import (
     TdMpc2Agent,
     make_tdmpc2_modules,
 )
-from torchrl_sileo.factoring import FactoringResult, factor_rotation
+from torchrl_sileo.factoring import FactoringResult, factor_rotation, fit_target_rotation, sequence_rotation
 from torchrl_sileo.geometry import (
     RotationAccumulator,
     chordal_distance,
@@ -73,6 +73,7 @@ __all__ = [
     "compose",
     "estimate_basis_change",
     "factor_rotation",
+    "fit_target_rotation",
     "from_sphere",
     "geodesic_distance",
     "invert",
@@ -85,6 +86,7 @@ __all__ = [
     "prune_skills",
     "random_rotation",
     "rotation_angles",
+    "sequence_rotation",
     "sphere_map",
     "substitute_skills",
     "task_distance",

@@ -249,6 +249,20 @@ class RotationWorldModel(TensorDictModuleBase):
         x = observation.to(self.rotations.dtype)
         return self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
 
+    def unembed(self, points: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`embed`: points ``(..., d + 1)`` of S^d back to observations ``(..., d)``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_sileo import RotationWorldModel
+            >>> model = RotationWorldModel(3, max_skills=2)
+            >>> model.fit_normalization(torch.randn(100, 3) * 5 + 2)
+            >>> x = torch.randn(4, 3)
+            >>> torch.allclose(model.unembed(model.embed(x)), x, atol=1e-4)
+            True
+        """
+        return self._denormalize(self._sphere.from_sphere(points, scale=self.sphere_scale))
+
     def predict(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """Predicted next observation, shape of ``observation``, for skill indices of its leading shape.
 
@@ -257,7 +271,7 @@ class RotationWorldModel(TensorDictModuleBase):
         batch_shape = observation.shape[:-1]
         y = self.embed(observation.reshape(-1, self.observation_dim))
         y_next = self._rotate(y, skill.reshape(-1))
-        x_next = self._denormalize(self._sphere.from_sphere(y_next, scale=self.sphere_scale))
+        x_next = self.unembed(y_next)
         return x_next.reshape(*batch_shape, self.observation_dim).to(observation.dtype)
 
     def _rotate(self, y: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
