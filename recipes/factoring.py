@@ -53,7 +53,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from torchrl_sileo import RotationWorldModel  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer  # noqa: E402
-from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
+from torchrl_sileo.config import register_configs  # noqa: E402
 from torchrl_sileo.factoring import factor_rotation, fit_target_rotation, sequence_rotation  # noqa: E402
 from torchrl_sileo.geometry import geodesic_distance, project_to_so, random_rotation  # noqa: E402
 
@@ -291,12 +291,8 @@ def synthetic_tables(cfg: SyntheticConfig, records: list[dict]) -> str:
 def load_or_train(cfg: WalkerConfig, out: Path, seed: int) -> OnlineTrainer:
     """The trainer of ``cfg.run`` restored from its checkpoint (agent and replay buffer), or a new run."""
     if cfg.run is not None:
-        state = torch.load(Path(cfg.run) / "checkpoint" / "state.pt", weights_only=False, map_location="cpu")
-        train_cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"])
-        train_cfg.resume, train_cfg.run_dir, train_cfg.device = True, str(cfg.run), "cpu"
-        train_cfg.logger.backend = "none"
         log.info("restoring %s", cfg.run)
-        trainer = OnlineTrainer(OmegaConf.to_object(train_cfg))
+        trainer = OnlineTrainer.from_checkpoint(cfg.run, device="cpu", logger={"backend": "none"})
     else:
         overrides = ["task=walker-walk", f"seed={seed}", *cfg.train, f"run_dir={out / 'walker_run'}"]
         trainer = OnlineTrainer(OmegaConf.to_object(hydra.compose("train", overrides=overrides)))
