@@ -15,7 +15,8 @@ For each pair of ``configs/transfer.yaml`` (a current task and a reference task)
    uncoupled`` and ``.../coupled`` (the same checkpoint and random state), and are evaluated after it: the
    impact of the coupling on training;
 4. print the table in the paper's format, Agent | Action distance | dimension | Reward decrease, and write it
-   as ``table.md`` and ``table.csv`` (with the returns, the basis-change residual and the budgets).
+   as ``table.md`` and ``table.csv`` (with the returns, the basis-change residual and the budgets), and draw
+   ``transfer.png`` (per pair: the matched distances against the chance level, the returns before and after).
 
     python recipes/transfer.py                                   # walker-walk vs walker-run, CPU-small budget
     python recipes/transfer.py pairs.walker.current_run=A pairs.walker.reference_run=B   # two trained runs
@@ -48,6 +49,7 @@ from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa
 from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
 from torchrl_sileo.geometry import random_rotation, task_distance  # noqa: E402
+from torchrl_sileo.plotting import TransferPanel, plot_transfer  # noqa: E402
 from torchrl_sileo.transfer import match_skill_sets, substitute_skills  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -160,8 +162,10 @@ def evaluate(trainer: OnlineTrainer, episodes: int, seed: int) -> torch.Tensor:
     return returns.double()
 
 
-def transfer_row(label: str, pair: PairConfig, cfg: TransferConfig, out: Path) -> dict[str, object]:
-    """Train or load both agents of ``pair``, match and substitute, and return the table's row."""
+def transfer_row(
+    label: str, pair: PairConfig, cfg: TransferConfig, out: Path
+) -> tuple[dict[str, object], TransferPanel]:
+    """Train or load both agents of ``pair``, match and substitute; the table's row and the figure's panel."""
     overrides = [*cfg.train, *pair.train]
     current = trained_agent(pair.current, pair.current_run, overrides, out, cfg)
     reference = trained_agent(pair.reference, pair.reference_run, overrides, out, cfg)
@@ -189,7 +193,8 @@ def transfer_row(label: str, pair: PairConfig, cfg: TransferConfig, out: Path) -
         coupled_run = current
     coupled = evaluate(coupled_run, cfg.eval_episodes, cfg.seed)
     decrease = float(coupled.mean() - uncoupled.mean())
-    return {
+    panel = TransferPanel(label, transfer.distances.tolist(), chance, uncoupled.tolist(), coupled.tolist())
+    row = {
         "agent": label,
         "current_task": pair.current,
         "reference_task": pair.reference,
@@ -215,6 +220,7 @@ def transfer_row(label: str, pair: PairConfig, cfg: TransferConfig, out: Path) -
         "continue_steps": cfg.continue_steps,
         "reference_steps": reference.step,
     }
+    return row, panel
 
 
 def markdown_table(rows: list[dict[str, object]]) -> str:
@@ -247,7 +253,7 @@ def main(cfg: TransferConfig) -> None:
         label: OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PairConfig), pair))
         for label, pair in cfg.pairs.items()
     }
-    rows = [transfer_row(label, pair, cfg, out) for label, pair in pairs.items()]
+    rows, panels = zip(*(transfer_row(label, pair, cfg, out) for label, pair in pairs.items()), strict=True)
     table = markdown_table(rows)
     print(table)
     (out / "table.md").write_text(table + "\n")
@@ -255,7 +261,8 @@ def main(cfg: TransferConfig) -> None:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    log.info("wrote %s and %s", out / "table.md", out / "table.csv")
+    plot_transfer(panels, out / "transfer.png")
+    log.info("wrote %s, %s and %s", out / "table.md", out / "table.csv", out / "transfer.png")
 
 
 if __name__ == "__main__":

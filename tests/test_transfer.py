@@ -217,6 +217,7 @@ def test_transfer_recipe_on_two_tiny_runs_writes_the_table(tmp_path):
     )
     assert int(row["dimension"]) == 24 and int(row["matched"]) >= 1
     mean, std = float(row["action_distance_mean"]), float(row["action_distance_std"])
+    assert (tmp_path / "transfer.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     table = (tmp_path / "table.md").read_text()
     assert "| Agent | Action distance | dimension | Reward decrease |" in table
     assert f"| {mean:.2f} ± {std:.2f} | 24 |" in table and f"| {mean:.2f} ± {std:.2f} | 24 |" in out.stdout

@@ -5,7 +5,8 @@ A run folder (``recipes/train.py``'s run dir) holds ``eval.csv`` (``step`` = env
 ``skills/graph_<agent step>.json`` (the skill graph at each pruning), and, for hydra runs, ``.hydra/``. One
 function per figure: :func:`plot_learning_curves` (runs against the published TD-MPC2 curve, packaged under
 ``data/tdmpc2_results``: the paper's figures 4-6), :func:`plot_pruning_curves` (skills and composites over
-training), :func:`plot_skill_graph` and :func:`summarize_sweep` (mean ± std over seeds per setting of a sweep).
+training), :func:`plot_skill_graph`, :func:`summarize_sweep` (mean ± std over seeds per setting of a sweep) and
+:func:`plot_transfer` (matched skill distances and returns before and after a coupling, ``recipes/transfer.py``).
 """
 
 from __future__ import annotations
@@ -30,10 +31,12 @@ from torchrl_sileo.skills.library import SkillLibrary
 __all__ = [
     "X_COLUMNS",
     "SweepSummary",
+    "TransferPanel",
     "curve",
     "plot_learning_curves",
     "plot_pruning_curves",
     "plot_skill_graph",
+    "plot_transfer",
     "read_reference",
     "read_runs",
     "summarize_sweep",
@@ -407,3 +410,56 @@ def summarize_sweep(
     md_path.write_text(markdown + "\n")
     log.info("wrote %s and %s", csv_path, md_path)
     return SweepSummary(rows, markdown)
+
+
+class TransferPanel(NamedTuple):
+    """One pair of :func:`plot_transfer`: its label, matched distances, chance level and the evaluation returns."""
+
+    label: str
+    distances: Sequence[float]
+    chance: float
+    uncoupled: Sequence[float]
+    coupled: Sequence[float]
+
+
+def plot_transfer(panels: Sequence[TransferPanel], out: str | Path) -> Figure:
+    """Draw, per task pair of ``recipes/transfer.py``, the matched skill distances (histogram, with their mean
+    and the chance level of Haar-random skills) and the returns before and after the coupling (mean and
+    standard error over episodes), into the PNG ``out``.
+
+    Returns:
+        the figure: two axes per pair, the histogram first.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> panel = TransferPanel("walker", [4.0, 5.0, 6.0], 8.6, [20.0, 24.0], [14.0, 18.0])
+        >>> fig = plot_transfer([panel], Path(tempfile.mkdtemp()) / "transfer.png")
+        >>> [float(bar.get_height()) for bar in fig.axes[1].patches]
+        [22.0, 16.0]
+    """
+    if not panels:
+        raise ValueError("panels must hold at least one task pair.")
+    fig = Figure(figsize=(9, 3.2 * len(panels)))
+    axes = fig.subplots(len(panels), 2, squeeze=False)
+    for (hist, bars), p in zip(axes, panels, strict=True):
+        distances = np.asarray(p.distances, dtype=float)
+        hist.hist(distances, bins=min(20, max(5, distances.size)), color="tab:blue", alpha=0.7)
+        hist.axvline(distances.mean(), color="tab:blue", label=f"matched: {distances.mean():.2f}")
+        hist.axvline(p.chance, color="grey", ls="--", label=f"Haar-random skills: {p.chance:.2f}")
+        hist.set(
+            xlabel="geodesic distance of a matched pair", ylabel="skills", title=f"{p.label}: action distance"
+        )
+        hist.legend(fontsize=8)
+        means, errors = [], []
+        for returns in (p.uncoupled, p.coupled):
+            values = np.asarray(returns, dtype=float)
+            means.append(values.mean())
+            errors.append(values.std(ddof=1) / math.sqrt(values.size) if values.size > 1 else 0.0)
+        bars.bar(["uncoupled", "coupled"], means, yerr=errors, color=["tab:green", "tab:orange"], capsize=4)
+        bars.set(ylabel="episode return", title=f"{p.label}: return (± standard error)")
+        bars.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    log.info("wrote %s", out)
+    return fig
