@@ -6,8 +6,8 @@ heads (latent 512, mlp 512, torchrl's factories): the reward head and the Q ense
 heads) at the terminal state with the policy prior's action. ``TdMpc2Planner`` imagines with its latent
 dynamics MLP and evaluates 24 policy-prior trajectories by default; here it gets none (``num_pi_trajs=0``), which
 only makes it cheaper. ``DiscreteMPPIPlanner`` imagines with a :class:`~torchrl_sileo.RotationWorldModel` of 64
-skills and scores a step with the reward head on the encoded observation and the skill's primitive action
-(what the SILEO agent does). Tasks: walker (d = 24, 6 actions) and dog (223, 38), for 1 and 4 environments
+skills and scores a step with the SILEO agent's own heads (:class:`~torchrl_sileo.SkillReward`: the reward head on
+the encoded observation and the skill's primitive action; :class:`~torchrl_sileo.SkillValue`). Tasks: walker (d = 24, 6 actions) and dog (223, 38), for 1 and 4 environments
 (torchrl's planner loops over environments; ours plans them in one batch).
 
 Timings are best-of-``repeats``, alternating the planners, on one intra-op thread (the machine is shared).
@@ -25,61 +25,18 @@ import platform
 
 import torch
 from _timing import race
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TdMpc2Planner
-from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 from torchrl.trainers.algorithms.configs.modules import (
     _make_tdmpc2_policy_prior,
     _make_tdmpc2_q_ensemble,
     _make_tdmpc2_world_model,
 )
 
-from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel
+from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel, SkillLibrary, SkillReward, SkillValue
 
 TASKS = {"walker": (24, 6), "dog": (223, 38)}
-
-
-class SkillReward(TensorDictModuleBase):
-    """TD-MPC2's reward head on the encoded observation and the skill's primitive action."""
-
-    def __init__(self, world_model, q_ensemble, actions: torch.Tensor) -> None:
-        super().__init__()
-        self.encoder = world_model.encoder
-        self.reward_head = world_model.reward_head
-        self.q_ensemble = q_ensemble
-        self.register_buffer("actions", actions)
-        self.in_keys = ["observation", "skill"]
-        self.out_keys = [("next", "reward")]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        step = TensorDict(
-            {"observation": tensordict["observation"], "action": self.actions[tensordict["skill"]]},
-            batch_size=tensordict.batch_size,
-        )
-        self.reward_head(self.encoder(step))
-        q = self.q_ensemble
-        reward = symlog_two_hot_decode(step["next", "reward_logits"], q.vmin, q.vmax, q.num_bins)
-        return tensordict.set(("next", "reward"), reward)
-
-
-class SkillValue(TensorDictModuleBase):
-    """The Q ensemble at the encoded observation with the policy prior's action, as TdMpc2Planner's bootstrap."""
-
-    def __init__(self, world_model, policy_prior, q_ensemble) -> None:
-        super().__init__()
-        self.encoder = world_model.encoder
-        self.policy_prior = policy_prior
-        self.q_ensemble = q_ensemble
-        self.in_keys = ["observation"]
-        self.out_keys = ["state_value"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        step = TensorDict({"observation": tensordict["observation"]}, batch_size=tensordict.batch_size)
-        self.policy_prior(self.encoder(step))
-        self.q_ensemble.reduce(step, reduction="avg", source="online")
-        return tensordict.set("state_value", step["q_value"])
 
 
 def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> None:
@@ -107,10 +64,12 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> Non
     for index in range(num_skills):
         skew = torch.randn(dim + 1, dim + 1, generator=g)
         rotations.set_rotation(index, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
-    actions = torch.rand(num_skills, action_dim, generator=g) * 2 - 1
+    library = SkillLibrary(action_dim, max_skills=num_skills)
+    for action in torch.rand(num_skills, action_dim, generator=g) * 2 - 1:
+        library.add_primitive(action, step=0)
     ours = DiscreteMPPIPlanner(
         rotations,
-        SkillReward(world_model, q_ensemble, actions),
+        SkillReward(world_model, library, q_ensemble),
         SkillValue(world_model, policy_prior, q_ensemble),
         horizon=3,
         num_samples=512,
