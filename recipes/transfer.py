@@ -57,8 +57,8 @@ log = logging.getLogger(__name__)
 COLUMNS = [
     "agent", "current_task", "reference_task", "action_distance_mean", "action_distance_std", "matched",
     "dimension", "chance_distance_mean", "chance_distance_std", "reward_decrease", "reward_decrease_pct",
-    "uncoupled_return", "uncoupled_std", "coupled_return", "coupled_std", "episodes", "basis_residual", "method",
-    "substitute", "current_steps", "continue_steps", "reference_steps",
+    "uncoupled_return", "uncoupled_std", "coupled_return", "coupled_std", "episodes", "basis", "basis_residual",
+    "method", "substitute", "current_steps", "continue_steps", "reference_steps",
 ]  # fmt: skip
 
 
@@ -80,6 +80,7 @@ class TransferConfig:
     seed: int = 1  # seed of the runs trained here and of the evaluation episodes
     method: str = "gale_shapley"  # gale_shapley (the paper's) | optimal
     substitute: str = "both"  # both | actions | rotations (see torchrl_sileo.transfer.substitute_skills)
+    basis: str = "estimate"  # estimate (Wahba on both embeddings) | identity (the rotations as they are)
     eval_episodes: int = 10  # episodes of each evaluation, uncoupled and coupled
     basis_observations: int = 4096  # observations (half from each buffer) for the basis change
     continue_steps: int = (
@@ -173,7 +174,9 @@ def transfer_row(
     observations = torch.cat(
         [buffer_observations(t, cfg.basis_observations // 2) for t in (current, reference)]
     )
-    transfer = match_skill_sets(current.agent, reference.agent, observations, method=cfg.method)
+    transfer = match_skill_sets(
+        current.agent, reference.agent, observations, method=cfg.method, basis=cfg.basis
+    )
     chance, chance_std = chance_distance(current, reference, cfg)
     log.info(
         "%s: %d skills matched, action distance %.3f +- %.3f (random rotations: %.3f), basis residual %.4f rad",
@@ -213,6 +216,7 @@ def transfer_row(
         "coupled_return": float(coupled.mean()),
         "coupled_std": float(coupled.std()),
         "episodes": uncoupled.numel(),
+        "basis": cfg.basis,
         "basis_residual": float(transfer.basis.residual),
         "method": cfg.method,
         "substitute": cfg.substitute,
@@ -239,7 +243,8 @@ def markdown_table(rows: list[dict[str, object]]) -> str:
 def main(cfg: TransferConfig) -> None:
     cfg = OmegaConf.to_object(cfg)
     for name, value, allowed in (("method", cfg.method, ("gale_shapley", "optimal")),
-                                 ("substitute", cfg.substitute, ("both", "actions", "rotations"))):  # fmt: skip
+                                 ("substitute", cfg.substitute, ("both", "actions", "rotations")),
+                                 ("basis", cfg.basis, ("estimate", "identity"))):  # fmt: skip
         if value not in allowed:
             raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}.")
     if not cfg.pairs:

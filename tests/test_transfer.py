@@ -93,6 +93,16 @@ def test_matching_across_a_planted_basis_recovers_the_permutation():
     current.rotations.rotations[:5] = torch.eye(D + 1, dtype=torch.float64)
     substitute_skills(current, reference, transfer, substitute="rotations")
     torch.testing.assert_close(current.rotations.rotations[:5], rotations)
+    # basis="identity" compares the rotations as they are, and measures how far apart the embeddings are
+    as_is = match_skill_sets(current, reference, observations, basis="identity")
+    torch.testing.assert_close(as_is.basis.rotation, torch.eye(D + 1, dtype=torch.float64))
+    points = current.rotations.embed(observations)
+    angle = torch.arccos(((points @ q.T) * points).sum(-1).clamp(-1, 1)).mean()
+    torch.testing.assert_close(as_is.basis.residual, angle)
+    direct = pairwise_geodesic_distance(rotations, q @ rotations[perm] @ q.T)
+    torch.testing.assert_close(as_is.distances, direct[as_is.pairs[:, 0], as_is.pairs[:, 1]])
+    with pytest.raises(ValueError, match="basis must be one of"):
+        match_skill_sets(current, reference, observations, basis="procrustes")
     fitted = SkillSet(RotationWorldModel(D, 8, normalization="fixed", dtype=torch.float64), SkillLibrary(2))
     fitted.rotations.fit_normalization(observations)
     fitted.rotations.set_rotation(fitted.library.add_primitive(torch.zeros(2), step=0), rotations[0])

@@ -42,6 +42,7 @@ __all__ = [
 ]
 
 _SUBSTITUTE = ("both", "actions", "rotations")
+_BASES = ("estimate", "identity")
 
 
 class HasSkills(Protocol):
@@ -122,8 +123,12 @@ def estimate_basis_change(reference_points: torch.Tensor, current_points: torch.
             f"the basis change is not unique: {num} observations in general position are too few for a "
             f"rotation of S^{n - 1} (at least {n - 1} are needed)."
         )
-    cosine = ((reference_points @ rotation.mT) * current_points).sum(-1).clamp(-1.0, 1.0)
-    return BasisChange(rotation, torch.arccos(cosine).mean())
+    return BasisChange(rotation, _mean_angle(reference_points @ rotation.mT, current_points))
+
+
+def _mean_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Mean angle (radians) between matched unit vectors, rows of ``a`` and ``b``."""
+    return torch.arccos((a * b).sum(-1).clamp(-1.0, 1.0)).mean()
 
 
 def _usable_primitives(skills: HasSkills, name: str) -> torch.Tensor:
@@ -154,6 +159,7 @@ def match_skill_sets(
     observations: torch.Tensor | None = None,
     *,
     method: str = "gale_shapley",
+    basis: str = "estimate",
 ) -> SkillTransfer:
     """Match the current task's primitive skills to the reference task's, in a common basis.
 
@@ -170,6 +176,10 @@ def match_skill_sets(
 
     Keyword Args:
         method: ``"gale_shapley"`` (the paper's) or ``"optimal"``.
+        basis: ``"estimate"`` (default: :func:`estimate_basis_change` on ``observations``; the identity when
+            the two embed observations the same way) or ``"identity"`` (compare the rotations as they are: exact
+            for equal embeddings, and otherwise the approximation that both agents' observation spaces are one;
+            with ``observations`` the residual tells how far apart the embeddings are).
 
     Returns:
         A :class:`SkillTransfer`.
@@ -196,32 +206,37 @@ def match_skill_sets(
             f"the two skill sets act on observations of different sizes ({cur.observation_dim} and "
             f"{ref.observation_dim}); a transfer needs the same observation space."
         )
-    n = cur.sphere_dim
-    if observations is None:
-        if not _same_embedding(cur, ref):
-            raise ValueError(
-                "observations are needed to estimate the basis change: the two skill sets embed observations "
-                "differently (normalisation or sphere map)."
-            )
-        eye = torch.eye(n, dtype=cur.rotations.dtype, device=cur.rotations.device)
-        basis = BasisChange(eye, torch.zeros((), dtype=eye.dtype, device=eye.device))
-    else:
+    if basis not in _BASES:
+        raise ValueError(f"basis must be one of {list(_BASES)}, got {basis!r}.")
+    points = None
+    if observations is not None:
         if observations.ndim != 2 or observations.shape[-1] != cur.observation_dim:
             raise ValueError(
                 f"observations must have shape (N, {cur.observation_dim}), got {tuple(observations.shape)}."
             )
         if not bool(torch.isfinite(observations).all()):
             raise ValueError("observations must be finite, got nan or inf values.")
-        basis = estimate_basis_change(ref.embed(observations).to(cur.rotations), cur.embed(observations))
+        points = ref.embed(observations).to(cur.rotations), cur.embed(observations)
+    eye = torch.eye(cur.sphere_dim, dtype=cur.rotations.dtype, device=cur.rotations.device)
+    if basis == "estimate" and points is not None:
+        change = estimate_basis_change(*points)
+    elif basis == "identity" or _same_embedding(cur, ref):
+        residual = _mean_angle(*points) if points is not None else eye.new_zeros(())
+        change = BasisChange(eye, residual)
+    else:
+        raise ValueError(
+            "observations are needed to estimate the basis change: the two skill sets embed observations "
+            "differently (normalisation or sphere map); or pass basis='identity'."
+        )
     current_ids = _usable_primitives(current, "current")
     reference_ids = _usable_primitives(reference, "reference")
-    i = basis.rotation
+    i = change.rotation
     moved = i @ ref.rotations[reference_ids].to(i) @ i.mT
     matching = match_skills(cur.rotations[current_ids], moved, method)
     pairs = torch.stack([current_ids[matching.pairs[:, 0]], reference_ids[matching.pairs[:, 1]]], dim=1)
     distances = matching.distances
     std = distances.std() if distances.numel() > 1 else distances.new_zeros(())
-    return SkillTransfer(pairs, distances, distances.mean(), std, basis, cur.observation_dim)
+    return SkillTransfer(pairs, distances, distances.mean(), std, change, cur.observation_dim)
 
 
 def substitute_skills(
