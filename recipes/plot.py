@@ -12,6 +12,8 @@ spread. Subcommands::
     python recipes/plot.py graph outputs/walker-walk/sileo-5M/seed1/skills/graph_00100000.json --out graph.png
     # mean +- std over seeds of the last eval reward per setting of a sweep (Markdown, CSV)
     python recipes/plot.py sweep multirun/pruning-2026-01-01_00-00-00 --skills
+    # the transfer table (recipes/transfer.py) over seeds: mean +- std per task pair
+    python recipes/plot.py transfer 'outputs/transfer/seed*'
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from torchrl_sileo.plotting import (
     plot_pruning_curves,
     plot_skill_graph,
     summarize_sweep,
+    summarize_transfer,
 )
 
 
@@ -68,6 +71,12 @@ def main(argv: list[str] | None = None) -> None:
     sweep.add_argument("--skills", action="store_true", help="also the skills at the end (SILEO runs)")
     sweep.add_argument("--out", type=Path, default=None, help="path of the .csv and .md, without suffix")
 
+    transfer = commands.add_parser("transfer", help="Table 1 over seeds from recipes/transfer.py's table.csv")
+    transfer.add_argument(
+        "runs", nargs="+", help="GLOBs of transfer output folders, e.g. 'outputs/transfer/seed*'"
+    )
+    transfer.add_argument("--out", type=Path, default=None, help="also write the Markdown table there")
+
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if args.command == "curves":
@@ -76,8 +85,13 @@ def main(argv: list[str] | None = None) -> None:
         plot_pruning_curves(_runs(args.runs), args.out, x=args.x)
     elif args.command == "graph":
         plot_skill_graph(args.json, args.out, title=args.title)
-    else:
+    elif args.command == "sweep":
         print(summarize_sweep(args.sweep_dir, args.out, skills=args.skills).markdown)
+    else:
+        table = summarize_transfer(args.runs)
+        print(table)
+        if args.out is not None:
+            args.out.write_text(table + "\n")
 
 
 if __name__ == "__main__":

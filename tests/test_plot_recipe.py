@@ -19,6 +19,7 @@ from torchrl_sileo.plotting import (
     plot_skill_graph,
     read_reference,
     summarize_sweep,
+    summarize_transfer,
 )
 from torchrl_sileo.skills.library import SkillLibrary
 
@@ -231,3 +232,21 @@ def test_cli_subcommands(tmp_path, capsys):
         main(["curves", "--task", "walker-walk", str(sweep)])
     with pytest.raises(SystemExit):
         main(["curves", "--task", "walker-walk", "--x", "time", runs])
+
+
+def test_transfer_summary_groups_pairs_over_seeds(tmp_path):
+    header = "agent,current_task,reference_task,action_distance_mean,dimension,reward_decrease,reward_decrease_pct\n"
+    rows = {"seed1": [("walker-run", 4.0, -6.0, -20.0), ("walker-walk", 5.0, 1.0, 2.0)],
+            "seed2": [("walker-run", 6.0, -2.0, -10.0)], "control": [("walker-walk", 7.0, -3.0, -8.0)]}  # fmt: skip
+    for folder, lines in rows.items():
+        (tmp_path / folder).mkdir()
+        body = "".join(f"walker,walker-walk,{ref},{d},24,{dec},{pct}\n" for ref, d, dec, pct in lines)
+        (tmp_path / folder / "table.csv").write_text(header + body)
+    table = summarize_transfer([str(tmp_path / "seed*"), str(tmp_path / "control")]).splitlines()
+    assert table[0] == "| Pair | runs | Action distance | dimension | Reward decrease |"
+    assert set(table[2:]) == {
+        "| walker-walk vs walker-run | 2 | 5.00 ± 1.00 | 24 | -4.0 ± 2.0 (-15.0% ± 5.0) |",
+        "| walker-walk vs walker-walk | 2 | 6.00 ± 1.00 | 24 | -1.0 ± 2.0 (-3.0% ± 5.0) |",
+    }
+    with pytest.raises(ValueError, match="patterns must match folders holding a table.csv"):
+        summarize_transfer(str(tmp_path / "nothing*"))

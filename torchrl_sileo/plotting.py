@@ -6,7 +6,8 @@ A run folder (``recipes/train.py``'s run dir) holds ``eval.csv`` (``step`` = env
 function per figure: :func:`plot_learning_curves` (runs against the published TD-MPC2 curve, packaged under
 ``data/tdmpc2_results``: the paper's figures 4-6), :func:`plot_pruning_curves` (skills and composites over
 training), :func:`plot_skill_graph`, :func:`summarize_sweep` (mean ± std over seeds per setting of a sweep) and
-:func:`plot_transfer` (matched skill distances and returns before and after a coupling, ``recipes/transfer.py``).
+:func:`plot_transfer` (matched skill distances and returns before and after a coupling, ``recipes/transfer.py``)
+and :func:`summarize_transfer` (Table 1 over seeds).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ __all__ = [
     "read_reference",
     "read_runs",
     "summarize_sweep",
+    "summarize_transfer",
 ]
 
 REFERENCE = Path(__file__).resolve().parent / "data" / "tdmpc2_results"
@@ -463,3 +465,50 @@ def plot_transfer(panels: Sequence[TransferPanel], out: str | Path) -> Figure:
     fig.savefig(out, dpi=120)
     log.info("wrote %s", out)
     return fig
+
+
+def summarize_transfer(patterns: str | Sequence[str]) -> str:
+    """Table 1 over seeds: the ``table.csv`` files of ``recipes/transfer.py`` runs matching ``patterns``, grouped
+    by task pair; per pair, the mean ± std over its runs of the task distance and of the reward decrease (the
+    population std, as :func:`summarize_sweep`).
+
+    Returns:
+        the Markdown table.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> root = Path(tempfile.mkdtemp())
+        >>> for seed, dist, dec, pct in ((1, 4.0, -6.0, -20.0), (2, 6.0, -2.0, -10.0)):
+        ...     (root / f"seed{seed}").mkdir()
+        ...     _ = (root / f"seed{seed}" / "table.csv").write_text(
+        ...         "current_task,reference_task,action_distance_mean,dimension,reward_decrease,reward_decrease_pct\\n"
+        ...         f"walker-walk,walker-run,{dist},24,{dec},{pct}\\n")
+        >>> print(summarize_transfer(str(root / "seed*")))
+        | Pair | runs | Action distance | dimension | Reward decrease |
+        |---|---|---|---|---|
+        | walker-walk vs walker-run | 2 | 5.00 ± 1.00 | 24 | -4.0 ± 2.0 (-15.0% ± 5.0) |
+    """
+    columns = ["current_task", "reference_task", "action_distance_mean", "dimension", "reward_decrease",
+               "reward_decrease_pct"]  # fmt: skip
+    groups: dict[tuple[str, str], list[dict[str, str]]] = defaultdict(list)
+    patterns = [patterns] if isinstance(patterns, str) else list(patterns)
+    paths = sorted({p for pattern in patterns for p in glob.glob(str(Path(pattern) / "table.csv"))})
+    for path in paths:
+        for row in _read_csv(Path(path), columns):
+            groups[row["current_task"], row["reference_task"]].append(row)
+    if not groups:
+        raise ValueError(
+            f"patterns must match folders holding a table.csv of recipes/transfer.py, got {patterns!r}."
+        )
+    lines = ["| Pair | runs | Action distance | dimension | Reward decrease |", "|---|---|---|---|---|"]
+    for (current, reference), rows in groups.items():
+        distance = _mean_std([float(r["action_distance_mean"]) for r in rows])
+        decrease = _mean_std([float(r["reward_decrease"]) for r in rows])
+        pct = _mean_std([float(r["reward_decrease_pct"]) for r in rows])
+        dimension = "/".join(sorted({r["dimension"] for r in rows}))
+        lines.append(
+            f"| {current} vs {reference} | {len(rows)} | {distance[0]:.2f} ± {distance[1]:.2f} | {dimension} | "
+            f"{decrease[0]:.1f} ± {decrease[1]:.1f} ({pct[0]:.1f}% ± {pct[1]:.1f}) |"
+        )
+    return "\n".join(lines)
