@@ -52,6 +52,14 @@ X_LABELS = {"env_steps": "environment steps", "updates": "updates (agent steps)"
 log = logging.getLogger(__name__)
 
 
+def _save(fig: Figure, out: str | Path) -> Figure:
+    """Lay out ``fig``, write it to the PNG ``out`` and return it."""
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    log.info("wrote %s", out)
+    return fig
+
+
 def curve(rows_by_seed: dict[str, dict[int, float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Steps present in every seed, and the mean, min and max value over seeds at those steps.
 
@@ -189,10 +197,7 @@ def plot_learning_curves(
     ax.set(xlabel=xlabel, ylabel="episode return", title=task, ylim=(0, 1000))
     ax.legend(loc="lower right", fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    log.info("wrote %s", out)
-    return fig
+    return _save(fig, out)
 
 
 def plot_pruning_curves(runs: dict[str, str], out: str | Path, *, x: str = "updates") -> Figure:
@@ -236,10 +241,7 @@ def plot_pruning_curves(runs: dict[str, str], out: str | Path, *, x: str = "upda
         ax.set_ylim(bottom=0)
         ax.legend(loc="upper left", fontsize=8)
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    log.info("wrote %s", out)
-    return fig
+    return _save(fig, out)
 
 
 def plot_skill_graph(graph: str | Path, out: str | Path, *, title: str | None = None) -> Figure:
@@ -461,10 +463,7 @@ def plot_transfer(panels: Sequence[TransferPanel], out: str | Path) -> Figure:
         bars.bar(["uncoupled", "coupled"], means, yerr=errors, color=["tab:green", "tab:orange"], capsize=4)
         bars.set(ylabel="episode return", title=f"{p.label}: return (± standard error)")
         bars.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    fig.savefig(out, dpi=120)
-    log.info("wrote %s", out)
-    return fig
+    return _save(fig, out)
 
 
 def summarize_transfer(patterns: str | Sequence[str]) -> str:
