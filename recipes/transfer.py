@@ -147,19 +147,22 @@ def continued(trainer: OnlineTrainer, run_dir: Path, steps: int) -> OnlineTraine
     return OnlineTrainer.from_checkpoint(run_dir, steps=trainer.step + steps, progress=False)
 
 
-def evaluate(trainer: OnlineTrainer, episodes: int, seed: int) -> torch.Tensor:
-    """Returns of ``episodes`` deterministic episodes of the run's task (one batch of envs), with the env and
-    planner seeds fixed by ``seed``."""
+def evaluation_env(trainer: OnlineTrainer, episodes: int):
+    """A batch of ``episodes`` envs of the run's task, for the evaluations before and after the coupling."""
     task = trainer.cfg.task
-    env = make_batched_env(
+    return make_batched_env(
         task.name, episodes, parallel=False, action_repeat=task.action_repeat,
         episode_length=task.episode_length, device=trainer.cfg.device,
         primer=trainer.agent.planner.make_tensordict_primer(),
     )  # fmt: skip
+
+
+def evaluate(env, trainer: OnlineTrainer, seed: int) -> torch.Tensor:
+    """Returns of one deterministic episode per env of ``env``, with the env and planner seeds fixed by
+    ``seed`` (so two calls play the same episodes)."""
     env.set_seed(seed + 10_000)
     torch.manual_seed(seed)
-    returns, _ = evaluate_returns(env, trainer.agent.planner, task.episode_length)
-    env.close()
+    returns, _ = evaluate_returns(env, trainer.agent.planner, trainer.cfg.task.episode_length)
     return returns.double()
 
 
@@ -182,19 +185,21 @@ def transfer_row(
         "%s: %d skills matched, action distance %.3f +- %.3f (random rotations: %.3f), basis residual %.4f rad",
         label, transfer.pairs.shape[0], transfer.mean, transfer.std, chance, transfer.basis.residual,
     )  # fmt: skip
+    env = evaluation_env(current, cfg.eval_episodes)
     if cfg.continue_steps:
         # one after the other: each copy restores the checkpoint's random state when it is built
         baseline = continued(current, out / label / "uncoupled", cfg.continue_steps)
         baseline.train()
-        uncoupled = evaluate(baseline, cfg.eval_episodes, cfg.seed)
+        uncoupled = evaluate(env, baseline, cfg.seed)
         coupled_run = continued(current, out / label / "coupled", cfg.continue_steps)
         substitute_skills(coupled_run.agent, reference.agent, transfer, substitute=cfg.substitute)
         coupled_run.train()
     else:
-        uncoupled = evaluate(current, cfg.eval_episodes, cfg.seed)
+        uncoupled = evaluate(env, current, cfg.seed)
         substitute_skills(current.agent, reference.agent, transfer, substitute=cfg.substitute)
         coupled_run = current
-    coupled = evaluate(coupled_run, cfg.eval_episodes, cfg.seed)
+    coupled = evaluate(env, coupled_run, cfg.seed)
+    env.close()
     decrease = float(coupled.mean() - uncoupled.mean())
     panel = TransferPanel(label, transfer.distances.tolist(), chance, uncoupled.tolist(), coupled.tolist())
     row = {

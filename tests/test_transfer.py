@@ -251,10 +251,11 @@ def test_transfer_recipe_on_two_tiny_runs_writes_the_table(tmp_path):
     haar = [random_rotation(25, (k,), generator=g, dtype=torch.float64) for k in sizes]
     assert chance[0] == pytest.approx(float(match_skills(*haar).distances.mean()))
     assert chance[0] > mean  # the learned skills of two walker tasks are closer than chance
-    uncoupled = recipe.evaluate(current, 2, 1)
+    eval_env = recipe.evaluation_env(current, 2)
+    uncoupled = recipe.evaluate(eval_env, current, 1)
     current_before = current.agent.library.primitive_action.clone()
     substitute_skills(current.agent, reference.agent, transfer)
-    coupled = recipe.evaluate(current, 2, 1)
+    coupled = recipe.evaluate(eval_env, current, 1)
     assert float(uncoupled.mean()) == pytest.approx(float(row["uncoupled_return"]), rel=1e-6)
     assert float(coupled.mean()) == pytest.approx(float(row["coupled_return"]), rel=1e-6)
     assert float(row["reward_decrease"]) == pytest.approx(float(coupled.mean() - uncoupled.mean()), rel=1e-6)

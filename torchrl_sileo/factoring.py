@@ -16,7 +16,7 @@ from typing import NamedTuple, Protocol
 
 import torch
 
-from torchrl_sileo.geometry import geodesic_distance, wahba
+from torchrl_sileo.geometry import compose, geodesic_distance, wahba
 from torchrl_sileo.geometry._checks import check_rotation
 
 __all__ = ["FactoringResult", "factor_rotation", "fit_target_rotation", "sequence_rotation"]
@@ -137,7 +137,7 @@ def sequence_rotation(skills: torch.Tensor, sequence: Sequence[int] | torch.Tens
         raise ValueError(f"sequence must hold skill indices in [0, {skills.shape[0]}), got {index.tolist()}.")
     rotation = torch.eye(skills.shape[-1], dtype=skills.dtype, device=skills.device)
     for skill in skills[index]:
-        rotation = skill @ rotation
+        rotation = compose(rotation, skill)
     return rotation
 
 

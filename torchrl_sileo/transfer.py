@@ -126,6 +126,11 @@ def estimate_basis_change(reference_points: torch.Tensor, current_points: torch.
     return BasisChange(rotation, _mean_angle(reference_points @ rotation.mT, current_points))
 
 
+def _conjugate(basis: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
+    """``I X I^T``: matrices of the reference basis expressed in the current one (``I`` = ``basis``)."""
+    return basis @ rotations.to(basis) @ basis.mT
+
+
 def _mean_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Mean angle (radians) between matched unit vectors, rows of ``a`` and ``b``."""
     return torch.arccos((a * b).sum(-1).clamp(-1.0, 1.0)).mean()
@@ -230,8 +235,7 @@ def match_skill_sets(
         )
     current_ids = _usable_primitives(current, "current")
     reference_ids = _usable_primitives(reference, "reference")
-    i = change.rotation
-    moved = i @ ref.rotations[reference_ids].to(i) @ i.mT
+    moved = _conjugate(change.rotation, ref.rotations[reference_ids])
     matching = match_skills(cur.rotations[current_ids], moved, method)
     pairs = torch.stack([current_ids[matching.pairs[:, 0]], reference_ids[matching.pairs[:, 1]]], dim=1)
     distances = matching.distances
@@ -288,12 +292,12 @@ def substitute_skills(
         )
     if substitute in ("both", "rotations"):
         i = transfer.basis.rotation.to(cur.accumulator.B)
-        cur.accumulator.B[c] = i @ ref.accumulator.B[r].to(i) @ i.mT
+        cur.accumulator.B[c] = _conjugate(i, ref.accumulator.B[r])
         cur.accumulator.count[c] = ref.accumulator.count[r].to(cur.accumulator.count)
         fitted = ref.accumulator.count[r] > 0
         cur.solve(c[fitted])
         # planted reference rotations (set_rotation, no statistics) are moved directly
-        planted = (i @ ref.rotations[r[~fitted]].to(i) @ i.mT).to(cur.rotations)
+        planted = _conjugate(i, ref.rotations[r[~fitted]]).to(cur.rotations)
         for skill, rotation in zip(c[~fitted].tolist(), planted, strict=True):
             cur.set_rotation(skill, rotation)
         unique = cur.unique[c]

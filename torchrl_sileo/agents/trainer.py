@@ -121,7 +121,9 @@ class OnlineTrainer:
         path = Path(run_dir) / "checkpoint" / "state.pt"
         if not path.exists():
             raise ValueError(f"run_dir must hold a checkpoint of the train recipe, found no {path}.")
-        saved = torch.load(path, weights_only=False)["config"]
+        saved = torch.load(path, weights_only=False, mmap=True)[
+            "config"
+        ]  # the weights are read once, in __init__
         cfg = OmegaConf.merge(
             OmegaConf.structured(TrainConfig), saved, {**overrides, "run_dir": str(run_dir), "resume": True}
         )
