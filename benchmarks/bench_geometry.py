@@ -4,7 +4,10 @@
    same matrices (goal <= 1.3).
 2. ``accumulate``: 100k transitions into 512 actions at n = 224; its FLOP rate as a fraction of one equivalent
    batched matmul (goal >= 0.5).
-3. ``pairwise``: exact pairwise geodesic distances between two sets of 512 rotations at n = 224, against the
+3. ``det``: the determinant sign of batches of rotations by Householder QR (``orthogonal_det``, which cannot
+   livelock after ``torch.set_num_threads``) against the batched LU of ``torch.linalg.det``, at n = 25, 68, 224.
+   Run it in a fresh process: once the thread count has changed, the baseline itself may never return.
+4. ``pairwise``: exact pairwise geodesic distances between two sets of 512 rotations at n = 224, against the
    naive per-pair ``torch.linalg.eigvals`` baseline timed on a sample and extrapolated (goal >= 50x), and the
    full Gale–Shapley task distance.
 
@@ -12,6 +15,7 @@ Usage::
 
     python benchmarks/bench_geometry.py                 # all three, full size (pairwise takes minutes)
     python benchmarks/bench_geometry.py --only solve accumulate
+    python benchmarks/bench_geometry.py --only det
     python benchmarks/bench_geometry.py --pairwise-sets 128   # a quicker pairwise run on 128 x 128
 """
 
@@ -31,6 +35,7 @@ from torchrl_sileo.geometry import (
     solve_wahba,
     task_distance,
 )
+from torchrl_sileo.geometry._checks import orthogonal_det
 
 
 def bench_solve(num: int, n: int, repeats: int) -> None:
@@ -63,6 +68,19 @@ def bench_accumulate(num_actions: int, n: int, transitions: int, repeats: int) -
     )
 
 
+def bench_det(num: int, repeats: int) -> None:
+    g = torch.Generator().manual_seed(3)
+    for n in (25, 68, 224):
+        q = random_rotation(n, (num,), generator=g)
+        if not torch.equal(orthogonal_det(q), torch.linalg.det(q).round()):
+            raise AssertionError(f"orthogonal_det disagrees with torch.linalg.det at n = {n}")
+        ours, lu = race(lambda q=q: orthogonal_det(q), lambda q=q: torch.linalg.det(q), repeats)
+        print(
+            f"det        {num} rotations in SO({n}): orthogonal_det (QR) {ours * 1e3:.2f} ms, "
+            f"torch.linalg.det (LU) {lu * 1e3:.2f} ms, cost ratio {ours / lu:.2f}"
+        )
+
+
 def bench_pairwise(num: int, n: int, sample: int) -> None:
     g = torch.Generator().manual_seed(2)
     a = random_rotation(n, (num,), generator=g)
@@ -73,8 +91,6 @@ def bench_pairwise(num: int, n: int, sample: int) -> None:
         eig.angle().square().sum().sqrt()
     naive_per_pair = (time.perf_counter() - start) / sample
     pairs = num * num
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # one intra-op thread: the pairs run on one Python thread per core
     start = time.perf_counter()
     pairwise_geodesic_distance(a, b)
     ours = time.perf_counter() - start
@@ -86,7 +102,6 @@ def bench_pairwise(num: int, n: int, sample: int) -> None:
     )
     start = time.perf_counter()
     mean, std = task_distance(a, b)
-    torch.set_num_threads(threads)
     print(
         f"task       Gale-Shapley task distance {num} vs {num} skills, n = {n}: {time.perf_counter() - start:.1f} s "
         f"(distance {float(mean):.2f} +- {float(std):.2f})"
@@ -97,14 +112,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--only", nargs="*", default=["solve", "accumulate", "pairwise"])
+    parser.add_argument("--only", nargs="*", default=["solve", "accumulate", "det", "pairwise"])
     parser.add_argument("--n", type=int, default=224)
     parser.add_argument("--actions", type=int, default=512)
     parser.add_argument("--transitions", type=int, default=100_000)
     parser.add_argument("--pairwise-sets", type=int, default=512)
     parser.add_argument("--naive-sample", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     print(
         f"machine: {platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
         f"{platform.processor() or platform.platform()}"
@@ -113,6 +131,8 @@ def main() -> None:
         bench_solve(args.actions, args.n, args.repeats)
     if "accumulate" in args.only:
         bench_accumulate(args.actions, args.n, args.transitions, args.repeats)
+    if "det" in args.only:
+        bench_det(64, 10 * args.repeats)
     if "pairwise" in args.only:
         bench_pairwise(args.pairwise_sets, args.n, args.naive_sample)
 

@@ -103,12 +103,12 @@ def test_broadcasting():
     torch.testing.assert_close(d[2, 4], geodesic_distance(a[2, 0], b[0, 4]))
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_pairwise_matches_broadcast(workers):
+@pytest.mark.parametrize("chunk_size", [1, 4, 64])
+def test_pairwise_matches_broadcast(chunk_size):
     g = torch.Generator().manual_seed(6)
     a = random_rotation(10, (7,), generator=g, dtype=torch.float64)
     b = random_rotation(10, (5,), generator=g, dtype=torch.float64)
-    d = pairwise_geodesic_distance(a, b, chunk_size=4, num_workers=workers)
+    d = pairwise_geodesic_distance(a, b, chunk_size=chunk_size)
     torch.testing.assert_close(d, geodesic_distance(a[:, None], b[None]))
     assert d.shape == (7, 5)
     torch.testing.assert_close(d[3, 2], torch.tensor(_logm_distance(a[3], b[2]), dtype=torch.float64))

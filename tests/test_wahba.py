@@ -1,3 +1,6 @@
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -5,6 +8,7 @@ from scipy.linalg import orthogonal_procrustes
 from scipy.spatial.transform import Rotation
 
 from torchrl_sileo.geometry import RotationAccumulator, random_rotation, solve_wahba, wahba
+from torchrl_sileo.geometry._checks import orthogonal_det
 
 
 def _gen(seed=0):
@@ -210,22 +214,62 @@ class TestRotationAccumulator:
         torch.testing.assert_close(other.count, acc.count)
 
 
-def test_determinant_sign_survives_a_thread_count_change():
-    # torch 2.13.0+cpu: batched det of 224 x 224 matrices goes wrong after set_num_threads(1) then (2); the
-    # solver must still return rotations (det +1) that match the planted ones.
-    g = _gen(9)
-    n = 224
-    r = random_rotation(n, (4,), generator=g, dtype=torch.float64)
-    before = torch.randn(4, 2 * n, n, generator=g, dtype=torch.float64)
-    after = before @ r.mT
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        torch.set_num_threads(1)
-        torch.set_num_threads(2)
-        r_hat = wahba(before, after)
-    finally:
-        torch.set_num_threads(threads)
-    assert torch.linalg.matrix_norm(r_hat - r).max() < 1e-8
-    dets = torch.stack([torch.linalg.det(x) for x in r_hat])
-    torch.testing.assert_close(dets, torch.ones(4, dtype=torch.float64))
+_THREAD_CHANGE_SCRIPT = """
+import torch
+from tensordict import TensorDict
+from torchrl_sileo import RotationWorldModel
+from torchrl_sileo.geometry import geodesic_distance, random_rotation, solve_wahba, wahba
+from torchrl_sileo.geometry._checks import check_rotation
+
+torch.set_num_threads(2)
+torch.set_num_threads(1)
+torch.set_num_threads(2)
+g = torch.Generator().manual_seed(9)
+n = 224
+r = random_rotation(n, (4,), generator=g, dtype=torch.float64)
+before = torch.randn(4, 2 * n, n, generator=g, dtype=torch.float64)
+after = before @ r.mT
+r_hat = wahba(before, after)
+assert float((r_hat - r).abs().max()) < 1e-8, "wahba"
+r_hat, unique = solve_wahba(after.mT @ before)
+assert float((r_hat - r).abs().max()) < 1e-8 and bool(unique.all()), "solve_wahba"
+assert check_rotation(r_hat, "r_hat") == n
+reflection = r_hat.clone()
+reflection[1, :, 0] *= -1
+try:
+    check_rotation(reflection, "reflection")
+    raise AssertionError("check_rotation accepted a reflection")
+except ValueError as err:
+    assert "reflection" in str(err)
+model = RotationWorldModel(n - 1, 4, normalization="none", dtype=torch.float64)
+x = torch.randn(4 * 2 * n, n - 1, generator=g, dtype=torch.float64) / n**0.5
+skill = torch.arange(4).repeat_interleave(2 * n)
+y = model.embed(x)
+target = model.unembed((r[skill] @ y[..., None]).squeeze(-1))
+model.observe(TensorDict({"observation": x, "skill": skill, ("next", "observation"): target}, [x.shape[0]]))
+model.solve()
+assert float((model.rotations - r).abs().max()) < 1e-6, "RotationWorldModel.solve"
+assert float(geodesic_distance(r, r).max()) < 1e-6
+print("ok")
+"""
+
+
+def test_no_livelock_after_a_thread_count_change():
+    # torch 2.13.0+cpu with MKL: batched LU (det, slogdet, solve, inv) of matrices of size ~200 and more
+    # livelocks once set_num_threads has been called. Everything here must finish, in a fresh process (a hang
+    # cannot be interrupted in-process), within the timeout: a hang is a failure, not a stuck suite.
+    result = subprocess.run(
+        [sys.executable, "-c", _THREAD_CHANGE_SCRIPT], capture_output=True, text=True, timeout=240
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.strip().endswith("ok")
+
+
+def test_orthogonal_det_matches_lu_and_flags_reflections():
+    g = _gen(10)
+    for n in (2, 3, 25, 68):
+        q = random_rotation(n, (6,), generator=g, dtype=torch.float64)
+        q[::2, :, 0] *= -1  # every other one a reflection
+        expected = torch.stack([torch.linalg.det(m) for m in q]).round()
+        torch.testing.assert_close(orthogonal_det(q), expected)
+        torch.testing.assert_close(orthogonal_det(q.float()), expected.float())

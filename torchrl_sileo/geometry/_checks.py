@@ -30,20 +30,34 @@ def check_square(x: torch.Tensor, name: str, *, min_size: int = 2) -> int:
 
 
 def orthogonal_det(q: torch.Tensor) -> torch.Tensor:
-    """Determinants (+-1) of orthogonal matrices, re-done one matrix at a time where the batched one is off.
+    """Determinants (+-1) of orthogonal matrices ``(..., n, n)``, from a Householder QR instead of an LU.
 
-    torch 2.13.0+cpu's batched ``det`` of 224 x 224 matrices returns garbage (about 1e-54) after
-    ``torch.set_num_threads`` has been changed and set back to 2 threads, while single-matrix ``det`` stays right;
-    an orthogonal matrix's determinant must be +-1, so a batched value off by more than 1e-2 is recomputed.
+    LAPACK's ``geqrf`` writes ``Q = H_1 ... H_n R`` with ``H_i = I - tau_i v_i v_i^T``: a reflection (determinant
+    -1) where ``tau_i != 0`` (real ``tau`` is 0 or in [1, 2]) and the identity where ``tau_i = 0``. For an
+    orthogonal ``Q``, ``R`` is orthogonal and upper triangular, so diagonal with entries +-1. Hence
+    ``det Q = (-1)^#{tau_i != 0} * prod sign(R_ii)``, exact however the rounding falls, since every factor is a
+    sign that cannot be near zero.
+
+    Why not ``torch.linalg.det``: torch computes a batched determinant by LU factorisations run inside
+    ``at::parallel_for``, and with MKL (torch 2.13.0+cpu) that nested threading livelocks in
+    ``mkl_lapack_dgetrf`` once ``torch.set_num_threads`` has been called, for batches of matrices of size
+    about 200 and more (``det``, ``slogdet``, ``lu_factor``, ``solve`` and ``inv`` all go through it). Batched
+    QR loops over the batch on the calling thread, so MKL's own threads are never nested. QR takes twice the
+    flops of LU: with one thread it costs 1.4x to 2.4x the batched LU determinant at n = 25 to 224, with two
+    threads up to 7x (the LU then factors two matrices at once); at n = 224 that is a tenth of the SVD it
+    follows in :func:`~torchrl_sileo.geometry.solve_wahba` (``benchmarks/bench_geometry.py --only det``).
+
+    Examples:
+        >>> import torch
+        >>> q = torch.eye(3).expand(2, 3, 3).clone()
+        >>> q[1, :, 0] *= -1  # a reflection
+        >>> orthogonal_det(q)
+        tensor([ 1., -1.])
     """
-    det = torch.linalg.det(q)
-    off = (det.abs() - 1).abs() > 1e-2
-    if q.ndim > 2 and bool(off.any()):
-        flat, bad = det.reshape(-1).clone(), off.reshape(-1).nonzero().flatten()
-        mats = q.reshape(-1, *q.shape[-2:])
-        flat[bad] = torch.stack([torch.linalg.det(mats[i]) for i in bad.tolist()])
-        det = flat.reshape(det.shape)
-    return det
+    a, tau = torch.geqrf(q.detach())
+    sign = torch.diagonal(a, dim1=-2, dim2=-1).sign().prod(-1)
+    reflections = (tau != 0).sum(-1)
+    return torch.where(reflections % 2 == 1, -sign, sign)
 
 
 def rotation_tolerance(dtype: torch.dtype) -> float:

@@ -12,9 +12,6 @@ of 1e-4, where the arccos of the symmetric part's eigenvalues returns 0.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import torch
 
 from torchrl_sileo.geometry._checks import check_rotation
@@ -131,15 +128,13 @@ def pairwise_geodesic_distance(
     b: torch.Tensor,
     *,
     chunk_size: int = 32,
-    num_workers: int | None = None,
 ) -> torch.Tensor:
     """Exact geodesic distances between every rotation of ``a (m, n, n)`` and of ``b (k, n, n)``: ``(m, k)``.
 
     Pairs are processed in chunks of ``chunk_size`` so at most ``chunk_size`` difference and Gram matrices exist
     at once (never ``m * k`` matrices). Each chunk is one batched matmul and one batched symmetric eigenvalue
-    solve. LAPACK's batched eigensolver uses one core per matrix, so with ``torch.set_num_threads(1)`` the chunks
-    run on ``num_workers`` Python threads (default: one per CPU core), about twice as fast on 2 cores; with more
-    intra-op threads they run one after the other. No gradients are tracked.
+    solve, on the calling thread: LAPACK is never called from worker threads, where MKL's threaded routines
+    report parameter errors or stall after ``torch.set_num_threads`` changes. No gradients are tracked.
 
     Examples:
         >>> import torch
@@ -167,19 +162,8 @@ def pairwise_geodesic_distance(
     ia = torch.arange(m, device=a.device).repeat_interleave(k)
     ib = torch.arange(k, device=a.device).repeat(m)
 
-    def work(start: int) -> None:
-        stop = min(start + chunk_size, m * k)
-        with torch.no_grad():
+    with torch.no_grad():
+        for start in range(0, m * k, chunk_size):
+            stop = min(start + chunk_size, m * k)
             out[start:stop] = _geodesic_from_difference(a[ia[start:stop]] - b[ib[start:stop]])
-
-    starts = range(0, m * k, chunk_size)
-    # Several workers only with one intra-op thread: MKL's threaded LAPACK called from several Python threads at
-    # once reports parameter errors (seen here with 2 workers x 2 torch threads).
-    workers = (num_workers or os.cpu_count() or 1) if torch.get_num_threads() == 1 else 1
-    if workers <= 1 or a.device.type != "cpu" or len(starts) == 1:
-        for start in starts:
-            work(start)
-    else:
-        with ThreadPoolExecutor(workers) as pool:
-            list(pool.map(work, starts))
     return out.view(m, k)
