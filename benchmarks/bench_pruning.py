@@ -1,4 +1,4 @@
-"""Benchmark of :func:`torchrl_sileo.skills.prune_skills` on a dog-sized buffer (issue 5).
+"""Benchmark of :func:`torchrl_sileo.skills.prune_skills` on a dog-sized buffer.
 
 Data: 50k synthetic transitions with 223-dimensional observations and 38-dimensional actions. The actions follow
 a Markov chain over 16 action centres in ``[-1, 1]^38`` (Gaussian noise 0.3, clipped) in which two centres are
@@ -7,14 +7,12 @@ frequent and mostly followed by one continuation each, so that the composite pha
 
 Figures, each against a baseline measured in the same run:
 
-* ``prune_skills`` wall time and peak RSS (fresh subprocess each) vs the issue's budget (30 s, 4 GiB), with a
-  ``RotationWorldModel(223, max_skills=512)`` fed and solved, and without one; and the share of its time spent
-  in the clustering (``kmedoids`` alone, timed in the same process).
+* ``prune_skills`` wall time and peak RSS (fresh subprocess each) against a budget of 30 s and 4 GiB, with its
+  decision fitted in a library-backed ``RotationWorldModel(223)`` (``fit``) and without one; and the share of
+  its time spent in the clustering (``kmedoids`` alone, timed in the same process).
 * the composite phase as the number of skills grows: with the most permissive criterion (``deviation=0``,
   ``min_continuation_fraction=0``) the library fills up to ``max_skills`` in 16 .. 512; time of the composite
   phase and its time per composite, as a ratio to the 64-slot case (16 slots leave no room for composites).
-  Without a world model: ``RotationWorldModel.set_composite`` refreshes every composite's product, which would
-  dominate this measurement.
 
 Run: ``PYTHONPATH=$PWD python benchmarks/bench_pruning.py [--threads 1]``
 """
@@ -33,7 +31,7 @@ import warnings
 import torch
 from tensordict import TensorDict
 
-from torchrl_sileo.skills import pruning
+from torchrl_sileo.skills import continuations, pruning
 from torchrl_sileo.skills.clustering import kmedoids
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, prune_skills
@@ -76,9 +74,11 @@ def _prune_once(seed: int, with_model: bool) -> dict:
     data = _buffer()
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     lib = SkillLibrary(38, max_skills=512, max_length=8)
-    model = RotationWorldModel(223, max_skills=512) if with_model else None
+    model = RotationWorldModel(223, library=lib) if with_model else None
     t = time.perf_counter()
-    summary = prune_skills(lib, data, world_model=model, generator=torch.Generator().manual_seed(seed))
+    summary = prune_skills(lib, data, generator=torch.Generator().manual_seed(seed))
+    if model is not None:
+        model.fit(summary.transitions, summary.primitives)
     elapsed = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t = time.perf_counter()
@@ -91,7 +91,7 @@ def _prune_once(seed: int, with_model: bool) -> dict:
         "increase_mib": (peak - base) / 1024,
         "primitives": len(summary.primitives),
         "composites": len(summary.composites),
-        "unique": 0 if model is None else int(model.unique[lib.active].sum()),
+        "usable": 0 if model is None else int(model.usable_mask.sum()),
         "entropy": summary.occurrence_entropy,
     }
 
@@ -99,7 +99,7 @@ def _prune_once(seed: int, with_model: bool) -> dict:
 def _composite_scaling(seed: int) -> list[tuple[int, float, int]]:
     data = _buffer()
     spent: list[float] = []
-    original = pruning._split
+    original = continuations.split_overused
 
     def timed(*args, **kwargs):
         t = time.perf_counter()
@@ -107,7 +107,7 @@ def _composite_scaling(seed: int) -> list[tuple[int, float, int]]:
         spent.append(time.perf_counter() - t)
         return out
 
-    pruning._split = timed
+    pruning.split_overused = timed
     rows = []
     config = PruningConfig(deviation=0.0, min_continuation_fraction=0.0)
     try:
@@ -119,7 +119,7 @@ def _composite_scaling(seed: int) -> list[tuple[int, float, int]]:
                 prune_skills(lib, data, config=config, generator=torch.Generator().manual_seed(seed))
             rows.append((max_skills, spent[-1], lib.num_active))
     finally:
-        pruning._split = original
+        pruning.split_overused = original
     return rows
 
 
@@ -150,7 +150,7 @@ def main() -> None:
         res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
         logger.info(
             "%s: %.2f s (%.2f of the 30 s budget), of which clustering alone %.2f s (%.0f%%); peak RSS %.0f MiB "
-            "(%.3f of 4 GiB, +%.0f MiB over the loaded data); %d primitives, %d composites, %d unique rotations, "
+            "(%.3f of 4 GiB, +%.0f MiB over the loaded data); %d primitives, %d composites, %d usable skills, "
             "entropy %.3f",
             "prune + RotationWorldModel(223, 512)" if part == "prune_model" else "prune, no world model",
             res["time_s"],
@@ -162,7 +162,7 @@ def main() -> None:
             res["increase_mib"],
             res["primitives"],
             res["composites"],
-            res["unique"],
+            res["usable"],
             res["entropy"],
         )
     rows = _composite_scaling(args.seed)

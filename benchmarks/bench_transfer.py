@@ -89,7 +89,7 @@ def bench_match(skills: int, points: int, d: int, sample_pairs: int) -> None:
     ours = time.perf_counter() - start
     # scipy: the same pipeline, the distances timed on a sample of pairs and extrapolated
     start = time.perf_counter()
-    ref_points, cur_points = reference.rotations.embed(obs).numpy(), current.rotations.embed(obs).numpy()
+    ref_points, cur_points = reference.dynamics.embed(obs).numpy(), current.dynamics.embed(obs).numpy()
     basis = scipy.linalg.orthogonal_procrustes(ref_points, cur_points)[0].T
     moved = basis @ ref_rot.numpy() @ basis.T
     setup = time.perf_counter() - start
@@ -105,7 +105,7 @@ def bench_match(skills: int, points: int, d: int, sample_pairs: int) -> None:
     assignment = time.perf_counter() - start
     scipy_time = setup + per_pair * skills**2 + assignment
     check = geodesic_distance(
-        current.rotations.rotations[[p[0] for p in pairs]],
+        current.dynamics.rotations[[p[0] for p in pairs]],
         (transfer.basis.rotation @ ref_rot @ transfer.basis.rotation.T)[[p[1] for p in pairs]],
     )
     print(

@@ -54,8 +54,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from torchrl_sileo import RotationWorldModel  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer  # noqa: E402
 from torchrl_sileo.config import register_configs  # noqa: E402
-from torchrl_sileo.factoring import factor_rotation, fit_target_rotation, sequence_rotation  # noqa: E402
+from torchrl_sileo.factoring import (  # noqa: E402
+    factor_rotation,
+    fit_target_rotation,
+    matched_windows,
+    sequence_rotation,
+)
 from torchrl_sileo.geometry import geodesic_distance, project_to_so, random_rotation  # noqa: E402
+from torchrl_sileo.imagination import rollout  # noqa: E402
+from torchrl_sileo.plotting import plot_factoring  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -127,53 +134,9 @@ def validate(cfg: FactoringConfig) -> None:
             raise ValueError(f"{name} must be {rule}, got {value!r}.")
 
 
-# ------------------------------------------------------------------------------------------- search baselines
-def hill_climb(
-    target: torch.Tensor, skills: torch.Tensor, max_length: int, restarts: int, generator: torch.Generator
-) -> tuple[list[int], float, int]:
-    """Best-improvement local search over sequences of each length 1..max_length, from random sequences.
-
-    A move replaces the skill at one position; all ``length * K`` moves are scored at once (``suffix @ R_k @
-    prefix``) and the best is taken while it lowers the geodesic distance. Returns the best sequence found
-    (the empty one if none beats the identity), its distance and the number of sequences scored.
-    """
-    num, n = skills.shape[0], skills.shape[-1]
-    eye = torch.eye(n, dtype=skills.dtype)
-    best_sequence, best, scored = [], float(geodesic_distance(eye, target)), 0
-    for length in range(1, max_length + 1):
-        for _ in range(restarts):
-            sequence = torch.randint(num, (length,), generator=generator)
-            current = float(geodesic_distance(sequence_rotation(skills, sequence), target))
-            scored += 1
-            while True:
-                prefix = [sequence_rotation(skills, sequence[:i]) for i in range(length)]
-                suffix = [sequence_rotation(skills, sequence[i + 1 :]) for i in range(length)]
-                candidates = torch.stack([suffix[i] @ skills @ prefix[i] for i in range(length)])
-                distance = geodesic_distance(candidates, target).flatten()
-                scored += distance.numel()
-                move = int(distance.argmin())
-                if float(distance[move]) >= current - 1e-12:
-                    break
-                sequence[move // num], current = move % num, float(distance[move])
-            if current < best:
-                best_sequence, best = sequence.tolist(), current
-    return best_sequence, best, scored
-
-
 def beam_evaluations(num_skills: int, max_length: int, beam_width: int) -> int:
-    """Sequences scored by :func:`factor_rotation`: ``min(beam_width, K ** (depth - 1)) * K`` per depth."""
+    """Sequences scored by the beam search: ``min(beam_width, K ** (depth - 1)) * K`` per depth."""
     return sum(min(beam_width, num_skills**depth) * num_skills for depth in range(max_length))
-
-
-def best_random_sequence(
-    target: torch.Tensor, skills: torch.Tensor, length: int, count: int, generator: torch.Generator
-) -> float:
-    """The smallest distance to ``target`` among ``count`` uniformly random sequences of ``length`` skills."""
-    index = torch.randint(skills.shape[0], (count, length), generator=generator)
-    product = skills[index[:, 0]]
-    for step in range(1, length):
-        product = skills[index[:, step]] @ product
-    return float(geodesic_distance(product, target).min())
 
 
 # ----------------------------------------------------------------------------------------- synthetic world
@@ -230,9 +193,12 @@ def run_synthetic(cfg: SyntheticConfig, generator: torch.Generator) -> list[dict
             result = factor_rotation(target, skills, max_length=cfg.max_length, beam_width=width)
             record[f"beam{width}"] = result.distance
             record[f"beam{width}_recovered"] = result.sequence == planted
-        sequence, distance, scored = hill_climb(target, skills, cfg.max_length, cfg.hill_restarts, generator)
-        record.update(hill=distance, hill_recovered=sequence == planted, hill_scored=scored)
-        record["random_sequences"] = best_random_sequence(target, skills, length, budget, generator)
+        hill = factor_rotation(target, skills, max_length=cfg.max_length, search="hill_climb",
+                               restarts=cfg.hill_restarts, generator=generator)  # fmt: skip
+        record.update(hill=hill.distance, hill_recovered=hill.sequence == planted, hill_scored=hill.scored)
+        record["random_sequences"] = factor_rotation(
+            target, skills, max_length=length, search="random", samples=budget, generator=generator
+        ).distance
         records.append(record)
     return records
 
@@ -298,81 +264,11 @@ def load_or_train(cfg: WalkerConfig, out: Path, seed: int) -> OnlineTrainer:
         trainer = OnlineTrainer(OmegaConf.to_object(hydra.compose("train", overrides=overrides)))
         log.info("training a SILEO agent on walker-walk for %d agent steps", trainer.cfg.steps)
         trainer.train()
-    if not isinstance(getattr(trainer.agent, "rotations", None), RotationWorldModel):
+    if not isinstance(getattr(trainer.agent, "dynamics", None), RotationWorldModel):
         raise ValueError(
             f"walker.run / walker.train must give a SILEO agent (agent=sileo...), got agent={trainer.cfg.agent.name}."
         )
     return trainer
-
-
-def buffer_windows(data, length: int, window: int) -> list[dict[str, torch.Tensor]]:
-    """Windows of ``window`` consecutive starts whose observation ``length`` agent steps later is stored.
-
-    ``data`` is a time-ordered ``(T,)`` TensorDict of transitions. A start ``t`` counts when the transitions
-    ``t .. t + length - 1`` chain (same episode, each next observation the following observation); its goal is
-    the next observation of ``t + length - 1``. Each window holds ``start``, ``goal`` and the ``(window,
-    length)`` executed ``primitive`` indices (-1 where TD-MPC2's continuous planner acted).
-    """
-    obs, nxt = data["observation"], data["next", "observation"]
-    episode, primitive = data["episode"], data["primitive"]
-    chained = (episode[1:] == episode[:-1]) & (nxt[:-1] == obs[1:]).all(-1)
-    count = obs.shape[0] - length + 1
-    valid = torch.ones(max(count, 0), dtype=torch.bool)
-    for step in range(length - 1):
-        valid &= chained[step : step + count]
-    windows, run = [], []
-    for t in range(count):
-        if not bool(valid[t]):
-            run = []
-            continue
-        run.append(t)
-        if len(run) == window:
-            index = torch.tensor(run)
-            steps = index[:, None] + torch.arange(length)
-            windows.append(
-                {"start": obs[index], "goal": nxt[index + length - 1], "primitive": primitive[steps]}
-            )
-            run = []
-    return windows
-
-
-def rollout(model: RotationWorldModel, start: torch.Tensor, skills: torch.Tensor) -> torch.Tensor:
-    """Apply skill ``skills[:, j]`` (``(N, J)`` indices) at step ``j`` to each start observation."""
-    state = start
-    for j in range(skills.shape[1]):
-        state = model.predict(state, skills[:, j])
-    return state
-
-
-def factor_on_points(
-    start: torch.Tensor,
-    goal: torch.Tensor,
-    skills: torch.Tensor,
-    mask: torch.Tensor,
-    max_length: int,
-    width: int,
-) -> list[int]:
-    """Beam search like :func:`factor_rotation`, scored by Wahba's cost on matched sphere points instead.
-
-    ``sum_i |R start_i - goal_i|^2 = const - 2 <R, B>`` with ``B = sum_i goal_i start_i^T``: only the directions
-    the start points occupy count, where the geodesic distance to a fitted target weighs all ``n`` alike.
-    """
-    profile = goal.double().mT @ start.double()
-    allowed = mask.nonzero().flatten()
-    beam = torch.eye(skills.shape[-1], dtype=skills.dtype)[None]
-    sequences = torch.zeros(1, 0, dtype=torch.long)
-    best, best_sequence = -float(torch.trace(profile)), []
-    for _ in range(max_length):
-        products = skills[allowed][None] @ beam[:, None]
-        cost = -(products * profile).sum((-2, -1)).flatten()
-        keep = torch.argsort(cost)[:width]
-        beam = products.flatten(0, 1)[keep]
-        sequences = torch.cat(
-            [sequences[keep // allowed.numel()], allowed[keep % allowed.numel(), None]], dim=1
-        )
-        if float(cost[keep[0]]) < best:
-            best, best_sequence = float(cost[keep[0]]), sequences[0].tolist()
-    return best_sequence
 
 
 def walker_target(
@@ -381,6 +277,7 @@ def walker_target(
     """Fit one buffer window's target, factor it, and score every way of predicting its goal observations."""
     usable = model.usable_mask
     start, goal, executed = window["start"], window["goal"], window["primitive"]
+    points = (model.embed(start), model.embed(goal))
     num, length = executed.shape
     target, unique = fit_target_rotation(start, goal, model)
     target = project_to_so(target.double())
@@ -390,14 +287,18 @@ def walker_target(
         target, skills, max_length=cfg.max_length, beam_width=cfg.beam_width, mask=usable
     )
     sequence = torch.tensor(result.sequence, dtype=torch.long).expand(num, -1)
-    on_points = factor_on_points(
-        model.embed(start), model.embed(goal), skills, usable, cfg.max_length, cfg.beam_width
-    )
+    on_points = factor_rotation(
+        target, skills, max_length=cfg.max_length, beam_width=cfg.beam_width, mask=usable, score="points",
+        points=points,
+    ).sequence  # fmt: skip
     fitted = model.unembed(model.embed(start) @ target.to(model.rotations.dtype).mT)
     known = bool((executed >= 0).all()) and bool(usable[executed.clamp_min(0)].all())
 
     def error(prediction: torch.Tensor) -> float:
         return float(((prediction - goal) / model.scale).norm(dim=-1).mean())
+
+    def end(skills: torch.Tensor) -> torch.Tensor:
+        return rollout(model, start, skills)[:, -1]
 
     return {
         "length": length,
@@ -408,23 +309,23 @@ def walker_target(
         "steps": float(model.duration[sequence[0]].sum()),
         "error_no_change": error(start),
         "error_target": error(fitted),
-        "error_factored": error(rollout(model, start, sequence)),
-        "error_single": error(rollout(model, start, best_single)),
-        "error_points": error(
-            rollout(model, start, torch.tensor(on_points, dtype=torch.long).expand(num, -1))
-        ),
-        "error_executed": error(rollout(model, start, executed)) if known else math.nan,
+        "error_factored": error(end(sequence)) if sequence.shape[1] else error(start),
+        "error_single": error(end(best_single)),
+        "error_points": error(end(torch.tensor(on_points, dtype=torch.long).expand(num, -1)))
+        if on_points
+        else error(start),
+        "error_executed": error(end(executed)) if known else math.nan,
     }
 
 
 def run_walker(cfg: WalkerConfig, trainer: OnlineTrainer, generator: torch.Generator) -> dict:
     """Factor the buffer's fitted targets over the walker agent's skills, and the planted check."""
-    model: RotationWorldModel = trainer.agent.rotations
+    model: RotationWorldModel = trainer.agent.dynamics
     usable = model.usable_mask
-    primitives = usable & ~model.is_composite
+    primitives = usable & trainer.agent.library.is_primitive
     if int(primitives.sum()) == 0:
         raise ValueError("the walker agent has no usable primitive skill: train it longer (walker.train).")
-    skills = project_to_so(model.rotations.double())
+    skills = project_to_so(model.skill_rotations().double())
     n = skills.shape[-1]
     eye = torch.eye(n, dtype=torch.float64)
     data = trainer.buffer[:]
@@ -433,7 +334,7 @@ def run_walker(cfg: WalkerConfig, trainer: OnlineTrainer, generator: torch.Gener
         walker_target(model, skills, window, cfg)
         for length in cfg.lengths
         for row in rows
-        for window in buffer_windows(row, length, cfg.window)
+        for window in matched_windows(row, length, cfg.window)
     ]
     planted = []
     ids = primitives.nonzero().flatten()
@@ -520,123 +421,6 @@ def walker_tables(cfg: WalkerConfig, result: dict) -> str:
     return "\n".join(lines)
 
 
-# ------------------------------------------------------------------------------------------------ figure
-def plot(path: Path, cfg: FactoringConfig, synthetic: list[dict], walker: dict | None) -> None:
-    """Four panels: synthetic recovery and distance against length; walker distances and prediction errors."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
-    lengths = list(range(1, cfg.synthetic.max_length + 1))
-
-    def curve(kind, key):
-        return [
-            sum(float(r[key]) for r in rs) / len(rs)
-            for rs in (
-                [r for r in synthetic if r["kind"] == kind and r["length"] == length] for length in lengths
-            )
-        ]
-
-    ax = axes[0, 0]
-    for width in cfg.synthetic.beam_widths:
-        ax.plot(lengths, curve("planted", f"beam{width}_recovered"), "o-", label=f"beam {width}")
-    ax.plot(lengths, curve("planted", "hill_recovered"), "s--", color="k", label="hill climb")
-    if walker is not None:
-        walker_rate = [
-            sum(r["fitted"] for r in rs) / len(rs)
-            for rs in ([r for r in walker["planted"] if r["length"] == length] for length in lengths)
-        ]
-        ax.plot(
-            lengths,
-            walker_rate,
-            "^:",
-            color="tab:red",
-            label=f"walker primitives, beam {cfg.walker.beam_width}",
-        )
-    ax.set(
-        xlabel="planted sequence length",
-        ylabel="planted sequence recovered",
-        ylim=(-0.05, 1.05),
-        title="Synthetic: recovery of planted sequences (fitted targets)",
-        xticks=lengths,
-    )
-    ax.legend(fontsize=8)
-
-    ax = axes[0, 1]
-    widest = max(cfg.synthetic.beam_widths)
-    for kind, color in (("planted", "tab:blue"), ("noisy", "tab:orange")):
-        ident = curve(kind, "identity")
-        for key, style, name in (
-            (f"beam{widest}", "o-", f"beam {widest}"),
-            ("hill", "s--", "hill climb"),
-            ("random_sequences", "x:", "random sequences"),
-        ):
-            ratio = [v / i for v, i in zip(curve(kind, key), ident, strict=True)]
-            ax.plot(lengths, ratio, style, color=color, label=f"{kind}: {name}")
-    randoms = [r for r in synthetic if r["kind"] == "random"]
-    if randoms:
-        ratio = sum(r[f"beam{widest}"] / r["identity"] for r in randoms) / len(randoms)
-        ax.axhline(ratio, color="gray", ls="-.", label=f"random targets: beam {widest}")
-    ax.set(
-        xlabel="planted sequence length",
-        ylabel="distance reached / identity's distance",
-        title="Synthetic: how close the search gets",
-        xticks=lengths,
-        ylim=(0, None),
-    )
-    ax.legend(fontsize=7)
-
-    if walker is not None:
-        rows = walker["targets"]
-        ls = [length for length in cfg.walker.lengths if any(r["length"] == length for r in rows)]
-
-        def wmean(length, key):
-            values = [r[key] for r in rows if r["length"] == length and not math.isnan(r[key])]
-            return sum(values) / len(values) if values else math.nan
-
-        for ax, keys, ylabel, title in (
-            (
-                axes[1, 0],
-                [("identity", "identity"), ("single", "best single skill"), ("factored", "factored")],
-                "geodesic distance to the fitted target",
-                "Walker: distance reached",
-            ),
-            (
-                axes[1, 1],
-                [
-                    ("error_no_change", "no change"),
-                    ("error_target", "fitted target"),
-                    ("error_factored", "factored sequence"),
-                    ("error_single", "best single skill"),
-                    ("error_points", "factored on points"),
-                    ("error_executed", "executed skills (where skills ran)"),
-                ],
-                "L-step prediction error (normalised obs.)",
-                "Walker: predicting the goal observations",
-            ),
-        ):
-            bar = 0.8 / len(keys)
-            for i, (key, name) in enumerate(keys):
-                ax.bar(
-                    [x + (i - (len(keys) - 1) / 2) * bar for x in ls],
-                    [wmean(x, key) for x in ls],
-                    bar,
-                    label=name,
-                )
-            ax.set(xlabel="L (agent steps from start to goal)", ylabel=ylabel, title=title, xticks=ls)
-            ax.set_ylim(0, ax.get_ylim()[1] * 1.3)  # room for the legend above the bars
-            ax.legend(fontsize=8, ncol=3, loc="upper center")
-    else:
-        for ax in axes[1]:
-            ax.set_axis_off()
-    fig.suptitle("Factoring target rotations into skills (paper, section 3.4)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 @hydra.main(config_path=CONFIG_DIR, config_name="factoring", version_base="1.3")
 def main(cfg: FactoringConfig) -> None:
     cfg = OmegaConf.to_object(cfg)
@@ -660,8 +444,10 @@ def main(cfg: FactoringConfig) -> None:
     print(text)
     (out / "factoring.md").write_text(text + "\n")
     if cfg.plot:
-        plot(out / "factoring.png", cfg, synthetic, walker)
-        log.info("wrote %s", out / "factoring.png")
+        plot_factoring(
+            synthetic, walker, out / "factoring.png", beam_widths=cfg.synthetic.beam_widths,
+            walker_lengths=cfg.walker.lengths, walker_beam_width=cfg.walker.beam_width,
+        )  # fmt: skip
 
 
 if __name__ == "__main__":

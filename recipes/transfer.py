@@ -110,7 +110,7 @@ def trained_agent(task: str, run: str | None, overrides: list[str], out: Path, c
         if trainer.step < train_cfg.steps:
             log.info("training %s for %d agent steps in %s", task, train_cfg.steps, out / task)
             trainer.train()
-    if not isinstance(trainer.agent, SileoAgent) or not bool(trainer.agent.planner.skills_enabled):
+    if not isinstance(trainer.agent, SileoAgent) or not bool(trainer.agent.policy.skills_enabled):
         raise ValueError(
             f"the {task} run in {trainer.run_dir} must be a SILEO agent past its first pruning (agent=sileo*, "
             f"steps > agent.skills.pretrain_steps)."
@@ -134,7 +134,7 @@ def chance_distance(
     """The task distance between two sets of Haar-random rotations of the same sizes: the chance level."""
     sizes = [int(t.agent.library.is_primitive.sum()) for t in (current, reference)]
     g = torch.Generator().manual_seed(cfg.seed)
-    n = current.agent.rotations.sphere_dim
+    n = current.agent.dynamics.sphere_dim
     a, b = (random_rotation(n, (k,), generator=g, dtype=torch.float64) for k in sizes)
     mean, std = task_distance(a, b, cfg.method)
     return float(mean), float(std)
@@ -153,7 +153,7 @@ def evaluation_env(trainer: OnlineTrainer, episodes: int):
     return make_batched_env(
         task.name, episodes, parallel=False, action_repeat=task.action_repeat,
         episode_length=task.episode_length, device=trainer.cfg.device,
-        primer=trainer.agent.planner.make_tensordict_primer(),
+        primer=trainer.agent.policy.make_tensordict_primer(),
     )  # fmt: skip
 
 
@@ -162,7 +162,7 @@ def evaluate(env, trainer: OnlineTrainer, seed: int) -> torch.Tensor:
     ``seed`` (so two calls play the same episodes)."""
     env.set_seed(seed + 10_000)
     torch.manual_seed(seed)
-    returns, _ = evaluate_returns(env, trainer.agent.planner, trainer.cfg.task.episode_length)
+    returns, _ = evaluate_returns(env, trainer.agent.policy, trainer.cfg.task.episode_length)
     return returns.double()
 
 

@@ -18,6 +18,7 @@ import csv
 import os
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import torch
@@ -55,6 +56,10 @@ def _skill_graph(library) -> dict[str, torch.Tensor]:
     return {k: getattr(library, k).clone() for k in keys}
 
 
+def _skill_rotations(model) -> torch.Tensor:
+    return model.skill_rotations() if hasattr(model, "skill_rotations") else model.rotations
+
+
 def record() -> dict:
     from tensordict import TensorDict
     from tensordict.nn import TensorDictModule
@@ -84,12 +89,13 @@ def record() -> dict:
             run,
         )  # fmt: skip
         agent = trainer.agent
-        model = agent.rotations
+        model = agent.dynamics if hasattr(agent, "dynamics") else agent.rotations
         out["sileo"] = {
             "eval": _rows(run / "eval.csv"),
             "skills": _rows(run / "skills.csv"),
             "library": _skill_graph(agent.library),
             "primitive_rotations": model.rotations[agent.library.is_primitive].clone(),
+            "skill_rotations": _skill_rotations(model)[agent.library.active].clone(),
             "B": model.accumulator.B.clone(),
             "count": model.accumulator.count.clone(),
             "loc": model.loc.clone(),
@@ -129,15 +135,20 @@ def record() -> dict:
          ("next", "observation"): obs.roll(-1, 0) * 0.5 + obs * 0.5}, batch_size=[600],
     )  # fmt: skip
     lib = SkillLibrary(2, max_skills=32, max_length=4)
-    model = RotationWorldModel(
-        4, max_skills=32, normalization="fixed", resolve_every=None, max_composite_length=4
-    )
+    try:  # the library-backed model
+        model = RotationWorldModel(4, library=lib, normalization="fixed")
+    except TypeError:  # the model that stored composites itself
+        model = RotationWorldModel(4, max_skills=32, normalization="fixed", max_composite_length=4)
     model.fit_normalization(obs)
-    summary = prune_skills(lib, data, world_model=model, config=PruningConfig(num_primitives=10), generator=g)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        summary = prune_skills(
+            lib, data, world_model=model, config=PruningConfig(num_primitives=10), generator=g
+        )
     out["pruning"] = {
         "summary": (summary.primitives, summary.composites, summary.retired, summary.threshold),
         "library": _skill_graph(lib),
-        "rotations": model.rotations[lib.active].clone(),
+        "rotations": _skill_rotations(model)[lib.active].clone(),
     }
     return out
 

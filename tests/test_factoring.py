@@ -2,9 +2,10 @@ import itertools
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_sileo import RotationWorldModel
-from torchrl_sileo.factoring import factor_rotation, fit_target_rotation, sequence_rotation
+from torchrl_sileo.factoring import factor_rotation, fit_target_rotation, matched_windows, sequence_rotation
 from torchrl_sileo.geometry import geodesic_distance, random_rotation, to_sphere
 
 
@@ -66,7 +67,7 @@ def test_mask_is_respected_and_distances_decrease_towards_planted():
 
 def test_bad_input():
     skills = random_rotation(3, (2,))
-    with pytest.raises(ValueError, match="max_length must be >= 1"):
+    with pytest.raises(ValueError, match="max_length must be a positive integer"):
         factor_rotation(torch.eye(3), skills, max_length=0)
     with pytest.raises(ValueError, match=r"skills must have shape \(K, 3, 3\)"):
         factor_rotation(torch.eye(3), random_rotation(4, (2,)))
@@ -127,3 +128,63 @@ def test_fitted_target_needs_enough_pairs_and_matching_shapes():
         fit_target_rotation(points, points[:2])
     with pytest.raises(ValueError, match=r"start and goal must both have shape \(N, d\), got \(5,\)"):
         fit_target_rotation(points[0], points[0])
+
+
+def test_hill_climber_finds_planted_length_one_and_never_beats_the_exhaustive_beam():
+    g = torch.Generator().manual_seed(0)
+    skills = _small_skills(5, 6, 0.3, g)
+    result = factor_rotation(skills[3], skills, max_length=1, search="hill_climb", restarts=1, generator=g)
+    assert result.sequence == [3] and result.distance < 1e-9 and result.scored in (1 + 5, 1 + 5 * 2)
+    for _ in range(3):
+        target = sequence_rotation(skills, torch.randint(5, (3,), generator=g))
+        climbed = factor_rotation(target, skills, max_length=3, search="hill_climb", restarts=2, generator=g)
+        assert (
+            climbed.distance >= factor_rotation(target, skills, max_length=3, beam_width=25).distance - 1e-12
+        )
+        assert climbed.distance == pytest.approx(
+            float(geodesic_distance(_product(skills, climbed.sequence), target))
+        )
+
+
+def test_random_search_scores_its_samples_and_respects_the_mask():
+    g = torch.Generator().manual_seed(5)
+    skills = _small_skills(4, 5, 0.3, g)
+    target = _product(skills, [1, 2])
+    mask = torch.tensor([True, True, True, False])
+    result = factor_rotation(
+        target, skills, max_length=2, search="random", samples=200, mask=mask, generator=g
+    )
+    assert result.scored == 200 and len(result.sequence) == 2 and 3 not in result.sequence
+    # 9 allowed sequences of length 2, 200 draws: the planted one is among them with near certainty
+    assert result.sequence == [1, 2] and result.distance < 1e-9
+
+
+def test_point_score_recovers_a_sequence_from_matched_points():
+    g = torch.Generator().manual_seed(6)
+    skills = _small_skills(6, 5, 0.4, g)
+    start = to_sphere(torch.randn(40, 4, generator=g, dtype=torch.float64))
+    goal = start @ _product(skills, [4, 0]).mT
+    result = factor_rotation(torch.eye(5, dtype=torch.float64), skills, max_length=2, beam_width=36,
+                             score="points", points=(start, goal))  # fmt: skip
+    assert result.sequence == [4, 0]
+    # Wahba's cost, up to the constant sum |start|^2 + |goal|^2 = 80: -<R, B> = -sum goal_i . R start_i = -40
+    assert result.distance == pytest.approx(-40.0)
+    with pytest.raises(ValueError, match="points"):
+        factor_rotation(torch.eye(5, dtype=torch.float64), skills, score="points")
+
+
+def test_matched_windows_pair_observations_of_one_episode_length_steps_apart():
+    # two episodes of 6 steps, observation t of episode e is (e, t); the next observation is (e, t + 1)
+    obs = torch.tensor([[e, t] for e in range(2) for t in range(6)], dtype=torch.float32)
+    data = TensorDict(
+        {"observation": obs, "episode": obs[:, 0].long(), "primitive": torch.arange(12),
+         ("next", "observation"): obs + torch.tensor([0.0, 1.0])},
+        [12],
+    )  # fmt: skip
+    windows = matched_windows(data, 3, 2)
+    # starts 0..3 of each episode chain three transitions; windows of 2 consecutive starts: 2 per episode
+    assert len(windows) == 4
+    torch.testing.assert_close(windows[1]["start"], torch.tensor([[0.0, 2.0], [0.0, 3.0]]))
+    torch.testing.assert_close(windows[1]["goal"], torch.tensor([[0.0, 5.0], [0.0, 6.0]]))
+    assert windows[2]["primitive"].tolist() == [[6, 7, 8], [7, 8, 9]]
+    assert len(matched_windows(data, 6, 1)) == 2 and matched_windows(data, 7, 1) == []

@@ -1,4 +1,4 @@
-"""recipes/factoring.py: the synthetic world's known answers, the hill climber and the buffer windows."""
+"""recipes/factoring.py: the synthetic world's known answers, the walker part on a planted buffer, its settings."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_sileo import RotationWorldModel
-from torchrl_sileo.factoring import factor_rotation, sequence_rotation
+from torchrl_sileo import RotationWorldModel, SkillLibrary
+from torchrl_sileo.factoring import factor_rotation
 from torchrl_sileo.geometry import geodesic_distance
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,47 +56,28 @@ def test_synthetic_world_recovers_planted_sequences(tmp_path):
     assert "| planted | 3 | 3 |" in (tmp_path / "factoring.md").read_text()
 
 
-def test_hill_climber_finds_planted_length_one_and_never_beats_the_exhaustive_beam():
+def test_beam_evaluations_count_what_the_beam_scores():
     g = torch.Generator().manual_seed(0)
     skills = recipe.skill_rotations(6, 0.8, 5, g)
     torch.testing.assert_close(geodesic_distance(skills, torch.eye(6, dtype=torch.float64)),
                                torch.full((5,), 0.8, dtype=torch.float64))  # fmt: skip
-    sequence, distance, scored = recipe.hill_climb(skills[3], skills, 1, 1, g)
-    assert sequence == [3] and distance < 1e-9 and scored in (1 + 5, 1 + 5 * 2)  # start, (a move,) a check
-    for _ in range(3):
-        target = sequence_rotation(skills, torch.randint(5, (3,), generator=g))
-        _, distance, _ = recipe.hill_climb(target, skills, 3, 2, g)
-        assert distance >= factor_rotation(target, skills, max_length=3, beam_width=25).distance - 1e-12
     assert recipe.beam_evaluations(5, 3, 25) == 5 + 25 + 125
     assert recipe.beam_evaluations(5, 3, 4) == 5 + 20 + 20
-
-
-def test_buffer_windows_pair_observations_of_one_episode_length_steps_apart():
-    # two episodes of 6 steps, observation t of episode e is (e, t); the next observation is (e, t + 1)
-    obs = torch.tensor([[e, t] for e in range(2) for t in range(6)], dtype=torch.float32)
-    data = TensorDict(
-        {"observation": obs, "episode": obs[:, 0].long(), "primitive": torch.arange(12),
-         ("next", "observation"): obs + torch.tensor([0.0, 1.0])},
-        [12],
-    )  # fmt: skip
-    windows = recipe.buffer_windows(data, 3, 2)
-    # starts 0..3 of each episode chain three transitions; windows of 2 consecutive starts: 2 per episode
-    assert len(windows) == 4
-    torch.testing.assert_close(windows[1]["start"], torch.tensor([[0.0, 2.0], [0.0, 3.0]]))
-    torch.testing.assert_close(windows[1]["goal"], torch.tensor([[0.0, 5.0], [0.0, 6.0]]))
-    assert windows[2]["primitive"].tolist() == [[6, 7, 8], [7, 8, 9]]
-    assert len(recipe.buffer_windows(data, 6, 1)) == 2 and recipe.buffer_windows(data, 7, 1) == []
+    for width in (4, 25):
+        result = factor_rotation(skills[0], skills, max_length=3, beam_width=width)
+        assert result.scored == recipe.beam_evaluations(5, 3, width)
 
 
 def test_walker_part_on_a_planted_buffer_fits_and_factors_the_executed_skills():
     # a world model with 3 planted skills and a buffer it generated itself: episode e executes skill e at every
     # step, so the pairs of a window L steps apart are moved by R_e^L, exactly
     g = torch.Generator().manual_seed(1)
-    model = RotationWorldModel(4, max_skills=4, normalization="fixed", dtype=torch.float64)
+    library = SkillLibrary(1, max_skills=4)
+    model = RotationWorldModel(4, library=library, normalization="fixed", dtype=torch.float64)
     model.fit_normalization(torch.randn(64, 4, generator=g, dtype=torch.float64) * 3 + 1)
     skills = recipe.skill_rotations(5, 0.4, 3, g)
     for k in range(3):
-        model.set_rotation(k, skills[k])
+        model.set_rotation(library.add_primitive(torch.zeros(1), step=0), skills[k])
     episodes = []
     for e in range(3):
         obs = [torch.randn(4, generator=g, dtype=torch.float64) * 3 + 1]
@@ -106,7 +87,8 @@ def test_walker_part_on_a_planted_buffer_fits_and_factors_the_executed_skills():
         episodes.append(TensorDict(
             {"observation": obs[:-1], ("next", "observation"): obs[1:], "episode": torch.full((24,), e),
              "primitive": torch.full((24,), e)}, [24]))  # fmt: skip
-    trainer = SimpleNamespace(agent=SimpleNamespace(rotations=model), buffer=torch.cat(episodes), step=72)
+    agent = SimpleNamespace(dynamics=model, library=library)
+    trainer = SimpleNamespace(agent=agent, buffer=torch.cat(episodes), step=72)
     cfg = recipe.WalkerConfig(lengths=[1, 2], window=8, max_length=2, beam_width=9, planted_per_length=3)
     result = recipe.run_walker(cfg, trainer, g)
     # per L: 3 episodes x (24 - L + 1) starts, in windows of 8 consecutive starts

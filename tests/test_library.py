@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from torchrl_sileo.plotting import plot_skill_graph
 from torchrl_sileo.skills.library import SkillLibrary
 
 
@@ -79,7 +80,7 @@ def test_retire_and_slot_reuse():
     lib.retire([ab])
     new = lib.add_primitive(torch.tensor([9.0, 9.0]), step=3)
     assert new in (a, ab) and lib.num_active == 3
-    assert int(lib.created_step[new]) == 3 and not bool(lib.rotation_unique[new])
+    assert int(lib.created_step[new]) == 3
 
 
 @pytest.mark.parametrize(
@@ -134,7 +135,6 @@ def test_state_dict_round_trip():
     lib, (a, b, c) = _lib()
     ab = lib.add_composite(a, b, step=4)
     lib.record(torch.tensor([a, ab, ab]))
-    lib.mark_rotation_unique([a, ab])
     lib.retire([c])
     other = SkillLibrary(2)
     other.load_state_dict(lib.state_dict())
@@ -163,7 +163,25 @@ def test_graph_json_and_png(tmp_path):
         (ab, abc, "parent"),
         (c, abc, "continuation"),
     }
-    png = lib.draw(tmp_path / "g.png")
-    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    plot_skill_graph(lib, tmp_path / "g.png")
+    assert (tmp_path / "g.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="no active skill"):
-        SkillLibrary(2).draw(tmp_path / "empty.png")
+        plot_skill_graph(SkillLibrary(2), tmp_path / "empty.png")
+
+
+def test_primitive_at_steps_through_a_skill():
+    lib, (a, b, c) = _lib()
+    abc = lib.add_composite(lib.add_composite(a, b, step=0), c, step=0)
+    ids = torch.tensor([abc, a])
+    steps = [lib.primitive_at(ids, j) for j in range(4)]
+    assert [s[0].tolist() for s in steps] == [[a, a], [b, -1], [c, -1], [-1, -1]]
+    torch.testing.assert_close(steps[1][1][0], lib.primitive_action[b])
+    torch.testing.assert_close(steps[1][1][1], torch.zeros(2))
+    expanded, _ = lib.expand(ids)  # the same actions as expand, position by position
+    torch.testing.assert_close(torch.stack([s[1] for s in steps], 1), expanded[:, :4])
+
+
+def test_nearest_primitive_refuses_non_finite_actions():
+    lib, _ = _lib()
+    with pytest.raises(ValueError, match="non-finite"):
+        lib.nearest_primitive(torch.tensor([float("nan"), 0.0]))

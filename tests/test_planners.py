@@ -22,7 +22,7 @@ from torchrl.envs import (
 from torchrl.envs.libs.dm_control import DMControlEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel
+from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel, SkillLibrary
 from torchrl_sileo.geometry import random_rotation
 
 
@@ -164,12 +164,16 @@ def test_never_returns_masked_skill_and_optimal_among_unmasked():
 def test_world_model_usable_mask_is_respected_and_composites_discount_by_duration():
     torch.manual_seed(2)
     generator = torch.Generator().manual_seed(2)
-    model = RotationWorldModel(3, max_skills=6, normalization="none", dtype=torch.float64)
-    for index in range(3):
-        model.set_rotation(index, random_rotation(4, generator=generator, dtype=torch.float64))
-    model.set_composite(3, [0, 1, 1])
-    model.set_composite(4, [2, 0])
-    # slot 5 stays undefined: never usable
+    library = SkillLibrary(1, max_skills=6)
+    model = RotationWorldModel(3, library=library, normalization="none", dtype=torch.float64)
+    for _ in range(3):
+        model.set_rotation(
+            library.add_primitive(torch.zeros(1), step=0),
+            random_rotation(4, generator=generator, dtype=torch.float64),
+        )
+    assert library.add_composite(0, library.add_composite(1, 1, step=0), step=0) == 4  # 0, 1, 1
+    assert library.add_composite(2, 0, step=0) == 5  # 2, 0
+    library.retire([3])  # the composite 1, 1 is retired (its slot stays: skill 4 executes its sequence)
     goal = torch.tensor([0.5, -0.2, 0.1], dtype=torch.float64)
     reward = TensorDictModule(
         lambda x: -(x - goal).norm(dim=-1, keepdim=True),
@@ -186,12 +190,12 @@ def test_world_model_usable_mask_is_respected_and_composites_discount_by_duratio
     starts = torch.randn(16, 3, generator=generator, dtype=torch.float64)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         chosen = planner(TensorDict({"observation": starts}, [16]))["skill"]
-    assert bool((chosen != 5).all())
+    assert bool((chosen != 3).all())
 
     # brute force in observation space, with composite durations in the discount
     def first(start):
         best, best_score = None, -float("inf")
-        for sequence in itertools.product(range(5), repeat=2):
+        for sequence in itertools.product([0, 1, 2, 4, 5], repeat=2):
             x, elapsed, score = start, 0, 0.0
             for k in sequence:
                 x = model.predict(x, torch.tensor(k))
@@ -342,13 +346,16 @@ def test_bad_arguments_and_inputs():
         DiscreteMPPIPlanner(world_model, reward, num_skills=3, discount=1.5)
     with pytest.raises(ValueError, match="temperature"):
         DiscreteMPPIPlanner(world_model, reward, num_skills=3, temperature=float("nan"))
-    with pytest.raises(ValueError, match="prev_logits_key"):
-        DiscreteMPPIPlanner(world_model, reward, num_skills=3, prev_logits_key="logits")
-    with pytest.raises(TypeError, match="horizon"):
+    with pytest.raises(ValueError, match="horizon must be a positive integer"):
         DiscreteMPPIPlanner(world_model, reward, num_skills=3, horizon=2.0)
-    with pytest.raises(ValueError, match="reward_key"):
-        DiscreteMPPIPlanner(world_model, reward, num_skills=3, reward_key="r")
     planner = DiscreteMPPIPlanner(world_model, reward, num_skills=3, num_samples=8, num_elites=2)
+    with pytest.raises(ValueError, match="prev_logits must be a private key"):
+        planner.set_keys(prev_logits="logits")
+    with pytest.raises(ValueError, match="reward key 'r' is not written by the reward module"):
+        planner.set_keys(reward="r")
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        planner.set_keys(actions="a")
+    planner.set_keys(reward=None, prev_logits=None)
     with pytest.raises(ValueError, match="finite"):
         planner(TensorDict({"observation": torch.tensor([[float("nan")]])}, [1]))
     with pytest.raises(ValueError, match="usable skill"):

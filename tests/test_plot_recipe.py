@@ -144,7 +144,10 @@ def test_skill_graph_from_its_json(tmp_path):
     assert rows == {a: 1, b: 1, ab: 2, aba: 3}  # one row per length
     sizes = dict(zip([int(t.get_text()) for t in ax.texts], ax.collections[0].get_sizes(), strict=True))
     assert sizes[a] == pytest.approx(430.0) and sizes[ab] == pytest.approx(30 + 400 / 3)  # by occurrences
-    assert lib.draw(tmp_path / "lib.png") == tmp_path / "lib.png"  # the library draws the same way
+    direct = plot_skill_graph(lib).axes[0]  # the library itself draws the same way
+    assert [line.get_xydata().tolist() for line in direct.lines] == [
+        line.get_xydata().tolist() for line in ax.lines
+    ]
     assert plot_skill_graph(path, out, title="mine").axes[0].get_title() == "mine"
 
 

@@ -11,6 +11,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
+from torchrl_sileo import RotationWorldModel
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, prune_skills
 
@@ -39,6 +40,15 @@ def _buffer(
     return td.reshape(*tokens.shape) if batch else td
 
 
+def _prune_and_fit(lib: SkillLibrary, data, model: RotationWorldModel, **kwargs):
+    """One pruning, its new primitives fitted in ``model``; the library and the model must then agree."""
+    summary = prune_skills(lib, data, **kwargs)
+    if summary.primitives:
+        model.fit(summary.transitions, summary.primitives)
+    model.verify()
+    return summary
+
+
 def _nearest_ids(lib: SkillLibrary, tokens: list[int]) -> list[int]:
     return lib.nearest_primitive(CENTRES[tokens]).tolist()
 
@@ -60,7 +70,9 @@ def test_clusters_back_to_planted_actions():
     assert torch.cdist(CENTRES[:4], prim).min(1).values.max() < 0.05
     # Uniform random tokens: nothing is overused, so no composite.
     assert summary.composites == [] and lib.num_active == 4
-    assert summary.not_unique == [] and bool(lib.rotation_unique[summary.primitives].all())
+    # every transition is labelled with its primitive, the one nearest its action
+    assert summary.transitions.shape == (800,)
+    assert torch.equal(summary.transitions["skill"], lib.nearest_primitive(CENTRES[tokens]))
 
 
 def test_dominant_action_yields_its_composite():
@@ -185,15 +197,17 @@ def test_policy_actions_are_clustered():
     assert torch.cdist(CENTRES[[0, 4]], lib.primitive_action[summary.primitives]).min(1).values.max() < 1e-6
 
 
-def test_few_transitions_warn_and_mark():
-    tokens = torch.tensor([0] * 40 + [1] * 3)  # 3 transitions < obs_dim + 1 = 4
+def test_few_transitions_leave_a_rotation_not_unique():
+    tokens = torch.tensor([0] * 40 + [1] * 2)  # 2 transitions in S^3: B has rank 2 < n - 1 = 3
     lib = SkillLibrary(2, max_skills=16, max_length=4)
-    with pytest.warns(UserWarning, match="not unique"):
-        summary = prune_skills(
-            lib, _buffer(tokens), config=PruningConfig(num_primitives=2, min_frequency=0.0)
-        )
-    (rare,) = _nearest_ids(lib, [1])
-    assert summary.not_unique == [rare] and not bool(lib.rotation_unique[rare])
+    model = RotationWorldModel(OBS, library=lib, normalization="none")
+    summary = _prune_and_fit(
+        lib, _buffer(tokens), model, config=PruningConfig(num_primitives=2, min_frequency=0.0)
+    )
+    common, rare = _nearest_ids(lib, [0, 1])
+    assert sorted(summary.primitives) == sorted([common, rare])
+    assert int((summary.transitions["skill"] == rare).sum()) == 2
+    assert bool(model.primitive_usable[common]) and not bool(model.primitive_usable[rare])
 
 
 def _state(lib):
@@ -221,7 +235,7 @@ def test_bad_input_leaves_library_unchanged(case):
     elif case == "no_action":
         td, match = td.exclude("action"), "no actions"
     else:
-        td, match = td[0], "batch dimension"
+        td, match = td[0], "time dimension"
     with pytest.raises(ValueError, match=match):
         prune_skills(lib, td, **kwargs)
     for k, v in lib.state_dict().items():
@@ -262,13 +276,14 @@ class _Trainer:
 def test_trainer_hook_prunes_every_n_frames():
     from torchrl.trainers import TrainerHookBase
 
-    from torchrl_sileo.skills.pruner import SkillPruner
-    from torchrl_sileo.skills.pruning import SkillPruningHook
+    from torchrl_sileo.skills import SkillPruner, SkillPruningHook
 
     rb = ReplayBuffer(storage=LazyTensorStorage(5000))
     rb.extend(_buffer(_dominant_tokens(n_other=20)))
     pruner = SkillPruner(SkillLibrary(2, max_skills=64, max_length=4))
     hook = SkillPruningHook(pruner, every=1000, buffer_size=500)
+    model = RotationWorldModel(OBS, library=pruner.library, normalization="none")
+    hook.listeners.append(lambda s: model.fit(s.transitions, s.primitives))
     assert isinstance(hook, TrainerHookBase)
     trainer = _Trainer(rb)
     hook.register(trainer)
@@ -281,6 +296,8 @@ def test_trainer_hook_prunes_every_n_frames():
     (summary,) = hook.summaries
     assert summary.num_transitions == 500 and len(summary.primitives) > 0
     assert int(pruner.library.created_step[summary.primitives[0]]) == 1500
+    model.verify()  # the listener fitted the new primitives
+    assert bool(model.fitted[summary.primitives].all())
     hook()  # next pruning at 2000
     assert len(hook.summaries) == 1
     restored = SkillPruningHook(pruner, every=1000)
@@ -350,9 +367,10 @@ def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
     torch.manual_seed(0)
     rollout = env.rollout(1000, break_when_any_done=False)
     lib = SkillLibrary(6, max_skills=64, max_length=4)
-    model = RotationWorldModel(24, max_skills=64)
-    summary = prune_skills(lib, rollout, world_model=model, generator=torch.Generator().manual_seed(0))
-    assert len(summary.primitives) == 16 and summary.not_unique == []
+    model = RotationWorldModel(24, library=lib)
+    model.fit_normalization(rollout["observation"])
+    summary = _prune_and_fit(lib, rollout, model, generator=torch.Generator().manual_seed(0))
+    assert len(summary.primitives) == 16
     # Each primitive got a unique rotation in SO(25) from its transitions.
     prims = torch.tensor(summary.primitives)
     assert bool(model.unique[prims].all()) and bool(model.defined[prims].all())
@@ -360,13 +378,13 @@ def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
     torch.testing.assert_close(
         rot @ rot.transpose(-1, -2), torch.eye(25, dtype=torch.float64).expand(16, 25, 25), atol=1e-4, rtol=0
     )
-    assert bool((torch.linalg.det(rot) > 0).all())
+    assert bool((torch.stack([torch.linalg.det(r) for r in rot]) > 0).all())
     assert float((rot - torch.eye(25, dtype=torch.float64)).abs().amax()) > 1e-3  # learned, not the identity
     # Uniform random actions: 16 medoids spread over the cube, each with more than d + 1 = 25 transitions.
     counts = torch.bincount(lib.nearest_primitive(rollout["action"].float()), minlength=64)[
         summary.primitives
     ]
-    assert bool((counts >= 25).all()) and bool(lib.rotation_unique[summary.primitives].all())
+    assert bool((counts >= 25).all()) and bool(model.primitive_usable[prims].all())
     assert float(lib.occurrence_entropy()) > 0.9 * torch.log(torch.tensor(float(lib.num_active)))
 
 
@@ -382,7 +400,6 @@ def test_existing_or_duplicate_medoids_are_not_new_skills():
 
 def _rotation_world(tokens: torch.Tensor, seed: int = 0):
     """A buffer whose transitions follow one planted rotation per action centre (observations of size 3)."""
-    from torchrl_sileo import RotationWorldModel
     from torchrl_sileo.geometry import random_rotation
 
     torch.manual_seed(seed)
@@ -395,67 +412,57 @@ def _rotation_world(tokens: torch.Tensor, seed: int = 0):
 
 
 def test_world_model_learns_the_planted_rotations():
-    from torchrl_sileo import RotationWorldModel
-
     tokens = _dominant_tokens(n_other=20)
     data, teacher = _rotation_world(tokens)
     lib = SkillLibrary(2, max_skills=64, max_length=4)
-    student = RotationWorldModel(3, max_skills=64, normalization="none")
-    summary = prune_skills(lib, data, world_model=student, generator=torch.Generator().manual_seed(0))
-    assert summary.not_unique == []
+    student = RotationWorldModel(3, library=lib, normalization="none")
+    summary = _prune_and_fit(lib, data, student, generator=torch.Generator().manual_seed(0))
     slots = _nearest_ids(lib, list(range(16)))
     for token, slot in enumerate(slots):
         torch.testing.assert_close(student.rotations[slot], teacher.rotations[token], atol=1e-3, rtol=0)
-    assert bool(student.unique[slots].all()) and bool(lib.rotation_unique[slots].all())
+    assert bool(student.unique[slots].all()) and bool(student.usable_mask[slots].all())
     # The composite "0 then 1" predicts what its primitives predict one after the other.
     ab = lib.find(slots[:2])
-    assert ab in summary.composites and int(student.duration[ab]) == 2 and bool(lib.rotation_unique[ab])
+    assert ab in summary.composites and int(student.duration[ab]) == 2 and bool(student.usable_mask[ab])
     x = torch.randn(10, 3)
     chained = teacher.predict(
         teacher.predict(x, torch.zeros(10, dtype=torch.long)), torch.ones(10, dtype=torch.long)
     )
     torch.testing.assert_close(student.predict(x, torch.full((10,), ab)), chained, atol=1e-3, rtol=1e-3)
-    for c in summary.composites:  # every composite's slot is the product of its primitives
-        assert (
-            student.composite[c, : int(lib.length[c])].tolist()
-            == lib.sequence[c, : int(lib.length[c])].tolist()
-        )
+    rotations = student.skill_rotations()
+    for c in summary.composites:  # every composite's rotation is the product of its primitives'
+        product = torch.eye(4)
+        for k in lib.sequence[c, : int(lib.length[c])].tolist():
+            product = student.rotations[k] @ product
+        torch.testing.assert_close(rotations[c], product, atol=1e-5, rtol=0)
 
 
 def test_reused_slot_starts_empty_in_the_world_model():
-    from torchrl_sileo import RotationWorldModel
-
     tokens = torch.randint(4, (400,), generator=torch.Generator().manual_seed(3))
     data, teacher = _rotation_world(tokens)
     lib = SkillLibrary(2, max_skills=8, max_length=4)
-    student = RotationWorldModel(3, max_skills=8, normalization="none")
-    prune_skills(lib, data, world_model=student, config=PruningConfig(num_primitives=4))
+    student = RotationWorldModel(3, library=lib, normalization="none")
+    _prune_and_fit(lib, data, student, config=PruningConfig(num_primitives=4))
     (old,) = _nearest_ids(lib, [3])
     # Later experience no longer uses action 3 but a new action 6, whose skill takes the freed slot.
     later = torch.tensor([0, 1, 2, 6]).repeat(100)
     data2, _ = _rotation_world(later)
-    summary = prune_skills(
-        lib, data2, world_model=student, config=PruningConfig(num_primitives=4, min_distance=0.1)
-    )
+    summary = _prune_and_fit(lib, data2, student, config=PruningConfig(num_primitives=4, min_distance=0.1))
     assert summary.retired == [old] and summary.primitives == [old]
     torch.testing.assert_close(student.rotations[old], teacher.rotations[6], atol=1e-3, rtol=0)
+    assert float(student.accumulator.count[old]) == float((summary.transitions["skill"] == old).sum())
 
 
-def test_mismatched_world_model_is_refused():
-    from torchrl_sileo import RotationWorldModel
-
-    data, _ = _rotation_world(torch.randint(4, (100,), generator=torch.Generator().manual_seed(0)))
+def test_deprecated_world_model_argument_fits_the_new_primitives():
+    data, teacher = _rotation_world(torch.randint(4, (400,), generator=torch.Generator().manual_seed(0)))
     lib = SkillLibrary(2, max_skills=8, max_length=4)
-    for model, match in [
-        (RotationWorldModel(3, max_skills=16), "max_skills=8"),
-        (RotationWorldModel(5, max_skills=8), "observation_dim=3"),
-        (RotationWorldModel(3, max_skills=8, max_composite_length=2), "max_composite_length"),
-    ]:
-        before = {k: v.clone() for k, v in model.state_dict().items()}
-        with pytest.raises(ValueError, match=match):
-            prune_skills(lib, data, world_model=model)
-        assert lib.num_active == 0
-        assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
+    model = RotationWorldModel(3, library=lib, normalization="none")
+    with pytest.warns(DeprecationWarning, match="world_model.fit"):
+        summary = prune_skills(lib, data, world_model=model, config=PruningConfig(num_primitives=4))
+    slots = _nearest_ids(lib, [0, 1, 2, 3])
+    assert sorted(slots) == sorted(summary.primitives)
+    for token, slot in enumerate(slots):
+        torch.testing.assert_close(model.rotations[slot], teacher.rotations[token], atol=1e-3, rtol=0)
 
 
 def test_composite_over_a_retired_primitive_still_occurs():
@@ -463,10 +470,32 @@ def test_composite_over_a_retired_primitive_still_occurs():
     a = lib.add_primitive(CENTRES[0], step=0)
     b = lib.add_primitive(CENTRES[1], step=0)
     ab = lib.add_composite(a, b, step=0)
+    model = RotationWorldModel(OBS, library=lib, normalization="none")
+    data = _buffer(torch.tensor([0, 1] * 20))
+    model.fit(
+        model.transitions_batch(data["observation"], torch.tensor([a, b] * 20), data["next", "observation"])
+    )
     lib.retire([a])  # a is no longer offered on its own, but ab still executes it
     tokens = torch.tensor([0, 1, 5] * 100)
-    summary = prune_skills(
-        lib, _buffer(tokens), config=PruningConfig(num_primitives=3, min_distance=0.1), step=1
+    summary = _prune_and_fit(
+        lib, _buffer(tokens), model, config=PruningConfig(num_primitives=3, min_distance=0.1), step=1
     )
     assert ab not in summary.retired and bool(lib.active[ab])
     assert float(lib.occurrences[ab]) == 100
+    # the world model still predicts ab with a's rotation (not reset), and ab stays usable
+    assert bool(model.fitted[a]) and bool(model.usable_mask[ab]) and not bool(model.usable_mask[a])
+    torch.testing.assert_close(model.skill_rotations()[ab], model.rotations[b] @ model.rotations[a])
+
+
+def test_few_transitions_never_retire_what_was_learned():
+    lib = SkillLibrary(2, max_skills=16, max_length=4)
+    prune_skills(lib, _buffer(torch.randint(3, (300,), generator=torch.Generator().manual_seed(0))),
+                 config=PruningConfig(num_primitives=3))  # fmt: skip
+    kept, *unused = _nearest_ids(lib, [0, 1, 2])
+    # two transitions of primitive 0: far too little evidence that the other two are unused
+    config = PruningConfig(num_primitives=1, min_distance=0.1)
+    summary = prune_skills(lib, _buffer(torch.tensor([0, 0])), config=config)
+    assert summary.retired == [] and lib.num_active == 3
+    # enough evidence (min_expected_occurrences = 5 per active skill, 15 here): the unused ones are retired
+    summary = prune_skills(lib, _buffer(torch.tensor([0] * 15)), config=config)
+    assert sorted(summary.retired) == sorted(unused) and lib.active_ids().tolist() == [kept]

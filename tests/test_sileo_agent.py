@@ -10,12 +10,12 @@ from tensordict import TensorDict
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
 from tests.test_train_recipe import _compose, _rows
-from torchrl_sileo.agents.sileo import SileoAgent, _recent
+from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillReward
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.config import DMC_TASKS
-from torchrl_sileo.skills.pruning import PruningConfig
+from torchrl_sileo.skills import PruningConfig, recent_transitions
 
 AGENTS = ["sileo", "sileo_boosted", "sileo_two_projections"]
 
@@ -62,14 +62,14 @@ def test_skill_reward_is_tdmpc2_reward_for_primitives_and_discounted_tail_for_co
 
 def test_policy_executes_a_composite_primitive_by_primitive_then_replans():
     agent = _tiny_agent()
-    lib, policy = agent.library, agent.planner
+    lib, policy = agent.library, agent.policy
     a = lib.add_primitive(torch.tensor([0.5, -0.5]), step=0)
     b = lib.add_primitive(torch.tensor([-1.0, 1.0]), step=0)
     ab = lib.add_composite(a, b, step=0)
-    agent.rotations.fit_normalization(torch.randn(50, 5))
+    agent.dynamics.fit_normalization(torch.randn(50, 5))
     for k in (a, b):
-        agent.rotations.set_rotation(k, torch.eye(6))
-    agent.rotations.set_composite(ab, [a, b])
+        agent.dynamics.set_rotation(k, torch.eye(6))
+    assert bool(agent.dynamics.usable_mask[ab])  # the composite follows from the library
     policy.skills_enabled.fill_(True)
     primer_td = TensorDict(
         {"observation": torch.randn(5), "is_init": torch.zeros(1, dtype=torch.bool),
@@ -124,12 +124,12 @@ def test_sileo_configs_prune_and_plan(agent, task, tmp_path):
     trainer = OnlineTrainer(_sileo_run(tmp_path, agent, task))
     trainer.train()
     sk = trainer.agent
-    assert bool(sk.planner.skills_enabled) and sk.library.num_active >= 1
+    assert bool(sk.policy.skills_enabled) and sk.library.num_active >= 1
     assert sk.last_prune >= 32
     (row,) = _rows(tmp_path / "skills.csv")
     assert float(row["skills/primitives"]) >= 1
     assert any((tmp_path / "skills").glob("graph_*.png"))
-    stored = _recent(trainer.buffer, 10_000)  # time last: (T,) or (envs, T)
+    stored = recent_transitions(trainer.buffer, 10_000)  # time last: (T,) or (envs, T)
     num_envs = trainer.cfg.num_envs
     primitive = stored["primitive"]
     assert primitive.shape[-1] == 48 // num_envs
@@ -147,7 +147,7 @@ def test_sileo_run_is_bit_for_bit_repeatable(tmp_path):
     assert _rows(tmp_path / "a" / "eval.csv")[0]["reward"] == _rows(tmp_path / "b" / "eval.csv")[0]["reward"]
     for key, value in a.agent.library.state_dict().items():
         assert torch.equal(value, b.agent.library.state_dict()[key]), key
-    torch.testing.assert_close(a.agent.rotations.rotations, b.agent.rotations.rotations, rtol=0, atol=0)
+    torch.testing.assert_close(a.agent.dynamics.rotations, b.agent.dynamics.rotations, rtol=0, atol=0)
     assert torch.equal(a.buffer[:]["action"], b.buffer[:]["action"])
 
 
@@ -156,11 +156,11 @@ def test_resume_through_a_pruning_continues(tmp_path):
     cfg.steps = 40
     first = OnlineTrainer(cfg)
     first.train()
-    assert bool(first.agent.planner.skills_enabled)
+    assert bool(first.agent.policy.skills_enabled)
     library = {k: v.clone() for k, v in first.agent.library.state_dict().items()}
     cfg.steps, cfg.resume = 48, True
     second = OnlineTrainer(cfg)
-    assert second.step == 40 and bool(second.agent.planner.skills_enabled)
+    assert second.step == 40 and bool(second.agent.policy.skills_enabled)
     for key, value in library.items():
         assert torch.equal(second.agent.library.state_dict()[key], value), key
     second.train()

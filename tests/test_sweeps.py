@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import struct
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -23,14 +24,29 @@ TINY_SILEO = ["budget=tiny", "progress=false", "steps=48", "seed_steps=16", "tas
               "agent.skills.max_skills=16", "agent.skills.max_length=3"]  # fmt: skip
 
 
-def _wandb_run_group(run_dir: Path) -> str:
+def _wandb_run_group(run_dir: Path, wait_s: float = 60.0) -> str:
     """The group in the run record of the offline wandb run under ``run_dir``, read from its ``.wandb`` log.
 
     The file is a LevelDB-style log (a 7-byte header, then 32 KiB blocks of records, each a 7-byte header:
     crc32, little-endian length, type 1 full / 2 first / 3 middle / 4 last) of ``wandb_internal_pb2.Record``s.
+    wandb's service process writes it asynchronously, also after ``finish()`` returns on a loaded machine, so
+    the file is read again until the run record is there (at most ``wait_s`` seconds).
     """
-    (path,) = run_dir.glob("wandb/offline-run-*/run-*.wandb")
-    data = path.read_bytes()
+    deadline = time.monotonic() + wait_s
+    while True:
+        group = _read_run_group(run_dir)
+        if group is not None or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    assert group is not None, f"no run record in the wandb log under {run_dir} after {wait_s} s"
+    return group
+
+
+def _read_run_group(run_dir: Path) -> str | None:
+    paths = list(run_dir.glob("wandb/offline-run-*/run-*.wandb"))
+    if len(paths) != 1:
+        return None
+    data = paths[0].read_bytes()
     assert data[:4] == b":W&B", data[:7]
     pos, block, chunks = 7, 32 * 1024, b""
     while pos + 7 <= len(data):
@@ -46,7 +62,7 @@ def _wandb_run_group(run_dir: Path) -> str:
             chunks = b""
             if record.WhichOneof("record_type") == "run":
                 return record.run.run_group
-    raise AssertionError(f"no run record in {path}")
+    return None
 
 
 def test_two_point_pruning_sweep_with_the_local_launcher(tmp_path):

@@ -40,8 +40,8 @@ class _RotatedEmbedding(RotationWorldModel):
 
 
 def _skill_set(rotations, actions=None, model_cls=RotationWorldModel, *model_args) -> SkillSet:
-    model = model_cls(*model_args, D, 8, normalization="none", dtype=torch.float64)
     library = SkillLibrary(2, max_skills=8)
+    model = model_cls(*model_args, D, library=library, normalization="none", dtype=torch.float64)
     for k, r in enumerate(rotations):
         action = torch.full((2,), float(k)) if actions is None else actions[k]
         model.set_rotation(library.add_primitive(action, step=0), r)
@@ -90,13 +90,13 @@ def test_matching_across_a_planted_basis_recovers_the_permutation():
     naive = geodesic_distance(rotations, (q @ rotations[perm] @ q.T)[expected])
     assert float(naive.min()) > 0.5
     # substituting planted rotations moves them into the current basis: here each skill gets its own back
-    current.rotations.rotations[:5] = torch.eye(D + 1, dtype=torch.float64)
+    current.dynamics.rotations[:5] = torch.eye(D + 1, dtype=torch.float64)
     substitute_skills(current, reference, transfer, substitute="rotations")
-    torch.testing.assert_close(current.rotations.rotations[:5], rotations)
+    torch.testing.assert_close(current.dynamics.rotations[:5], rotations)
     # basis="identity" compares the rotations as they are, and measures how far apart the embeddings are
     as_is = match_skill_sets(current, reference, observations, basis="identity")
     torch.testing.assert_close(as_is.basis.rotation, torch.eye(D + 1, dtype=torch.float64))
-    points = current.rotations.embed(observations)
+    points = current.dynamics.embed(observations)
     angle = torch.arccos(((points @ q.T) * points).sum(-1).clamp(-1, 1)).mean()
     torch.testing.assert_close(as_is.basis.residual, angle)
     direct = pairwise_geodesic_distance(rotations, q @ rotations[perm] @ q.T)
@@ -104,8 +104,8 @@ def test_matching_across_a_planted_basis_recovers_the_permutation():
     with pytest.raises(ValueError, match="basis must be one of"):
         match_skill_sets(current, reference, observations, basis="procrustes")
     fitted = SkillSet(RotationWorldModel(D, 8, normalization="fixed", dtype=torch.float64), SkillLibrary(2))
-    fitted.rotations.fit_normalization(observations)
-    fitted.rotations.set_rotation(fitted.library.add_primitive(torch.zeros(2), step=0), rotations[0])
+    fitted.dynamics.fit_normalization(observations)
+    fitted.dynamics.set_rotation(fitted.library.add_primitive(torch.zeros(2), step=0), rotations[0])
     with pytest.raises(ValueError, match="observations are needed"):
         match_skill_sets(current, fitted)
 
@@ -116,7 +116,7 @@ def test_same_embedding_needs_no_observations_and_gale_shapley_is_stable():
     reference = _skill_set(random_rotation(D + 1, (6,), generator=g, dtype=torch.float64))
     transfer = match_skill_sets(current, reference)
     torch.testing.assert_close(transfer.basis.rotation, torch.eye(D + 1, dtype=torch.float64))
-    cost = pairwise_geodesic_distance(current.rotations.rotations[:4], reference.rotations.rotations[:6])
+    cost = pairwise_geodesic_distance(current.dynamics.rotations[:4], reference.dynamics.rotations[:6])
     partner = dict(transfer.pairs.tolist())
     holder = {j: i for i, j in partner.items()}
     for i, j in itertools.product(range(4), range(6)):  # no blocking pair
@@ -158,35 +158,37 @@ def test_substitution_moves_fitted_statistics_and_refreshes_composites(substitut
     q = random_rotation(D + 1, generator=g, dtype=torch.float64)
     current = _skill_set(random_rotation(D + 1, (3,), generator=g, dtype=torch.float64), torch.zeros(3, 2))
     composite = current.library.add_composite(0, 1, step=0)
-    current.rotations.set_composite(composite, [0, 1])
     # the reference learns its skills from transitions, in its own basis p_ref = Q p_cur
+    reference_library = SkillLibrary(2, max_skills=8)
     reference = SkillSet(
-        _RotatedEmbedding(q, D, 8, normalization="none", dtype=torch.float64), SkillLibrary(2)
+        _RotatedEmbedding(q, D, library=reference_library, normalization="none", dtype=torch.float64),
+        reference_library,
     )
     for k in range(3):
         reference.library.add_primitive(torch.full((2,), 1.0 + k), step=0)
     obs = torch.randn(300, D, generator=g, dtype=torch.float64)
     skill = torch.arange(300) % 3
     # next observations whose reference embedding is the reference rotation of the current truth
-    y_next = (reference.rotations.embed(obs)[:, None] @ (q @ truth[skill] @ q.T).mT).squeeze(1)
+    y_next = (reference.dynamics.embed(obs)[:, None] @ (q @ truth[skill] @ q.T).mT).squeeze(1)
     next_obs = from_sphere(y_next @ q)  # back through p_cur^-1 (normalisation none, scale 1)
-    reference.rotations.observe(
+    reference.dynamics.observe(
         TensorDict({"observation": obs, "skill": skill, ("next", "observation"): next_obs}, [300])
     )
-    reference.rotations.solve()
+    reference.dynamics.solve()
     transfer = match_skill_sets(current, reference, obs)
-    old_rotations = current.rotations.rotations.clone()
+    old_rotations = current.dynamics.rotations.clone()
     substitute_skills(current, reference, transfer, substitute=substitute)
     c, r = transfer.pairs[:, 0], transfer.pairs[:, 1]
     if substitute == "actions":
-        torch.testing.assert_close(current.rotations.rotations, old_rotations)
+        torch.testing.assert_close(current.dynamics.rotations, old_rotations)
     else:
-        torch.testing.assert_close(current.rotations.rotations[c], truth[r], atol=1e-8, rtol=0)
-        assert torch.equal(current.rotations.accumulator.count[c], reference.rotations.accumulator.count[r])
-        current.rotations.solve(c)  # re-solving keeps the substituted skills: their statistics moved too
-        torch.testing.assert_close(current.rotations.rotations[c], truth[r], atol=1e-8, rtol=0)
-        expected = current.rotations.rotations[1] @ current.rotations.rotations[0]  # 0 then 1
-        torch.testing.assert_close(current.rotations.rotations[composite], expected)
+        torch.testing.assert_close(current.dynamics.rotations[c], truth[r], atol=1e-8, rtol=0)
+        assert torch.equal(current.dynamics.accumulator.count[c], reference.dynamics.accumulator.count[r])
+        current.dynamics.solve(c)  # re-solving keeps the substituted skills: their statistics moved too
+        torch.testing.assert_close(current.dynamics.rotations[c], truth[r], atol=1e-8, rtol=0)
+        expected = current.dynamics.rotations[1] @ current.dynamics.rotations[0]  # 0 then 1
+        torch.testing.assert_close(current.dynamics.skill_rotations()[composite], expected)
+        current.dynamics.verify()
     actions = current.library.primitive_action[c]
     if substitute == "rotations":
         assert torch.equal(actions, torch.zeros_like(actions))

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel
+from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel, SkillLibrary, prediction_error
 from torchrl_sileo.geometry import geodesic_distance, random_rotation, sphere_map
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -22,14 +22,25 @@ def _observations(count: int, dim: int, generator: torch.Generator, dtype=torch.
 
 
 def _planted(
-    dim: int, num_skills: int, generator: torch.Generator, dtype=torch.float32, device="cpu", **kwargs
+    dim: int,
+    num_skills: int,
+    generator: torch.Generator,
+    dtype=torch.float32,
+    device="cpu",
+    library: SkillLibrary | None = None,
+    **kwargs,
 ):
-    """A model whose first ``num_skills`` slots hold Haar-random rotations, normalisation fitted on data."""
+    """A model whose first ``num_skills`` slots hold Haar-random rotations, normalisation fitted on data; with
+    ``library``, those slots are the library's primitives (added here)."""
+    if library is None:
+        kwargs["max_skills"] = num_skills + 3
     model = RotationWorldModel(
-        dim, max_skills=num_skills + 3, normalization="fixed", dtype=dtype, device=device, **kwargs
+        dim, library=library, normalization="fixed", dtype=dtype, device=device, **kwargs
     )
     model.fit_normalization(_observations(512, dim, generator, dtype).to(device))
     for index in range(num_skills):
+        if library is not None:
+            assert library.add_primitive(torch.zeros(library.action_dim), step=0) == index
         model.set_rotation(index, random_rotation(dim + 1, generator=generator, dtype=dtype).to(device))
     return model
 
@@ -87,7 +98,9 @@ def test_uniqueness_needs_enough_transitions_and_gates_usability():
     truth = _planted(dim, 1, generator)
     for allow in (False, True):
         model = RotationWorldModel(dim, max_skills=2, normalization="fixed", allow_non_unique=allow)
-        model.load_state_dict({**model.state_dict(), "loc": truth.loc, "scale": truth.scale})
+        model.load_state_dict(
+            {**model.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale}
+        )
         model.observe(
             _transitions(truth, torch.zeros(3, dtype=torch.long), generator)
         )  # 3 < d: rank deficient
@@ -108,13 +121,15 @@ def test_resolve_schedule_and_on_demand():
     generator = torch.Generator().manual_seed(2)
     truth = _planted(4, 2, generator)
     model = RotationWorldModel(4, max_skills=2, normalization="fixed", resolve_every=10)
-    model.load_state_dict({**model.state_dict(), "loc": truth.loc, "scale": truth.scale})
+    model.load_state_dict({**model.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale})
     model.observe(_transitions(truth, torch.tensor([0] * 9 + [1] * 3), generator))
     assert model.defined.tolist() == [False, False] and model.pending.tolist() == [9, 3]
     model.observe(_transitions(truth, torch.tensor([0]), generator))
     assert model.defined.tolist() == [True, False] and model.pending.tolist() == [0, 3]
     on_demand = RotationWorldModel(4, max_skills=2, normalization="fixed")
-    on_demand.load_state_dict({**on_demand.state_dict(), "loc": truth.loc, "scale": truth.scale})
+    on_demand.load_state_dict(
+        {**on_demand.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale}
+    )
     on_demand.observe(_transitions(truth, torch.tensor([1] * 30), generator))
     assert not on_demand.defined.any()
     on_demand.solve()
@@ -124,11 +139,11 @@ def test_resolve_schedule_and_on_demand():
 def test_forgetting_tracks_a_changed_skill():
     generator = torch.Generator().manual_seed(3)
     old, new = _planted(4, 1, generator), _planted(4, 1, generator)
-    new.load_state_dict({**new.state_dict(), "loc": old.loc, "scale": old.scale})
+    new.load_state_dict({**new.state_dict(), "embedding.loc": old.loc, "embedding.scale": old.scale})
     distances = {}
     for forgetting in (1.0, 0.9):
         model = RotationWorldModel(4, max_skills=1, normalization="fixed", forgetting=forgetting)
-        model.load_state_dict({**model.state_dict(), "loc": old.loc, "scale": old.scale})
+        model.load_state_dict({**model.state_dict(), "embedding.loc": old.loc, "embedding.scale": old.scale})
         model.observe(_transitions(old, torch.zeros(200, dtype=torch.long), generator))
         model.observe(_transitions(new, torch.zeros(200, dtype=torch.long), generator))
         model.solve()
@@ -138,11 +153,12 @@ def test_forgetting_tracks_a_changed_skill():
 
 def test_composites_equal_chained_primitives_and_follow_them():
     generator = torch.Generator().manual_seed(4)
-    model = _planted(6, 3, generator, dtype=torch.float64)
-    model.set_composite(3, [0, 1, 2])
-    model.set_composite(4, [3, 0])  # a composite of a composite: 0, 1, 2, 0
-    assert model.duration.tolist() == [1, 1, 1, 3, 4, 1]
-    assert model.is_composite.tolist() == [False, False, False, True, True, False]
+    library = SkillLibrary(1, max_skills=6, max_length=4)
+    model = _planted(6, 3, generator, dtype=torch.float64, library=library)
+    c012 = library.add_composite(library.add_composite(0, 1, step=0), 2, step=0)  # slots 3, 4
+    c0120 = library.add_composite(c012, 0, step=0)  # a composite of a composite: 0, 1, 2, 0
+    assert model.duration.tolist() == [1, 1, 1, 2, 3, 4]
+    assert library.is_composite.tolist() == [False, False, False, True, True, True]
     x = _observations(16, 6, generator, torch.float64)
 
     def chain(x, skills):
@@ -150,30 +166,51 @@ def test_composites_equal_chained_primitives_and_follow_them():
             x = model.predict(x, torch.full((len(x),), skill))
         return x
 
-    td = TensorDict({"observation": x, "skill": torch.full((16,), 4)}, [16])
+    td = TensorDict({"observation": x, "skill": torch.full((16,), c0120)}, [16])
     torch.testing.assert_close(model(td)["next", "observation"], chain(x, [0, 1, 2, 0]), rtol=1e-9, atol=1e-9)
-    # re-solving a primitive refreshes the composites built on it
+    # the trajectory: the observations after each primitive step, the last one repeated past the end
+    model.set_keys(trajectory="trajectory")
+    out = model(TensorDict({"observation": x[:2], "skill": torch.tensor([c012, 1])}, [2]))
+    assert out["trajectory"].shape == (2, 4, 6)
+    torch.testing.assert_close(out["trajectory"][0, 1], chain(x[:1], [0, 1])[0], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(out["trajectory"][0, 3], out["next", "observation"][0])
+    torch.testing.assert_close(out["trajectory"][1, 2], chain(x[1:2], [1])[0], rtol=1e-9, atol=1e-9)
+    model.set_keys(trajectory=None)
+    # re-solving a primitive changes the composites built on it
     other = _planted(6, 1, generator, dtype=torch.float64)
-    other.load_state_dict({**other.state_dict(), "loc": model.loc, "scale": model.scale})
+    other.load_state_dict({**other.state_dict(), "embedding.loc": model.loc, "embedding.scale": model.scale})
     model.observe(_transitions(other, torch.zeros(40, dtype=torch.long), generator))
     model.solve([0])
     torch.testing.assert_close(model.rotations[0], other.rotations[0], rtol=1e-8, atol=1e-8)
     torch.testing.assert_close(
-        model.predict(x, torch.full((16,), 3)), chain(x, [0, 1, 2]), rtol=1e-9, atol=1e-9
+        model.predict(x, torch.full((16,), c012)), chain(x, [0, 1, 2]), rtol=1e-9, atol=1e-9
     )
-    # resetting a primitive makes its composites undefined
-    model.reset_skills([1])
+    torch.testing.assert_close(
+        model.skill_rotations()[c012], model.rotations[2] @ model.rotations[1] @ model.rotations[0]
+    )
+    # a primitive without a rotation makes its composites unusable; the model then fails verify()
+    model.reset([1])
     assert model.usable_mask.tolist() == [True, False, True, False, False, False]
+    with pytest.raises(ValueError, match=r"skills \[1, 3, 4, 5\] are active"):
+        model.verify()
+    # a retired primitive that an active composite executes keeps its rotation and still predicts
+    model.set_rotation(1, random_rotation(7, generator=generator, dtype=torch.float64))
+    library.retire([1])
+    model.verify()
+    assert model.usable_mask.tolist() == [True, False, True, True, True, True]
 
 
 def test_state_dict_round_trip():
     generator = torch.Generator().manual_seed(5)
     truth = _planted(5, 2, generator)
-    kwargs = {"normalization": "running", "forgetting": 0.99, "resolve_every": 16, "max_skills": 4}
-    model = RotationWorldModel(5, **kwargs)
+    kwargs = {"normalization": "running", "forgetting": 0.99, "resolve_every": 16}
+    library = SkillLibrary(1, max_skills=4)
+    for _ in range(2):
+        library.add_primitive(torch.zeros(1), step=0)
+    library.add_composite(0, 1, step=0)
+    model = RotationWorldModel(5, library=library, **kwargs)
     model.observe(_transitions(truth, torch.randint(2, (40,), generator=generator), generator))
-    model.set_composite(2, [0, 1])
-    clone = RotationWorldModel(5, **kwargs)
+    clone = RotationWorldModel(5, library=library, **kwargs)
     clone.load_state_dict(model.state_dict())
     _assert_same_state(clone, _snapshot(model))
     batch = _transitions(truth, torch.randint(2, (24,), generator=generator), generator)
@@ -186,15 +223,17 @@ def test_state_dict_round_trip():
     torch.testing.assert_close(
         model(td.clone())["next", "observation"], clone(td.clone())["next", "observation"]
     )
-    assert {"accumulator.B", "accumulator.count", "rotations", "loc", "scale", "stat_m2", "composite"} <= set(
-        model.state_dict()
-    )
+    assert {
+        "accumulator.B", "accumulator.count", "rotations", "fitted", "unique", "pending", "embedding.loc",
+        "embedding.scale", "embedding.stat_m2", "embedding.stat_mean", "embedding.stat_count",
+    } == set(model.state_dict())  # fmt: skip
 
 
 def test_bad_input_raises_and_changes_nothing():
     generator = torch.Generator().manual_seed(6)
-    model = _planted(4, 2, generator, resolve_every=4)
-    model.set_composite(2, [0, 1])
+    library = SkillLibrary(1, max_skills=5)
+    model = _planted(4, 2, generator, library=library, resolve_every=4)
+    library.add_composite(0, 1, step=0)
     model.observe(_transitions(model, torch.tensor([0, 1, 1]), generator))
     snapshot = _snapshot(model)
     good = _transitions(model, torch.tensor([0, 1]), generator)
@@ -206,7 +245,7 @@ def test_bad_input_raises_and_changes_nothing():
         .set(("next", "observation"), torch.zeros(2, 5)),
         "shape of": good.clone().set(("next", "observation"), torch.zeros(2, 1, 4)),
         r"in \[0, 5\)": good.clone().set("skill", torch.tensor([0, 5])),
-        "not primitive": good.clone().set("skill", torch.tensor([2, 0])),
+        "primitive skills of the library": good.clone().set("skill", torch.tensor([2, 0])),
         "'observation'.*finite": good.clone().set("observation", nan),
         r"\('next', 'observation'\).*finite": good.clone().set(("next", "observation"), nan),
         "batch shape": TensorDict(
@@ -234,11 +273,8 @@ def test_bad_input_raises_and_changes_nothing():
             model(td)
         _assert_same_state(model, snapshot)
     for call, message in [
-        (lambda: model.set_composite(4, [0, 3]), "undefined"),
-        (lambda: model.set_composite(4, [4, 0]), "own index"),
-        (lambda: model.set_composite(4, [0]), "at least 2"),
-        (lambda: model.set_rotation(0, 2 * torch.eye(5)), "SO"),
-        (lambda: model.set_rotation(2, torch.eye(5)), "composite"),
+        (lambda: model.set_rotation(0, 2 * torch.eye(5)), "not a rotation"),
+        (lambda: model.set_rotation(2, torch.eye(5)), "primitive skills of the library"),
         (lambda: model.fit_normalization(torch.zeros(1, 4)), "at least 2"),
     ]:
         with pytest.raises(ValueError, match=message):
@@ -277,21 +313,27 @@ def test_prediction_error_one_and_k_step_skip_done_windows():
         },
         [2, 10],
     )
-    metrics = model.prediction_metrics(trajectory, horizons=(1, 3))
-    assert set(metrics) == {"prediction_error/1_step", "prediction_error/3_step"}
-    assert metrics["prediction_error/1_step"] < 1e-3 and metrics["prediction_error/3_step"] < 1e-3
+    assert float(prediction_error(model, trajectory, 1)) < 1e-3
+    assert float(prediction_error(model, trajectory, 3)) < 1e-3
+    # no change: the mean distance of the 3-step windows' ends from their starts, on the windows inside episodes
+    inside = [(b, t) for b in range(2) for t in (0, 1, 2, 5, 6, 7)]
+    expected = torch.stack([(trajectory["next", "observation"][b, t + 2] - trajectory["observation"][b, t]).norm()
+                            for b, t in inside]).mean()  # fmt: skip
+    torch.testing.assert_close(prediction_error(model, trajectory, 3, baseline=True), expected)
     del trajectory["next", "done"]
-    assert float(model.prediction_error(trajectory, 1)) < 1e-3
-    assert float(model.prediction_error(trajectory, 3)) > 1.0  # now windows cross the episode boundary
+    assert float(prediction_error(model, trajectory, 1)) < 1e-3
+    assert float(prediction_error(model, trajectory, 3)) > 1.0  # now windows cross the episode boundary
     noisy = trajectory.clone()
     noisy["next", "observation"] = noisy["next", "observation"] + 0.1
-    assert 0.1 < float(model.prediction_error(noisy, 1)) < 0.3  # |0.1 * ones(4)| = 0.2
+    torch.testing.assert_close(prediction_error(model, noisy, 1), torch.tensor(0.2), atol=2e-3, rtol=0)
 
 
 def test_imagined_env_specs_and_rollout():
     generator = torch.Generator().manual_seed(8)
-    model = _planted(4, 2, generator)
-    model.set_composite(3, [0, 1])  # slot 2 stays undefined
+    library = SkillLibrary(1, max_skills=5)
+    model = _planted(4, 2, generator, library=library)
+    library.add_primitive(torch.ones(1), step=0)  # slot 2: a primitive without a rotation
+    library.add_composite(0, 1, step=0)  # slot 3; slot 4 stays empty
     reward = TensorDictModule(
         lambda x: -x.norm(dim=-1, keepdim=True),
         in_keys=[("next", "observation")],

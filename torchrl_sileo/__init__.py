@@ -11,6 +11,8 @@ from torchrl_sileo.agents import (
     TdMpc2Agent,
     make_tdmpc2_modules,
 )
+from torchrl_sileo.embedding import SphereEmbedding
+from torchrl_sileo.envs import ImaginedSkillEnv
 from torchrl_sileo.factoring import FactoringResult, factor_rotation, fit_target_rotation, sequence_rotation
 from torchrl_sileo.geometry import (
     RotationAccumulator,
@@ -29,12 +31,19 @@ from torchrl_sileo.geometry import (
     to_sphere,
     wahba,
 )
+from torchrl_sileo.imagination import SkillDynamics, SkillModule, imagine_step, prediction_error, rollout
 from torchrl_sileo.objectives import GeodesicLoss
 from torchrl_sileo.planners import DiscreteMPPIPlanner
-from torchrl_sileo.skills.clustering import KMedoidsResult, kmedoids
-from torchrl_sileo.skills.library import SkillLibrary
-from torchrl_sileo.skills.pruner import SkillPruner
-from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, SkillPruningHook, prune_skills
+from torchrl_sileo.skills import (
+    KMedoidsResult,
+    PruningConfig,
+    PruningSummary,
+    SkillLibrary,
+    SkillPruner,
+    SkillPruningHook,
+    kmedoids,
+    prune_skills,
+)
 from torchrl_sileo.transfer import (
     BasisChange,
     SkillSet,
@@ -43,7 +52,7 @@ from torchrl_sileo.transfer import (
     match_skill_sets,
     substitute_skills,
 )
-from torchrl_sileo.world_model import ImaginedSkillEnv, RotationWorldModel
+from torchrl_sileo.world_model import RotationWorldModel
 
 __version__ = "0.1.0"
 
@@ -65,9 +74,12 @@ __all__ = [
     "SkillPruner",
     "SkillPruningHook",
     "SkillReward",
+    "SkillDynamics",
+    "SkillModule",
     "SkillSet",
     "SkillTransfer",
     "SkillValue",
+    "SphereEmbedding",
     "TdMpc2Agent",
     "chordal_distance",
     "compose",
@@ -76,15 +88,18 @@ __all__ = [
     "fit_target_rotation",
     "from_sphere",
     "geodesic_distance",
+    "imagine_step",
     "invert",
     "kmedoids",
     "make_tdmpc2_modules",
     "match_skill_sets",
     "match_skills",
     "pairwise_geodesic_distance",
+    "prediction_error",
     "project_to_so",
     "prune_skills",
     "random_rotation",
+    "rollout",
     "rotation_angles",
     "sequence_rotation",
     "sphere_map",

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, OmegaConf
+
+from torchrl_sileo.skills.pruning import PruningConfig
 
 DMC_TASKS = {
     "walker-walk": ("walker", "walk"),
@@ -56,28 +58,31 @@ class ModelConfig:
 
 
 @dataclass
-class SkillsConfig:
-    """SILEO's skills (paper, sections 3.2 and 4); read by the ``sileo*`` agents only."""
+class SkillsConfig(PruningConfig):
+    """SILEO's skills (paper, sections 3.2 and 4); read by the ``sileo*`` agents only.
 
+    A :class:`~torchrl_sileo.skills.PruningConfig` (its fields are the pruning knobs, ``agent.skills.deviation``
+    and so on) plus the agent's own skill settings; the defaults below are the paper's where it gives one.
+    """
+
+    min_distance: float = 0.1  # criterion: distance of a new medoid to the closest existing primitive
     pretrain_steps: int = (
         100_000  # TD-MPC2 pre-training before the first pruning (paper: a fraction of the run)
     )
     prune_every: int = 50_000  # the paper's pruning frequency, agent steps (0: prune once)
     prune_buffer_size: int = 50_000  # the paper's size of the buffer considered, transitions
-    num_primitives: int = 16  # K-medoids clusters (paper 4.2: 16 primitives)
     max_skills: int = 512  # library capacity (paper 4.2: at most 512 skills)
     max_length: int = 8  # longest composite, primitive steps
-    composites: bool = True  # False: the ablation without composite skills (paper 4.2)
-    threshold: str = "mean_std"  # overuse rule: mean_std (Algorithm 1) or median_mad
-    deviation: float = 2.0  # the paper's accepted deviation: occurrences > mean + 2 std
-    min_frequency: float = 0.01  # criterion: a cluster's share of the buffer
-    min_distance: float = 0.1  # criterion: distance of a new medoid to the closest existing primitive
-    min_continuation_fraction: float = 0.1  # a composite a-then-b must cover this share of a's occurrences
     sphere_map: str = "stereographic"  # sphere map of the rotation dynamics (paper A.1.1)
     prune_sphere_map: str | None = None  # walker "two projections" ablation: the pruning buffer's map
     resolve_every: int = 64  # re-solve a skill's rotation after this many new transitions
     forgetting: float = 1.0  # decay of the rotation accumulators per transition
     continuous_envs: int = 0  # boosted agent: envs that keep TD-MPC2's continuous planner (paper 4.2: 2 of 4)
+
+    @property
+    def pruning(self) -> PruningConfig:
+        """The pruning knobs alone, as a :class:`~torchrl_sileo.skills.PruningConfig`."""
+        return PruningConfig(**{f.name: getattr(self, f.name) for f in fields(PruningConfig)})
 
 
 @dataclass

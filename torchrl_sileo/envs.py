@@ -1,10 +1,20 @@
-"""DMControl environments as TD-MPC2 sees them: state vector, action repeat, fixed episode length."""
+"""Environments: DMControl tasks as TD-MPC2 sees them, and the imagined env of a skill dynamics model.
+
+:func:`make_dmc_env` gives a task with its state vector under ``"observation"``, the action repeat and a fixed
+episode length; :class:`ImaginedSkillEnv` is a torchrl model-based env whose action is a skill index and whose
+step is :func:`~torchrl_sileo.imagination.imagine_step`, the one the planner uses.
+"""
 
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from functools import partial
 
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import (
     CatTensors,
     Compose,
@@ -18,8 +28,12 @@ from torchrl.envs import (
     TransformedEnv,
 )
 from torchrl.envs.libs.dm_control import DMControlEnv
+from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_sileo.config import DMC_TASKS
+from torchrl_sileo.imagination import SkillDynamics, imagine_step
+
+__all__ = ["ImaginedSkillEnv", "make_batched_env", "make_dmc_env"]
 
 
 def make_dmc_env(
@@ -66,3 +80,151 @@ def make_batched_env(task: str, num_envs: int, *, parallel: bool, **kwargs) -> E
         raise ValueError(f"num_envs must be positive, got {num_envs}.")
     cls = ParallelEnv if parallel else SerialEnv
     return cls(num_envs, partial(make_dmc_env, task, **kwargs))
+
+
+class ImaginedSkillEnv(ModelBasedEnvBase):
+    """A torchrl environment that imagines transitions with a skill dynamics model; its action is a skill index.
+
+    Each step is :func:`~torchrl_sileo.imagination.imagine_step`: ``dynamics`` (a
+    :class:`~torchrl_sileo.imagination.SkillDynamics`, e.g. :class:`~torchrl_sileo.RotationWorldModel`) predicts
+    the next observation, then ``reward_module`` (any TensorDict module writing ``("next", "reward")``; in the
+    SILEO agent, TD-MPC2's reward head on the encoded observations) scores the step, and the optional
+    ``done_module`` writes ``("next", "done")`` (never done otherwise). The action spec is a
+    :class:`~torchrl.data.Categorical` over the skills, masked by the dynamics' ``usable_mask`` at every reset
+    and step.
+
+    :meth:`reset` takes the start observation from its ``tensordict`` argument; without one it draws
+    ``loc + scale * N(0, 1)`` from the dynamics' normalisation (standard normal without one).
+
+    Args:
+        dynamics: the skill dynamics model.
+        reward_module: TensorDict module writing ``("next", "reward")``.
+
+    Keyword Args:
+        done_module: optional TensorDict module writing ``("next", "done")``.
+        observation_dim: defaults to ``dynamics.observation_dim``.
+        batch_size: environment batch size. Defaults to ``()``.
+        device: defaults to the device of the dynamics' buffers (cpu without any).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl_sileo import RotationWorldModel
+        >>> from torchrl_sileo.geometry import random_rotation
+        >>> model = RotationWorldModel(4, max_skills=3, normalization="none")
+        >>> model.set_rotation(0, random_rotation(5, dtype=torch.float32))
+        >>> model.set_rotation(2, random_rotation(5, dtype=torch.float32))
+        >>> reward = TensorDictModule(
+        ...     lambda x: -x.norm(dim=-1, keepdim=True), in_keys=[("next", "observation")], out_keys=[("next", "reward")]
+        ... )
+        >>> env = ImaginedSkillEnv(model, reward, batch_size=[2])
+        >>> check_env_specs(env)
+        >>> rollout = env.rollout(4)
+        >>> rollout["skill"].shape, bool((rollout["skill"] != 1).all())
+        (torch.Size([2, 4]), True)
+    """
+
+    def __init__(
+        self,
+        dynamics: SkillDynamics,
+        reward_module: TensorDictModuleBase,
+        *,
+        done_module: TensorDictModuleBase | None = None,
+        observation_dim: int | None = None,
+        batch_size: Sequence[int] | torch.Size = (),
+        device: torch.device | str | None = None,
+    ) -> None:
+        if not isinstance(dynamics, SkillDynamics):
+            raise ValueError(
+                "dynamics must be a SkillDynamics (num_skills, duration, usable_mask, tensor_keys): a "
+                f"RotationWorldModel, or a TensorDict module wrapped in SkillModule; got {type(dynamics).__name__}."
+            )
+        observation_dim = observation_dim if observation_dim is not None else dynamics.observation_dim
+        if not isinstance(observation_dim, int) or observation_dim <= 0:
+            raise ValueError(
+                f"observation_dim must be a positive integer (or given by the dynamics), got {observation_dim!r}."
+            )
+        if device is None:
+            buffer = next(iter(dynamics.buffers()), None)
+            device = buffer.device if buffer is not None else torch.device("cpu")
+        super().__init__(
+            dynamics, device=device, batch_size=torch.Size(batch_size), allow_done_after_reset=True
+        )
+        self.dynamics = dynamics
+        self.reward_module = reward_module
+        self.done_module = done_module
+        self.observation_dim = observation_dim
+        keys = dynamics.tensor_keys
+        self.observation_key, self.skill_key = keys.observation, keys.skill
+        self.observation_spec = Composite(
+            {self.observation_key: Unbounded(shape=(*self.batch_size, observation_dim), device=self.device)},
+            shape=self.batch_size,
+            device=self.device,
+        )
+        self.full_action_spec = Composite(
+            {
+                self.skill_key: Categorical(
+                    dynamics.num_skills, shape=self.batch_size, device=self.device, mask=self._skill_mask()
+                )
+            },
+            shape=self.batch_size,
+            device=self.device,
+        )
+        self.reward_spec = Unbounded(shape=(*self.batch_size, 1), device=self.device)
+
+    def _skill_mask(self) -> torch.Tensor:
+        usable = self.dynamics.usable_mask.to(self.device)
+        return usable.expand(*self.batch_size, self.dynamics.num_skills).clone()
+
+    def _refresh_mask(self) -> None:
+        self.full_action_spec[self.skill_key].update_mask(self._skill_mask())
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._refresh_mask()
+        observation = None if tensordict is None else tensordict.get(self.observation_key, None)
+        if observation is None:
+            noise = torch.randn(*self.batch_size, self.observation_dim, device=self.device)
+            embedding = getattr(self.dynamics, "embedding", None)
+            observation = (
+                noise if embedding is None else embedding.loc.to(noise) + embedding.scale.to(noise) * noise
+            )
+        elif observation.shape[-1] != self.observation_dim:
+            raise ValueError(
+                f"{self.observation_key!r} must have shape (..., {self.observation_dim}), got {tuple(observation.shape)}."
+            )
+        out = TensorDict(
+            {self.observation_key: observation.to(self.device)},
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+        zero_done = self.full_done_spec.zero()
+        for key in zero_done.keys(include_nested=True, leaves_only=True):
+            out.set(key, zero_done.get(key))
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.get(self.observation_key)
+        batch = tensordict.batch_size
+        flat = state.reshape(-1, self.observation_dim)
+        step = imagine_step(
+            self.dynamics, self.reward_module, flat, tensordict.get(self.skill_key).reshape(-1),
+            done_module=self.done_module,
+        )  # fmt: skip
+        done = (
+            torch.zeros(flat.shape[0], dtype=torch.bool, device=self.device)
+            if step.done is None
+            else step.done
+        )
+        out = TensorDict(
+            {
+                self.observation_key: step.next_state.reshape(state.shape),
+                "reward": step.reward.reshape(*batch, 1).to(torch.float32),
+                "done": done.reshape(*batch, 1),
+                "terminated": done.reshape(*batch, 1).clone(),
+            },
+            batch_size=batch,
+            device=self.device,
+        )
+        self._refresh_mask()
+        return out

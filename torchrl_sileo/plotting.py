@@ -34,6 +34,7 @@ __all__ = [
     "SweepSummary",
     "TransferPanel",
     "curve",
+    "plot_factoring",
     "plot_learning_curves",
     "plot_pruning_curves",
     "plot_skill_graph",
@@ -244,16 +245,19 @@ def plot_pruning_curves(runs: dict[str, str], out: str | Path, *, x: str = "upda
     return _save(fig, out)
 
 
-def plot_skill_graph(graph: str | Path, out: str | Path, *, title: str | None = None) -> Figure:
-    """Draw the skill graph saved at a pruning (``skills/graph_<agent step>.json``) into the PNG ``out``, as
-    :meth:`~torchrl_sileo.skills.SkillLibrary.draw_graph` (the drawing the agent saves next to the JSON).
+def plot_skill_graph(
+    graph: SkillLibrary | dict | str | Path, out: str | Path | None = None, *, title: str | None = None
+) -> Figure:
+    """Draw a skill graph: primitives on top, composites under their root primitive (the first primitive they
+    execute) one row per extra step, nodes sized by occurrences, parent links solid, continuation links dashed.
 
     Args:
-        graph: the JSON file (:meth:`~torchrl_sileo.skills.SkillLibrary.to_json`).
-        out: the PNG path.
+        graph: a :class:`~torchrl_sileo.skills.SkillLibrary`, its :meth:`~SkillLibrary.skill_graph` dict, or
+            the JSON file the trainer saves at each pruning (``skills/graph_<agent step>.json``).
+        out: the PNG path; ``None`` only returns the figure.
 
     Keyword Args:
-        title: default: the agent step (from the file name) and the number of skills.
+        title: default: the agent step (from a JSON file's name) and the number of skills.
 
     Examples:
         >>> import tempfile, torch
@@ -265,22 +269,77 @@ def plot_skill_graph(graph: str | Path, out: str | Path, *, title: str | None = 
         >>> _ = lib.to_json(path)
         >>> plot_skill_graph(path, path.with_suffix(".png")).axes[0].get_title()
         'skills at agent step 5 (2 skills)'
+        >>> len(plot_skill_graph(lib).axes[0].lines)  # b's parent and continuation links
+        2
     """
-    path = Path(graph)
-    if not path.is_file():
-        raise ValueError(f"graph must be a skill-graph JSON file, got {str(path)!r} (no such file).")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"graph must be a skill-graph JSON file, got {str(path)!r} ({err}).") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"graph must hold a JSON object, got {type(data).__name__} in {str(path)!r}.")
+    step = None
+    if isinstance(graph, SkillLibrary):
+        data = graph.skill_graph()
+    elif isinstance(graph, dict):
+        data = graph
+    else:
+        path = Path(graph)
+        if not path.is_file():
+            raise ValueError(f"graph must be a skill-graph JSON file, got {str(path)!r} (no such file).")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"graph must be a skill-graph JSON file, got {str(path)!r} ({err}).") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"graph must hold a JSON object, got {type(data).__name__} in {str(path)!r}.")
+        match = re.fullmatch(r"graph_(\d+)", path.stem)
+        step = int(match.group(1)) if match else None
+    nodes, edges = data.get("nodes"), data.get("edges")
+    if not isinstance(nodes, list) or not isinstance(edges, list):
+        raise ValueError(f"graph must hold lists 'nodes' and 'edges', got keys {sorted(data)}.")
+    if not nodes:
+        raise ValueError("the library has no active skill to draw.")
+    keys = {"id", "kind", "length", "sequence", "occurrences"}
+    for node in nodes:
+        if not isinstance(node, dict) or not keys <= set(node):
+            raise ValueError(f"graph nodes must have the keys {sorted(keys)}, got {node!r}.")
+    ids = {node["id"] for node in nodes}
+    for edge in edges:
+        if not isinstance(edge, dict) or edge.get("source") not in ids or edge.get("target") not in ids:
+            raise ValueError(f"graph edges must link two of its nodes' ids, got {edge!r}.")
     if title is None:
-        step = re.fullmatch(r"graph_(\d+)", path.stem)
-        count = f"{len(data.get('nodes') or [])} skills"
-        title = f"skills at agent step {int(step.group(1))} ({count})" if step else f"skill graph ({count})"
-    fig = SkillLibrary.draw_graph(data, out, title=title)
-    log.info("wrote %s", out)
+        count = f"{len(nodes)} skills"
+        title = f"skills at agent step {step} ({count})" if step is not None else f"skill graph: {count}"
+    fig = _draw_skill_graph(nodes, edges, title)
+    return fig if out is None else _save(fig, out)
+
+
+def _draw_skill_graph(nodes: list[dict], edges: list[dict], title: str) -> Figure:
+    roots = sorted({node["sequence"][0] for node in nodes})
+    column = {r: j for j, r in enumerate(roots)}
+    per_cell: dict[tuple[int, int], list[int]] = {}
+    for node in nodes:
+        per_cell.setdefault((node["sequence"][0], node["length"]), []).append(node["id"])
+    pos = {}
+    for (root, length), members in per_cell.items():
+        for j, i in enumerate(members):
+            offset = (j - (len(members) - 1) / 2) / max(len(members), 1) * 0.8
+            pos[i] = (column[root] + offset, -(length - 1))
+    occ = np.array([node["occurrences"] for node in nodes], dtype=float)
+    sizes = 30 + 400 * occ / max(occ.max(), 1e-12)
+    longest = max(n["length"] for n in nodes)
+    fig = Figure(figsize=(max(6, 0.8 * len(roots)), 4 + 0.6 * longest))
+    ax = fig.add_subplot()
+    for edge in edges:
+        (x0, y0), (x1, y1) = pos[edge["source"]], pos[edge["target"]]
+        style = "-" if edge["kind"] == "parent" else "--"
+        ax.plot([x0, x1], [y0, y1], style, color="0.6", lw=0.8, zorder=1)
+    xs = [pos[n["id"]][0] for n in nodes]
+    ys = [pos[n["id"]][1] for n in nodes]
+    colours = ["tab:blue" if n["kind"] == "primitive" else "tab:orange" for n in nodes]
+    ax.scatter(xs, ys, s=sizes.tolist(), c=colours, zorder=2, edgecolors="k", linewidths=0.5)
+    for n, x, y in zip(nodes, xs, ys, strict=True):
+        ax.annotate(str(n["id"]), (x, y), fontsize=6, ha="center", va="center", zorder=3)
+    ax.set_xticks(range(len(roots)), [str(r) for r in roots], fontsize=7)
+    ax.set_yticks([-(k - 1) for k in range(1, longest + 1)], [str(k) for k in range(1, longest + 1)])
+    ax.set_xlabel("root primitive")
+    ax.set_ylabel("length (primitive steps)")
+    ax.set_title(title)
     return fig
 
 
@@ -511,3 +570,132 @@ def summarize_transfer(patterns: str | Sequence[str]) -> str:
             f"{decrease[0]:.1f} ± {decrease[1]:.1f} ({pct[0]:.1f}% ± {pct[1]:.1f}) |"
         )
     return "\n".join(lines)
+
+
+def plot_factoring(
+    synthetic: list[dict],
+    walker: dict | None,
+    out: str | Path,
+    *,
+    beam_widths: Sequence[int],
+    walker_lengths: Sequence[int] = (),
+    walker_beam_width: int | None = None,
+) -> Figure:
+    """The figure of ``recipes/factoring.py``: synthetic recovery and distance against length (top), walker
+    distances and prediction errors (bottom), from the recipe's per-target records.
+
+    Args:
+        synthetic: one dict per synthetic target (``kind``, ``length``, ``beam<w>``, ``beam<w>_recovered``,
+            ``hill``, ``hill_recovered``, ``random_sequences``, ``identity``).
+        walker: the walker result (``targets`` and ``planted`` records), or ``None`` for the synthetic part only.
+        out: the PNG path.
+
+    Keyword Args:
+        beam_widths: the synthetic beam widths; walker_lengths and walker_beam_width: the walker settings.
+    """
+    fig = Figure(figsize=(12, 9))
+    axes = fig.subplots(2, 2)
+    lengths = sorted({int(r["length"]) for r in synthetic if r["kind"] != "random"})
+
+    def curve(kind, key):
+        return [
+            sum(float(r[key]) for r in rs) / len(rs)
+            for rs in (
+                [r for r in synthetic if r["kind"] == kind and r["length"] == length] for length in lengths
+            )
+        ]
+
+    ax = axes[0, 0]
+    for width in beam_widths:
+        ax.plot(lengths, curve("planted", f"beam{width}_recovered"), "o-", label=f"beam {width}")
+    ax.plot(lengths, curve("planted", "hill_recovered"), "s--", color="k", label="hill climb")
+    if walker is not None:
+        walker_rate = [
+            sum(r["fitted"] for r in rs) / len(rs)
+            for rs in ([r for r in walker["planted"] if r["length"] == length] for length in lengths)
+        ]
+        ax.plot(
+            lengths,
+            walker_rate,
+            "^:",
+            color="tab:red",
+            label=f"walker primitives, beam {walker_beam_width}",
+        )
+    ax.set(
+        xlabel="planted sequence length",
+        ylabel="planted sequence recovered",
+        ylim=(-0.05, 1.05),
+        title="Synthetic: recovery of planted sequences (fitted targets)",
+        xticks=lengths,
+    )
+    ax.legend(fontsize=8)
+
+    ax = axes[0, 1]
+    widest = max(beam_widths)
+    for kind, color in (("planted", "tab:blue"), ("noisy", "tab:orange")):
+        ident = curve(kind, "identity")
+        for key, style, name in (
+            (f"beam{widest}", "o-", f"beam {widest}"),
+            ("hill", "s--", "hill climb"),
+            ("random_sequences", "x:", "random sequences"),
+        ):
+            ratio = [v / i for v, i in zip(curve(kind, key), ident, strict=True)]
+            ax.plot(lengths, ratio, style, color=color, label=f"{kind}: {name}")
+    randoms = [r for r in synthetic if r["kind"] == "random"]
+    if randoms:
+        ratio = sum(r[f"beam{widest}"] / r["identity"] for r in randoms) / len(randoms)
+        ax.axhline(ratio, color="gray", ls="-.", label=f"random targets: beam {widest}")
+    ax.set(
+        xlabel="planted sequence length",
+        ylabel="distance reached / identity's distance",
+        title="Synthetic: how close the search gets",
+        xticks=lengths,
+        ylim=(0, None),
+    )
+    ax.legend(fontsize=7)
+
+    if walker is not None:
+        rows = walker["targets"]
+        ls = [length for length in walker_lengths if any(r["length"] == length for r in rows)]
+
+        def wmean(length, key):
+            values = [r[key] for r in rows if r["length"] == length and not math.isnan(r[key])]
+            return sum(values) / len(values) if values else math.nan
+
+        for ax, keys, ylabel, title in (
+            (
+                axes[1, 0],
+                [("identity", "identity"), ("single", "best single skill"), ("factored", "factored")],
+                "geodesic distance to the fitted target",
+                "Walker: distance reached",
+            ),
+            (
+                axes[1, 1],
+                [
+                    ("error_no_change", "no change"),
+                    ("error_target", "fitted target"),
+                    ("error_factored", "factored sequence"),
+                    ("error_single", "best single skill"),
+                    ("error_points", "factored on points"),
+                    ("error_executed", "executed skills (where skills ran)"),
+                ],
+                "L-step prediction error (normalised obs.)",
+                "Walker: predicting the goal observations",
+            ),
+        ):
+            bar = 0.8 / len(keys)
+            for i, (key, name) in enumerate(keys):
+                ax.bar(
+                    [x + (i - (len(keys) - 1) / 2) * bar for x in ls],
+                    [wmean(x, key) for x in ls],
+                    bar,
+                    label=name,
+                )
+            ax.set(xlabel="L (agent steps from start to goal)", ylabel=ylabel, title=title, xticks=ls)
+            ax.set_ylim(0, ax.get_ylim()[1] * 1.3)  # room for the legend above the bars
+            ax.legend(fontsize=8, ncol=3, loc="upper center")
+    else:
+        for ax in axes[1]:
+            ax.set_axis_off()
+    fig.suptitle("Factoring target rotations into skills (paper, section 3.4)")
+    return _save(fig, out)

@@ -17,13 +17,14 @@ compares them in three steps, each a function here:
    rotation without statistics is moved as is). Composites built on a
    substituted primitive follow.
 
-A skill set is anything with a ``rotations`` :class:`~torchrl_sileo.RotationWorldModel` and a ``library``
+A skill set is anything with a ``dynamics`` :class:`~torchrl_sileo.RotationWorldModel` and a ``library``
 :class:`~torchrl_sileo.SkillLibrary` sharing slots: a :class:`~torchrl_sileo.SileoAgent`, or a
 :class:`SkillSet`.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple, Protocol
 
 import torch
@@ -46,17 +47,25 @@ _BASES = ("estimate", "identity")
 
 
 class HasSkills(Protocol):
-    """A skill set: rotations and a library whose slots agree (:class:`SkillSet`, ``SileoAgent``)."""
+    """A skill set: a dynamics model and a library whose slots agree (:class:`SkillSet`, ``SileoAgent``)."""
 
-    rotations: RotationWorldModel
+    dynamics: RotationWorldModel
     library: SkillLibrary
 
 
 class SkillSet(NamedTuple):
-    """The rotations and the library of one task's skills, slot ``k`` of one being skill ``k`` of the other."""
+    """The dynamics and the library of one task's skills, slot ``k`` of one being skill ``k`` of the other."""
 
-    rotations: RotationWorldModel
+    dynamics: RotationWorldModel
     library: SkillLibrary
+
+    @property
+    def rotations(self) -> RotationWorldModel:
+        """Deprecated alias of :attr:`dynamics`, kept for one release."""
+        warnings.warn(
+            "SkillSet.rotations is deprecated: use SkillSet.dynamics.", DeprecationWarning, stacklevel=2
+        )
+        return self.dynamics
 
 
 class BasisChange(NamedTuple):
@@ -138,24 +147,14 @@ def _mean_angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def _usable_primitives(skills: HasSkills, name: str) -> torch.Tensor:
     ids = skills.library.primitive_ids()
-    ids = ids[skills.rotations.usable_mask[ids]]
+    ids = ids[skills.dynamics.primitive_usable[ids]]
     if ids.numel() == 0:
         raise ValueError(
             f"{name} has no primitive skill with a usable rotation: a primitive needs at least "
-            f"{skills.rotations.observation_dim} transitions in general position for a unique rotation "
+            f"{skills.dynamics.observation_dim} transitions in general position for a unique rotation "
             f"(prune first, or train longer)."
         )
     return ids
-
-
-def _same_embedding(a: RotationWorldModel, b: RotationWorldModel) -> bool:
-    return (
-        a.sphere_map_name == b.sphere_map_name
-        and a.sphere_scale == b.sphere_scale
-        and a.normalization == b.normalization
-        and torch.equal(a.loc, b.loc.to(a.loc))
-        and torch.equal(a.scale, b.scale.to(a.scale))
-    )
 
 
 def match_skill_sets(
@@ -173,7 +172,7 @@ def match_skill_sets(
     sets have the same size (see :func:`~torchrl_sileo.geometry.match_skills`).
 
     Args:
-        current: the current task's skill set (an object with ``rotations`` and ``library``).
+        current: the current task's skill set (an object with ``dynamics`` and ``library``).
         reference: the reference task's skill set.
         observations: ``(N, d)`` observations embedded by both to estimate the basis change (for instance
             from both replay buffers). ``None`` is allowed only when the two embed observations the same way;
@@ -205,7 +204,7 @@ def match_skill_sets(
         >>> transfer.pairs.tolist(), float(transfer.mean) < 1e-3
         ([[0, 1], [1, 2], [2, 0]], True)
     """
-    cur, ref = current.rotations, reference.rotations
+    cur, ref = current.dynamics, reference.dynamics
     if cur.sphere_dim != ref.sphere_dim:
         raise ValueError(
             f"the two skill sets act on observations of different sizes ({cur.observation_dim} and "
@@ -225,7 +224,7 @@ def match_skill_sets(
     eye = torch.eye(cur.sphere_dim, dtype=cur.rotations.dtype, device=cur.rotations.device)
     if basis == "estimate" and points is not None:
         change = estimate_basis_change(*points)
-    elif basis == "identity" or _same_embedding(cur, ref):
+    elif basis == "identity" or cur.embedding.same_as(ref.embedding):
         residual = _mean_angle(*points) if points is not None else eye.new_zeros(())
         change = BasisChange(eye, residual)
     else:
@@ -278,7 +277,7 @@ def substitute_skills(
     """
     if substitute not in _SUBSTITUTE:
         raise ValueError(f"substitute must be one of {list(_SUBSTITUTE)}, got {substitute!r}.")
-    cur, ref = current.rotations, reference.rotations
+    cur, ref = current.dynamics, reference.dynamics
     pairs = transfer.pairs
     if pairs.ndim != 2 or pairs.shape[-1] != 2 or pairs.numel() == 0:
         raise ValueError(f"transfer.pairs must have shape (p, 2) with p > 0, got {tuple(pairs.shape)}.")
@@ -300,6 +299,3 @@ def substitute_skills(
         planted = _conjugate(i, ref.rotations[r[~fitted]]).to(cur.rotations)
         for skill, rotation in zip(c[~fitted].tolist(), planted, strict=True):
             cur.set_rotation(skill, rotation)
-        unique = cur.unique[c]
-        current.library.mark_rotation_unique(c[unique])
-        current.library.mark_rotation_unique(c[~unique], False)

@@ -1,133 +1,133 @@
-"""SILEO's dynamics model: one rotation of the observation sphere per skill (paper, sections 3.1-3.2, A.3, A.4).
+"""SILEO's dynamics model: one rotation of the observation sphere per primitive skill (paper, 3.1-3.2, A.3, A.4).
 
-:class:`RotationWorldModel` predicts the next observation of a skill with one gather and one batched
-mat-vec on the sphere; :class:`ImaginedSkillEnv` wraps it as a torchrl model-based environment whose action is
-a skill index.
+:class:`RotationWorldModel` owns the primitive rotations, their Wahba statistics and the sphere embedding of
+observations; a composite skill's rotation is the product of its primitives' rotations, derived from the
+sequences of the :class:`~torchrl_sileo.skills.SkillLibrary` it reads (the library owns the skill graph).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-import math
 import warnings
 from collections.abc import Sequence
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_sileo import geometry
+from torchrl_sileo._keys import AcceptsKeys
+from torchrl_sileo._validation import check_finite_tensor, check_integer, check_one_of, check_real
+from torchrl_sileo.embedding import SphereEmbedding
+from torchrl_sileo.geometry._checks import check_rotation
+from torchrl_sileo.skills.library import SkillLibrary
 
-__all__ = ["ImaginedSkillEnv", "RotationWorldModel"]
+__all__ = ["RotationWorldModel"]
 
 logger = logging.getLogger(__name__)
 
 # The one sparse CSR product of RotationWorldModel._rotate is a stable use of a "beta" API; keep its notice quiet.
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
 
-_NORMALIZATIONS = ("running", "fixed", "none")
-_SPHERE_MAPS = ("stereographic", "geodesic")
 
+class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
+    """Predict the next observation of a skill as a rotation of the sphere-embedded observation.
 
-def _next_key(key: NestedKey) -> NestedKey:
-    if isinstance(key, tuple):
-        return ("next", *key)
-    return ("next", key)
+    An observation ``x`` in R^d is embedded on the unit sphere S^d by a :class:`~torchrl_sileo.SphereEmbedding`
+    ``p`` (standardisation, then the stereographic map of the paper's A.1.1 or the geodesic map of A.1.2),
+    rotated and mapped back: ``x' = p^-1(R_k p(x))``. A prediction costs one batched mat-vec, O(d^2) (A.4).
 
+    **Primitive skills** own a rotation in SO(d+1). :meth:`observe` streams (observation, skill, next
+    observation) triples into per-skill Wahba accumulators (A.3), ``B_k = sum w p(x') p(x)^T``, decayed by
+    ``forgetting``; a skill is re-solved (one batched SVD) once it has ``resolve_every`` new transitions, or on
+    :meth:`solve`. :meth:`fit` restarts skills from a labelled batch of transitions (a pruning's new
+    primitives); :meth:`set_rotation` plants a known rotation. A skill whose optimal rotation is not unique
+    (rank of ``B_k`` below d: too few transitions) is not usable unless ``allow_non_unique=True``.
 
-class RotationWorldModel(TensorDictModuleBase):
-    """Predict the next observation of a skill as a rotation of the sphere-mapped observation.
+    **Composite skills** come from ``library``: slot ``k`` here is skill ``k`` there, and a composite's rotation is
+    the product of its primitives' rotations (``skill_rotations``), its duration the library's length. Without a
+    library every slot is a primitive of duration 1.
 
-    Each of up to ``max_skills`` skill slots holds a rotation ``R_k`` in SO(d+1). An observation ``x`` in R^d is
-    normalised, ``z = (x - loc) / scale``, mapped onto the unit sphere S^d by the sphere map (stereographic,
-    the paper's appendix A.1.1, or the isometric geodesic map of A.1.2), rotated, and mapped back:
-    ``x' = scale * p^-1(R_k p(z)) + loc``. A prediction costs one gather of ``R_k`` and one batched mat-vec,
-    O(d^2) (appendix A.4), for any leading batch shape.
-
-    **Normalisation.** The sphere maps are only well-conditioned near the origin: raw DMControl observations
-    hold joint velocities of magnitude 10 and more, which the stereographic map squashes against the pole
-    (where a unit change of velocity moves the point by less than 1e-2 on the sphere, and the fitted rotations
-    cannot tell such states apart). Observations are therefore standardised first, either with running
-    statistics updated by :meth:`observe` (``normalization="running"``, the default), or with a mean and
-    scale fitted once by :meth:`fit_normalization` (``"fixed"``: the map stays the same while rotations
-    accumulate, the natural choice after a pre-training phase), or not at all (``"none"``). Standardised
-    observations have norm about ``sqrt(d)``, so the sphere map's own ``sphere_scale`` defaults to ``sqrt(d)``:
-    typical states then lie around the equator of S^d. With running statistics, the accumulated matrices mix
-    transitions mapped under earlier statistics; a ``forgetting`` factor below one lets them fade.
-
-    **Learning.** :meth:`observe` adds (observation, skill, next observation) triples to per-skill streaming
-    accumulators of Wahba's problem (paper, A.3): ``B_k = sum w p(z') p(z)^T``, decayed by ``forgetting``. The
-    rotations are re-solved in one batched SVD when a skill has collected ``resolve_every`` new transitions,
-    or on demand with :meth:`solve`. A skill whose solution is not unique (rank of ``B_k`` below d, i.e. too
-    few transitions) is marked in ``unique`` and is usable only with ``allow_non_unique=True``.
-
-    **Composite skills.** :meth:`set_composite` makes a slot the sequence of existing skills: its rotation is
-    the product of theirs (refreshed whenever they are re-solved), its ``duration`` the number of primitive
-    steps. Predicting a composite costs as much as predicting a primitive.
-
-    Skill slots are shared with :class:`torchrl_sileo.skills.SkillLibrary`: slot ``k`` here is skill ``k``
-    there.
+    The keys are ``"observation"``, ``"skill"`` and ``("next", "observation")`` (rename them with
+    :meth:`set_keys`); ``trajectory`` (default ``None``: not written) receives the observations after each
+    primitive step of the skill, ``(..., max duration, d)``, for rewards scored step by step.
 
     Reference: SILEO paper, sections 3.1 and 3.2 and appendices A.1, A.3 and A.4.
 
     Args:
         observation_dim: d, the size of the observation.
-        max_skills: number of skill slots.
+        max_skills: number of skill slots; the library's when one is given.
 
     Keyword Args:
-        sphere_map: ``"stereographic"`` (default) or ``"geodesic"``.
-        sphere_scale: scale passed to the sphere map; defaults to ``sqrt(d)`` with a normalisation, 1 without.
-        normalization: ``"running"`` (default), ``"fixed"`` or ``"none"``; see above.
-        min_scale: lower bound of the normalisation scale of each dimension. Defaults to 1e-4.
+        library: the :class:`~torchrl_sileo.skills.SkillLibrary` whose composites this model predicts.
+        sphere_map, sphere_scale, normalization, min_scale: the :class:`~torchrl_sileo.SphereEmbedding`
+            (defaults ``"stereographic"``, ``sqrt(d)``, ``"running"``, 1e-4).
         resolve_every: re-solve a skill after this many new transitions; ``None`` (default) to solve only on
             demand with :meth:`solve`.
         forgetting: decay factor of the accumulators per transition of a skill, in ``(0, 1]``. Defaults to 1.
         allow_non_unique: whether skills with a non-unique rotation are usable. Defaults to ``False``.
-        max_composite_length: longest composite, in primitive steps. Defaults to 8.
-        observation_key: defaults to ``"observation"``; the prediction is written under
-            ``("next", observation_key)``.
-        skill_key: defaults to ``"skill"``.
-        validate_inputs: whether :meth:`forward` checks its inputs (one host synchronisation per call, besides
-            the finiteness checks of the geometry's sphere maps). The planner turns it off inside its search
-            loop. Defaults to ``True``.
+        validate_inputs: whether :meth:`forward` checks its inputs (one host synchronisation per call). The
+            planner validates once per plan and turns it off inside its search. Defaults to ``True``.
         dtype: ``torch.float32`` (default) or ``torch.float64``.
         device: device of the buffers.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> from torchrl_sileo import RotationWorldModel
+        >>> from torchrl_sileo import RotationWorldModel, SkillLibrary
         >>> from torchrl_sileo.geometry import random_rotation
-        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
-        <torch._C.Generator object at ...>
-        >>> model = RotationWorldModel(3, max_skills=4, normalization="none")
-        >>> model.set_rotation(0, random_rotation(4, dtype=torch.float32))
-        >>> model.set_rotation(1, random_rotation(4, dtype=torch.float32))
-        >>> model.set_composite(2, [0, 1, 1])
+        >>> library = SkillLibrary(2, max_skills=4)
+        >>> a = library.add_primitive(torch.tensor([1.0, 0.0]), step=0)
+        >>> b = library.add_primitive(torch.tensor([0.0, 1.0]), step=0)
+        >>> abb = library.add_composite(a, library.add_composite(b, b, step=0), step=0)  # a, then b twice
+        >>> model = RotationWorldModel(3, library=library, normalization="none")
+        >>> for k in (a, b):
+        ...     model.set_rotation(k, random_rotation(4, generator=torch.Generator().manual_seed(k)))
         >>> model.duration.tolist(), model.usable_mask.tolist()
-        ([1, 1, 3, 1], [True, True, True, False])
-        >>> td = TensorDict({"observation": torch.randn(5, 3), "skill": torch.tensor([0, 1, 2, 2, 0])}, [5])
-        >>> model(td)["next", "observation"].shape
-        torch.Size([5, 3])
+        ([1, 1, 2, 3], [True, True, True, True])
+        >>> x = torch.randn(5, 3)
+        >>> td = model(TensorDict({"observation": x, "skill": torch.full((5,), abb)}, [5]))
+        >>> then = model.predict(model.predict(model.predict(x, torch.full((5,), a)), torch.full((5,), b)),
+        ...                      torch.full((5,), b))
+        >>> torch.allclose(td["next", "observation"], then, atol=1e-4)
+        True
         >>> # learn a skill from transitions
-        >>> before = torch.randn(64, 3)
-        >>> after = model.predict(before, torch.zeros(64, dtype=torch.long))
-        >>> learner = RotationWorldModel(3, max_skills=4, normalization="none", resolve_every=32)
-        >>> learner.observe(TensorDict(
-        ...     {"observation": before, "skill": torch.zeros(64, dtype=torch.long), ("next", "observation"): after},
-        ...     [64],
-        ... ))
+        >>> learner = RotationWorldModel(3, max_skills=4, normalization="none")
+        >>> learner.observe(TensorDict({"observation": x.repeat(8, 1), "skill": torch.zeros(40, dtype=torch.long),
+        ...     ("next", "observation"): model.predict(x.repeat(8, 1), torch.zeros(40, dtype=torch.long))}, [40]))
+        >>> learner.solve()
         >>> torch.allclose(learner.rotations[0], model.rotations[0], atol=1e-4)
         True
     """
 
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        """Tensordict keys of the model (``set_keys``).
+
+        Attributes:
+            observation (NestedKey): the observation. Defaults to ``"observation"``.
+            skill (NestedKey): the skill index. Defaults to ``"skill"``.
+            next_observation (NestedKey): the prediction. Defaults to ``("next", "observation")``.
+            trajectory (NestedKey): optional observations after each primitive step. Defaults to ``None``.
+        """
+
+        observation: NestedKey = "observation"
+        skill: NestedKey = "skill"
+        next_observation: NestedKey = ("next", "observation")
+        trajectory: NestedKey | None = None
+
+    rotations: torch.Tensor
+    fitted: torch.Tensor
+    unique: torch.Tensor
+    pending: torch.Tensor
+
     def __init__(
         self,
         observation_dim: int,
-        max_skills: int,
+        max_skills: int | None = None,
         *,
+        library: SkillLibrary | None = None,
         sphere_map: str = "stereographic",
         sphere_scale: float | None = None,
         normalization: str = "running",
@@ -135,346 +135,412 @@ class RotationWorldModel(TensorDictModuleBase):
         resolve_every: int | None = None,
         forgetting: float = 1.0,
         allow_non_unique: bool = False,
-        max_composite_length: int = 8,
-        observation_key: NestedKey = "observation",
-        skill_key: NestedKey = "skill",
         validate_inputs: bool = True,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
-        for name, value in {
-            "observation_dim": observation_dim,
-            "max_skills": max_skills,
-            "max_composite_length": max_composite_length,
-        }.items():
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}.")
-        if sphere_map not in _SPHERE_MAPS:
-            raise ValueError(f"sphere_map must be one of {_SPHERE_MAPS}, got {sphere_map!r}.")
-        if normalization not in _NORMALIZATIONS:
-            raise ValueError(f"normalization must be one of {_NORMALIZATIONS}, got {normalization!r}.")
-        if sphere_scale is None:
-            sphere_scale = 1.0 if normalization == "none" else math.sqrt(observation_dim)
-        if not (isinstance(sphere_scale, (int, float)) and math.isfinite(sphere_scale) and sphere_scale > 0):
-            raise ValueError(f"sphere_scale must be positive and finite, got {sphere_scale!r}.")
-        if not (isinstance(min_scale, (int, float)) and math.isfinite(min_scale) and min_scale > 0):
-            raise ValueError(f"min_scale must be positive and finite, got {min_scale!r}.")
-        if resolve_every is not None and (
-            isinstance(resolve_every, bool) or not isinstance(resolve_every, int) or resolve_every <= 0
-        ):
-            raise ValueError(f"resolve_every must be a positive integer or None, got {resolve_every!r}.")
-        if not (isinstance(forgetting, (int, float)) and 0 < forgetting <= 1):
-            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}.")
-        if dtype not in (torch.float32, torch.float64):
-            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}.")
-
-        self.observation_dim = observation_dim
-        self.max_skills = max_skills
-        self.sphere_dim = observation_dim + 1
-        self.sphere_map_name = sphere_map
-        self._sphere = geometry.sphere_map(sphere_map)
-        self.sphere_scale = float(sphere_scale)
-        self.normalization = normalization
-        self.min_scale = float(min_scale)
+        self.observation_dim = check_integer("observation_dim", observation_dim)
+        if library is not None:
+            if not isinstance(library, SkillLibrary):
+                raise ValueError(f"library must be a SkillLibrary, got {type(library).__name__}.")
+            if max_skills is not None and max_skills != library.max_skills:
+                raise ValueError(
+                    f"max_skills must be the library's ({library.max_skills}) or None, got {max_skills!r}."
+                )
+            max_skills = library.max_skills
+        elif max_skills is None:
+            raise ValueError("max_skills must be given when there is no library, got None.")
+        self.max_skills = check_integer("max_skills", max_skills)
+        self.__dict__["_library"] = (
+            library  # read, not owned: not a submodule, not in this model's state_dict
+        )
+        if resolve_every is not None:
+            check_integer("resolve_every", resolve_every)
         self.resolve_every = resolve_every
-        self.forgetting = float(forgetting)
+        self.forgetting = check_real("forgetting", forgetting, minimum=0.0, maximum=1.0, open_minimum=True)
         self.allow_non_unique = bool(allow_non_unique)
-        self.max_composite_length = max_composite_length
-        self.observation_key = observation_key
-        self.skill_key = skill_key
-        self.next_observation_key = _next_key(observation_key)
         self.validate_inputs = validate_inputs
-        self.in_keys = [observation_key, skill_key]
-        self.out_keys = [self.next_observation_key]
-
-        n, k = self.sphere_dim, max_skills
-        factory = {"dtype": dtype, "device": device}
+        check_one_of("dtype", dtype, (torch.float32, torch.float64))
+        self.embedding = SphereEmbedding(
+            observation_dim, sphere_map=sphere_map, sphere_scale=sphere_scale, normalization=normalization,
+            min_scale=min_scale, dtype=dtype, device=device,
+        )  # fmt: skip
+        n, k = observation_dim + 1, self.max_skills
+        self.sphere_dim = n
         self.accumulator = geometry.RotationAccumulator(
             k, n, forgetting=self.forgetting, dtype=dtype, device=device
         )
-        self.register_buffer("rotations", torch.eye(n, **factory).expand(k, n, n).clone())
-        self.register_buffer("defined", torch.zeros(k, dtype=torch.bool, device=device))
+        self.register_buffer("rotations", torch.eye(n, dtype=dtype, device=device).expand(k, n, n).clone())
+        # fitted: a rotation was solved from transitions or planted; unique: that optimum is unique (A.3)
+        self.register_buffer("fitted", torch.zeros(k, dtype=torch.bool, device=device))
         self.register_buffer("unique", torch.zeros(k, dtype=torch.bool, device=device))
-        self.register_buffer("duration", torch.ones(k, dtype=torch.long, device=device))
-        self.register_buffer(
-            "composite", torch.full((k, max_composite_length), -1, dtype=torch.long, device=device)
-        )
         self.register_buffer("pending", torch.zeros(k, dtype=torch.long, device=device))
-        self.register_buffer("loc", torch.zeros(observation_dim, **factory))
-        self.register_buffer("scale", torch.ones(observation_dim, **factory))
-        self.register_buffer("stat_count", torch.zeros((), **factory))
-        self.register_buffer("stat_mean", torch.zeros(observation_dim, **factory))
-        self.register_buffer("stat_m2", torch.zeros(observation_dim, **factory))
-        self._stack: torch.Tensor | None = None
-        self._stack_source: tuple[torch.Tensor | None, int] = (None, -1)
+        self._cache: dict[str, object] = {}
+        self.register_load_state_dict_post_hook(lambda module, _: module._cache.clear())
+        self._init_keys()
 
-    # ------------------------------------------------------------------ state
+    def _keys_changed(self) -> None:
+        keys = self.tensor_keys
+        self.in_keys = [keys.observation, keys.skill]
+        self.out_keys = [keys.next_observation] + ([keys.trajectory] if keys.trajectory is not None else [])
+
+    def extra_repr(self) -> str:
+        return f"observation_dim={self.observation_dim}, max_skills={self.max_skills}"
+
+    # ------------------------------------------------------------------ skill state
     @property
-    def is_composite(self) -> torch.Tensor:
-        """Boolean ``(max_skills,)``: which slots hold composite skills."""
-        return self.composite[:, 0] >= 0
+    def library(self) -> SkillLibrary | None:
+        """The :class:`~torchrl_sileo.skills.SkillLibrary` whose skills this model predicts (read, not owned)."""
+        return self.__dict__["_library"]
+
+    @property
+    def num_skills(self) -> int:
+        """Number of skill slots (:class:`~torchrl_sileo.SkillDynamics`)."""
+        return self.max_skills
+
+    @property
+    def primitive_usable(self) -> torch.Tensor:
+        """``(max_skills,)`` bool: primitive slots whose rotation may be predicted with."""
+        return self.fitted & (self.unique | self.allow_non_unique)
+
+    def _sequences(self) -> torch.Tensor:
+        """``(max_skills, L)`` primitive slots each skill executes (``-1`` padded), ``L`` the longest duration."""
+        lib = self.library
+        if lib is None:
+            return torch.arange(self.max_skills, device=self.rotations.device)[:, None]
+        key = ("sequences", id(lib), lib.sequence._version, lib.length._version, lib.active._version)
+        if self._cache.get("sequences_key") != key:
+            longest = max(int(lib.length.max()), 1)
+            seq = lib.sequence[:, :longest].to(self.rotations.device).clone()
+            slots = torch.arange(self.max_skills, device=seq.device)
+            seq[:, 0] = torch.where(
+                lib.length.to(seq.device) > 0, seq[:, 0], slots
+            )  # unused slots: themselves
+            self._cache.update(sequences_key=key, sequences=seq)
+        return self._cache["sequences"]
+
+    @property
+    def duration(self) -> torch.Tensor:
+        """``(max_skills,)`` long: primitive steps per skill (the library's length; 1 without a library)."""
+        return (self._sequences() >= 0).sum(-1)
+
+    def _all_steps(self, flags: torch.Tensor) -> torch.Tensor:
+        seq = self._sequences()
+        return (flags[seq.clamp_min(0)] | (seq < 0)).all(-1)
+
+    @property
+    def defined(self) -> torch.Tensor:
+        """``(max_skills,)`` bool: skills whose every primitive has a rotation (active ones, with a library)."""
+        defined = self._all_steps(self.fitted)
+        return defined if self.library is None else defined & self.library.active.to(defined.device)
 
     @property
     def usable_mask(self) -> torch.Tensor:
-        """Boolean ``(max_skills,)``: skills that may be predicted (defined, and unique unless allowed)."""
-        if self.allow_non_unique:
-            return self.defined.clone()
-        return self.defined & self.unique
+        """``(max_skills,)`` bool: skills that may be predicted: defined, and unique unless allowed."""
+        usable = self._all_steps(self.primitive_usable)
+        return usable if self.library is None else usable & self.library.active.to(usable.device)
 
-    # ------------------------------------------------------------- prediction
-    def _normalize(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.loc) / self.scale
+    def verify(self) -> None:
+        """Check the invariant between the library and the model: every active skill's primitives have a
+        rotation, so a skill the library lists is one the model predicts.
 
-    def _denormalize(self, z: torch.Tensor) -> torch.Tensor:
-        return z * self.scale + self.loc
-
-    def embed(self, observation: torch.Tensor) -> torch.Tensor:
-        """The points ``p(z)`` on S^d that the rotations act on: normalised, then sphere-mapped.
-
-        Args:
-            observation: ``(..., d)``.
-
-        Returns:
-            ``(..., d + 1)`` unit vectors, in the model's dtype.
-
-        Examples:
-            >>> import torch
-            >>> from torchrl_sileo import RotationWorldModel
-            >>> model = RotationWorldModel(3, max_skills=2, normalization="none")
-            >>> model.embed(torch.zeros(2, 3))    # the origin maps to the south pole
-            tensor([[ 0.,  0.,  0., -1.],
-                    [ 0.,  0.,  0., -1.]])
+        Raises:
+            ValueError: naming the active skills that execute a primitive without a rotation.
         """
-        x = observation.to(self.rotations.dtype)
-        return self._sphere.to_sphere(self._normalize(x), scale=self.sphere_scale)
+        if self.library is None:
+            return
+        broken = self.library.active.to(self.fitted.device) & ~self.defined
+        if bool(broken.any()):
+            ids = broken.nonzero().flatten().tolist()
+            raise ValueError(
+                f"skills {ids} are active in the library but execute primitives without a rotation "
+                f"(primitives {sorted(set(self._sequences()[ids].flatten().tolist()) - {-1})} are not all fitted)."
+            )
 
-    def unembed(self, points: torch.Tensor) -> torch.Tensor:
-        """The inverse of :meth:`embed`: points ``(..., d + 1)`` of S^d back to observations ``(..., d)``.
+    # ------------------------------------------------------------------ rotations
+    def skill_rotations(self) -> torch.Tensor:
+        """``(max_skills, n, n)``: the rotation of every skill, composites as products of their primitives'
+        (``R_L ... R_1`` for a sequence executed first to last); cached until a rotation or the library changes."""
+        seq = self._sequences()
+        key = (self.rotations._version, id(self.rotations), self._cache.get("sequences_key"))
+        if self._cache.get("rotations_key") != key:
+            steps = seq.shape[1]
+            if steps == 1:
+                rotations = self.rotations
+            else:
+                eye = torch.eye(self.sphere_dim, dtype=self.rotations.dtype, device=self.rotations.device)
+                rotations = self.rotations[seq[:, 0].clamp_min(0)]
+                composite = (seq[:, 1] >= 0).nonzero().squeeze(-1)
+                product = rotations[composite]
+                for step in range(1, steps):
+                    index = seq[composite, step]
+                    step_rotation = torch.where(
+                        (index >= 0)[:, None, None], self.rotations[index.clamp_min(0)], eye
+                    )
+                    product = step_rotation @ product
+                rotations = rotations.index_copy(0, composite, product)
+            self._cache.update(rotations_key=key, rotations=rotations, stack=None)
+        return self._cache["rotations"]
 
-        Examples:
-            >>> import torch
-            >>> from torchrl_sileo import RotationWorldModel
-            >>> model = RotationWorldModel(3, max_skills=2)
-            >>> model.fit_normalization(torch.randn(100, 3) * 5 + 2)
-            >>> x = torch.randn(4, 3)
-            >>> torch.allclose(model.unembed(model.embed(x)), x, atol=1e-4)
-            True
-        """
-        return self._denormalize(self._sphere.from_sphere(points, scale=self.sphere_scale))
+    def _stack(self) -> torch.Tensor:
+        """``(K n, n)`` stack of the transposed skill rotations (cached with them)."""
+        rotations = self.skill_rotations()
+        if self._cache.get("stack") is None:
+            self._cache["stack"] = rotations.mT.reshape(-1, self.sphere_dim).contiguous()
+        return self._cache["stack"]
 
-    def predict(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
-        """Predicted next observation, shape of ``observation``, for skill indices of its leading shape.
-
-        No input checks: :meth:`forward` does them.
-        """
-        batch_shape = observation.shape[:-1]
-        y = self.embed(observation.reshape(-1, self.observation_dim))
-        y_next = self._rotate(y, skill.reshape(-1))
-        x_next = self.unembed(y_next)
-        return x_next.reshape(*batch_shape, self.observation_dim).to(observation.dtype)
-
-    def _rotate(self, y: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
-        """``R_skill @ y`` for ``y`` of shape ``(N, n)``, as one sparse-dense product.
-
-        Gathering one ``n x n`` rotation per sample copies ``N n^2`` floats, which is memory-bound and dominates
-        at large ``d``. Instead the samples form a sparse ``(N, K n)`` matrix holding ``y_i`` in the columns of
-        skill ``k_i``, multiplied by the ``(K n, n)`` stack of transposed rotations: ``N n^2`` multiply-adds,
-        the stack read once, static shapes (no host synchronisation).
-        """
+    def _rotate(self, y: torch.Tensor, skill: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
+        """``R_skill @ y`` for ``y (N, n)`` as one sparse-dense product (no per-sample copy of an n x n matrix)."""
         num, n = y.shape
         columns = (skill.unsqueeze(-1) * n + torch.arange(n, device=y.device)).reshape(-1)
         rows = torch.arange(0, num * n + 1, n, device=y.device)
         samples = torch.sparse_csr_tensor(
-            rows, columns, y.reshape(-1), size=(num, self.max_skills * n), check_invariants=False
+            rows, columns, y.reshape(-1), size=(num, stack.shape[0]), check_invariants=False
         )
-        return samples @ self._stacked_rotations()
+        return samples @ stack
 
-    def _stacked_rotations(self) -> torch.Tensor:
-        """``(K n, n)`` stack of the transposed rotations, cached until ``rotations`` changes in any way."""
-        rotations = self.rotations
-        source, version = self._stack_source
-        if source is not rotations or version != rotations._version:
-            self._stack = rotations.mT.reshape(-1, rotations.shape[-1]).contiguous()
-            self._stack_source = (rotations, rotations._version)
-        return self._stack
+    def embed(self, observation: torch.Tensor) -> torch.Tensor:
+        """The points ``p(x)`` of S^d that the rotations act on (:meth:`SphereEmbedding.embed`)."""
+        return self.embedding.embed(observation)
 
-    def _check_observation(self, observation: torch.Tensor, name: NestedKey) -> None:
+    def unembed(self, points: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`embed`."""
+        return self.embedding.unembed(points)
+
+    def fit_normalization(self, observations: torch.Tensor) -> None:
+        """Fit the embedding's standardisation to ``observations`` (:meth:`SphereEmbedding.fit`)."""
+        self.embedding.fit(observations)
+
+    @property
+    def loc(self) -> torch.Tensor:
+        return self.embedding.loc
+
+    @property
+    def scale(self) -> torch.Tensor:
+        return self.embedding.scale
+
+    # ------------------------------------------------------------------ prediction
+    def predict(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        """The predicted observation after ``skill`` (a composite runs to its end); no input checks."""
+        batch = observation.shape[:-1]
+        y = self.embed(observation.reshape(-1, self.observation_dim))
+        y = self._rotate(y, skill.reshape(-1).to(y.device, torch.long), self._stack())
+        return self.unembed(y).reshape(*batch, self.observation_dim).to(observation.dtype)
+
+    def predict_trajectory(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        """The observations after each primitive step of ``skill``: ``(..., L, d)`` with ``L`` the longest
+        duration in the library; entries past a skill's duration repeat its last observation. No input checks."""
+        batch = observation.shape[:-1]
+        seq = self._sequences()[skill.reshape(-1).to(self.rotations.device, torch.long)]
+        y = self.embed(observation.reshape(-1, self.observation_dim))
+        stack = self.rotations.mT.reshape(-1, self.sphere_dim)
+        states = []
+        for step in range(seq.shape[1]):
+            index = seq[:, step]
+            y = torch.where((index >= 0)[:, None], self._rotate(y, index.clamp_min(0), stack), y)
+            states.append(y)
+        points = torch.stack(states, dim=1)
+        return self.unembed(points).reshape(*batch, seq.shape[1], self.observation_dim).to(observation.dtype)
+
+    def check_inputs(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        """Validate an observation ``(..., d)`` and skill indices of its batch shape; return the skills (long).
+
+        Raises:
+            ValueError: on a wrong dtype or shape, a non-finite observation, or a skill that is out of range or
+                not usable (naming the skills).
+        """
+        key = self.tensor_keys
         if not torch.is_floating_point(observation) or observation.ndim == 0:
             raise ValueError(
-                f"{name!r} must be a floating tensor of shape (..., {self.observation_dim}), got "
+                f"{key.observation!r} must be a floating tensor of shape (..., {self.observation_dim}), got "
                 f"{observation.dtype} of shape {tuple(observation.shape)}."
             )
         if observation.shape[-1] != self.observation_dim:
             raise ValueError(
-                f"{name!r} must have shape (..., {self.observation_dim}), got {tuple(observation.shape)}."
+                f"{key.observation!r} must have shape (..., {self.observation_dim}), got {tuple(observation.shape)}."
             )
+        skill = self._check_skill(skill, observation.shape[:-1])
+        check_finite_tensor(repr(key.observation), observation)
+        if skill.numel():
+            usable = self.usable_mask
+            if int(skill.min()) < 0 or int(skill.max()) >= self.max_skills:
+                raise ValueError(
+                    f"{key.skill!r} must be in [0, {self.max_skills}), got {skill.unique().tolist()}."
+                )
+            if not bool(usable[skill].all()):
+                raise ValueError(
+                    f"{key.skill!r} holds skills that are not usable: {skill[~usable[skill]].unique().tolist()}."
+                )
+        return skill
 
     def _check_skill(self, skill: torch.Tensor, batch_shape: torch.Size) -> torch.Tensor:
-        if skill.dtype.is_floating_point or skill.dtype == torch.bool or skill.is_complex():
-            raise ValueError(f"{self.skill_key!r} must hold integer skill indices, got dtype {skill.dtype}.")
+        name = repr(self.tensor_keys.skill)
+        if not isinstance(skill, torch.Tensor) or skill.dtype.is_floating_point or skill.dtype == torch.bool:
+            got = skill.dtype if isinstance(skill, torch.Tensor) else type(skill).__name__
+            raise ValueError(f"{name} must hold integer skill indices, got {got}.")
         if skill.shape == (*batch_shape, 1) and skill.shape != batch_shape:
             skill = skill.squeeze(-1)
         if skill.shape != batch_shape:
             raise ValueError(
-                f"{self.skill_key!r} must have the observation's batch shape {tuple(batch_shape)}, got "
-                f"{tuple(skill.shape)}."
+                f"{name} must have the observation's batch shape {tuple(batch_shape)}, got {tuple(skill.shape)}."
             )
         return skill.to(device=self.rotations.device, dtype=torch.long)
 
-    def _raise_bad_values(
-        self,
-        observations: dict[NestedKey, torch.Tensor],
-        skill: torch.Tensor,
-        allowed: torch.Tensor,
-        what: str,
-    ) -> None:
-        """Raise the ValueError that explains which check of :meth:`_check_values` failed."""
-        for name, value in observations.items():
-            if not bool(torch.isfinite(value).all()):
-                raise ValueError(f"{name!r} must be finite, got non-finite values.")
-        out_of_range = (skill < 0) | (skill >= self.max_skills)
-        if bool(out_of_range.any()):
-            raise ValueError(
-                f"{self.skill_key!r} must be in [0, {self.max_skills}), got {skill[out_of_range].unique().tolist()}."
-            )
-        bad = skill[~allowed[skill]].unique().tolist()
-        raise ValueError(f"{self.skill_key!r} holds skills that are not {what}: {bad}.")
-
-    def _check_values(
-        self,
-        observations: dict[NestedKey, torch.Tensor],
-        skill: torch.Tensor,
-        allowed: torch.Tensor,
-        what: str,
-    ) -> None:
-        """Check finiteness, range and availability with one host synchronisation."""
-        in_range = (skill >= 0) & (skill < self.max_skills)
-        checks = [torch.isfinite(value).all() for value in observations.values()]
-        checks.append(in_range.all())
-        checks.append(allowed[skill.clamp(0, self.max_skills - 1)].all())
-        if not bool(torch.stack(checks).all()):
-            self._raise_bad_values(observations, skill, allowed, what)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Write the predicted ``("next", observation_key)`` for the observation and skill of ``tensordict``."""
-        observation = tensordict.get(self.observation_key)
-        skill = tensordict.get(self.skill_key)
+        """Write the prediction (and the trajectory, when its key is set) for the observation and skill."""
+        key = self.tensor_keys
+        observation = tensordict.get(key.observation)
+        skill = tensordict.get(key.skill)
         if self.validate_inputs:
-            self._check_observation(observation, self.observation_key)
-            skill = self._check_skill(skill, observation.shape[:-1])
-            self._check_values({self.observation_key: observation}, skill, self.usable_mask, "usable")
-        elif skill.shape != observation.shape[:-1]:
+            skill = self.check_inputs(observation, skill)
+        else:
             skill = skill.reshape(observation.shape[:-1])
-        tensordict.set(self.next_observation_key, self.predict(observation, skill))
+        if key.trajectory is None:
+            tensordict.set(key.next_observation, self.predict(observation, skill))
+            return tensordict
+        trajectory = self.predict_trajectory(observation, skill)
+        tensordict.set(key.trajectory, trajectory)
+        tensordict.set(key.next_observation, trajectory[..., -1, :])
         return tensordict
 
-    # --------------------------------------------------------------- learning
-    def _update_statistics(self, x: torch.Tensor) -> None:
-        """Chan et al.'s parallel update of the running mean and sum of squared deviations."""
-        count = torch.as_tensor(float(x.shape[0]), dtype=x.dtype, device=x.device)
-        mean = x.mean(0)
-        m2 = ((x - mean) ** 2).sum(0)
-        total = self.stat_count + count
-        delta = mean - self.stat_mean
-        self.stat_mean.add_(delta * count / total)
-        self.stat_m2.add_(m2 + delta**2 * self.stat_count * count / total)
-        self.stat_count.copy_(total)
-        variance = self.stat_m2 / (self.stat_count - 1).clamp_min(1.0)
-        self.loc.copy_(self.stat_mean)
-        self.scale.copy_(torch.where(self.stat_count > 1, variance.sqrt(), 1.0).clamp_min(self.min_scale))
+    # ------------------------------------------------------------------ learning
+    def _check_primitives(self, skill: torch.Tensor, name: str) -> None:
+        if skill.numel() and (int(skill.min()) < 0 or int(skill.max()) >= self.max_skills):
+            raise ValueError(f"{name} must be in [0, {self.max_skills}), got {skill.unique().tolist()}.")
+        if self.library is not None and skill.numel():
+            lib = self.library
+            primitive = (lib.length == 1) & (lib.parent < 0) & (lib.active | lib.referenced())
+            bad = ~primitive.to(skill.device)[skill]
+            if bool(bad.any()):
+                raise ValueError(
+                    f"{name} must name primitive skills of the library, got {skill[bad].unique().tolist()}."
+                )
 
-    def fit_normalization(self, observations: torch.Tensor) -> None:
-        """Set the normalisation to the mean and standard deviation of ``observations`` (``(..., d)``).
-
-        With ``normalization="running"`` the fitted values also seed the running statistics.
-        """
-        if self.normalization == "none":
-            raise ValueError("fit_normalization needs normalization='running' or 'fixed', got 'none'.")
-        self._check_observation(observations, "observations")
-        x = observations.reshape(-1, self.observation_dim).to(self.loc)
-        if x.shape[0] < 2 or not bool(torch.isfinite(x).all()):
-            raise ValueError(
-                f"observations must be finite and hold at least 2 rows, got shape {tuple(observations.shape)}."
-            )
-        self.stat_count.zero_()
-        self.stat_mean.zero_()
-        self.stat_m2.zero_()
-        self._update_statistics(x)
-
-    def observe(self, tensordict: TensorDictBase, weights: torch.Tensor | None = None) -> None:
-        """Accumulate the transitions of ``tensordict`` and re-solve the skills that are due.
-
-        Args:
-            tensordict: holds ``observation_key`` and ``("next", observation_key)`` of shape ``(*batch, d)``
-                and ``skill_key`` of shape ``batch`` (primitive skill indices); any batch shape.
-            weights: optional non-negative weights of shape ``batch``.
-
-        Raises:
-            ValueError: on a wrong shape, a non-finite observation, a skill index out of range or a composite
-                skill. No state is changed then.
-        """
-        before = tensordict.get(self.observation_key)
-        after = tensordict.get(self.next_observation_key)
-        skill = tensordict.get(self.skill_key)
-        self._check_observation(before, self.observation_key)
-        self._check_observation(after, self.next_observation_key)
+    def _transitions(self, tensordict: TensorDictBase, weights: torch.Tensor | None):
+        """The validated ``(skill, before, after, weights)`` of a batch of primitive transitions, flattened."""
+        key = self.tensor_keys
+        before, after = tensordict.get(key.observation), tensordict.get(key.next_observation)
+        for name, value in ((key.observation, before), (key.next_observation, after)):
+            check_finite_tensor(repr(name), value)
+            if value.ndim == 0 or value.shape[-1] != self.observation_dim:
+                raise ValueError(
+                    f"{name!r} must have shape (..., {self.observation_dim}), got {tuple(value.shape)}."
+                )
         if after.shape != before.shape:
             raise ValueError(
-                f"{self.next_observation_key!r} must have the shape of {self.observation_key!r} "
-                f"{tuple(before.shape)}, got {tuple(after.shape)}."
+                f"{key.next_observation!r} must have the shape of {key.observation!r} {tuple(before.shape)}, "
+                f"got {tuple(after.shape)}."
             )
-        skill = self._check_skill(skill, before.shape[:-1]).reshape(-1)
+        skill = self._check_skill(tensordict.get(key.skill), before.shape[:-1]).reshape(-1)
+        self._check_primitives(skill, repr(key.skill))
         if weights is not None:
             if weights.shape != before.shape[:-1]:
                 raise ValueError(
                     f"weights must have shape {tuple(before.shape[:-1])}, got {tuple(weights.shape)}."
                 )
+            check_finite_tensor("weights", weights)
+            if bool((weights < 0).any()):
+                raise ValueError("weights must be non-negative, got negative values.")
             weights = weights.reshape(-1).to(self.rotations)
-            if not bool((torch.isfinite(weights) & (weights >= 0)).all()):
-                raise ValueError("weights must be finite and non-negative, got other values.")
-        self._check_values(
-            {self.observation_key: before, self.next_observation_key: after},
+        dtype = self.rotations.dtype
+        return (
             skill,
-            ~self.is_composite,
-            "primitive",
+            before.reshape(-1, self.observation_dim).to(dtype),
+            after.reshape(-1, self.observation_dim).to(dtype),
+            weights,
         )
-        x = before.reshape(-1, self.observation_dim).to(self.rotations.dtype)
-        x_next = after.reshape(-1, self.observation_dim).to(self.rotations.dtype)
-        if self.normalization == "running":
-            self._update_statistics(torch.cat([x, x_next]))
-        y, y_next = self.embed(x), self.embed(x_next)
-        self.accumulator.add(skill, y, y_next, weights)
+
+    def observe(self, tensordict: TensorDictBase, weights: torch.Tensor | None = None) -> None:
+        """Accumulate the primitive transitions of ``tensordict`` and re-solve the skills that are due.
+
+        Args:
+            tensordict: the observation, the skill (primitive slots) and the next observation, any batch shape.
+            weights: optional non-negative weights of the batch's shape.
+
+        Raises:
+            ValueError: on a wrong shape, a non-finite value, a skill out of range or not a primitive; nothing
+                changes then.
+        """
+        skill, x, x_next, weights = self._transitions(tensordict, weights)
+        if skill.numel() == 0:
+            return
+        self.embedding.update(torch.cat([x, x_next]))
+        self.accumulator.add(skill, self.embed(x), self.embed(x_next), weights)
         self.pending.add_(torch.bincount(skill, minlength=self.max_skills))
         if self.resolve_every is not None:
             due = self.pending >= self.resolve_every
             if bool(due.any()):
                 self.solve(due.nonzero().squeeze(-1))
 
+    def fit(
+        self,
+        tensordict: TensorDictBase,
+        skills: torch.Tensor | Sequence[int] | None = None,
+        *,
+        sphere_map: str | None = None,
+    ) -> None:
+        """Restart the rotations of ``skills`` from the labelled transitions of ``tensordict`` and solve them.
+
+        ``skills`` (default: those the transitions are labelled with) forget their statistics first. With
+        ``sphere_map`` the transitions are embedded with that map instead of the model's (the walker "two
+        projections" ablation: rotations built under one map, updated online under the other). The running
+        normalisation is not updated.
+        """
+        skill, x, x_next, _ = self._transitions(tensordict, None)
+        if sphere_map is not None:
+            check_one_of("sphere_map", sphere_map, ("stereographic", "geodesic"))
+        skills = skill.unique() if skills is None else self._indices(skills, "skills")
+        self._check_primitives(skills, "skills")
+        if not bool(torch.isin(skill, skills).all()):
+            raise ValueError(f"the transitions' skills must be among skills {skills.tolist()}.")
+        self.reset(skills)
+        embed = self.embedding.embed
+        self.accumulator.add(skill, embed(x, sphere_map=sphere_map), embed(x_next, sphere_map=sphere_map))
+        self.solve(skills)
+
     def solve(self, skills: torch.Tensor | Sequence[int] | None = None) -> None:
-        """Re-solve the rotations of ``skills`` (default: every primitive with data) in one batched SVD."""
+        """Re-solve the rotations of ``skills`` (default: every slot with data) in one batched SVD."""
         if skills is None:
-            skills = ((self.accumulator.count > 0) & ~self.is_composite).nonzero().squeeze(-1)
+            skills = (self.accumulator.count > 0).nonzero().squeeze(-1)
         else:
-            skills = self._check_indices(skills, "skills")
-            if bool(self.is_composite[skills].any()):
-                raise ValueError(
-                    f"skills must be primitive, got composites {skills[self.is_composite[skills]].tolist()}."
-                )
+            skills = self._indices(skills, "skills")
+            self._check_primitives(skills, "skills")
         if skills.numel() == 0:
             return
         rotation, unique = self.accumulator.solve(skills)
         has_data = self.accumulator.count[skills] > 0
-        self.rotations[skills] = torch.where(
-            has_data[:, None, None], rotation.to(self.rotations), self.rotations[skills]
-        )
-        self.unique[skills] = unique & has_data
-        self.defined[skills] = has_data | self.defined[skills]
+        self.rotations[skills] = torch.where(has_data[:, None, None], rotation, self.rotations[skills])
+        self.unique[skills] = torch.where(has_data, unique, self.unique[skills])
+        self.fitted[skills] |= has_data
         self.pending[skills] = 0
-        self._refresh_composites()
         logger.debug("re-solved %d skill rotations", skills.numel())
 
-    def _check_indices(self, indices: torch.Tensor | Sequence[int] | int, name: str) -> torch.Tensor:
+    def set_rotation(self, index: int, rotation: torch.Tensor) -> None:
+        """Plant the rotation of primitive slot ``index`` (marked usable); its statistics are forgotten."""
+        index = self._indices(index, "index")
+        self._check_primitives(index, "index")
+        n = self.sphere_dim
+        if not isinstance(rotation, torch.Tensor) or rotation.shape != (n, n):
+            got = tuple(rotation.shape) if isinstance(rotation, torch.Tensor) else type(rotation).__name__
+            raise ValueError(f"rotation must be a ({n}, {n}) tensor, got {got}.")
+        check_rotation(rotation.to(self.rotations.dtype), "rotation")
+        self.reset(index)
+        self.rotations[index] = rotation.to(self.rotations)
+        self.fitted[index] = True
+        self.unique[index] = True
+
+    def reset(self, skills: torch.Tensor | Sequence[int]) -> None:
+        """Forget the statistics and rotations of primitive slots ``skills`` (back to the identity, unfitted)."""
+        skills = self._indices(skills, "skills")
+        self.accumulator.reset(skills)
+        n = self.sphere_dim
+        self.rotations[skills] = torch.eye(n, dtype=self.rotations.dtype, device=self.rotations.device)
+        self.fitted[skills] = False
+        self.unique[skills] = False
+        self.pending[skills] = 0
+
+    def _indices(self, indices: torch.Tensor | Sequence[int] | int, name: str) -> torch.Tensor:
         index = torch.as_tensor(indices, device=self.rotations.device)
         if index.dtype.is_floating_point or index.dtype == torch.bool:
             raise ValueError(f"{name} must hold integer skill indices, got dtype {index.dtype}.")
@@ -483,300 +549,13 @@ class RotationWorldModel(TensorDictModuleBase):
             raise ValueError(f"{name} must be in [0, {self.max_skills}), got {index.tolist()}.")
         return index
 
-    def set_rotation(self, index: int, rotation: torch.Tensor) -> None:
-        """Plant the rotation of primitive skill ``index`` (marked defined and unique)."""
-        index = int(self._check_indices(index, "index")[0])
-        n = self.sphere_dim
-        if rotation.shape != (n, n) or not rotation.is_floating_point():
-            raise ValueError(
-                f"rotation must be a floating ({n}, {n}) matrix, got shape {tuple(rotation.shape)}."
-            )
-        rotation = rotation.to(self.rotations)
-        eye = torch.eye(n, dtype=rotation.dtype, device=rotation.device)
-        tol = 1e-4 if rotation.dtype == torch.float32 else 1e-8
-        if (
-            not bool(torch.isfinite(rotation).all())
-            or not torch.allclose(rotation.T @ rotation, eye, atol=tol)
-            or (torch.linalg.det(rotation) <= 0)
-        ):
-            raise ValueError("rotation must be in SO(n): finite, orthogonal, with determinant +1.")
-        if bool(self.is_composite[index]):
-            raise ValueError(f"index {index} holds a composite skill; reset it first.")
-        self.rotations[index] = rotation
-        self.defined[index] = True
-        self.unique[index] = True
-        self._refresh_composites()
-
-    def set_composite(self, index: int, sequence: Sequence[int] | torch.Tensor) -> None:
-        """Make slot ``index`` the composite skill that executes ``sequence`` (existing skills) in order.
-
-        Composites in ``sequence`` are expanded to their primitives; the rotation is the product of theirs
-        (``compose``, "first then next"), the duration the number of primitive steps.
-        """
-        index = int(self._check_indices(index, "index")[0])
-        sequence = self._check_indices(sequence, "sequence")
-        if sequence.numel() < 2:
-            raise ValueError(f"sequence must hold at least 2 skills, got {sequence.tolist()}.")
-        if bool((sequence == index).any()):
-            raise ValueError(
-                f"sequence must not contain the composite's own index {index}, got {sequence.tolist()}."
-            )
-        if not bool(self.defined[sequence].all()):
-            raise ValueError(
-                f"sequence must hold existing skills, got undefined {sequence[~self.defined[sequence]].tolist()}."
-            )
-        primitives = []
-        for skill in sequence.tolist():
-            if bool(self.is_composite[skill]):
-                row = self.composite[skill]
-                primitives.extend(row[row >= 0].tolist())
-            else:
-                primitives.append(skill)
-        if len(primitives) > self.max_composite_length:
-            raise ValueError(
-                f"sequence expands to {len(primitives)} primitive steps, more than max_composite_length="
-                f"{self.max_composite_length}."
-            )
-        self.composite[index] = -1
-        self.composite[index, : len(primitives)] = torch.as_tensor(primitives, device=self.composite.device)
-        self.duration[index] = len(primitives)
-        self.accumulator.reset(torch.as_tensor([index], device=self.composite.device))
-        self.pending[index] = 0
-        self._refresh_composites()
-
-    def reset_skills(self, indices: torch.Tensor | Sequence[int]) -> None:
-        """Empty the slots ``indices`` (rotation identity, no data); composites built on them become undefined."""
-        indices = self._check_indices(indices, "indices")
-        self.accumulator.reset(indices)
-        n = self.sphere_dim
-        self.rotations[indices] = torch.eye(n, dtype=self.rotations.dtype, device=self.rotations.device)
-        self.defined[indices] = False
-        self.unique[indices] = False
-        self.composite[indices] = -1
-        self.duration[indices] = 1
-        self.pending[indices] = 0
-        self._refresh_composites()
-
-    def _refresh_composites(self) -> None:
-        """Recompute the rotation and status of every composite from its primitives, batched over composites."""
-        slots = self.is_composite.nonzero().squeeze(-1)
-        if slots.numel() == 0:
-            return
-        steps = self.composite[slots]
-        valid = steps >= 0
-        safe = steps.clamp_min(0)
-        n = self.sphere_dim
-        eye = torch.eye(n, dtype=self.rotations.dtype, device=self.rotations.device)
-        rotation = eye.expand(slots.numel(), n, n)
-        for step in range(self.max_composite_length):
-            step_rotation = torch.where(valid[:, step, None, None], self.rotations[safe[:, step]], eye)
-            rotation = geometry.compose(rotation, step_rotation)
-        self.rotations[slots] = rotation
-        self.defined[slots] = (self.defined[safe] | ~valid).all(-1)
-        self.unique[slots] = (self.unique[safe] | ~valid).all(-1)
-
-    # ---------------------------------------------------------------- metrics
-    def prediction_error(self, trajectory: TensorDictBase, horizon: int = 1) -> torch.Tensor:
-        """Mean L2 error, in observation space, of ``horizon``-step open-loop predictions along ``trajectory``.
-
-        Args:
-            trajectory: TensorDict of batch shape ``(..., T)`` (time last) with the observation, the skill and
-                the next observation; windows that cross a ``("next", "done")`` flag are left out.
-            horizon: number of skills chained from each start.
-
-        Returns:
-            A scalar tensor (nan when no window fits).
-        """
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon <= 0:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}.")
-        if trajectory.batch_dims == 0:
-            raise ValueError(
-                "trajectory must have a time dimension (batch shape (..., T)), got batch shape ()."
-            )
-        observation = trajectory.get(self.observation_key)
-        target = trajectory.get(self.next_observation_key)
-        self._check_observation(observation, self.observation_key)
-        skill = self._check_skill(trajectory.get(self.skill_key), observation.shape[:-1])
-        self._check_values({self.observation_key: observation}, skill, self.usable_mask, "usable")
-        length = observation.shape[-2]
-        starts = length - horizon + 1
-        if starts <= 0:
-            return observation.new_tensor(math.nan)
-        done = trajectory.get(("next", "done"), None)
-        if done is None:
-            done = torch.zeros(observation.shape[:-1], dtype=torch.bool, device=observation.device)
-        done = done.reshape(observation.shape[:-1]).to(torch.bool)
-        state = observation[..., :starts, :]
-        broken = torch.zeros_like(done[..., :starts])
-        for step in range(horizon):
-            state = self.predict(state, skill[..., step : step + starts])
-            if step < horizon - 1:
-                broken = broken | done[..., step : step + starts]
-        error = (state - target[..., horizon - 1 : horizon - 1 + starts, :]).norm(dim=-1)
-        keep = ~broken
-        return (error * keep).sum() / keep.sum()
-
-    def prediction_metrics(
-        self, trajectory: TensorDictBase, horizons: Sequence[int] = (1, 5)
-    ) -> dict[str, float]:
-        """``{"prediction_error/<k>_step": error}`` for each horizon ``k``, as floats for a logger."""
-        return {f"prediction_error/{k}_step": float(self.prediction_error(trajectory, k)) for k in horizons}
-
-
-class ImaginedSkillEnv(ModelBasedEnvBase):
-    """A torchrl environment that imagines transitions with a skill world model; its action is a skill index.
-
-    Each step feeds the observation and the chosen skill to ``world_model`` (which writes
-    ``("next", observation_key)``, e.g. :class:`RotationWorldModel`), then the same step TensorDict to
-    ``reward_module``, any TensorDict module writing ``("next", "reward")`` (in the SILEO agent, TD-MPC2's
-    reward head applied to the encoded predicted observation and the skill's primitive action), and
-    optionally to ``done_module`` (writing ``("next", "done")``; never done otherwise). The action spec is a
-    :class:`~torchrl.data.Categorical` over the skill slots whose mask follows the world model's
-    ``usable_mask`` at every reset and step.
-
-    :meth:`reset` takes the start observation from its ``tensordict`` argument; without one it draws
-    ``loc + scale * N(0, 1)`` from the world model's normalisation (standard normal without one).
-
-    Args:
-        world_model: skill world model (reads ``observation_key`` and ``skill_key``).
-        reward_module: TensorDict module writing ``("next", "reward")``.
-
-    Keyword Args:
-        done_module: optional TensorDict module writing ``("next", "done")``.
-        num_skills: defaults to ``world_model.max_skills``.
-        observation_dim: defaults to ``world_model.observation_dim``.
-        batch_size: environment batch size. Defaults to ``()``.
-        device: defaults to the device of the world model's buffers (cpu without any).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict.nn import TensorDictModule
-        >>> from torchrl.envs.utils import check_env_specs
-        >>> from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel
-        >>> from torchrl_sileo.geometry import random_rotation
-        >>> model = RotationWorldModel(4, max_skills=3, normalization="none")
-        >>> model.set_rotation(0, random_rotation(5, dtype=torch.float32))
-        >>> model.set_rotation(2, random_rotation(5, dtype=torch.float32))
-        >>> reward = TensorDictModule(
-        ...     lambda x: -x.norm(dim=-1, keepdim=True), in_keys=[("next", "observation")], out_keys=[("next", "reward")]
-        ... )
-        >>> env = ImaginedSkillEnv(model, reward, batch_size=[2])
-        >>> check_env_specs(env)
-        >>> rollout = env.rollout(4)
-        >>> rollout["skill"].shape, bool((rollout["skill"] != 1).all())
-        (torch.Size([2, 4]), True)
-    """
-
-    def __init__(
-        self,
-        world_model: TensorDictModuleBase,
-        reward_module: TensorDictModuleBase,
-        *,
-        done_module: TensorDictModuleBase | None = None,
-        num_skills: int | None = None,
-        observation_dim: int | None = None,
-        batch_size: Sequence[int] | torch.Size = (),
-        device: torch.device | str | None = None,
-    ) -> None:
-        num_skills = num_skills if num_skills is not None else getattr(world_model, "max_skills", None)
-        observation_dim = (
-            observation_dim if observation_dim is not None else getattr(world_model, "observation_dim", None)
+    # ------------------------------------------------------------------ transfer
+    def transitions_batch(
+        self, observation: torch.Tensor, skill: torch.Tensor, next_observation: torch.Tensor
+    ):
+        """A TensorDict of transitions under this model's keys (for :meth:`observe` and :meth:`fit`)."""
+        key = self.tensor_keys
+        return TensorDict(
+            {key.observation: observation, key.skill: skill, key.next_observation: next_observation},
+            batch_size=skill.shape,
         )
-        if not isinstance(num_skills, int) or num_skills <= 0:
-            raise ValueError(
-                f"num_skills must be a positive integer (or given by the world model), got {num_skills!r}."
-            )
-        if not isinstance(observation_dim, int) or observation_dim <= 0:
-            raise ValueError(
-                f"observation_dim must be a positive integer (or given by the world model), got {observation_dim!r}."
-            )
-        if device is None:
-            buffer = next(iter(world_model.buffers()), None)
-            device = buffer.device if buffer is not None else torch.device("cpu")
-        super().__init__(
-            world_model, device=device, batch_size=torch.Size(batch_size), allow_done_after_reset=True
-        )
-        self.reward_module = reward_module
-        self.done_module = done_module
-        self.num_skills = num_skills
-        self.observation_dim = observation_dim
-        self.observation_key = getattr(world_model, "observation_key", "observation")
-        self.skill_key = getattr(world_model, "skill_key", "skill")
-        self.next_observation_key = _next_key(self.observation_key)
-        self.observation_spec = Composite(
-            {self.observation_key: Unbounded(shape=(*self.batch_size, observation_dim), device=self.device)},
-            shape=self.batch_size,
-            device=self.device,
-        )
-        self.full_action_spec = Composite(
-            {
-                self.skill_key: Categorical(
-                    num_skills, shape=self.batch_size, device=self.device, mask=self._skill_mask()
-                )
-            },
-            shape=self.batch_size,
-            device=self.device,
-        )
-        self.reward_spec = Unbounded(shape=(*self.batch_size, 1), device=self.device)
-
-    def _skill_mask(self) -> torch.Tensor:
-        usable = getattr(self.world_model, "usable_mask", None)
-        if usable is None:
-            usable = torch.ones(self.num_skills, dtype=torch.bool)
-        return usable.to(self.device).expand(*self.batch_size, self.num_skills).clone()
-
-    def _refresh_mask(self) -> None:
-        self.full_action_spec[self.skill_key].update_mask(self._skill_mask())
-
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        self._refresh_mask()
-        observation = None if tensordict is None else tensordict.get(self.observation_key, None)
-        if observation is None:
-            loc = getattr(self.world_model, "loc", None)
-            scale = getattr(self.world_model, "scale", None)
-            noise = torch.randn(*self.batch_size, self.observation_dim, device=self.device)
-            observation = noise if loc is None else loc.to(noise) + scale.to(noise) * noise
-        elif observation.shape[-1] != self.observation_dim:
-            raise ValueError(
-                f"{self.observation_key!r} must have shape (..., {self.observation_dim}), got {tuple(observation.shape)}."
-            )
-        out = TensorDict(
-            {self.observation_key: observation.to(self.device)},
-            batch_size=self.batch_size,
-            device=self.device,
-        )
-        zero_done = self.full_done_spec.zero()
-        for key in zero_done.keys(include_nested=True, leaves_only=True):
-            out.set(key, zero_done.get(key))
-        return out
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        step_td = TensorDict(
-            {
-                self.observation_key: tensordict.get(self.observation_key),
-                self.skill_key: tensordict.get(self.skill_key),
-            },
-            batch_size=tensordict.batch_size,
-            device=self.device,
-        )
-        self.world_model(step_td)
-        self.reward_module(step_td)
-        if self.done_module is not None:
-            self.done_module(step_td)
-        shape = (*tensordict.batch_size, 1)
-        done = step_td.get(("next", "done"), None)
-        done = (
-            torch.zeros(shape, dtype=torch.bool, device=self.device) if done is None else done.reshape(shape)
-        )
-        out = TensorDict(
-            {
-                self.observation_key: step_td.get(self.next_observation_key),
-                "reward": step_td.get(("next", "reward")).reshape(shape).to(torch.float32),
-                "done": done.to(torch.bool),
-                "terminated": done.to(torch.bool).clone(),
-            },
-            batch_size=tensordict.batch_size,
-            device=self.device,
-        )
-        self._refresh_mask()
-        return out

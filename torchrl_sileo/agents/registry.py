@@ -6,6 +6,7 @@ A builder returns an object with ``planner`` (the collector's policy), ``update(
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -14,7 +15,6 @@ import torch
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.config import TrainConfig
-from torchrl_sileo.skills.pruning import PruningConfig
 
 AGENTS: dict[str, Callable[..., Any]] = {}
 
@@ -64,11 +64,7 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
     with TD-MPC2's continuous planner.
     """
     a, sk = cfg.agent, cfg.agent.skills
-    pruning = PruningConfig(
-        num_primitives=sk.num_primitives, min_frequency=sk.min_frequency, min_distance=sk.min_distance,
-        threshold=sk.threshold, deviation=sk.deviation, min_continuation_fraction=sk.min_continuation_fraction,
-        discount=discount, composites=sk.composites,
-    )  # fmt: skip
+    pruning = dataclasses.replace(sk.pruning, discount=discount if sk.discount is None else sk.discount)
     continuous = torch.arange(cfg.num_envs) >= cfg.num_envs - sk.continuous_envs
     return SileoAgent(
         build_tdmpc2(cfg, observation_dim, action_dim, discount), observation_dim, action_dim,

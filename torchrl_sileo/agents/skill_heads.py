@@ -6,6 +6,8 @@ space; these modules encode the imagined observations with TD-MPC2's encoder and
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -14,6 +16,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TdMpc2QEnsemble
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
+from torchrl_sileo._keys import AcceptsKeys
+from torchrl_sileo._validation import check_probability
 from torchrl_sileo.skills.library import SkillLibrary
 
 __all__ = ["SkillReward", "SkillValue"]
@@ -24,7 +28,7 @@ def _encode(world_model: TensorDictModuleBase, observation: torch.Tensor) -> tor
     return world_model.encoder(td).get(world_model.encoder.out_keys[0])
 
 
-class SkillReward(TensorDictModuleBase):
+class SkillReward(AcceptsKeys, TensorDictModuleBase):
     """Reward of a skill from TD-MPC2's reward head on encoded observations.
 
     For a skill ``k`` of duration ``L`` taken at observation ``x`` and ending (as the world model predicts) at
@@ -40,8 +44,16 @@ class SkillReward(TensorDictModuleBase):
 
     Keyword Args:
         discount: the per-primitive-step discount.
-        observation_key, skill_key, reward_key: the keys read and written.
+
+    Keys (``set_keys``): ``observation``, ``skill``, ``next_observation`` (read) and ``reward`` (written).
     """
+
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        observation: NestedKey = "observation"
+        skill: NestedKey = "skill"
+        next_observation: NestedKey = ("next", "observation")
+        reward: NestedKey = ("next", "reward")
 
     def __init__(
         self,
@@ -50,22 +62,18 @@ class SkillReward(TensorDictModuleBase):
         q_ensemble: TdMpc2QEnsemble,
         *,
         discount: float = 0.99,
-        observation_key: NestedKey = "observation",
-        skill_key: NestedKey = "skill",
-        reward_key: NestedKey = ("next", "reward"),
     ) -> None:
         super().__init__()
-        if not 0 < discount <= 1:
-            raise ValueError(f"discount must lie in (0, 1], got {discount}.")
+        self.discount = check_probability("discount", discount, allow_zero=False)
         self.world_model = world_model
         self.library = library
         self.support = (q_ensemble.vmin, q_ensemble.vmax, q_ensemble.num_bins)
-        self.discount = discount
-        self.observation_key = observation_key
-        self.skill_key = skill_key
-        self.reward_key = reward_key
-        self.in_keys = [observation_key, skill_key, ("next", observation_key)]
-        self.out_keys = [reward_key]
+        self._init_keys()
+
+    def _keys_changed(self) -> None:
+        keys = self.tensor_keys
+        self.in_keys = [keys.observation, keys.skill, keys.next_observation]
+        self.out_keys = [keys.reward]
 
     def _reward(self, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         head = self.world_model.reward_head
@@ -73,24 +81,25 @@ class SkillReward(TensorDictModuleBase):
         return symlog_two_hot_decode(head(td).get(head.out_keys[0]), *self.support)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        skill = tensordict.get(self.skill_key).long()
+        keys = self.tensor_keys
+        skill = tensordict.get(keys.skill).long()
         lib = self.library
         sequence = lib.sequence[skill]
         length = lib.length[skill].clamp_min(1)
         first = lib.primitive_action[sequence[..., 0].clamp_min(0)]
         last = lib.primitive_action[sequence.gather(-1, (length - 1)[..., None]).squeeze(-1).clamp_min(0)]
-        observation = tensordict.get(self.observation_key)
-        x = torch.stack([observation, tensordict.get(("next", self.observation_key))])
+        observation = tensordict.get(keys.observation)
+        x = torch.stack([observation, tensordict.get(keys.next_observation)])
         z = _encode(self.world_model, x)
         rewards = self._reward(z, torch.stack([first, last]).to(z))
         # sum_{j=1}^{L-1} gamma^j = gamma (1 - gamma^(L-1)) / (1 - gamma), or L - 1 when gamma = 1
         g = self.discount
         tail = (length - 1).to(z) if g == 1 else g * (1 - g ** (length - 1).to(z)) / (1 - g)
-        tensordict.set(self.reward_key, rewards[0] + tail[..., None] * rewards[1])
+        tensordict.set(keys.reward, rewards[0] + tail[..., None] * rewards[1])
         return tensordict
 
 
-class SkillValue(TensorDictModuleBase):
+class SkillValue(AcceptsKeys, TensorDictModuleBase):
     """Terminal value of an imagined observation: TD-MPC2's ``Q(z, pi(z))``, averaged over two random heads.
 
     Args:
@@ -98,30 +107,32 @@ class SkillValue(TensorDictModuleBase):
         policy_prior: TD-MPC2's policy prior (its mean action is used).
         q_ensemble: TD-MPC2's Q ensemble.
 
-    Keyword Args:
-        observation_key, value_key: the keys read and written.
+    Keys (``set_keys``): ``observation`` (read) and ``value`` (written, default ``"state_value"``).
     """
+
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        observation: NestedKey = "observation"
+        value: NestedKey = "state_value"
 
     def __init__(
         self,
         world_model: TensorDictModuleBase,
         policy_prior: TensorDictModuleBase,
         q_ensemble: TdMpc2QEnsemble,
-        *,
-        observation_key: NestedKey = "observation",
-        value_key: NestedKey = "state_value",
     ) -> None:
         super().__init__()
         self.world_model = world_model
         self.policy_prior = policy_prior
         self.q_ensemble = q_ensemble
-        self.observation_key = observation_key
-        self.value_key = value_key
-        self.in_keys = [observation_key]
-        self.out_keys = [value_key]
+        self._init_keys()
+
+    def _keys_changed(self) -> None:
+        self.in_keys = [self.tensor_keys.observation]
+        self.out_keys = [self.tensor_keys.value]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        z = _encode(self.world_model, tensordict.get(self.observation_key))
+        z = _encode(self.world_model, tensordict.get(self.tensor_keys.observation))
         pi_td = TensorDict({self.policy_prior.in_keys[0]: z}, batch_size=z.shape[:-1])
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             action = self.policy_prior(pi_td).get("action")
@@ -129,5 +140,5 @@ class SkillValue(TensorDictModuleBase):
             {self.q_ensemble.in_keys[0]: z, self.q_ensemble.in_keys[1]: action}, batch_size=z.shape[:-1]
         )
         self.q_ensemble.reduce(q_td, reduction="avg", source="online")
-        tensordict.set(self.value_key, q_td.get(self.q_ensemble.q_value_key))
+        tensordict.set(self.tensor_keys.value, q_td.get(self.q_ensemble.q_value_key))
         return tensordict

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import torch
@@ -11,27 +12,28 @@ from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
 from torchrl.envs.transforms import Compose, TensorDictPrimer
 
+from torchrl_sileo._keys import AcceptsKeys
 from torchrl_sileo.planners import DiscreteMPPIPlanner
 from torchrl_sileo.skills.library import SkillLibrary
 
 __all__ = ["SkillPolicy"]
 
 
-class SkillPolicy(TensorDictModuleBase):
+class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
     """Acts with TD-MPC2's continuous planner until skills exist, then with skills (SILEO, section 4).
 
     Once :attr:`skills_enabled` is set, every environment whose current skill has finished (or that was just
     reset) asks the :class:`~torchrl_sileo.DiscreteMPPIPlanner` for a new skill; the skill's primitive actions
-    are then emitted one per environment step, so the env, the collector and the replay buffer keep TD-MPC2's
-    primitive transitions and a composite of duration ``L`` spans ``L`` steps. The environments flagged in
-    ``continuous_envs`` (the paper's "boosted" agent) keep planning with TD-MPC2's continuous planner; their
-    actions are recast to the nearest primitive skill for the rotation updates. While no skill is usable (no
-    rotation is unique yet) every environment acts that way.
+    are then emitted one per environment step (:meth:`SkillLibrary.primitive_at`), so the env, the collector
+    and the replay buffer keep TD-MPC2's primitive transitions and a composite of duration ``L`` spans ``L``
+    steps. The environments flagged in ``continuous_envs`` (the paper's "boosted" agent) keep planning with
+    TD-MPC2's continuous planner; their actions are recast to the nearest primitive skill for the rotation
+    updates. While no skill is usable (no rotation is unique yet) every environment acts that way.
 
-    Each step writes ``skill_key`` (the skill being executed, ``-1`` before skills exist),
-    ``primitive_key`` (the primitive skill executed at this step, ``-1`` likewise) and ``start_key`` (whether
-    the skill started at this step), and carries the execution state (current skill, position in it) through
-    private ``("next", ...)`` keys; :meth:`make_tensordict_primer` gives the primer of all of them.
+    Each step writes the ``skill`` being executed (``-1`` before skills exist), the ``primitive`` executed at
+    this step (``-1`` likewise) and ``start`` (whether the skill started at this step), and carries the
+    execution state (current skill, position in it) through private ``("next", ...)`` keys;
+    :meth:`make_tensordict_primer` gives the primer of all of them. Keys are renamed with :meth:`set_keys`.
 
     Args:
         continuous_planner: TD-MPC2's planner (a :class:`~torchrl.modules.TdMpc2Planner`).
@@ -40,8 +42,22 @@ class SkillPolicy(TensorDictModuleBase):
 
     Keyword Args:
         continuous_envs: boolean ``(num_envs,)`` mask of the environments that keep the continuous planner.
-        action_key, skill_key, primitive_key, is_init_key: the keys read and written.
     """
+
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        action: NestedKey = "action"
+        skill: NestedKey = "skill"
+        primitive: NestedKey = "primitive"
+        start: NestedKey = "skill_start"
+        is_init: NestedKey = "is_init"
+        current: NestedKey = "_sileo_current_skill"
+        position: NestedKey = "_sileo_skill_position"
+
+    skills_enabled: torch.Tensor
+    continuous_envs: torch.Tensor
+    planning_time: torch.Tensor
+    plans: torch.Tensor
 
     def __init__(
         self,
@@ -50,118 +66,117 @@ class SkillPolicy(TensorDictModuleBase):
         library: SkillLibrary,
         *,
         continuous_envs: torch.Tensor | None = None,
-        action_key: NestedKey = "action",
-        skill_key: NestedKey = "skill",
-        primitive_key: NestedKey = "primitive",
-        start_key: NestedKey = "skill_start",
-        is_init_key: NestedKey = "is_init",
     ) -> None:
         super().__init__()
         self.continuous_planner = continuous_planner
         self.skill_planner = skill_planner
         self.library = library
-        self.register_buffer(
-            "continuous_envs",
-            torch.zeros(1, dtype=torch.bool) if continuous_envs is None else continuous_envs.to(torch.bool),
-        )
+        envs = torch.zeros(1, dtype=torch.bool) if continuous_envs is None else continuous_envs.to(torch.bool)
+        self.register_buffer("continuous_envs", envs)
         self.register_buffer("skills_enabled", torch.zeros((), dtype=torch.bool))
-        self.action_key = action_key
-        self.skill_key = skill_key
-        self.primitive_key = primitive_key
-        self.start_key = start_key
-        self.is_init_key = is_init_key
-        self.current_key = "_sileo_current_skill"
-        self.position_key = "_sileo_skill_position"
-        self.planning_time = 0.0
-        self.plans = 0
-        self.in_keys = [*continuous_planner.in_keys, self.current_key, self.position_key]
-        self.out_keys = [action_key, skill_key, primitive_key, start_key]
+        self.register_buffer(
+            "planning_time", torch.zeros((), dtype=torch.float64)
+        )  # seconds spent planning skills
+        self.register_buffer("plans", torch.zeros((), dtype=torch.long))
+        self._init_keys()
+
+    def _keys_changed(self) -> None:
+        keys = self.tensor_keys
+        self.in_keys = [*self.continuous_planner.in_keys, keys.current, keys.position]
+        self.out_keys = [keys.action, keys.skill, keys.primitive, keys.start]
+
+    def own_state_dict(self) -> dict[str, torch.Tensor]:
+        """The policy's own state (no planner networks: the agent stores those once)."""
+        return {name: buffer.clone() for name, buffer in self.named_buffers(recurse=False)}
+
+    def load_own_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore :meth:`own_state_dict`."""
+        for name, buffer in self.named_buffers(recurse=False):
+            buffer.copy_(state[name])
 
     def make_tensordict_primer(self) -> Compose:
         """Primers of both planners' warm starts, of the execution state and of the skill outputs (``-1``)."""
-        state = {
-            key: Unbounded(shape=(1,), dtype=torch.long) for key in (self.current_key, self.position_key)
-        }
-        outputs = {key: Unbounded(shape=(), dtype=torch.long) for key in (self.skill_key, self.primitive_key)}
-        started = {self.start_key: Unbounded(shape=(), dtype=torch.bool)}
+        keys = self.tensor_keys
+        state = {key: Unbounded(shape=(1,), dtype=torch.long) for key in (keys.current, keys.position)}
+        outputs = {key: Unbounded(shape=(), dtype=torch.long) for key in (keys.skill, keys.primitive)}
         return Compose(
             self.continuous_planner.make_tensordict_primer(),
             self.skill_planner.make_tensordict_primer(),
             TensorDictPrimer({**state, **outputs}, default_value=-1, expand_specs=True),
-            TensorDictPrimer(started, default_value=0, expand_specs=True),
+            TensorDictPrimer(
+                {keys.start: Unbounded(shape=(), dtype=torch.bool)}, default_value=0, expand_specs=True
+            ),
         )
-
-    def _pass_through(self, td: TensorDictBase, keys: list[NestedKey]) -> None:
-        for key in keys:
-            if ("next", key) not in td.keys(True):
-                td.set(("next", key), td.get(key))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         squeeze = tensordict.batch_dims == 0
-        td = tensordict.unsqueeze(0) if squeeze else tensordict
-        td = td.reshape(-1)
-        num = td.shape[0]
-        planner_state = [self.continuous_planner.prev_mean_key, self.skill_planner.prev_logits_key]
-        if not bool(self.skills_enabled):
-            self.continuous_planner(td)
-            minus_one = torch.full((num,), -1, dtype=torch.long, device=td.device)
-            td.set(self.skill_key, minus_one)
-            td.set(self.primitive_key, minus_one.clone())
-            td.set(self.start_key, torch.zeros(num, dtype=torch.bool, device=td.device))
-            td.set(("next", self.current_key), minus_one[:, None].clone())
-            td.set(("next", self.position_key), torch.zeros_like(minus_one[:, None]))
-            self._pass_through(td, planner_state)
+        td = (tensordict.unsqueeze(0) if squeeze else tensordict).reshape(-1)
+        if bool(self.skills_enabled):
+            self._act_with_skills(td)
         else:
-            self._act_with_skills(td, num)
+            self._act_continuously(td)
         out = td.reshape(tensordict.batch_size if not squeeze else (1,))
         out = out.squeeze(0) if squeeze else out
         if out is not tensordict:
             tensordict.update(out)
         return tensordict
 
-    def _act_with_skills(self, td: TensorDictBase, num: int) -> None:
-        lib = self.library
-        device = td.device
-        continuous = self.continuous_envs.to(device)
-        continuous = (
-            continuous if continuous.numel() == num else torch.zeros(num, dtype=torch.bool, device=device)
+    def _act_continuously(self, td: TensorDictBase) -> None:
+        keys, num = self.tensor_keys, td.shape[0]
+        self.continuous_planner(td)
+        minus_one = torch.full((num,), -1, dtype=torch.long, device=td.device)
+        td.set(keys.skill, minus_one)
+        td.set(keys.primitive, minus_one.clone())
+        td.set(keys.start, torch.zeros(num, dtype=torch.bool, device=td.device))
+        td.set(("next", keys.current), minus_one[:, None].clone())
+        td.set(("next", keys.position), torch.zeros_like(minus_one[:, None]))
+        for key in (self.continuous_planner.prev_mean_key, self.skill_planner.tensor_keys.prev_logits):
+            if ("next", key) not in td.keys(True):
+                td.set(("next", key), td.get(key))
+
+    def _act_with_skills(self, td: TensorDictBase) -> None:
+        keys, lib, num, device = self.tensor_keys, self.library, td.shape[0], td.device
+        logits_key, mean_key = (
+            self.skill_planner.tensor_keys.prev_logits,
+            self.continuous_planner.prev_mean_key,
         )
-        if not bool(self.skill_planner.world_model.usable_mask.any()):
+        continuous = self.continuous_envs.to(device)
+        if continuous.numel() != num:
+            continuous = torch.zeros(num, dtype=torch.bool, device=device)
+        if not bool(self.skill_planner.dynamics.usable_mask.any()):
             # no skill has a unique rotation yet: keep acting with the continuous planner until one has
             continuous = torch.ones(num, dtype=torch.bool, device=device)
-        current = td.get(self.current_key).reshape(num).clone()
-        position = td.get(self.position_key).reshape(num).clone()
-        is_init = td.get(self.is_init_key).reshape(num).to(torch.bool)
-        safe = current.clamp_min(0)
-        running = (current >= 0) & lib.active[safe] & (position < lib.length[safe]) & ~is_init
+        current = td.get(keys.current).reshape(num).clone()
+        position = td.get(keys.position).reshape(num).clone()
+        is_init = td.get(keys.is_init).reshape(num).to(torch.bool)
+        running = (current >= 0) & lib.active[current.clamp_min(0)] & ~is_init
+        running &= lib.primitive_at(current.clamp_min(0), position)[0] >= 0
         need = ~running & ~continuous
-        next_logits = td.get(self.skill_planner.prev_logits_key).clone()
-        next_mean = td.get(self.continuous_planner.prev_mean_key).clone()
+        next_logits, next_mean = td.get(logits_key).clone(), td.get(mean_key).clone()
         if bool(need.any()):
             tic = time.perf_counter()
             sub = td[need]
             self.skill_planner(sub)
-            current[need] = sub.get(self.skill_key).reshape(-1)
+            current[need] = sub.get(self.skill_planner.tensor_keys.skill).reshape(-1)
             position[need] = 0
-            next_logits[need] = sub.get(("next", self.skill_planner.prev_logits_key))
+            next_logits[need] = sub.get(("next", logits_key))
             self.planning_time += time.perf_counter() - tic
             self.plans += 1
-        safe = current.clamp_min(0)
-        primitive = lib.sequence[safe, position.clamp(0, lib.max_length - 1)].clamp_min(0)
-        action = lib.primitive_action[primitive].to(device)
+        primitive, action = lib.primitive_at(current.clamp_min(0), position)
+        primitive, action = primitive.clamp_min(0), action.to(device)
         if bool(continuous.any()):
             sub = td[continuous]
             self.continuous_planner(sub)
-            action[continuous] = sub.get(self.action_key)
-            primitive[continuous] = lib.nearest_primitive(sub.get(self.action_key))
+            action[continuous] = sub.get(keys.action)
+            primitive[continuous] = lib.nearest_primitive(sub.get(keys.action))
             current[continuous] = primitive[continuous]
             position[continuous] = 0
-            next_mean[continuous] = sub.get(("next", self.continuous_planner.prev_mean_key))
-        td.set(self.action_key, action)
-        td.set(self.skill_key, current)
-        td.set(self.primitive_key, primitive)
-        td.set(self.start_key, need | continuous)
-        td.set(("next", self.current_key), current[:, None])
-        td.set(("next", self.position_key), (position + 1)[:, None])
-        td.set(("next", self.skill_planner.prev_logits_key), next_logits)
-        td.set(("next", self.continuous_planner.prev_mean_key), next_mean)
+            next_mean[continuous] = sub.get(("next", mean_key))
+        td.set(keys.action, action)
+        td.set(keys.skill, current)
+        td.set(keys.primitive, primitive)
+        td.set(keys.start, need | continuous)
+        td.set(("next", keys.current), current[:, None])
+        td.set(("next", keys.position), (position + 1)[:, None])
+        td.set(("next", logits_key), next_logits)
+        td.set(("next", mean_key), next_mean)

@@ -196,6 +196,11 @@ class TdMpc2Agent:
             loss_module=self.loss, clip_grad_norm=True, clip_norm=float(grad_clip_norm)
         )
 
+    @property
+    def policy(self) -> TdMpc2Planner:
+        """The collector's policy: the planner (every agent exposes ``policy``)."""
+        return self.planner
+
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One TD-MPC2 update on a ``[batch, horizon]`` slice; returns the detached losses."""
         return self.stepper.step(self._host, batch)

@@ -23,6 +23,7 @@ from torchrl_sileo.agents.registry import make_agent
 from torchrl_sileo.agents.tdmpc2 import tdmpc2_discount
 from torchrl_sileo.config import TrainConfig, seed_steps, validate
 from torchrl_sileo.envs import make_batched_env, make_dmc_env
+from torchrl_sileo.plotting import plot_skill_graph
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +72,7 @@ class OnlineTrainer:
         self.agent = make_agent(cfg, observation_dim, action_dim, self.discount)
         # The primer goes inside each env (and each ParallelEnv worker), so the planners' warm-start keys are
         # part of the workers' shared data.
-        env_kwargs["primer"] = self.agent.planner.make_tensordict_primer()
+        env_kwargs["primer"] = self.agent.policy.make_tensordict_primer()
         self.env = (
             make_dmc_env(task.name, **env_kwargs)
             if cfg.num_envs == 1
@@ -135,7 +136,7 @@ class OnlineTrainer:
         cfg = self.cfg
         collector = Collector(
             self.env,
-            self.agent.planner,
+            self.agent.policy,
             frames_per_batch=cfg.num_envs,
             total_frames=-1,
             init_random_frames=max(0, self.seed_steps - self.step),
@@ -200,10 +201,22 @@ class OnlineTrainer:
         hook = getattr(self.agent, "after_collect", None)
         if hook is None:
             return None
-        pruned = hook(data, self.step, self.buffer, self.run_dir)
+        pruned = hook(data, self.step, self.buffer)
         if pruned:
             self._log(pruned)
+            self._save_skill_graph()
         return pruned
+
+    def _save_skill_graph(self) -> None:
+        """The skill graph after a pruning, as ``skills/graph_<agent step>.json`` and its PNG drawing."""
+        library = self.agent.library
+        if not library.num_active:
+            return
+        graph_dir = self.run_dir / "skills"
+        graph_dir.mkdir(parents=True, exist_ok=True)
+        path = graph_dir / f"graph_{self.step:08d}"
+        library.to_json(path.with_suffix(".json"))
+        plot_skill_graph(library, path.with_suffix(".png"), title=f"skills at agent step {self.step}")
 
     def _update(self) -> dict[str, float]:
         pretrain = self.updates < self.seed_steps
@@ -226,7 +239,7 @@ class OnlineTrainer:
         cfg = self.cfg
         env_step = self.step * cfg.task.action_repeat
         path = self.run_dir / "eval.csv"
-        returns, rollout = evaluate_returns(self.eval_env, self.agent.planner, cfg.task.episode_length)
+        returns, rollout = evaluate_returns(self.eval_env, self.agent.policy, cfg.task.episode_length)
         returns = returns.cpu().numpy()
         if cfg.eval_video:  # the first eval episode, uint8 [T, C, H, W]
             video = rollout["pixels"][0].permute(0, 3, 1, 2).contiguous()

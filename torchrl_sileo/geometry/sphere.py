@@ -23,6 +23,7 @@ import torch
 from torchrl_sileo.geometry._checks import check_finite
 
 __all__ = [
+    "SPHERE_MAPS",
     "SphereMap",
     "from_sphere",
     "from_sphere_geodesic",
@@ -41,6 +42,14 @@ def _check_points(x: torch.Tensor, name: str, min_dim: int) -> None:
         raise ValueError(f"{name} must have shape (..., d) with d >= {min_dim}, got {tuple(x.shape)}.")
     if not x.is_floating_point():
         raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}.")
+
+
+def _check_unit(y: torch.Tensor) -> None:
+    if y.numel() and float((y.norm(dim=-1) - 1).abs().max()) > 1e-3:
+        worst = float((y.norm(dim=-1) - 1).abs().max())
+        raise ValueError(
+            f"y must hold points of the unit sphere (norm 1), got norms off by up to {worst:.3g}."
+        )
 
 
 def _check_scale(scale: float | torch.Tensor) -> None:
@@ -75,10 +84,22 @@ def to_sphere(x: torch.Tensor, scale: float | torch.Tensor = 1.0) -> torch.Tenso
     """
     _check_points(x, "x", 1)
     _check_scale(scale)
+    return _stereographic_up(x, scale)
+
+
+#: Inputs larger than this (in ``x / scale``, any component) are scaled down before squaring, so that
+#: :func:`to_sphere` never overflows: a huge point maps next to the pole, never to nan.
+_SQUARE_SAFE = 1e15
+
+
+def _stereographic_up(x: torch.Tensor, scale: float | torch.Tensor) -> torch.Tensor:
     x = x / scale
+    # x = m x' with m >= 1 chosen so that |x'|^2 cannot overflow; m = 1 for every ordinary input.
+    m = (x.abs().amax(-1, keepdim=True) / _SQUARE_SAFE).clamp_min(1.0)
+    x = x / m
     sq = (x * x).sum(-1, keepdim=True)
-    denom = sq + 1
-    return torch.cat([2 * x / denom, (sq - 1) / denom], dim=-1)
+    inv = 1 / m
+    return torch.cat([2 * x / (m * sq + inv), (sq - inv * inv) / (sq + inv * inv)], dim=-1)
 
 
 def from_sphere(y: torch.Tensor, scale: float | torch.Tensor = 1.0) -> torch.Tensor:
@@ -87,7 +108,8 @@ def from_sphere(y: torch.Tensor, scale: float | torch.Tensor = 1.0) -> torch.Ten
     The denominator is computed without cancellation, as :math:`|y_{1:d}|^2 / (1 + y_{d+1})` on the northern
     hemisphere, and clamped below at :data:`POLE_EPS` (1e-12): a point at or next to the pole ``e_(d+1)`` maps to
     a finite point with ``|x| / scale <= sqrt(2 / POLE_EPS)`` (about 1.4e6), never to inf or nan.
-    ``y`` is not renormalised; pass points of the unit sphere.
+    ``y`` must lie on the unit sphere (norms within 1e-3 of 1, a ``ValueError`` otherwise); it is not
+    renormalised.
 
     Args:
         y: points on the sphere, of shape ``(..., d + 1)``.
@@ -100,7 +122,12 @@ def from_sphere(y: torch.Tensor, scale: float | torch.Tensor = 1.0) -> torch.Ten
         tensor([0., 0.])
     """
     _check_points(y, "y", 2)
+    _check_unit(y)
     _check_scale(scale)
+    return _stereographic_down(y, scale)
+
+
+def _stereographic_down(y: torch.Tensor, scale: float | torch.Tensor) -> torch.Tensor:
     head, last = y[..., :-1], y[..., -1:]
     # 1 - y_last = |head|^2 / (1 + y_last) on the sphere; used where y_last > 0 (the clamp only guards the
     # branch torch.where discards).
@@ -124,6 +151,10 @@ def to_sphere_geodesic(x: torch.Tensor, scale: float | torch.Tensor = 1.0) -> to
     """
     _check_points(x, "x", 1)
     _check_scale(scale)
+    return _geodesic_up(x, scale)
+
+
+def _geodesic_up(x: torch.Tensor, scale: float | torch.Tensor) -> torch.Tensor:
     x = x / scale
     r = x.norm(dim=-1, keepdim=True)
     return torch.cat([x * torch.sinc(r / math.pi), torch.cos(r)], dim=-1)
@@ -143,7 +174,12 @@ def from_sphere_geodesic(y: torch.Tensor, scale: float | torch.Tensor = 1.0) -> 
         True
     """
     _check_points(y, "y", 2)
+    _check_unit(y)
     _check_scale(scale)
+    return _geodesic_down(y, scale)
+
+
+def _geodesic_down(y: torch.Tensor, scale: float | torch.Tensor) -> torch.Tensor:
     head, last = y[..., :-1], y[..., -1:]
     s = head.norm(dim=-1, keepdim=True)
     theta = torch.atan2(s, last)
@@ -166,6 +202,13 @@ class SphereMap(NamedTuple):
 _SPHERE_MAPS = {
     "stereographic": SphereMap("stereographic", to_sphere, from_sphere),
     "geodesic": SphereMap("geodesic", to_sphere_geodesic, from_sphere_geodesic),
+}
+
+#: The same maps without input checks (no host synchronisation), for callers that validated their inputs once:
+#: the world model's prediction path.
+SPHERE_MAPS = {
+    "stereographic": SphereMap("stereographic", _stereographic_up, _stereographic_down),
+    "geodesic": SphereMap("geodesic", _geodesic_up, _geodesic_down),
 }
 
 

@@ -2,25 +2,24 @@
 
 SILEO (section 3.2, Algorithm 1) represents skills as a graph: primitives are cluster medoids of the agent's
 continuous actions, and a composite ``c = a then b`` has ``a`` as its *parent* and ``b`` as its *continuation*.
-This module stores that graph; the rotations of the skills live in the world model (skill id == world-model
-slot), so the library is the source of truth for what a skill *does* in the base env and how often it is used.
+This module is the one owner of that graph: which skills exist, what they execute and how often they occur. The
+rotations of the primitives live in :class:`~torchrl_sileo.RotationWorldModel` (skill id == world-model slot),
+which derives every composite's dynamics from the sequences stored here; drawing the graph is
+:func:`torchrl_sileo.plotting.plot_skill_graph`'s.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDict
 from torch import nn
 
-if TYPE_CHECKING:
-    from matplotlib.figure import Figure
+from torchrl_sileo._validation import check_finite_tensor, check_integer, check_probability, check_real
 
 __all__ = ["SkillLibrary"]
 
@@ -35,7 +34,6 @@ _FIELDS = (
     "occurrences",
     "created_step",
     "active",
-    "rotation_unique",
 )
 
 
@@ -52,8 +50,7 @@ class SkillLibrary(nn.Module):
     - ``length``: the number of primitive steps; ``parent`` and ``continuation``: the links ``c = a then b``
       (``-1`` for a primitive);
     - ``occurrences``: decayed counts of recent use (see :meth:`record`); ``created_step``: the training step at
-      which the skill was added; ``active``; ``rotation_unique``: whether the world model has enough
-      transitions for a unique rotation of the skill yet.
+      which the skill was added; ``active``.
 
     A retired slot is reused by a later skill only once no active skill refers to it (through its sequence, its
     parent or its continuation), so composites keep expanding to the same primitive actions. Every method
@@ -90,23 +87,13 @@ class SkillLibrary(nn.Module):
     occurrences: torch.Tensor
     created_step: torch.Tensor
     active: torch.Tensor
-    rotation_unique: torch.Tensor
 
     def __init__(self, action_dim: int, *, max_skills: int = 512, max_length: int = 8, decay: float = 0.99):
         super().__init__()
-        for name, value, low in (("action_dim", action_dim, 1), ("max_skills", max_skills, 1)):
-            if not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}.")
-        if not isinstance(max_length, int) or max_length < 2:
-            raise ValueError(
-                f"max_length must be an integer >= 2 (a composite has 2 steps), got {max_length!r}."
-            )
-        if not 0.0 < decay <= 1.0:
-            raise ValueError(f"decay must be in (0, 1], got {decay!r}.")
-        self.action_dim = action_dim
-        self.max_skills = max_skills
-        self.max_length = max_length
-        self.decay = decay
+        self.action_dim = check_integer("action_dim", action_dim)
+        self.max_skills = check_integer("max_skills", max_skills)
+        self.max_length = check_integer("max_length", max_length, minimum=2)
+        self.decay = check_probability("decay", decay, allow_zero=False)
         n = max_skills
         self.register_buffer("primitive_action", torch.zeros(n, action_dim))
         self.register_buffer("sequence", torch.full((n, max_length), -1, dtype=torch.long))
@@ -116,7 +103,6 @@ class SkillLibrary(nn.Module):
         self.register_buffer("occurrences", torch.zeros(n))
         self.register_buffer("created_step", torch.zeros(n, dtype=torch.long))
         self.register_buffer("active", torch.zeros(n, dtype=torch.bool))
-        self.register_buffer("rotation_unique", torch.zeros(n, dtype=torch.bool))
 
     # ------------------------------------------------------------------ views
     @property
@@ -133,11 +119,36 @@ class SkillLibrary(nn.Module):
         """``(max_skills,)`` bool: active skills that are primitives."""
         return self.active & (self.parent < 0)
 
+    @property
+    def is_composite(self) -> torch.Tensor:
+        """``(max_skills,)`` bool: active skills that are composites."""
+        return self.active & (self.parent >= 0)
+
     def active_ids(self) -> torch.Tensor:
+        """Ids of the active skills."""
         return self.active.nonzero().squeeze(-1)
 
     def primitive_ids(self) -> torch.Tensor:
+        """Ids of the active primitives."""
         return self.is_primitive.nonzero().squeeze(-1)
+
+    def referenced(self) -> torch.Tensor:
+        """``(max_skills,)`` bool: slots that an active skill executes or links to (its sequence, parent and
+        continuation). A retired skill that is still referenced keeps its slot and its primitive action."""
+        ref = torch.zeros(self.max_skills + 1, dtype=torch.bool, device=self.active.device)
+        act = self.active
+        for links in (self.sequence[act].flatten(), self.parent[act], self.continuation[act]):
+            ref[links[links >= 0]] = True
+        return ref[:-1]
+
+    def live_primitives(self) -> torch.Tensor:
+        """Ids of the primitives that can still be executed: active, or retired but part of an active composite."""
+        live = (self.parent < 0) & (self.length == 1) & (self.active | self.referenced())
+        return live.nonzero().squeeze(-1)
+
+    def has_free_slot(self) -> bool:
+        """Whether a skill can be added: a slot that is neither active nor referenced."""
+        return bool((~self.active & ~self.referenced()).any())
 
     def find(self, sequence: Sequence[int] | torch.Tensor) -> int | None:
         """The id of the active skill executing exactly this sequence of primitive ids, or ``None``."""
@@ -150,7 +161,11 @@ class SkillLibrary(nn.Module):
         return int(hit[0, 0]) if hit.numel() else None
 
     # --------------------------------------------------------------- checks
-    def _check_ids(self, ids: torch.Tensor, name: str, *, allow_padding: bool = False) -> torch.Tensor:
+    def check_ids(
+        self, ids: torch.Tensor | Sequence[int], name: str, *, allow_padding: bool = False
+    ) -> torch.Tensor:
+        """``ids`` as a long tensor, or a ``ValueError`` naming ``name`` if one is not an active skill id
+        (``-1`` entries are padding with ``allow_padding``)."""
         ids = torch.as_tensor(ids, device=self.active.device)
         if ids.is_floating_point() or ids.dtype == torch.bool:
             raise ValueError(f"{name} must be integer skill ids, got dtype {ids.dtype}.")
@@ -164,15 +179,8 @@ class SkillLibrary(nn.Module):
             raise ValueError(f"{name} refers to inactive skills {valid[inactive].unique().tolist()}.")
         return ids
 
-    def _referenced(self) -> torch.Tensor:
-        ref = torch.zeros(self.max_skills + 1, dtype=torch.bool, device=self.active.device)
-        act = self.active
-        for links in (self.sequence[act].flatten(), self.parent[act], self.continuation[act]):
-            ref[links[links >= 0]] = True
-        return ref[:-1]
-
     def _free_slot(self) -> int:
-        free = (~self.active & ~self._referenced()).nonzero()
+        free = (~self.active & ~self.referenced()).nonzero()
         if free.numel() == 0:
             raise ValueError(
                 f"the library is full: max_skills={self.max_skills} slots are active or still referenced by "
@@ -190,15 +198,12 @@ class SkillLibrary(nn.Module):
         self.continuation[slot] = continuation
         self.occurrences[slot] = occurrences
         self.created_step[slot] = step
-        self.rotation_unique[slot] = False
         self.active[slot] = True
 
     @staticmethod
     def _check_scalars(step: int, occurrences: float) -> None:
-        if not isinstance(step, int) or step < 0:
-            raise ValueError(f"step must be a non-negative integer, got {step!r}.")
-        if not (math.isfinite(occurrences) and occurrences >= 0):
-            raise ValueError(f"occurrences must be finite and >= 0, got {occurrences!r}.")
+        check_integer("step", step, minimum=0)
+        check_real("occurrences", occurrences, minimum=0.0)
 
     def add_primitive(self, action: torch.Tensor, step: int, *, occurrences: float = 0.0) -> int:
         """Adds a primitive skill executing ``action`` (shape ``(action_dim,)``); returns its id."""
@@ -207,8 +212,7 @@ class SkillLibrary(nn.Module):
         )
         if action.shape != (self.action_dim,):
             raise ValueError(f"action must have shape ({self.action_dim},), got {tuple(action.shape)}.")
-        if not bool(torch.isfinite(action).all()):
-            raise ValueError(f"action must be finite, got {action.tolist()}.")
+        check_finite_tensor("action", action)
         self._check_scalars(step, occurrences)
         slot = self._free_slot()
         seq = torch.tensor([slot], device=self.sequence.device)
@@ -226,7 +230,7 @@ class SkillLibrary(nn.Module):
             ValueError: if ``a`` or ``b`` is not an active skill, the composite would exceed ``max_length``
                 steps, the same sequence is already an active skill, or the library is full.
         """
-        ids = self._check_ids(torch.tensor([a, b]), "(a, b)")
+        ids = self.check_ids(torch.tensor([a, b]), "(a, b)")
         self._check_scalars(step, occurrences)
         la, lb = (int(v) for v in self.length[ids])
         if la + lb > self.max_length:
@@ -251,17 +255,13 @@ class SkillLibrary(nn.Module):
 
     def retire(self, ids: torch.Tensor | Sequence[int]) -> None:
         """Deactivates skills; their slots are reused once no active skill refers to them."""
-        ids = self._check_ids(ids, "ids")
+        ids = self.check_ids(ids, "ids")
         self.active[ids] = False
         self.occurrences[ids] = 0.0
-        self.rotation_unique[ids] = False
-
-    def mark_rotation_unique(self, ids: torch.Tensor | Sequence[int], unique: bool = True) -> None:
-        ids = self._check_ids(ids, "ids")
-        self.rotation_unique[ids] = unique
 
     def set_occurrences(self, ids: torch.Tensor | Sequence[int], values: torch.Tensor) -> None:
-        ids = self._check_ids(ids, "ids")
+        """Set the occurrence counts of active skills ``ids`` to ``values`` (finite, >= 0)."""
+        ids = self.check_ids(ids, "ids")
         values = torch.as_tensor(values, dtype=self.occurrences.dtype, device=self.occurrences.device)
         values = values.expand(ids.shape)
         if not bool((torch.isfinite(values) & (values >= 0)).all()):
@@ -273,20 +273,41 @@ class SkillLibrary(nn.Module):
 
         ``skill_ids`` may have any shape; entries equal to ``-1`` (padding) are ignored.
         """
-        decay = self.decay if decay is None else decay
-        if not 0.0 < decay <= 1.0:
-            raise ValueError(f"decay must be in (0, 1], got {decay!r}.")
-        ids = self._check_ids(skill_ids, "skill_ids", allow_padding=True).flatten()
+        decay = self.decay if decay is None else check_probability("decay", decay, allow_zero=False)
+        ids = self.check_ids(skill_ids, "skill_ids", allow_padding=True).flatten()
         counts = torch.bincount(ids[ids >= 0], minlength=self.max_skills).to(self.occurrences.dtype)
         self.occurrences.mul_(decay).add_(counts)
 
     # ---------------------------------------------------------------- reads
     def expand(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Primitive actions of skills: ``(*ids.shape, max_length, action_dim)`` (zero padded) and lengths."""
-        ids = self._check_ids(ids, "ids")
+        ids = self.check_ids(ids, "ids")
         seq = self.sequence[ids]
         actions = self.primitive_action[seq.clamp(min=0)] * (seq >= 0).unsqueeze(-1)
         return actions, self.length[ids]
+
+    def primitive_at(
+        self, ids: torch.Tensor, position: torch.Tensor | int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The primitive a skill executes at ``position`` (0 first): its id (``-1`` past the skill's end) and its
+        action (zeros past the end), for skills ``ids`` of any shape. The one skill executor: the
+        :class:`~torchrl_sileo.skills.SkillPruner` transform and the agent's ``SkillPolicy`` both step with it.
+
+        Examples:
+            >>> import torch
+            >>> lib = SkillLibrary(1, max_skills=4)
+            >>> a = lib.add_primitive(torch.tensor([1.0]), step=0)
+            >>> b = lib.add_primitive(torch.tensor([2.0]), step=0)
+            >>> ab = lib.add_composite(a, b, step=0)
+            >>> [lib.primitive_at(torch.tensor([ab]), j)[1].item() for j in range(3)]
+            [1.0, 2.0, 0.0]
+        """
+        position = torch.as_tensor(position, device=self.sequence.device).expand_as(ids)
+        inside = (position >= 0) & (position < self.length[ids])
+        primitive = self.sequence[ids, position.clamp(0, self.max_length - 1)]
+        primitive = torch.where(inside, primitive, torch.full_like(primitive, -1))
+        action = self.primitive_action[primitive.clamp_min(0)] * inside.unsqueeze(-1)
+        return primitive, action
 
     def nearest_primitive(self, action: torch.Tensor) -> torch.Tensor:
         """Ids of the active primitives nearest (Euclidean) to continuous actions ``(..., action_dim)``."""
@@ -295,6 +316,7 @@ class SkillLibrary(nn.Module):
             raise ValueError(f"action must have shape (..., {self.action_dim}), got {tuple(action.shape)}.")
         if not bool(self.is_primitive.any()):
             raise ValueError("the library has no active primitive skill.")
+        check_finite_tensor("action", action)
         flat = action.reshape(-1, self.action_dim).to(self.primitive_action)
         dist = torch.cdist(flat, self.primitive_action)
         dist = dist.masked_fill(~self.is_primitive, float("inf"))
@@ -329,7 +351,6 @@ class SkillLibrary(nn.Module):
                     "continuation": cont,
                     "occurrences": float(self.occurrences[i]),
                     "created_step": int(self.created_step[i]),
-                    "rotation_unique": bool(self.rotation_unique[i]),
                 }
             )
             for src, kind in ((parent, "parent"), (cont, "continuation")):
@@ -343,77 +364,6 @@ class SkillLibrary(nn.Module):
         if path is not None:
             Path(path).write_text(text)
         return text
-
-    def draw(self, path: str | Path, *, title: str | None = None) -> Path:
-        """Draws the skill graph of the active skills to the PNG ``path`` (see :meth:`draw_graph`)."""
-        path = Path(path)
-        self.draw_graph(self.skill_graph(), path, title=title)
-        return path
-
-    @staticmethod
-    def draw_graph(graph: dict, path: str | Path | None = None, *, title: str | None = None) -> Figure:
-        """Draws a :meth:`skill_graph` (or its JSON, loaded): primitives on top, composites under their root
-        primitive (the first primitive they execute) one row per extra step, nodes sized by occurrences, parent
-        links solid and continuation links dashed. Returns the figure, also written to the PNG ``path`` if given.
-
-        Examples:
-            >>> import json, torch
-            >>> lib = SkillLibrary(2, max_skills=8, max_length=4)
-            >>> a = lib.add_primitive(torch.tensor([1.0, 0.0]), step=0)
-            >>> b = lib.add_primitive(torch.tensor([0.0, 1.0]), step=0)
-            >>> c = lib.add_composite(a, b, step=10)
-            >>> fig = SkillLibrary.draw_graph(json.loads(lib.to_json()))
-            >>> len(fig.axes[0].lines)  # c's parent and continuation links
-            2
-        """
-        from matplotlib.figure import Figure
-
-        nodes, edges = graph.get("nodes"), graph.get("edges")
-        if not isinstance(nodes, list) or not isinstance(edges, list):
-            raise ValueError(f"graph must hold lists 'nodes' and 'edges', got keys {sorted(graph)}.")
-        if not nodes:
-            raise ValueError("the library has no active skill to draw.")
-        keys = {"id", "kind", "length", "sequence", "occurrences"}
-        for node in nodes:
-            if not isinstance(node, dict) or not keys <= set(node):
-                raise ValueError(f"graph nodes must have the keys {sorted(keys)}, got {node!r}.")
-        ids = {node["id"] for node in nodes}
-        for edge in edges:
-            if not isinstance(edge, dict) or edge.get("source") not in ids or edge.get("target") not in ids:
-                raise ValueError(f"graph edges must link two of its nodes' ids, got {edge!r}.")
-        roots = sorted({node["sequence"][0] for node in nodes})
-        column = {r: j for j, r in enumerate(roots)}
-        per_cell: dict[tuple[int, int], list[int]] = {}
-        for node in nodes:
-            per_cell.setdefault((node["sequence"][0], node["length"]), []).append(node["id"])
-        pos = {}
-        for (root, length), members in per_cell.items():
-            for j, i in enumerate(members):
-                offset = (j - (len(members) - 1) / 2) / max(len(members), 1) * 0.8
-                pos[i] = (column[root] + offset, -(length - 1))
-        occ = torch.tensor([node["occurrences"] for node in nodes])
-        sizes = 30 + 400 * occ / occ.max().clamp(min=1e-12)
-        fig = Figure(figsize=(max(6, 0.8 * len(roots)), 4 + 0.6 * max(n["length"] for n in nodes)))
-        ax = fig.add_subplot()
-        for edge in edges:
-            (x0, y0), (x1, y1) = pos[edge["source"]], pos[edge["target"]]
-            style = "-" if edge["kind"] == "parent" else "--"
-            ax.plot([x0, x1], [y0, y1], style, color="0.6", lw=0.8, zorder=1)
-        xs = [pos[n["id"]][0] for n in nodes]
-        ys = [pos[n["id"]][1] for n in nodes]
-        colours = ["tab:blue" if n["kind"] == "primitive" else "tab:orange" for n in nodes]
-        ax.scatter(xs, ys, s=sizes.tolist(), c=colours, zorder=2, edgecolors="k", linewidths=0.5)
-        for n, x, y in zip(nodes, xs, ys, strict=True):
-            ax.annotate(str(n["id"]), (x, y), fontsize=6, ha="center", va="center", zorder=3)
-        ax.set_xticks(range(len(roots)), [str(r) for r in roots], fontsize=7)
-        longest = max(n["length"] for n in nodes)
-        ax.set_yticks([-(k - 1) for k in range(1, longest + 1)], [str(k) for k in range(1, longest + 1)])
-        ax.set_xlabel("root primitive")
-        ax.set_ylabel("length (primitive steps)")
-        ax.set_title(title or f"skill graph: {len(nodes)} skills")
-        if path is not None:
-            fig.savefig(Path(path), dpi=120, bbox_inches="tight")
-        return fig
 
     def extra_repr(self) -> str:
         return f"action_dim={self.action_dim}, max_skills={self.max_skills}, max_length={self.max_length}"

@@ -213,11 +213,12 @@ class SkillPruner(Transform):
             raise ValueError(
                 f"the skill at {self.skill_key!r} must be an integer index, got dtype {skill.dtype}."
             )
-        actions, lengths = self.library.expand(skill)
-        self._plan = (actions, lengths)
+        skill = self.library.check_ids(skill, repr(self.skill_key))
+        _, first = self.library.primitive_at(skill, 0)
+        self._plan = (skill, first)
         if self.skill_key != self.action_key:
             tensordict = tensordict.exclude(self.skill_key)
-        return tensordict.set(self.action_key, actions[..., 0, :])
+        return tensordict.set(self.action_key, first)
 
     def _any_done(self, next_td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
         done = torch.zeros(batch, dtype=torch.bool, device=next_td.device)
@@ -228,8 +229,10 @@ class SkillPruner(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self._plan is None:
             raise RuntimeError("SkillPruner._step called without the inverse pass that expands the skill.")
-        actions, lengths = self._plan
+        skill, first = self._plan
         self._plan = None
+        lengths = self.library.length[skill]
+        actions = [first]
         parent = self.parent
         batch = next_tensordict.batch_size
         reward_key = parent.reward_key
@@ -247,7 +250,9 @@ class SkillPruner(Transform):
             if not bool(active.any()):
                 break
             inputs = root.clone(False).update(current.exclude(reward_key))
-            inputs.set(self.action_key, actions[..., j, :])
+            _, action = self.library.primitive_at(skill, j)
+            actions.append(action)
+            inputs.set(self.action_key, action)
             if batch:
                 inputs.set("_step", active)
             stepped = parent._step(inputs)
@@ -277,6 +282,7 @@ class SkillPruner(Transform):
 
         out = torch.stack(observations, dim).apply(padded, batch_size=(*batch, self.library.max_length))
         valid = padded(torch.stack(valids, dim))
+        actions = padded(torch.stack(actions, dim))
         out.set("action", actions * _expand_like(valid, actions))
         out.set("reward", padded(torch.stack(rewards, dim)))
         out.set("valid", valid)

@@ -1,0 +1,171 @@
+"""The sphere embedding of observations: standardisation, then a sphere map onto S^d (paper, appendix A.1).
+
+:class:`SphereEmbedding` is the ``p`` of the paper, ``p(x) = map((x - loc) / scale)``: the points that SILEO's
+rotations act on. The sphere maps are only well-conditioned near the origin: raw DMControl observations hold
+joint velocities of magnitude 10 and more, which the stereographic map squashes against the pole (a unit change
+of velocity then moves the point by less than 1e-2 on the sphere), so observations are standardised first.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from torchrl_sileo._validation import check_finite_tensor, check_one_of, check_real
+from torchrl_sileo.geometry.sphere import SPHERE_MAPS
+
+__all__ = ["NORMALIZATIONS", "SphereEmbedding"]
+
+#: ``"running"``: statistics updated by every :meth:`SphereEmbedding.update`; ``"fixed"``: set once by
+#: :meth:`SphereEmbedding.fit` and then frozen; ``"none"``: no standardisation.
+NORMALIZATIONS = ("running", "fixed", "none")
+
+
+class SphereEmbedding(nn.Module):
+    """``p(x) = sphere_map((x - loc) / scale)`` from R^d to the unit sphere S^d in R^(d+1), and its inverse.
+
+    Standardised observations have norm about ``sqrt(d)``, so the sphere map's own scale defaults to
+    ``sqrt(d)``: typical states then lie around the equator of S^d.
+
+    Args:
+        observation_dim: d.
+
+    Keyword Args:
+        sphere_map: ``"stereographic"`` (the paper's, conformal; default) or ``"geodesic"`` (isometric along
+            geodesics through the pole, A.1.2).
+        sphere_scale: scale of the sphere map; defaults to ``sqrt(d)`` with a normalisation, 1 without.
+        normalization: one of :data:`NORMALIZATIONS` (default ``"running"``).
+        min_scale: lower bound of the standard deviation of each dimension. Defaults to 1e-4.
+        dtype: ``torch.float32`` (default) or ``torch.float64``; observations are converted to it.
+        device: device of the statistics.
+
+    Examples:
+        >>> import torch
+        >>> embedding = SphereEmbedding(3, normalization="fixed")
+        >>> embedding.fit(torch.randn(100, 3) * 5 + 2)
+        >>> x = torch.randn(4, 3)
+        >>> points = embedding.embed(x)
+        >>> points.shape, torch.allclose(points.norm(dim=-1), torch.ones(4))
+        (torch.Size([4, 4]), True)
+        >>> torch.allclose(embedding.unembed(points), x, atol=1e-4)
+        True
+    """
+
+    loc: torch.Tensor
+    scale: torch.Tensor
+
+    def __init__(
+        self,
+        observation_dim: int,
+        *,
+        sphere_map: str = "stereographic",
+        sphere_scale: float | None = None,
+        normalization: str = "running",
+        min_scale: float = 1e-4,
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        self.sphere_map_name = check_one_of("sphere_map", sphere_map, tuple(SPHERE_MAPS))
+        self.normalization = check_one_of("normalization", normalization, NORMALIZATIONS)
+        if sphere_scale is None:
+            sphere_scale = 1.0 if normalization == "none" else math.sqrt(observation_dim)
+        self.sphere_scale = check_real("sphere_scale", sphere_scale, minimum=0.0, open_minimum=True)
+        self.min_scale = check_real("min_scale", min_scale, minimum=0.0, open_minimum=True)
+        check_one_of("dtype", dtype, (torch.float32, torch.float64))
+        self.observation_dim = observation_dim
+        factory = {"dtype": dtype, "device": device}
+        self.register_buffer("loc", torch.zeros(observation_dim, **factory))
+        self.register_buffer("scale", torch.ones(observation_dim, **factory))
+        self.register_buffer("stat_count", torch.zeros((), **factory))
+        self.register_buffer("stat_mean", torch.zeros(observation_dim, **factory))
+        self.register_buffer("stat_m2", torch.zeros(observation_dim, **factory))
+
+    def extra_repr(self) -> str:
+        return (
+            f"observation_dim={self.observation_dim}, sphere_map={self.sphere_map_name!r}, "
+            f"normalization={self.normalization!r}, sphere_scale={self.sphere_scale:.3g}"
+        )
+
+    def embed(self, observation: torch.Tensor, *, sphere_map: str | None = None) -> torch.Tensor:
+        """Points ``p(x)`` of S^d, ``(..., d + 1)``, in the embedding's dtype; ``sphere_map`` overrides the map.
+
+        No input checks (a hot path): callers validate their inputs once.
+        """
+        z = (observation.to(self.loc.dtype) - self.loc) / self.scale
+        return SPHERE_MAPS[sphere_map or self.sphere_map_name].to_sphere(z, self.sphere_scale)
+
+    def unembed(self, points: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`embed`: points ``(..., d + 1)`` of S^d back to observations ``(..., d)``."""
+        z = SPHERE_MAPS[self.sphere_map_name].from_sphere(points, self.sphere_scale)
+        return z * self.scale + self.loc
+
+    # ------------------------------------------------------------------ statistics
+    def _rows(self, observations: torch.Tensor, name: str, minimum: int) -> torch.Tensor:
+        check_finite_tensor(name, observations)
+        if observations.ndim == 0 or observations.shape[-1] != self.observation_dim:
+            raise ValueError(
+                f"{name} must have shape (..., {self.observation_dim}), got {tuple(observations.shape)}."
+            )
+        x = observations.reshape(-1, self.observation_dim).to(self.loc)
+        if x.shape[0] < minimum:
+            raise ValueError(f"{name} must hold at least {minimum} observation(s), got {x.shape[0]}.")
+        return x
+
+    def _merge(self, x: torch.Tensor, count0, mean0, m2_0) -> tuple[torch.Tensor, ...]:
+        """Chan et al.'s parallel update of a count, mean and sum of squared deviations; raises on overflow."""
+        count = torch.as_tensor(float(x.shape[0]), dtype=x.dtype, device=x.device)
+        mean = x.mean(0)
+        m2 = ((x - mean) ** 2).sum(0)
+        total = count0 + count
+        delta = mean - mean0
+        mean = mean0 + delta * count / total
+        m2 = m2_0 + m2 + delta**2 * count0 * count / total
+        if not bool(torch.isfinite(m2).all() & torch.isfinite(mean).all()):
+            raise ValueError(
+                f"observations are too large for {self.loc.dtype}: their variance overflows; rescale them or use "
+                "dtype=torch.float64."
+            )
+        return total, mean, m2
+
+    def _commit(self, total: torch.Tensor, mean: torch.Tensor, m2: torch.Tensor) -> None:
+        self.stat_count.copy_(total)
+        self.stat_mean.copy_(mean)
+        self.stat_m2.copy_(m2)
+        variance = m2 / (total - 1).clamp_min(1.0)
+        self.loc.copy_(mean)
+        self.scale.copy_(torch.where(total > 1, variance.sqrt(), 1.0).clamp_min(self.min_scale))
+
+    def fit(self, observations: torch.Tensor) -> None:
+        """Set the standardisation to the mean and standard deviation of ``observations`` ``(..., d)``.
+
+        With ``normalization="running"`` the fitted values also seed the running statistics.
+
+        Raises:
+            ValueError: with ``normalization="none"``, fewer than 2 observations, non-finite values or values
+                whose variance overflows the dtype; nothing changes then.
+        """
+        if self.normalization == "none":
+            raise ValueError("fit needs normalization='running' or 'fixed', got 'none'.")
+        x = self._rows(observations, "observations", 2)
+        zero = torch.zeros_like(self.stat_mean)
+        self._commit(*self._merge(x, torch.zeros_like(self.stat_count), zero, zero))
+
+    def update(self, observations: torch.Tensor) -> None:
+        """Add ``observations`` to the running statistics (``normalization="running"`` only; otherwise a no-op)."""
+        if self.normalization != "running":
+            return
+        x = self._rows(observations, "observations", 1)
+        self._commit(*self._merge(x, self.stat_count, self.stat_mean, self.stat_m2))
+
+    def same_as(self, other: SphereEmbedding) -> bool:
+        """Whether ``other`` embeds every observation exactly as this one does."""
+        return (
+            self.sphere_map_name == other.sphere_map_name
+            and self.sphere_scale == other.sphere_scale
+            and self.normalization == other.normalization
+            and torch.equal(self.loc, other.loc.to(self.loc))
+            and torch.equal(self.scale, other.scale.to(self.scale))
+        )
