@@ -78,7 +78,7 @@ def _prune_once(seed: int, with_model: bool) -> dict:
     t = time.perf_counter()
     summary = prune_skills(lib, data, generator=torch.Generator().manual_seed(seed))
     if model is not None:
-        model.fit(summary.transitions, summary.primitives)
+        model.fit(summary.labelled(), summary.primitives)
     elapsed = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t = time.perf_counter()

@@ -396,7 +396,9 @@ def test_planner_drives_dmcontrol_walker_through_a_collector():
         [[0.0] * 6, [0.8, -0.8, 0.5, 0.8, -0.8, 0.5], [-0.8, 0.8, -0.5, -0.8, 0.8, -0.5], [0.5] * 6]
     )
     num_skills, horizon = len(table), 2
-    model = RotationWorldModel(24, max_skills=num_skills, normalization="running", allow_non_unique=True)
+    model = RotationWorldModel(
+        24, max_skills=num_skills, normalization="running", allow_non_unique=True, min_transitions=0
+    )
     # upright reward: predicted torso height (coordinate 14 of orientations(14), height(1), velocity(9))
     reward = TensorDictModule(
         lambda x: x[..., 14:15], in_keys=[("next", "observation")], out_keys=[("next", "reward")]

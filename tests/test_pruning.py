@@ -44,7 +44,7 @@ def _prune_and_fit(lib: SkillLibrary, data, model: RotationWorldModel, **kwargs)
     """One pruning, its new primitives fitted in ``model``; the library and the model must then agree."""
     summary = prune_skills(lib, data, **kwargs)
     if summary.primitives:
-        model.fit(summary.transitions, summary.primitives)
+        model.fit(summary.labelled(), summary.primitives)
     model.verify()
     return summary
 
@@ -197,6 +197,24 @@ def test_policy_actions_are_clustered():
     assert torch.cdist(CENTRES[[0, 4]], lib.primitive_action[summary.primitives]).min(1).values.max() < 1e-6
 
 
+def test_transitions_are_labelled_by_the_action_executed_not_the_policy_s():
+    # the policy (clustered) proposes centre 0 or 4 from the observation's sign; the actions executed were
+    # centres 0 and 4 the other way round: EXTRACT labels each transition with the executed action's primitive
+    tokens = torch.randint(2, (300,), generator=torch.Generator().manual_seed(8)) * 4
+    td = _buffer(tokens)
+    policy = TensorDictModule(
+        lambda o: CENTRES[(o[..., 0] > 0).long() * 4], in_keys=["observation"], out_keys=["action"]
+    )
+    lib = SkillLibrary(2, max_skills=16, max_length=4)
+    summary = prune_skills(lib, td, policy=policy, config=PruningConfig(num_primitives=2))
+    executed = lib.nearest_primitive(td["action"])
+    proposed = lib.nearest_primitive(policy(td.select("observation").clone())["action"])
+    assert torch.equal(summary.transitions["skill"], executed) and not torch.equal(executed, proposed)
+    torch.testing.assert_close(
+        summary.labelled([executed[0]])["observation"], td["observation"][executed == executed[0]]
+    )
+
+
 def test_few_transitions_leave_a_rotation_not_unique():
     tokens = torch.tensor([0] * 40 + [1] * 2)  # 2 transitions in S^3: B has rank 2 < n - 1 = 3
     lib = SkillLibrary(2, max_skills=16, max_length=4)
@@ -283,7 +301,7 @@ def test_trainer_hook_prunes_every_n_frames():
     pruner = SkillPruner(SkillLibrary(2, max_skills=64, max_length=4))
     hook = SkillPruningHook(pruner, every=1000, buffer_size=500)
     model = RotationWorldModel(OBS, library=pruner.library, normalization="none")
-    hook.listeners.append(lambda s: model.fit(s.transitions, s.primitives))
+    hook.listeners.append(lambda s: model.fit(s.labelled(), s.primitives))
     assert isinstance(hook, TrainerHookBase)
     trainer = _Trainer(rb)
     hook.register(trainer)
@@ -384,7 +402,9 @@ def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
     counts = torch.bincount(lib.nearest_primitive(rollout["action"].float()), minlength=64)[
         summary.primitives
     ]
-    assert bool((counts >= 25).all()) and bool(model.primitive_usable[prims].all())
+    assert bool((counts >= 25).all())
+    # usable exactly where the fit has at least 2 d = 48 transitions
+    assert torch.equal(model.primitive_usable[prims], counts >= 48) and bool((counts >= 48).any())
     assert float(lib.occurrence_entropy()) > 0.9 * torch.log(torch.tensor(float(lib.num_active)))
 
 
@@ -415,7 +435,7 @@ def test_world_model_learns_the_planted_rotations():
     tokens = _dominant_tokens(n_other=20)
     data, teacher = _rotation_world(tokens)
     lib = SkillLibrary(2, max_skills=64, max_length=4)
-    student = RotationWorldModel(3, library=lib, normalization="none")
+    student = RotationWorldModel(3, library=lib, normalization="none", identity_prior=0.0)
     summary = _prune_and_fit(lib, data, student, generator=torch.Generator().manual_seed(0))
     slots = _nearest_ids(lib, list(range(16)))
     for token, slot in enumerate(slots):
@@ -441,7 +461,7 @@ def test_reused_slot_starts_empty_in_the_world_model():
     tokens = torch.randint(4, (400,), generator=torch.Generator().manual_seed(3))
     data, teacher = _rotation_world(tokens)
     lib = SkillLibrary(2, max_skills=8, max_length=4)
-    student = RotationWorldModel(3, library=lib, normalization="none")
+    student = RotationWorldModel(3, library=lib, normalization="none", identity_prior=0.0)
     _prune_and_fit(lib, data, student, config=PruningConfig(num_primitives=4))
     (old,) = _nearest_ids(lib, [3])
     # Later experience no longer uses action 3 but a new action 6, whose skill takes the freed slot.
@@ -456,7 +476,7 @@ def test_reused_slot_starts_empty_in_the_world_model():
 def test_deprecated_world_model_argument_fits_the_new_primitives():
     data, teacher = _rotation_world(torch.randint(4, (400,), generator=torch.Generator().manual_seed(0)))
     lib = SkillLibrary(2, max_skills=8, max_length=4)
-    model = RotationWorldModel(3, library=lib, normalization="none")
+    model = RotationWorldModel(3, library=lib, normalization="none", identity_prior=0.0)
     with pytest.warns(DeprecationWarning, match="world_model.fit"):
         summary = prune_skills(lib, data, world_model=model, config=PruningConfig(num_primitives=4))
     slots = _nearest_ids(lib, [0, 1, 2, 3])

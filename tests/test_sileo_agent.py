@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -10,11 +11,13 @@ from tensordict import TensorDict
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
 from tests.test_train_recipe import _compose, _rows
+from torchrl_sileo import DiscreteMPPIPlanner
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillReward
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.config import DMC_TASKS
+from torchrl_sileo.geometry import random_rotation
 from torchrl_sileo.skills import PruningConfig, recent_transitions
 
 AGENTS = ["sileo", "sileo_boosted", "sileo_two_projections"]
@@ -29,19 +32,21 @@ def _tiny_agent(**kwargs) -> SileoAgent:
                       iterations=1, pruning=PruningConfig(num_primitives=2), **kwargs)  # fmt: skip
 
 
-def test_skill_reward_is_tdmpc2_reward_for_primitives_and_discounted_tail_for_composites():
+def test_skill_reward_scores_every_primitive_step_at_its_own_predicted_state():
     agent = _tiny_agent()
     lib = agent.library
     a = lib.add_primitive(torch.tensor([0.5, -0.5]), step=0)
     b = lib.add_primitive(torch.tensor([-1.0, 1.0]), step=0)
-    ab = lib.add_composite(a, lib.add_composite(b, b, step=0), step=0)  # a, b, b: 3 steps
+    abb = lib.add_composite(a, lib.add_composite(b, b, step=0), step=0)  # a, b, b: 3 steps
     wm, qs = agent.tdmpc2.loss.world_model, agent.tdmpc2.loss.q_ensemble
     torch.manual_seed(0)
     for p in wm.reward_head.parameters():  # TD-MPC2 zero-initialises the head: make it informative
         p.data.normal_()
     reward = SkillReward(wm, lib, qs, discount=0.9)
-    x, x_next = torch.randn(2, 5), torch.randn(2, 5)
-    td = TensorDict({"observation": x, "skill": torch.tensor([a, ab]), ("next", "observation"): x_next}, [2])
+    x, trajectory = torch.randn(2, 5), torch.randn(2, 3, 5)  # the observations after each primitive step
+    td = TensorDict(
+        {"observation": x, "skill": torch.tensor([a, abb]), ("next", "skill_trajectory"): trajectory}, [2]
+    )
     out = reward(td)["next", "reward"]
 
     def head(obs, action):
@@ -51,13 +56,40 @@ def test_skill_reward_is_tdmpc2_reward_for_primitives_and_discounted_tail_for_co
         ]
         return symlog_two_hot_decode(logits, qs.vmin, qs.vmax, qs.num_bins)
 
-    expected_primitive = head(x[:1], lib.primitive_action[[a]])
-    expected_composite = head(x[1:], lib.primitive_action[[a]]) + (0.9 + 0.81) * head(
-        x_next[1:], lib.primitive_action[[b]]
-    )
-    # float32 heads evaluated on batches of different sizes: agree to float32 round-off
+    act = lib.primitive_action
+    expected_primitive = head(x[:1], act[[a]])  # a primitive: TD-MPC2's R(enc(x), a)
+    expected_composite = (
+        head(x[1:], act[[a]])
+        + 0.9 * head(trajectory[1:, 0], act[[b]])
+        + 0.81 * head(trajectory[1:, 1], act[[b]])
+    )  # each step at its own state; the state after the last step is the value's
     torch.testing.assert_close(out[0], expected_primitive[0], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(out[1], expected_composite[0], rtol=1e-5, atol=1e-5)
+    # without a trajectory (primitives only), only the observation is encoded
+    alone = reward(TensorDict({"observation": x[:1], "skill": torch.tensor([a])}, [1]))["next", "reward"]
+    torch.testing.assert_close(alone[0], expected_primitive[0], rtol=1e-5, atol=1e-5)
+
+
+def test_planner_scores_composites_as_their_primitives_one_after_the_other():
+    # the planner through the agent's own modules: a composite a-then-b planned for one step scores what a, then
+    # b, planned for two steps score (same states, same rewards, same value at the end)
+    agent = _tiny_agent()
+    lib, dynamics = agent.library, agent.dynamics
+    a = lib.add_primitive(torch.tensor([0.5, -0.5]), step=0)
+    b = lib.add_primitive(torch.tensor([-1.0, 1.0]), step=0)
+    ab = lib.add_composite(a, b, step=0)
+    dynamics.fit_normalization(torch.randn(50, 5))
+    g = torch.Generator().manual_seed(3)
+    for k in (a, b):
+        dynamics.set_rotation(k, random_rotation(6, generator=g))
+    for p in agent.tdmpc2.loss.world_model.reward_head.parameters():
+        p.data.normal_(generator=g)
+    start = torch.randn(1, 5, generator=g)
+    planner = agent.skill_planner
+    one = planner._score(start, torch.tensor([[[ab]]]), None)
+    two = DiscreteMPPIPlanner(dynamics, agent.skill_reward, agent.skill_value, horizon=2,
+                              discount=planner.discount)._score(start, torch.tensor([[[a, b]]]), None)  # fmt: skip
+    torch.testing.assert_close(one, two, rtol=1e-5, atol=1e-5)
 
 
 def test_policy_executes_a_composite_primitive_by_primitive_then_replans():
@@ -165,3 +197,44 @@ def test_resume_through_a_pruning_continues(tmp_path):
         assert torch.equal(second.agent.library.state_dict()[key], value), key
     second.train()
     assert second.step == 48 and len(second.buffer) == second.capacity  # the first run's capacity is kept
+
+
+def test_held_out_episodes_are_never_observed_and_score_the_metrics():
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    agent = _tiny_agent()
+    lib, dynamics = agent.library, agent.dynamics
+    a = lib.add_primitive(torch.tensor([0.5, -0.5]), step=0)
+    dynamics.fit_normalization(torch.randn(50, 5))
+    truth = random_rotation(6, generator=torch.Generator().manual_seed(4))
+    dynamics.set_rotation(a, truth)
+    agent.policy.skills_enabled.fill_(True)
+
+    def episode(e: int, steps: int = 12) -> TensorDict:
+        obs = [torch.randn(5, generator=torch.Generator().manual_seed(e))]
+        for _ in range(steps):
+            obs.append(dynamics.predict(obs[-1][None], torch.tensor([a]))[0])
+        obs = torch.stack(obs)
+        done = torch.zeros(steps, 1, dtype=torch.bool)
+        done[-1] = True
+        return TensorDict({
+            "observation": obs[:-1], ("next", "observation"): obs[1:], ("next", "done"): done,
+            "primitive": torch.full((steps,), a), "skill": torch.full((steps,), a),
+            "skill_start": torch.ones(steps, dtype=torch.bool), "continuous": torch.zeros(steps, dtype=torch.bool),
+            "episode": torch.full((steps,), e)}, [steps])  # fmt: skip
+
+    before = int(dynamics.transitions[a])
+    agent.after_collect(episode(9)[:3], step=200, buffer=None)  # 9 % 10 == 9: held out
+    assert int(dynamics.transitions[a]) == before
+    agent.after_collect(episode(3)[:3], step=203, buffer=None)
+    assert int(dynamics.transitions[a]) == before + 3
+    buffer = ReplayBuffer(storage=LazyTensorStorage(100))
+    buffer.extend(torch.cat([episode(3), episode(9)]))
+    dynamics.set_rotation(a, truth)  # the planted truth (the 3 observed transitions moved nothing)
+    metrics = agent.metrics(buffer)
+    assert metrics["skills/model_error_1_step"] < 1e-4 and metrics["skills/model_error_5_step"] < 1e-4
+    assert metrics["skills/model_error_1_step_vs_no_change"] < 1e-3
+    # no held-out episode in the buffer: nothing to score honestly
+    buffer = ReplayBuffer(storage=LazyTensorStorage(100))
+    buffer.extend(episode(3))
+    assert math.isnan(agent.metrics(buffer)["skills/model_error_1_step"])

@@ -41,7 +41,9 @@ class _RotatedEmbedding(RotationWorldModel):
 
 def _skill_set(rotations, actions=None, model_cls=RotationWorldModel, *model_args) -> SkillSet:
     library = SkillLibrary(2, max_skills=8)
-    model = model_cls(*model_args, D, library=library, normalization="none", dtype=torch.float64)
+    model = model_cls(
+        *model_args, D, library=library, normalization="none", dtype=torch.float64, identity_prior=0.0
+    )
     for k, r in enumerate(rotations):
         action = torch.full((2,), float(k)) if actions is None else actions[k]
         model.set_rotation(library.add_primitive(action, step=0), r)
@@ -161,7 +163,9 @@ def test_substitution_moves_fitted_statistics_and_refreshes_composites(substitut
     # the reference learns its skills from transitions, in its own basis p_ref = Q p_cur
     reference_library = SkillLibrary(2, max_skills=8)
     reference = SkillSet(
-        _RotatedEmbedding(q, D, library=reference_library, normalization="none", dtype=torch.float64),
+        _RotatedEmbedding(
+            q, D, library=reference_library, normalization="none", dtype=torch.float64, identity_prior=0.0
+        ),
         reference_library,
     )
     for k in range(3):

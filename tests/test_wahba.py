@@ -241,7 +241,7 @@ try:
     raise AssertionError("check_rotation accepted a reflection")
 except ValueError as err:
     assert "reflection" in str(err)
-model = RotationWorldModel(n - 1, 4, normalization="none", dtype=torch.float64)
+model = RotationWorldModel(n - 1, 4, normalization="none", dtype=torch.float64, identity_prior=0.0)
 x = torch.randn(4 * 2 * n, n - 1, generator=g, dtype=torch.float64) / n**0.5
 skill = torch.arange(4).repeat_interleave(2 * n)
 y = model.embed(x)

@@ -34,6 +34,7 @@ def _planted(
     ``library``, those slots are the library's primitives (added here)."""
     if library is None:
         kwargs["max_skills"] = num_skills + 3
+    kwargs.setdefault("identity_prior", 0.0)  # planted rotations: tests of the exact solver
     model = RotationWorldModel(
         dim, library=library, normalization="fixed", dtype=dtype, device=device, **kwargs
     )
@@ -73,6 +74,7 @@ def test_recovers_planted_rotations(device, dtype, tol, sphere):
     truth = _planted(dim, num_skills, generator, dtype, device, sphere_map=sphere)
     learner = RotationWorldModel(
         dim,
+        identity_prior=0.0,
         max_skills=num_skills + 3,
         normalization="fixed",
         sphere_map=sphere,
@@ -97,7 +99,14 @@ def test_uniqueness_needs_enough_transitions_and_gates_usability():
     dim = 5
     truth = _planted(dim, 1, generator)
     for allow in (False, True):
-        model = RotationWorldModel(dim, max_skills=2, normalization="fixed", allow_non_unique=allow)
+        model = RotationWorldModel(
+            dim,
+            max_skills=2,
+            normalization="fixed",
+            allow_non_unique=allow,
+            identity_prior=0.0,
+            min_transitions=0,
+        )
         model.load_state_dict(
             {**model.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale}
         )
@@ -120,13 +129,13 @@ def test_uniqueness_needs_enough_transitions_and_gates_usability():
 def test_resolve_schedule_and_on_demand():
     generator = torch.Generator().manual_seed(2)
     truth = _planted(4, 2, generator)
-    model = RotationWorldModel(4, max_skills=2, normalization="fixed", resolve_every=10)
+    model = RotationWorldModel(4, max_skills=2, normalization="fixed", resolve_every=10, identity_prior=0.0)
     model.load_state_dict({**model.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale})
     model.observe(_transitions(truth, torch.tensor([0] * 9 + [1] * 3), generator))
     assert model.defined.tolist() == [False, False] and model.pending.tolist() == [9, 3]
     model.observe(_transitions(truth, torch.tensor([0]), generator))
     assert model.defined.tolist() == [True, False] and model.pending.tolist() == [0, 3]
-    on_demand = RotationWorldModel(4, max_skills=2, normalization="fixed")
+    on_demand = RotationWorldModel(4, max_skills=2, normalization="fixed", identity_prior=0.0)
     on_demand.load_state_dict(
         {**on_demand.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale}
     )
@@ -142,7 +151,9 @@ def test_forgetting_tracks_a_changed_skill():
     new.load_state_dict({**new.state_dict(), "embedding.loc": old.loc, "embedding.scale": old.scale})
     distances = {}
     for forgetting in (1.0, 0.9):
-        model = RotationWorldModel(4, max_skills=1, normalization="fixed", forgetting=forgetting)
+        model = RotationWorldModel(
+            4, max_skills=1, normalization="fixed", forgetting=forgetting, identity_prior=0.0
+        )
         model.load_state_dict({**model.state_dict(), "embedding.loc": old.loc, "embedding.scale": old.scale})
         model.observe(_transitions(old, torch.zeros(200, dtype=torch.long), generator))
         model.observe(_transitions(new, torch.zeros(200, dtype=torch.long), generator))
@@ -203,7 +214,7 @@ def test_composites_equal_chained_primitives_and_follow_them():
 def test_state_dict_round_trip():
     generator = torch.Generator().manual_seed(5)
     truth = _planted(5, 2, generator)
-    kwargs = {"normalization": "running", "forgetting": 0.99, "resolve_every": 16}
+    kwargs = {"normalization": "running", "forgetting": 0.99, "resolve_every": 16, "identity_prior": 1.5}
     library = SkillLibrary(1, max_skills=4)
     for _ in range(2):
         library.add_primitive(torch.zeros(1), step=0)
@@ -225,7 +236,7 @@ def test_state_dict_round_trip():
     )
     assert {
         "accumulator.B", "accumulator.count", "rotations", "fitted", "unique", "pending", "embedding.loc",
-        "embedding.scale", "embedding.stat_m2", "embedding.stat_mean", "embedding.stat_count",
+        "embedding.scale", "embedding.stat_m2", "embedding.stat_mean", "embedding.stat_count", "planted", "transitions",
     } == set(model.state_dict())  # fmt: skip
 
 
@@ -395,3 +406,77 @@ def test_unembed_inverts_embed_and_predict_goes_through_both(sphere):
     torch.testing.assert_close(
         model.predict(x, skill), model.unembed((model.rotations[skill] @ y[..., None])[..., 0])
     )
+
+
+def _small_rotation(n: int, angle: float, generator: torch.Generator) -> torch.Tensor:
+    a = torch.randn(n, n, generator=generator, dtype=torch.float64)
+    a = a - a.mT
+    return torch.linalg.matrix_exp(a * (angle / a.norm()))
+
+
+def test_identity_prior_is_pseudo_no_change_transitions_and_fades_with_data():
+    generator = torch.Generator().manual_seed(12)
+    dim, n = 6, 7
+    truth = RotationWorldModel(dim, max_skills=1, normalization="none", dtype=torch.float64)
+    truth.set_rotation(0, _small_rotation(n, 0.3, generator))
+
+    def fitted(count: int, prior: float, seed: int = 0, noise: float = 0.05) -> RotationWorldModel:
+        model = RotationWorldModel(
+            dim, max_skills=1, normalization="none", dtype=torch.float64, identity_prior=prior
+        )
+        g = torch.Generator().manual_seed(seed)
+        x = torch.randn(count, dim, generator=g, dtype=torch.float64)
+        noisy = noise * torch.randn(count, dim, generator=g, dtype=torch.float64)
+        y = truth.predict(x, torch.zeros(count, dtype=torch.long)) + noisy
+        model.observe(model.transitions_batch(x, torch.zeros(count, dtype=torch.long), y))
+        model.solve()
+        return model
+
+    # the prior is the Wahba solution with n pseudo-transitions e_i -> e_i of weight `prior` added to B
+    model = fitted(5, 2.0)
+    with_pseudo, unique = solve_wahba_reference(
+        model.accumulator.B[0] + 2.0 * torch.eye(n, dtype=torch.float64)
+    )
+    torch.testing.assert_close(model.rotations[0], with_pseudo)
+    # 5 transitions: no unique optimum without the prior, a unique one with it
+    assert not bool(fitted(5, 0.0).unique[0]) and bool(model.unique[0]) and bool(unique)
+    # few noisy transitions of a small rotation (0.3 rad): over 10 draws the prior halves the error; many: it fades
+    few = [
+        sum(
+            float(geodesic_distance(fitted(8, p, seed, 0.2).rotations[0], truth.rotations[0]))
+            for seed in range(10)
+        )
+        for p in (0.0, 2.0)
+    ]
+    assert few[1] < 0.7 * few[0]
+    many = [fitted(4000, p).rotations[0] for p in (0.0, 2.0)]
+    assert float(geodesic_distance(many[0], many[1])) < 0.01
+
+
+def solve_wahba_reference(b: torch.Tensor):
+    """Wahba's solution by scipy's orthogonal Procrustes (the maximiser of tr(R^T B)), sign-corrected to SO(n)."""
+    import numpy as np
+    from scipy.linalg import svd
+
+    u, _, vh = svd(b.numpy())
+    d = np.ones(b.shape[0])
+    d[-1] = np.sign(np.linalg.det(u @ vh))
+    return torch.from_numpy(u @ np.diag(d) @ vh), torch.tensor(True)
+
+
+def test_a_fitted_skill_is_usable_from_min_transitions_a_planted_one_at_once():
+    generator = torch.Generator().manual_seed(13)
+    truth = _planted(4, 1, generator)
+    model = RotationWorldModel(4, max_skills=2, normalization="fixed")
+    assert model.min_transitions == 8  # 2 d by default
+    model.load_state_dict({**model.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale})
+    model.observe(_transitions(truth, torch.zeros(7, dtype=torch.long), generator))
+    model.solve()
+    assert bool(model.unique[0]) and not bool(model.usable_mask[0])  # the prior makes it unique, not usable
+    model.observe(_transitions(truth, torch.zeros(1, dtype=torch.long), generator))
+    model.solve()
+    assert int(model.transitions[0]) == 8 and bool(model.usable_mask[0])
+    model.set_rotation(1, truth.rotations[0])
+    assert bool(model.usable_mask[1]) and int(model.transitions[1]) == 0
+    model.reset([0])
+    assert not bool(model.usable_mask[0]) and int(model.transitions[0]) == 0

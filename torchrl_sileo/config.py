@@ -77,6 +77,13 @@ class SkillsConfig(PruningConfig):
     prune_sphere_map: str | None = None  # walker "two projections" ablation: the pruning buffer's map
     resolve_every: int = 64  # re-solve a skill's rotation after this many new transitions
     forgetting: float = 1.0  # decay of the rotation accumulators per transition
+    identity_prior: float = 2.0  # B + prior * I: pseudo "no change" transitions per dimension (model quality)
+    min_transitions: int | None = None  # transitions a fitted skill needs to be usable (None: 2 d)
+    refit: bool = True  # refit the normalisation and every primitive's statistics at each pruning
+    fit_seed_phase: bool = False  # True: the first pruning also fits the seed phase's random transitions
+    holdout_every: int = (
+        10  # every this-many-th episode is held out of the rotations (honest metrics; 0: none)
+    )
     continuous_envs: int = 0  # boosted agent: envs that keep TD-MPC2's continuous planner (paper 4.2: 2 of 4)
 
     @property
@@ -202,8 +209,11 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
           f"<= agent.skills.max_skills ({sk.max_skills})")  # fmt: skip
     check("agent.skills.pretrain_steps", sk.pretrain_steps, sk.pretrain_steps < cfg.steps,
           f"< steps ({cfg.steps}), so that skills are used at all")  # fmt: skip
-    check("agent.skills.pretrain_steps", sk.pretrain_steps, sk.pretrain_steps >= seed_steps(cfg),
-          f">= the seed steps ({seed_steps(cfg)}), so that the policy has trained")  # fmt: skip
+    check("agent.skills.pretrain_steps", sk.pretrain_steps, sk.pretrain_steps > seed_steps(cfg),
+          f"> the seed steps ({seed_steps(cfg)}), so that the policy has trained and acted")  # fmt: skip
+    check("agent.skills.identity_prior", sk.identity_prior, sk.identity_prior >= 0, ">= 0")
+    check("agent.skills.holdout_every", sk.holdout_every, sk.holdout_every == 0 or sk.holdout_every >= 2,
+          "0 (no held-out episodes) or >= 2")  # fmt: skip
     check("agent.skills.prune_every", sk.prune_every, sk.prune_every >= 0, "non-negative")
     check("agent.skills.max_length", sk.max_length, sk.max_length >= 2, ">= 2")
     maps = ("stereographic", "geodesic")

@@ -180,14 +180,16 @@ def prediction_error(
     horizon: int = 1,
     *,
     baseline: bool = False,
+    valid: torch.Tensor | None = None,
     done_key: NestedKey = ("next", "done"),
 ) -> torch.Tensor:
     """Mean L2 error of ``horizon``-step open-loop predictions along ``trajectory`` (time last).
 
     Every window of ``horizon`` consecutive transitions that stays inside one episode (no ``done_key`` flag
-    before its last step) is predicted from its first observation with its skills, and compared with the
-    observation after its last step. With ``baseline=True`` the error of predicting no change is returned
-    instead, on the same windows.
+    before its last step) and whose every transition is ``valid`` (optional ``(..., T)`` bool) is predicted from
+    its first observation with its skills, and compared with the observation after its last step. With
+    ``baseline=True`` the error of predicting no change is returned instead, on the same windows. The skills of
+    invalid transitions are never predicted with, but must still be indices the dynamics accepts.
 
     Args:
         dynamics: the model (its keys name the observation, the skill and the next observation).
@@ -213,6 +215,10 @@ def prediction_error(
     broken = torch.zeros_like(done[..., :starts])
     for step in range(horizon - 1):
         broken = broken | done[..., step : step + starts]
+    if valid is not None:
+        valid = valid.reshape(done.shape).to(torch.bool)
+        for step in range(horizon):
+            broken = broken | ~valid[..., step : step + starts]
     start = observation[..., :starts, :]
     if baseline:
         end = start

@@ -20,7 +20,7 @@ from torchrl_sileo.imagination import SkillDynamics, SkillModule, imagine_step
 if TYPE_CHECKING:
     from torchrl.envs.transforms import TensorDictPrimer
 
-__all__ = ["DiscreteMPPIPlanner"]
+__all__ = ["DiscreteMPPIPlanner", "UniformSkillPlanner"]
 
 
 class _Inputs(NamedTuple):
@@ -125,7 +125,7 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
     def __init__(
         self,
         dynamics: SkillDynamics | TensorDictModuleBase,
-        reward_module: TensorDictModuleBase,
+        reward_module: TensorDictModuleBase | None,
         value_module: TensorDictModuleBase | None = None,
         *,
         num_skills: int | None = None,
@@ -138,6 +138,8 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         uniform_weight: float = 0.1,
     ) -> None:
         super().__init__()
+        if reward_module is None and type(self)._plan is DiscreteMPPIPlanner._plan:
+            raise ValueError("reward_module must be a TensorDict module writing the reward, got None.")
         self.dynamics = _as_dynamics(dynamics, num_skills)
         self.reward_module = reward_module
         self.value_module = value_module
@@ -376,3 +378,29 @@ def _read_inputs(planner: DiscreteMPPIPlanner, tensordict: TensorDictBase) -> _I
             f"[{int(prior.min())}, {int(prior.max())}]."
         )
     return _Inputs(observation, usable, prior, logits)
+
+
+class UniformSkillPlanner(DiscreteMPPIPlanner):
+    """Choose a skill uniformly at random among the usable (and unmasked) ones: the baseline a planner must beat.
+
+    Same keys and warm-start state as :class:`DiscreteMPPIPlanner` (the logits it writes are uniform), so it
+    replaces one wherever one is used; it imagines nothing.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sileo import RotationWorldModel
+        >>> model = RotationWorldModel(2, max_skills=3, normalization="none")
+        >>> model.set_rotation(1, torch.eye(3))
+        >>> UniformSkillPlanner(model)(TensorDict({"observation": torch.zeros(4, 2)}, [4]))["skill"]
+        tensor([1, 1, 1, 1])
+    """
+
+    def __init__(self, dynamics: SkillDynamics | TensorDictModuleBase, *, num_skills: int | None = None,
+                 horizon: int = 3) -> None:  # fmt: skip
+        super().__init__(dynamics, None, num_skills=num_skills, horizon=horizon, num_samples=1, num_elites=1)
+
+    def _plan(self, inputs: _Inputs, explore: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.multinomial(inputs.usable.to(inputs.observation.dtype), 1).squeeze(1), torch.zeros_like(
+            inputs.logits
+        )

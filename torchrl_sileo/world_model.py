@@ -42,8 +42,16 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
     observation) triples into per-skill Wahba accumulators (A.3), ``B_k = sum w p(x') p(x)^T``, decayed by
     ``forgetting``; a skill is re-solved (one batched SVD) once it has ``resolve_every`` new transitions, or on
     :meth:`solve`. :meth:`fit` restarts skills from a labelled batch of transitions (a pruning's new
-    primitives); :meth:`set_rotation` plants a known rotation. A skill whose optimal rotation is not unique
-    (rank of ``B_k`` below d: too few transitions) is not usable unless ``allow_non_unique=True``.
+    primitives); :meth:`set_rotation` plants a known rotation.
+
+    **A statistically sound fit.** "No change" is the right prior for a short step, so a rotation is solved from
+    ``B_k + identity_prior * I``: as if ``identity_prior * (d + 1)`` transitions of isotropically spread points
+    had left them unchanged (``E[y y^T] = I / (d + 1)`` on S^d). The prior fades as data accumulates and makes
+    every fit unique; without it (``identity_prior=0``) a fit from fewer than d transitions is not unique (rank of
+    ``B_k`` below d) and a fit from a few more lies far from the identity. A fitted skill is *usable* once its
+    optimum is unique (unless ``allow_non_unique``) and it has at least ``min_transitions`` transitions (counted
+    without forgetting); a planted rotation is usable at once. The defaults (prior 2, 2d transitions) are chosen
+    on held-out DMControl transitions, ``benchmarks/bench_model_quality.py``.
 
     **Composite skills** come from ``library``: slot ``k`` here is skill ``k`` there, and a composite's rotation is
     the product of its primitives' rotations (``skill_rotations``), its duration the library's length. Without a
@@ -66,6 +74,9 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         resolve_every: re-solve a skill after this many new transitions; ``None`` (default) to solve only on
             demand with :meth:`solve`.
         forgetting: decay factor of the accumulators per transition of a skill, in ``(0, 1]``. Defaults to 1.
+        identity_prior: strength of the identity prior, in pseudo "no change" transitions per dimension of the
+            sphere (``B + identity_prior * I``). Defaults to 2.
+        min_transitions: transitions a fitted skill needs to be usable; ``None`` (default): ``2 d``.
         allow_non_unique: whether skills with a non-unique rotation are usable. Defaults to ``False``.
         validate_inputs: whether :meth:`forward` checks its inputs (one host synchronisation per call). The
             planner validates once per plan and turns it off inside its search. Defaults to ``True``.
@@ -92,8 +103,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         ...                      torch.full((5,), b))
         >>> torch.allclose(td["next", "observation"], then, atol=1e-4)
         True
-        >>> # learn a skill from transitions
-        >>> learner = RotationWorldModel(3, max_skills=4, normalization="none")
+        >>> # learn a skill from transitions (noiseless: no identity prior needed)
+        >>> learner = RotationWorldModel(3, max_skills=4, normalization="none", identity_prior=0.0)
         >>> learner.observe(TensorDict({"observation": x.repeat(8, 1), "skill": torch.zeros(40, dtype=torch.long),
         ...     ("next", "observation"): model.predict(x.repeat(8, 1), torch.zeros(40, dtype=torch.long))}, [40]))
         >>> learner.solve()
@@ -119,7 +130,9 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
 
     rotations: torch.Tensor
     fitted: torch.Tensor
+    planted: torch.Tensor
     unique: torch.Tensor
+    transitions: torch.Tensor
     pending: torch.Tensor
 
     def __init__(
@@ -134,6 +147,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         min_scale: float = 1e-4,
         resolve_every: int | None = None,
         forgetting: float = 1.0,
+        identity_prior: float = 2.0,
+        min_transitions: int | None = None,
         allow_non_unique: bool = False,
         validate_inputs: bool = True,
         dtype: torch.dtype = torch.float32,
@@ -159,6 +174,9 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
             check_integer("resolve_every", resolve_every)
         self.resolve_every = resolve_every
         self.forgetting = check_real("forgetting", forgetting, minimum=0.0, maximum=1.0, open_minimum=True)
+        self.identity_prior = check_real("identity_prior", identity_prior, minimum=0.0)
+        min_transitions = 2 * self.observation_dim if min_transitions is None else min_transitions
+        self.min_transitions = check_integer("min_transitions", min_transitions, minimum=0)
         self.allow_non_unique = bool(allow_non_unique)
         self.validate_inputs = validate_inputs
         check_one_of("dtype", dtype, (torch.float32, torch.float64))
@@ -172,8 +190,11 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
             k, n, forgetting=self.forgetting, dtype=dtype, device=device
         )
         self.register_buffer("rotations", torch.eye(n, dtype=dtype, device=device).expand(k, n, n).clone())
-        # fitted: a rotation was solved from transitions or planted; unique: that optimum is unique (A.3)
+        # fitted: a rotation was solved from transitions or planted; unique: that optimum is unique (A.3);
+        # transitions: observed per slot since its last reset, without forgetting
         self.register_buffer("fitted", torch.zeros(k, dtype=torch.bool, device=device))
+        self.register_buffer("planted", torch.zeros(k, dtype=torch.bool, device=device))
+        self.register_buffer("transitions", torch.zeros(k, dtype=torch.long, device=device))
         self.register_buffer("unique", torch.zeros(k, dtype=torch.bool, device=device))
         self.register_buffer("pending", torch.zeros(k, dtype=torch.long, device=device))
         self._cache: dict[str, object] = {}
@@ -202,7 +223,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
     @property
     def primitive_usable(self) -> torch.Tensor:
         """``(max_skills,)`` bool: primitive slots whose rotation may be predicted with."""
-        return self.fitted & (self.unique | self.allow_non_unique)
+        enough = self.planted | (self.transitions >= self.min_transitions)
+        return self.fitted & enough & (self.unique | self.allow_non_unique)
 
     def _sequences(self) -> torch.Tensor:
         """``(max_skills, L)`` primitive slots each skill executes (``-1`` padded), ``L`` the longest duration."""
@@ -467,7 +489,9 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
             return
         self.embedding.update(torch.cat([x, x_next]))
         self.accumulator.add(skill, self.embed(x), self.embed(x_next), weights)
-        self.pending.add_(torch.bincount(skill, minlength=self.max_skills))
+        counts = torch.bincount(skill, minlength=self.max_skills)
+        self.pending.add_(counts)
+        self.transitions.add_(counts)
         if self.resolve_every is not None:
             due = self.pending >= self.resolve_every
             if bool(due.any()):
@@ -479,15 +503,16 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         skills: torch.Tensor | Sequence[int] | None = None,
         *,
         sphere_map: str | None = None,
+        weights: torch.Tensor | None = None,
     ) -> None:
         """Restart the rotations of ``skills`` from the labelled transitions of ``tensordict`` and solve them.
 
         ``skills`` (default: those the transitions are labelled with) forget their statistics first. With
         ``sphere_map`` the transitions are embedded with that map instead of the model's (the walker "two
         projections" ablation: rotations built under one map, updated online under the other). The running
-        normalisation is not updated.
+        normalisation is not updated. ``weights`` are optional non-negative weights of the transitions.
         """
-        skill, x, x_next, _ = self._transitions(tensordict, None)
+        skill, x, x_next, weights = self._transitions(tensordict, weights)
         if sphere_map is not None:
             check_one_of("sphere_map", sphere_map, ("stereographic", "geodesic"))
         skills = skill.unique() if skills is None else self._indices(skills, "skills")
@@ -496,7 +521,10 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
             raise ValueError(f"the transitions' skills must be among skills {skills.tolist()}.")
         self.reset(skills)
         embed = self.embedding.embed
-        self.accumulator.add(skill, embed(x, sphere_map=sphere_map), embed(x_next, sphere_map=sphere_map))
+        self.accumulator.add(
+            skill, embed(x, sphere_map=sphere_map), embed(x_next, sphere_map=sphere_map), weights
+        )
+        self.transitions.add_(torch.bincount(skill, minlength=self.max_skills))
         self.solve(skills)
 
     def solve(self, skills: torch.Tensor | Sequence[int] | None = None) -> None:
@@ -508,11 +536,13 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
             self._check_primitives(skills, "skills")
         if skills.numel() == 0:
             return
-        rotation, unique = self.accumulator.solve(skills)
+        eye = torch.eye(self.sphere_dim, dtype=self.rotations.dtype, device=self.rotations.device)
+        rotation, unique = geometry.solve_wahba(self.accumulator.B[skills] + self.identity_prior * eye)
         has_data = self.accumulator.count[skills] > 0
         self.rotations[skills] = torch.where(has_data[:, None, None], rotation, self.rotations[skills])
         self.unique[skills] = torch.where(has_data, unique, self.unique[skills])
         self.fitted[skills] |= has_data
+        self.planted[skills] &= ~has_data
         self.pending[skills] = 0
         logger.debug("re-solved %d skill rotations", skills.numel())
 
@@ -528,6 +558,7 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         self.reset(index)
         self.rotations[index] = rotation.to(self.rotations)
         self.fitted[index] = True
+        self.planted[index] = True
         self.unique[index] = True
 
     def reset(self, skills: torch.Tensor | Sequence[int]) -> None:
@@ -537,8 +568,10 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         n = self.sphere_dim
         self.rotations[skills] = torch.eye(n, dtype=self.rotations.dtype, device=self.rotations.device)
         self.fitted[skills] = False
+        self.planted[skills] = False
         self.unique[skills] = False
         self.pending[skills] = 0
+        self.transitions[skills] = 0
 
     def _indices(self, indices: torch.Tensor | Sequence[int] | int, name: str) -> torch.Tensor:
         index = torch.as_tensor(indices, device=self.rotations.device)

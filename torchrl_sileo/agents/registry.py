@@ -14,7 +14,7 @@ import torch
 
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
-from torchrl_sileo.config import TrainConfig
+from torchrl_sileo.config import TrainConfig, seed_steps
 
 AGENTS: dict[str, Callable[..., Any]] = {}
 
@@ -71,6 +71,8 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         pretrain_steps=sk.pretrain_steps, prune_every=sk.prune_every, prune_buffer_size=sk.prune_buffer_size,
         pruning=pruning, max_skills=sk.max_skills, max_length=sk.max_length, sphere_map=sk.sphere_map,
         prune_sphere_map=sk.prune_sphere_map, resolve_every=sk.resolve_every, forgetting=sk.forgetting,
+        identity_prior=sk.identity_prior, min_transitions=sk.min_transitions, refit=sk.refit,
+        seed_steps=seed_steps(cfg), fit_seed_phase=sk.fit_seed_phase, holdout_every=sk.holdout_every,
         continuous_envs=continuous, horizon=a.horizon, num_samples=a.num_samples, num_elites=a.num_elites,
         iterations=a.iterations, temperature=a.temperature, discount=discount, seed=cfg.seed,
     )  # fmt: skip

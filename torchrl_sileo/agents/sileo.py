@@ -8,13 +8,19 @@ pruning -> skill library -> rotation dynamics -> skill planner -> environment.
 2. **Skills.** At the end of pre-training :func:`~torchrl_sileo.skills.prune_skills` clusters the policy's
    actions on the replay buffer into primitive skills in the :class:`~torchrl_sileo.skills.SkillLibrary`; the
    agent fits their rotations in the :class:`~torchrl_sileo.RotationWorldModel` (``dynamics``: observation space,
-   normalised with the buffer's statistics) from the transitions the pruning labelled to them.
+   normalised with the buffer's statistics) from the transitions labelled to them by the action executed
+   (Algorithm 1's EXTRACT); the seed phase's uniformly random transitions are left out (``fit_seed_phase``).
 3. **Downstream.** The agent acts through ``policy`` (:class:`~torchrl_sileo.agents.SkillPolicy`), which asks the
    :class:`~torchrl_sileo.DiscreteMPPIPlanner` (``skill_planner``) for skills, with the rotations as dynamics and
    TD-MPC2's reward head and Q ensemble on the encoded predicted observations as reward and terminal value
    (:mod:`~torchrl_sileo.agents.skill_heads`). TD-MPC2 keeps training on the real primitive transitions; the
    rotations are updated online from the executed transitions; pruning repeats every ``prune_every`` steps on the
-   last ``prune_buffer_size`` transitions, up to the library's ``max_skills``.
+   last ``prune_buffer_size`` transitions, up to the library's ``max_skills``. At each pruning the normalisation
+   follows the data (``refit=True``): it is refitted to the pruning buffer and every primitive's statistics are
+   rebuilt from the buffer's labelled transitions, so that ``B`` and the embedding agree.
+4. **Honest metrics.** Every ``holdout_every``-th episode is never observed by the rotations; :meth:`metrics`
+   reports their 1- and 5-step prediction error against "no change", with freshly solved rotations, on the
+   skill-phase steps of the skill planner (not those of the boosted agent's continuous envs).
 
 Variants: ``continuous_envs`` (the paper's boosted agent plans some envs with TD-MPC2's continuous planner, their
 actions recast to the nearest skill for the rotation updates); ``composites=False`` (in ``pruning``: no composite
@@ -36,7 +42,8 @@ from torchrl_sileo._validation import check_integer
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent
-from torchrl_sileo.planners import DiscreteMPPIPlanner
+from torchrl_sileo.imagination import prediction_error
+from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
 from torchrl_sileo.skills.data import recent_transitions
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, prune_skills
@@ -71,6 +78,11 @@ class SileoAgent:
             rotations are fitted under (the same by default).
         resolve_every: re-solve a skill's rotation after this many new transitions.
         forgetting: decay of the rotation accumulators per transition.
+        identity_prior, min_transitions: the rotations' prior and usability rule (:class:`RotationWorldModel`).
+        refit: refit the normalisation and every primitive's statistics at each pruning (see above).
+        seed_steps: agent steps of the seed phase; ``fit_seed_phase=False`` (default) leaves them out of the
+            first pruning.
+        holdout_every: every this-many-th episode is held out of the rotations' updates (0: none).
         continuous_envs: boolean mask of the envs that keep TD-MPC2's continuous planner (boosted agent).
         horizon, num_samples, num_elites, iterations, temperature, discount: the skill planner's settings.
         seed: seed of the clustering.
@@ -103,6 +115,12 @@ class SileoAgent:
         prune_sphere_map: str | None = None,
         resolve_every: int | None = 64,
         forgetting: float = 1.0,
+        identity_prior: float = 2.0,
+        min_transitions: int | None = None,
+        refit: bool = True,
+        seed_steps: int = 0,
+        fit_seed_phase: bool = False,
+        holdout_every: int = 10,
         continuous_envs: torch.Tensor | None = None,
         horizon: int = 3,
         num_samples: int = 512,
@@ -125,6 +143,10 @@ class SileoAgent:
         )
         self.tdmpc2 = tdmpc2
         self.seed = seed
+        self.refit = bool(refit)
+        self.seed_steps = check_integer("seed_steps", seed_steps, minimum=0)
+        self.fit_seed_phase = bool(fit_seed_phase)
+        self.holdout_every = check_integer("holdout_every", holdout_every, minimum=0)
         self.prune_sphere_map = prune_sphere_map if prune_sphere_map != sphere_map else None
         latent_model, prior, q_ensemble = (
             tdmpc2.loss.world_model,
@@ -134,8 +156,11 @@ class SileoAgent:
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
         self.dynamics = RotationWorldModel(
             observation_dim, library=self.library, sphere_map=sphere_map, normalization="fixed",
-            resolve_every=resolve_every, forgetting=forgetting,
+            resolve_every=resolve_every, forgetting=forgetting, identity_prior=identity_prior,
+            min_transitions=min_transitions,
         )  # fmt: skip
+        # composites are scored step by step: the dynamics writes the observation after each primitive step
+        self.dynamics.set_keys(trajectory=("next", "skill_trajectory"))
         self.skill_reward = SkillReward(latent_model, self.library, q_ensemble, discount=discount)
         self.skill_value = SkillValue(latent_model, prior, q_ensemble)
         self.skill_planner = DiscreteMPPIPlanner(
@@ -169,11 +194,19 @@ class SileoAgent:
         """One TD-MPC2 update on real primitive transitions."""
         return self.tdmpc2.update(batch)
 
-    def after_collect(self, data: TensorDictBase, step: int, buffer) -> dict | None:
-        """Called by the trainer after each collected batch: online rotation updates and pruning.
+    def held_out(self, data: TensorDictBase) -> torch.Tensor:
+        """Which transitions of ``data`` the rotations never observe: those of every ``holdout_every``-th episode,
+        by the ``"episode"`` id the trainer stores (or the collector's ``("collector", "traj_ids")``)."""
+        episode = data.get("episode", None)
+        episode = data.get(("collector", "traj_ids")) if episode is None else episode
+        episode = episode.reshape(data.shape)
+        if not self.holdout_every:
+            return torch.zeros_like(episode, dtype=torch.bool)
+        return episode % self.holdout_every == self.holdout_every - 1
 
-        Returns the pruning's scalars when a pruning ran, else ``None``.
-        """
+    def after_collect(self, data: TensorDictBase, step: int, buffer) -> dict | None:
+        """Called by the trainer after each collected batch (as stored, with its ``"episode"`` ids): online
+        rotation updates and pruning. Returns the pruning's scalars when a pruning ran, else ``None``."""
         if not bool(self.policy.skills_enabled):
             if step < self.pretrain_steps:
                 return None
@@ -181,14 +214,15 @@ class SileoAgent:
         flat = data.reshape(-1)
         primitive = flat.get("primitive")
         executed = primitive >= 0
-        if bool(executed.any()):
-            sel = flat[executed]
+        observe = executed & ~self.held_out(flat)
+        if bool(observe.any()):
+            sel = flat[observe]
             self.dynamics.observe(
                 self.dynamics.transitions_batch(
                     sel.get("observation"), sel.get("primitive"), sel.get(("next", "observation"))
                 )
             )
-            self.library.record(flat.get("skill")[flat.get("skill_start") & executed])
+        self.library.record(flat.get("skill")[flat.get("skill_start") & executed])
         if self.prune_every and step - self.last_prune >= self.prune_every:
             protected = flat.get("skill")[flat.get("skill") >= 0]
             return self.prune(buffer, step, protected=protected)
@@ -205,34 +239,58 @@ class SileoAgent:
         return td.set("action", action)
 
     def prune(self, buffer, step: int, *, first: bool = False, protected=None) -> dict:
-        """Run Algorithm 1 on the last ``prune_buffer_size`` transitions of ``buffer`` and fit its new primitives.
+        """Run Algorithm 1 on the last ``prune_buffer_size`` transitions of ``buffer`` and fit its decision.
 
         Returns the pruning's scalars for a logger (``pruning/...``).
         """
-        data = recent_transitions(buffer, self.prune_buffer_size)
-        if first:
-            self.dynamics.fit_normalization(
-                data.get("observation").reshape(-1, self.dynamics.observation_dim)
+        data = recent_transitions(buffer, self.prune_buffer_size)  # (T,) or (envs, T): time last
+        if first and not self.fit_seed_phase:
+            # leave out the seed phase's uniformly random actions: a column of data holds one agent step per env
+            envs = data.batch_size[:-1].numel()
+            seed_columns = max(0, (self.seed_steps - (step - data.shape[-1] * envs)) // envs)
+            data = data[..., seed_columns:]
+        observations = data.get("observation").reshape(-1, self.dynamics.observation_dim)
+        shift = float("nan")
+        if not first and self.refit:
+            # how far the data has moved from the normalisation it replaces: median |z| / sqrt(d)
+            old = self.dynamics.embedding
+            shift = (
+                float(((observations - old.loc) / old.scale).norm(dim=-1).median())
+                / observations.shape[-1] ** 0.5
             )
+        if first or self.refit:
+            self.dynamics.fit_normalization(observations)
         generator = torch.Generator().manual_seed(self.seed + step)
         with torch.no_grad():
             summary = prune_skills(
                 self.library, data, policy=self._policy_actions if first else None, value=self.skill_value,
                 config=self.pruning, step=step, protected=protected, generator=generator,
             )  # fmt: skip
-            if summary.primitives:
-                self.dynamics.fit(summary.transitions, summary.primitives, sphere_map=self.prune_sphere_map)
+            # the held-out episodes are never fitted; with refit, every live primitive with transitions in the
+            # buffer is refitted under the new normalisation, else only the new primitives are
+            transitions = summary.transitions[~self.held_out(data.reshape(-1))]
+            labelled = transitions.get("skill").unique()
+            new = torch.tensor(summary.primitives, dtype=torch.long)
+            skills = labelled[torch.isin(labelled, self.library.live_primitives() if self.refit else new)]
+            if skills.numel():
+                self.dynamics.fit(_labelled(transitions, skills), skills, sphere_map=self.prune_sphere_map)
+            unbacked = new[~torch.isin(new, labelled)]
+            if (
+                unbacked.numel()
+            ):  # a medoid that no executed action is nearest to has nothing to be fitted from
+                executing = self.library.active & torch.isin(self.library.sequence, unbacked).any(-1)
+                self.library.retire(executing.nonzero().flatten())
         self.policy.skills_enabled.fill_(True)
         self.last_prune = step
         self.last_summary = summary
-        not_usable = [k for k in summary.primitives if not bool(self.dynamics.primitive_usable[k])]
+        not_usable = [
+            k for k in summary.primitives if self.library.active[k] and not self.dynamics.primitive_usable[k]
+        ]
         if not_usable:
-            counts = torch.bincount(summary.transitions.get("skill"), minlength=self.library.max_skills)[
-                not_usable
-            ]
+            counts = self.dynamics.transitions[not_usable]
             warnings.warn(
-                f"skills {not_usable} ({counts.tolist()} transitions) have too few or too degenerate transitions for "
-                "a unique rotation: they are not usable until they have more.",
+                f"skills {not_usable} ({counts.tolist()} transitions) have too few transitions for a usable "
+                f"rotation ({self.dynamics.min_transitions} needed): they are not usable until they have more.",
                 stacklevel=2,
             )
         log.info(
@@ -240,14 +298,27 @@ class SileoAgent:
             step, len(summary.primitives), len(summary.composites), len(summary.retired), summary.num_active,
             summary.occurrence_entropy,
         )  # fmt: skip
-        return {**summary.as_dict(), "pruning/not_unique": float(len(not_usable))}
+        return {**summary.as_dict(), "pruning/not_usable": float(len(not_usable)),
+                "pruning/normalization_shift": shift}  # fmt: skip
+
+    def uniform_skill_policy(self) -> SkillPolicy:
+        """The same agent choosing uniformly among its usable skills instead of planning: the baseline its
+        skill planner must beat (shares the library, the dynamics and TD-MPC2's continuous planner)."""
+        policy = SkillPolicy(
+            self.tdmpc2.planner, UniformSkillPlanner(self.dynamics, horizon=self.skill_planner.horizon),
+            self.library, continuous_envs=self.policy.continuous_envs,
+        )  # fmt: skip
+        policy.load_own_state_dict(self.policy.own_state_dict())
+        return policy
 
     # ---------------------------------------------------------------------------------------- reporting
     def metrics(self, buffer=None) -> dict[str, float]:
-        """Skills, composites, occurrence entropy, seconds per skill plan and the one-step model error.
+        """Skills, composites, occurrence entropy, seconds per skill plan and the rotations' held-out error.
 
-        The model error is the mean squared error of the rotations' one-step predictions on the buffer's last
-        2048 executed primitive steps (nan before skills exist), also as a ratio to predicting no change.
+        ``skills/model_error_{1,5}_step`` is the mean L2 error (observation units) of open-loop predictions on the
+        held-out episodes' skill-phase steps among the buffer's last 20 000 transitions (windows that stay in one
+        episode and in the skill planner's steps, with usable skills), with freshly solved rotations;
+        ``..._vs_no_change`` divides it by predicting no change on the same windows. nan when no window fits.
         """
         lib, policy = self.library, self.policy
         out = {
@@ -256,17 +327,27 @@ class SileoAgent:
             "skills/occurrence_entropy": float(lib.occurrence_entropy()),
             "skills/planner_time_s": float(policy.planning_time) / max(int(policy.plans), 1),
         }
-        out["skills/model_error"] = out["skills/model_error_vs_no_change"] = float("nan")
-        if buffer is not None and bool(policy.skills_enabled):
-            data = recent_transitions(buffer, 2048).reshape(-1)
-            data = data[data.get("primitive") >= 0]
-            data = data[self.dynamics.usable_mask[data.get("primitive")]]
-            if data.numel():
-                pred = self.dynamics.predict(data.get("observation"), data.get("primitive"))
-                err = (pred - data.get(("next", "observation"))).pow(2).mean()
-                base = (data.get("observation") - data.get(("next", "observation"))).pow(2).mean()
-                out["skills/model_error"] = float(err)
-                out["skills/model_error_vs_no_change"] = float(err / base.clamp_min(1e-12))
+        for k in (1, 5):
+            out[f"skills/model_error_{k}_step"] = out[f"skills/model_error_{k}_step_vs_no_change"] = float(
+                "nan"
+            )
+        if buffer is None or not bool(policy.skills_enabled) or not self.holdout_every:
+            return out
+        self.dynamics.solve()
+        data = recent_transitions(buffer, 20_000)
+        primitive, usable = data.get("primitive"), self.dynamics.usable_mask
+        valid = (primitive >= 0) & ~data.get("continuous") & self.held_out(data)
+        valid &= usable[primitive.clamp_min(0)]
+        if not bool(valid.any()):
+            return out
+        spare = usable.nonzero()[0, 0]  # a usable index for the steps no window predicts with
+        trajectory = data.select("observation", ("next", "observation"), ("next", "done"))
+        trajectory.set("skill", torch.where(valid, primitive, spare))
+        for k in (1, 5):
+            error = float(prediction_error(self.dynamics, trajectory, k, valid=valid))
+            base = float(prediction_error(self.dynamics, trajectory, k, valid=valid, baseline=True))
+            out[f"skills/model_error_{k}_step"] = error
+            out[f"skills/model_error_{k}_step_vs_no_change"] = error / base if base > 0 else float("nan")
         return out
 
     # ------------------------------------------------------------------------------------- checkpoints
@@ -287,3 +368,7 @@ class SileoAgent:
         self.dynamics.load_state_dict(state["dynamics"])
         self.policy.load_own_state_dict(state["policy"])
         self.last_prune = state["last_prune"]
+
+
+def _labelled(transitions: TensorDictBase, skills: torch.Tensor) -> TensorDictBase:
+    return transitions[torch.isin(transitions.get("skill"), skills)]

@@ -1,6 +1,6 @@
 """TD-MPC2's reward head and Q ensemble as the reward and terminal value of skills (SILEO, section 4).
 
-The :class:`~torchrl_sileo.DiscreteMPPIPlanner` imagines skills with the rotation world model in observation
+The :class:`~torchrl_sileo.DiscreteMPPIPlanner` imagines skills with the rotation dynamics in observation
 space; these modules encode the imagined observations with TD-MPC2's encoder and score them with its heads.
 """
 
@@ -29,13 +29,15 @@ def _encode(world_model: TensorDictModuleBase, observation: torch.Tensor) -> tor
 
 
 class SkillReward(AcceptsKeys, TensorDictModuleBase):
-    """Reward of a skill from TD-MPC2's reward head on encoded observations.
+    """Reward of a skill from TD-MPC2's reward head, scored at every primitive step (SILEO, section 3.2).
 
-    For a skill ``k`` of duration ``L`` taken at observation ``x`` and ending (as the world model predicts) at
-    ``x'``: ``r = R(z, a_1) + sum_{j=1}^{L-1} gamma^j R(z', a_L)`` with ``z = enc(x)``, ``z' = enc(x')``, ``a_1``
-    and ``a_L`` the skill's first and last primitive actions. A primitive (``L = 1``) gets exactly TD-MPC2's
-    ``R(z, a)``; the steps inside a composite, whose intermediate observations the rotation model skips, are
-    scored at its end point.
+    For a skill of duration ``L`` executing primitives ``a_1 .. a_L`` from observation ``x_0``:
+    ``r = sum_{j<L} gamma^j R(enc(x_j), a_{j+1})``, where ``x_1 .. x_{L-1}`` are the observations the dynamics
+    predicts after each primitive step (its ``trajectory``: the rotations make each of them one mat-vec away,
+    ``R_a1 x_0``, ``R_a2 R_a1 x_0``, ...). A primitive gets exactly TD-MPC2's ``R(enc(x), a)``, and a composite
+    the discounted sum of its own steps, so that skills of different lengths are scored consistently (the paper's
+    "consistent reward estimation across different depths of prediction"). Without a trajectory in the input
+    (a primitive-only library) only ``x_0`` is encoded.
 
     Args:
         world_model: TD-MPC2's world model (``encoder`` and ``reward_head``).
@@ -45,14 +47,15 @@ class SkillReward(AcceptsKeys, TensorDictModuleBase):
     Keyword Args:
         discount: the per-primitive-step discount.
 
-    Keys (``set_keys``): ``observation``, ``skill``, ``next_observation`` (read) and ``reward`` (written).
+    Keys (``set_keys``): ``observation``, ``skill``, ``trajectory`` (read; the dynamics' trajectory key, default
+    ``("next", "skill_trajectory")``) and ``reward`` (written).
     """
 
     @dataclasses.dataclass
     class _AcceptedKeys:
         observation: NestedKey = "observation"
         skill: NestedKey = "skill"
-        next_observation: NestedKey = ("next", "observation")
+        trajectory: NestedKey = ("next", "skill_trajectory")
         reward: NestedKey = ("next", "reward")
 
     def __init__(
@@ -72,7 +75,7 @@ class SkillReward(AcceptsKeys, TensorDictModuleBase):
 
     def _keys_changed(self) -> None:
         keys = self.tensor_keys
-        self.in_keys = [keys.observation, keys.skill, keys.next_observation]
+        self.in_keys = [keys.observation, keys.skill, keys.trajectory]
         self.out_keys = [keys.reward]
 
     def _reward(self, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -83,19 +86,19 @@ class SkillReward(AcceptsKeys, TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
         skill = tensordict.get(keys.skill).long()
-        lib = self.library
-        sequence = lib.sequence[skill]
-        length = lib.length[skill].clamp_min(1)
-        first = lib.primitive_action[sequence[..., 0].clamp_min(0)]
-        last = lib.primitive_action[sequence.gather(-1, (length - 1)[..., None]).squeeze(-1).clamp_min(0)]
         observation = tensordict.get(keys.observation)
-        x = torch.stack([observation, tensordict.get(keys.next_observation)])
-        z = _encode(self.world_model, x)
-        rewards = self._reward(z, torch.stack([first, last]).to(z))
-        # sum_{j=1}^{L-1} gamma^j = gamma (1 - gamma^(L-1)) / (1 - gamma), or L - 1 when gamma = 1
-        g = self.discount
-        tail = (length - 1).to(z) if g == 1 else g * (1 - g ** (length - 1).to(z)) / (1 - g)
-        tensordict.set(keys.reward, rewards[0] + tail[..., None] * rewards[1])
+        trajectory = tensordict.get(keys.trajectory, None)
+        steps = 1 if trajectory is None else trajectory.shape[-2]
+        # x_0, then the observations after each primitive step but the last: (steps, ..., d)
+        states = [observation] + (
+            [] if trajectory is None else list(trajectory[..., : steps - 1, :].unbind(-2))
+        )
+        actions = torch.stack([self.library.primitive_at(skill, j)[1] for j in range(steps)])
+        inside = torch.stack([self.library.primitive_at(skill, j)[0] >= 0 for j in range(steps)])
+        rewards = self._reward(_encode(self.world_model, torch.stack(states)), actions.to(observation))
+        discount = self.discount ** torch.arange(steps, dtype=observation.dtype, device=observation.device)
+        weight = inside.to(observation.dtype) * discount.reshape(steps, *([1] * skill.ndim))
+        tensordict.set(keys.reward, (weight.unsqueeze(-1) * rewards).sum(0))
         return tensordict
 
 

@@ -31,7 +31,8 @@ class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
     updates. While no skill is usable (no rotation is unique yet) every environment acts that way.
 
     Each step writes the ``skill`` being executed (``-1`` before skills exist), the ``primitive`` executed at
-    this step (``-1`` likewise) and ``start`` (whether the skill started at this step), and carries the
+    this step (``-1`` likewise), ``start`` (whether the skill started at this step) and ``continuous`` (whether
+    TD-MPC2's continuous planner chose the action, its ``primitive`` then being the nearest one), and carries the
     execution state (current skill, position in it) through private ``("next", ...)`` keys;
     :meth:`make_tensordict_primer` gives the primer of all of them. Keys are renamed with :meth:`set_keys`.
 
@@ -50,6 +51,7 @@ class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
         skill: NestedKey = "skill"
         primitive: NestedKey = "primitive"
         start: NestedKey = "skill_start"
+        continuous: NestedKey = "continuous"
         is_init: NestedKey = "is_init"
         current: NestedKey = "_sileo_current_skill"
         position: NestedKey = "_sileo_skill_position"
@@ -83,7 +85,7 @@ class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
     def _keys_changed(self) -> None:
         keys = self.tensor_keys
         self.in_keys = [*self.continuous_planner.in_keys, keys.current, keys.position]
-        self.out_keys = [keys.action, keys.skill, keys.primitive, keys.start]
+        self.out_keys = [keys.action, keys.skill, keys.primitive, keys.start, keys.continuous]
 
     def own_state_dict(self) -> dict[str, torch.Tensor]:
         """The policy's own state (no planner networks: the agent stores those once)."""
@@ -128,6 +130,7 @@ class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
         td.set(keys.skill, minus_one)
         td.set(keys.primitive, minus_one.clone())
         td.set(keys.start, torch.zeros(num, dtype=torch.bool, device=td.device))
+        td.set(keys.continuous, torch.ones(num, dtype=torch.bool, device=td.device))
         td.set(("next", keys.current), minus_one[:, None].clone())
         td.set(("next", keys.position), torch.zeros_like(minus_one[:, None]))
         for key in (self.continuous_planner.prev_mean_key, self.skill_planner.tensor_keys.prev_logits):
@@ -176,6 +179,7 @@ class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
         td.set(keys.skill, current)
         td.set(keys.primitive, primitive)
         td.set(keys.start, need | continuous)
+        td.set(keys.continuous, continuous)
         td.set(("next", keys.current), current[:, None])
         td.set(("next", keys.position), (position + 1)[:, None])
         td.set(("next", logits_key), next_logits)

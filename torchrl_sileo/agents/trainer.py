@@ -156,7 +156,7 @@ class OnlineTrainer:
         try:
             tic = time.perf_counter()
             for data in collector:
-                self._store(data)
+                data = self._store(data)
                 self.step += cfg.num_envs
                 self._after_collect(data)
                 timings["collect"] += time.perf_counter() - tic
@@ -189,12 +189,14 @@ class OnlineTrainer:
         if self.logger is not None and hasattr(self.logger, "experiment") and cfg.logger.backend == "wandb":
             self.logger.experiment.finish()
 
-    def _store(self, data: TensorDictBase) -> None:
+    def _store(self, data: TensorDictBase) -> TensorDictBase:
+        """Add a collected batch to the replay buffer, with its episode ids; returns it as stored."""
         episode = self.episode_offset + data.get(("collector", "traj_ids"))
         data = data.exclude("collector", ("next", "collector"))
         data.set("episode", episode)
         self.buffer.extend(data)
         self.max_episode = data["episode"].max()  # a tensor: no device sync per step
+        return data
 
     def _after_collect(self, data: TensorDictBase) -> dict[str, float] | None:
         """The agent's own per-batch work, if it has any (SILEO: rotation updates and pruning)."""

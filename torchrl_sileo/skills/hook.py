@@ -25,7 +25,7 @@ class SkillPruningHook(TrainerHookBase):
     ``trainer.replay_buffer`` (all of them when ``None``) are pruned with :func:`prune_skills`. ``protected``
     is an optional callable returning the skill ids that must not be retired (e.g. the planner's plan). The
     summaries are kept in :attr:`summaries` for logging, and passed to each callable of :attr:`listeners`, e.g.
-    ``hook.listeners.append(lambda s: model.fit(s.transitions, s.primitives))`` for a dynamics model.
+    ``hook.listeners.append(lambda s: model.fit(s.labelled(), s.primitives))`` for a dynamics model.
 
     Args:
         target: a :class:`SkillLibrary`, or a ``SkillPruner`` transform (its library and config, and its mask

@@ -3,7 +3,7 @@
 :func:`prune_skills` edits the :class:`~torchrl_sileo.skills.SkillLibrary` (the owner of the skill graph) and
 returns what it decided, a :class:`PruningSummary`: the new primitives with the transitions labelled to them,
 the composites and the retirements. It does not touch any dynamics model: the caller fits the new primitives'
-rotations from ``summary.transitions`` (``RotationWorldModel.fit``), and composites follow from the library.
+rotations from ``summary.labelled()`` (``RotationWorldModel.fit``), and composites follow from the library.
 """
 
 from __future__ import annotations
@@ -99,8 +99,9 @@ class PruningSummary:
 
     Attributes:
         primitives, composites, retired: the skill ids added as primitives, added as composites and retired.
-        transitions: the transitions labelled to the new primitives (``(M,)``: observation, ``skill`` = the
-            new primitive's id, next observation), from which their rotations are fitted.
+        transitions: the buffer's transitions ``(N,)`` (observation, next observation) with ``"skill"``, the
+            live primitive nearest to the action executed (Algorithm 1's EXTRACT); :meth:`labelled` selects
+            those of some skills, to fit their rotations.
         occurrence_entropy, num_active, num_transitions, threshold: the library after the call, the buffer's
             size and the last overuse threshold.
     """
@@ -113,6 +114,11 @@ class PruningSummary:
     num_active: int
     num_transitions: int
     threshold: float
+
+    def labelled(self, skills: list[int] | torch.Tensor | None = None) -> TensorDictBase:
+        """The transitions labelled to ``skills`` (default: the new primitives)."""
+        skills = torch.as_tensor(self.primitives if skills is None else skills, dtype=torch.long)
+        return self.transitions[torch.isin(self.transitions.get("skill"), skills.to(self.transitions.device))]
 
     def as_dict(self) -> dict[str, float]:
         return {
@@ -154,8 +160,9 @@ def prune_skills(
        active skills that do not occur in the buffer (counted with the accepted medoids' transitions set apart),
        are at least ``min_age`` steps old and are not ``protected`` are retired, when the buffer is large enough
        (``min_expected_occurrences``). One primitive always stays.
-    5. **EXTRACT + BUILD**: the accepted medoids become primitives; every transition is labelled with its nearest
-       live primitive, and those labelled to a new primitive are returned to fit its rotation.
+    5. **EXTRACT + BUILD**: the accepted medoids become primitives; every transition is labelled with the live
+       primitive nearest to the action it *executed* (the stored action; the policy's where none is stored),
+       and returned, so that the caller fits the new primitives' rotations from the transitions they explain.
     6. **GET OCCURRENCES** of every active skill in the buffer's trajectories (module
        :mod:`~torchrl_sileo.skills.occurrences`).
     7. **Composites** of the overused skills (module :mod:`~torchrl_sileo.skills.continuations`), ranked by the
@@ -181,7 +188,7 @@ def prune_skills(
         step: the training step, stored as the new skills' creation step.
         protected: skill ids never retired (executing skills, the planner's current plan).
         generator: optional CPU generator of the clustering.
-        world_model: deprecated: fit the decision yourself, ``world_model.fit(summary.transitions,
+        world_model: deprecated: fit the decision yourself, ``world_model.fit(summary.labelled(),
             summary.primitives)``; given, that is done here.
 
     Returns:
@@ -211,12 +218,12 @@ def prune_skills(
     if ("next", primitives_key) in td.keys(True):
         td = primitive_transitions(td, primitives_key=primitives_key, done_key=done_key)
     td, follows = continues(td, done_key)
-    actions = _actions(library, td, policy, observation_key, action_key)
+    actions, executed = _actions(library, td, policy, observation_key, action_key)
     if protected is not None:
         protected = library.check_ids(torch.as_tensor(protected), "protected", allow_padding=True).flatten()
     backup = {k: v.clone() for k, v in library.state_dict().items()}
     try:
-        summary = _prune(library, td, follows, actions, value, config, step, protected, generator,
+        summary = _prune(library, td, follows, actions, executed, value, config, step, protected, generator,
                          (observation_key, reward_key, value_key))  # fmt: skip
     except BaseException:
         library.load_state_dict(backup)
@@ -224,31 +231,37 @@ def prune_skills(
     if world_model is not None:
         warnings.warn(
             "prune_skills(world_model=...) is deprecated: fit the decision with "
-            "world_model.fit(summary.transitions, summary.primitives).",
+            "world_model.fit(summary.labelled(), summary.primitives).",
             DeprecationWarning,
             stacklevel=2,
         )
         if summary.primitives:
-            world_model.fit(summary.transitions, summary.primitives)
+            world_model.fit(summary.labelled(), summary.primitives)
     return summary
 
 
-def _actions(library, td, policy, observation_key, action_key) -> torch.Tensor:
-    """Step 1: the actions to cluster, ``(N, action_dim)``, validated."""
+def _actions(library, td, policy, observation_key, action_key) -> tuple[torch.Tensor, torch.Tensor]:
+    """Step 1: the actions to cluster and the actions executed, ``(N, action_dim)`` each, validated."""
     n = td.shape[0]
-    if policy is not None:
-        actions = policy(td.select(observation_key).clone()).get(action_key)
-    else:
-        actions = td.get(action_key, None)
+    stored = td.get(action_key, None)
+    if policy is None and stored is None:
+        raise ValueError(f"data has no actions at {action_key!r} and no policy was given.")
+    out = []
+    for source, actions in (("the policy's actions", None if policy is None else policy(td.select(observation_key).clone()).get(action_key)),
+                            (f"data[{action_key!r}]", stored)):  # fmt: skip
         if actions is None:
-            raise ValueError(f"data has no actions at {action_key!r} and no policy was given.")
-    if actions.shape != (n, library.action_dim):
-        source = "the policy's actions" if policy is not None else f"data[{action_key!r}]"
-        raise ValueError(f"{source} must have shape ({n}, {library.action_dim}), got {tuple(actions.shape)}.")
-    return check_finite_tensor("actions", actions.detach().to(library.primitive_action))
+            continue
+        if actions.shape != (n, library.action_dim):
+            raise ValueError(
+                f"{source} must have shape ({n}, {library.action_dim}), got {tuple(actions.shape)}."
+            )
+        out.append(check_finite_tensor("actions", actions.detach().to(library.primitive_action)))
+    return out[0], out[-1]
 
 
-def _prune(library, td, follows, actions, value, config, step, protected, generator, keys) -> PruningSummary:
+def _prune(
+    library, td, follows, actions, executed, value, config, step, protected, generator, keys
+) -> PruningSummary:
     observation_key, reward_key, value_key = keys
     n = actions.shape[0]
     # 2. CLUSTER, 3. criterion: frequent medoids, away from the live primitives and from each other.
@@ -264,7 +277,7 @@ def _prune(library, td, follows, actions, value, config, step, protected, genera
     retired: list[int] = []
     if config.retire_unused and bool(library.active.any()):
         if n >= config.min_expected_occurrences * library.num_active:
-            counts = occurrences(library, label(library, actions, candidates), follows).counts
+            counts = occurrences(library, label(library, executed, candidates), follows).counts
             retired = _retire(library, counts, protected, config, step)
     # 5. EXTRACT + BUILD: the new primitives and the transitions labelled to them.
     new_primitives: list[int] = []
@@ -277,10 +290,8 @@ def _prune(library, td, follows, actions, value, config, step, protected, genera
         new_primitives.append(library.add_primitive(medoid, step))
     if not bool(library.is_primitive.any()):
         raise ValueError("no primitive skill: no cluster met the criterion and the library has none.")
-    labels = label(library, actions)
-    mine = torch.isin(labels, torch.tensor(new_primitives, dtype=torch.long, device=labels.device))
-    transitions = td.select(observation_key, ("next", observation_key), strict=False)[mine]
-    transitions.set("skill", labels[mine])
+    labels = label(library, executed)
+    transitions = td.select(observation_key, ("next", observation_key), strict=False).set("skill", labels)
     # 6. GET OCCURRENCES, 7. composites of the overused skills.
     occ = occurrences(library, labels, follows)
     returns = None if value is None else buffer_returns(td, value, observation_key, reward_key, value_key)
