@@ -71,23 +71,46 @@ def _eval_runs(tmp_path: Path) -> str:
     return str(tmp_path / "seed*")
 
 
-@pytest.mark.parametrize(("x", "ours_x", "published_x"), [("env_steps", [0, 10000], [0, 100_000]),
-                                                          ("updates", [0, 5000], [0, 50_000])])  # fmt: skip
-def test_learning_curves_draw_the_mean_over_seeds_and_the_published_curve(x, ours_x, published_x, tmp_path):
+@pytest.mark.parametrize(("x", "ours_x", "published_x"), [("env_steps", [0, 200_000], [0, 100_000, 200_000]),
+                                                          ("updates", [0, 100_000], [0, 50_000, 100_000])])  # fmt: skip
+def test_learning_curves_draw_the_mean_over_seeds_and_the_published_points(x, ours_x, published_x, tmp_path):
+    for seed, last in ((1, 300.0), (2, 500.0)):
+        _write(tmp_path / f"seed{seed}" / "eval.csv", "step,reward,seed,agent_step",
+               [(0, 30.0, seed, 0), (200_000, last, seed, 100_000)])  # fmt: skip
     out = tmp_path / "curves.png"
-    fig = plot_learning_curves("walker-walk", {"ours": _eval_runs(tmp_path)}, out, random=45.0, x=x)
+    fig = plot_learning_curves("walker-walk", {"ours": str(tmp_path / "seed*")}, out, random=45.0, x=x)
     assert out.read_bytes()[:8] == PNG
     ax = fig.axes[0]
     ours, published = ax.lines[:2]
+    (random,) = [line for line in ax.lines if line.get_label().startswith("random")]
     np.testing.assert_array_equal(ours.get_xdata(), ours_x)
     np.testing.assert_allclose(ours.get_ydata(), [30.0, 400.0])  # mean of 300 and 500
     xs, ys = _band(ax, 0)
     assert set(np.round(ys, 6)) == {30.0, 300.0, 500.0}  # the min-max spread
-    np.testing.assert_array_equal(published.get_xdata()[:2], published_x)
-    assert published.get_ydata()[1] == pytest.approx(961.9, abs=0.1)  # the same published points
-    assert published.get_xdata().max() <= max(2 * ours_x[-1], published_x[1])  # default x limit
-    assert ax.lines[2].get_ydata()[0] == 45.0  # random actions
+    # the published points inside the range run, as markers only, at their mean over seeds
+    np.testing.assert_array_equal(published.get_xdata(), published_x)
+    assert published.get_linestyle() == "None" and published.get_marker() == "s"
+    assert published.get_ydata()[1] == pytest.approx(961.9, abs=0.1)
+    assert random.get_ydata()[0] == 45.0  # random actions
+    assert ax.get_xlim()[1] == pytest.approx(1.05 * ours_x[-1])  # zoomed to the range that was run
+    labels = ax.get_legend_handles_labels()[1]
+    assert labels[0] == "ours (2 seeds)"
     assert "updates" in ax.get_xlabel() if x == "updates" else "environment steps" in ax.get_xlabel()
+
+
+def test_learning_curves_count_distinct_seeds_and_keep_short_runs_readable(tmp_path):
+    for folder in ("a", "b"):  # two folders of the same seed
+        _write(
+            tmp_path / folder / "eval.csv",
+            "step,reward,seed,agent_step",
+            [(1000, 20.0, 1, 500), (2000, 40.0, 1, 1000)],
+        )
+    fig = plot_learning_curves("walker-walk", {"ours": str(tmp_path / "*")}, tmp_path / "c.png")
+    ax = fig.axes[0]
+    assert ax.get_legend_handles_labels()[1][0] == "ours (2 runs, 1 seed)"
+    assert ax.get_xlim()[1] == pytest.approx(2100.0)  # not stretched to the published 100k
+    assert ax.lines[1].get_xdata().tolist() == [0]  # the only published point inside the range
+    assert any("none after 0" in t.get_text() for t in ax.texts)
 
 
 def test_learning_curves_bad_input(tmp_path):

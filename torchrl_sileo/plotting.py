@@ -128,11 +128,28 @@ def read_reference(task: str) -> dict[str, dict[int, float]]:
 
 
 def _band(ax: Axes, rows_by_seed: dict[str, dict[int, float]], label: str, **style) -> int:
-    """Draw the mean over seeds with the min-max spread; return the largest x drawn."""
+    """Draw the mean over runs with the min-max spread; return the largest x drawn."""
     steps, mean, low, high = curve(rows_by_seed)
-    (line,) = ax.plot(steps, mean, label=f"{label} ({len(rows_by_seed)} seeds)", **style)
+    (line,) = ax.plot(steps, mean, label=label, **style)
     ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2)
     return int(steps.max()) if len(steps) else 0
+
+
+def _seeds(pattern: str) -> set[str]:
+    """The distinct ``seed`` values of the eval.csv files of the folders matching ``pattern``."""
+    seeds = set()
+    for folder in glob.glob(pattern):
+        path = Path(folder) / "eval.csv"
+        if path.exists():
+            with path.open() as f:
+                seeds |= {row.get("seed", folder) for row in csv.DictReader(f)}
+    return seeds
+
+
+def _count(runs: int, seeds: int) -> str:
+    """``"3 seeds"``, or ``"2 runs, 1 seed"`` when folders repeat a seed."""
+    seeds_text = f"{seeds} seed{'s' if seeds != 1 else ''}"
+    return seeds_text if runs == seeds else f"{runs} runs, {seeds_text}"
 
 
 def plot_learning_curves(
@@ -145,8 +162,14 @@ def plot_learning_curves(
     x: str = "env_steps",
     action_repeat: int = 2,
 ) -> Figure:
-    """Draw the labelled run sets, the published TD-MPC2 5M curve of ``task`` and (optionally) the return of
-    random actions into the PNG ``out``: one line per label, the mean over its seeds, with the min-max spread.
+    """Draw the labelled run sets, the published TD-MPC2 5M points of ``task`` and (optionally) the return of
+    random actions into the PNG ``out``.
+
+    Each run set is one line, the mean over its runs, with the min-max spread; its legend counts distinct
+    seeds. The published results have one evaluation per 100k environment steps: they are drawn as markers
+    with their seed spread (min-max error bars), never as a line between points that were not published. The
+    x axis covers the range that was run; published points beyond it are left out (say so in a caption when
+    none is left but the one at 0).
 
     With ``x="updates"`` the reward is drawn against updates, as the paper's figures 5 and 6: the runs' agent
     steps, and the published curve's environment steps divided by ``action_repeat``.
@@ -155,7 +178,7 @@ def plot_learning_curves(
         task: the DMControl task, a key of the packaged published curves.
         runs: ``{label: glob}`` of run folders (one per seed) holding ``eval.csv``.
         out: the PNG path.
-        max_step: x limit, in the units of ``x`` (default: twice the longest run, at least 100k env steps).
+        max_step: x limit, in the units of ``x`` (default: the longest run).
         random: the mean return of uniformly random actions, drawn as a horizontal line.
 
     Keyword Args:
@@ -163,18 +186,19 @@ def plot_learning_curves(
         action_repeat: environment steps per agent step of the published runs (2 for DMControl).
 
     Returns:
-        the figure; its first axes' lines are the runs' means in the order of ``runs``, then the published mean.
+        the figure; its first axes' lines are the runs' means in the order of ``runs``, then the published
+        markers' line (markers only, with its error-bar caps), then the random-action level.
 
     Examples:
         >>> import tempfile
         >>> from pathlib import Path
         >>> run = Path(tempfile.mkdtemp()) / "seed1"
         >>> run.mkdir()
-        >>> _ = (run / "eval.csv").write_text("step,reward,seed,agent_step\\n0,10,1,0\\n20000,500,1,10000\\n")
+        >>> _ = (run / "eval.csv").write_text("step,reward,seed,agent_step\\n0,10,1,0\\n200000,500,1,100000\\n")
         >>> fig = plot_learning_curves("walker-walk", {"ours": str(run)}, run / "c.png", x="updates")
-        >>> ours, published = fig.axes[0].lines
-        >>> ours.get_xdata().tolist(), published.get_xdata()[:2].tolist()
-        ([0, 10000], [0, 50000])
+        >>> ours, published = fig.axes[0].lines[:2]
+        >>> ours.get_xdata().tolist(), published.get_xdata().tolist(), published.get_linestyle()
+        ([0, 100000], [0, 50000, 100000], 'None')
     """
     _x_column(x)
     if not isinstance(action_repeat, int) or action_repeat < 1:
@@ -185,18 +209,28 @@ def plot_learning_curves(
     ax = fig.add_subplot()
     ours_max = 0
     for label, pattern in runs.items():
-        ours_max = max(ours_max, _band(ax, _series(pattern, "eval.csv", x, ["reward"]), label, marker="o"))
-    limit = max_step or max(2 * ours_max, 100_000 // scale)
+        series = _series(pattern, "eval.csv", x, ["reward"])
+        name = f"{label} ({_count(len(series), len(_seeds(pattern)))})"
+        ours_max = max(ours_max, _band(ax, series, name, marker="o"))
+    limit = max_step or max(ours_max, 1)
     published = {
         seed: {step // scale: r for step, r in rows.items() if step // scale <= limit}
         for seed, rows in reference.items()
     }
-    _band(ax, published, "TD-MPC2 5M, published", color="k", ls="--", marker="s")
+    steps, mean, low, high = curve(published)
+    ax.errorbar(steps, mean, yerr=[mean - low, high - mean], fmt="s", color="k", capsize=3,
+                label=f"TD-MPC2 5M, published ({len(published)} seeds, every {100_000 // scale:,})")  # fmt: skip
     if random is not None:
         ax.axhline(random, color="grey", ls=":", label=f"random actions ({random:.0f})")
     xlabel = X_LABELS[x] if x == "updates" else f"{X_LABELS[x]} (action repeat {action_repeat})"
-    ax.set(xlabel=xlabel, ylabel="episode return", title=task, ylim=(0, 1000))
-    ax.legend(loc="lower right", fontsize=8)
+    ax.set(xlabel=xlabel, ylabel="episode return", title=task, xlim=(-0.02 * limit, 1.05 * limit))
+    drawn = [float(np.max(line.get_ydata())) for line in ax.lines if len(line.get_ydata())]
+    top = max([1.0, *drawn, float(high.max())])
+    ax.set_ylim(0, 1.1 * top)
+    if len(steps) <= 1:
+        ax.text(0.5, 0.97, f"published points are every {100_000 // scale:,}: none after 0 in this range",
+                transform=ax.transAxes, ha="center", va="top", fontsize=7)  # fmt: skip
+    ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, out)
 
