@@ -1,3 +1,6 @@
+"""`make demo` (recipes/demo.py) at a reduced size: it runs, prints its table and draws its figure, and its claims
+that are claims hold (the rotation model beats "no change" in the planted rotation world)."""
+
 import re
 import subprocess
 import sys
@@ -6,30 +9,43 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_demo_runs_small_and_reports_three_models(tmp_path):
+def test_demo_runs_small_prints_its_table_and_draws_its_figure(tmp_path):
     out = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "recipes" / "demo_rotations.py"),
-            "episodes=3",
-            "held_out_episodes=1",
-            "episode_steps=250",
-            f"hydra.run.dir={tmp_path}",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=True,
-    )
+        [sys.executable, str(ROOT / "recipes" / "demo.py"), "episodes=3", "held_out_episodes=1",
+         "episode_length=40", "horizon_steps=2", "eval_episodes=2", "online_episodes=1", "planner_samples=16",
+         "planner_iterations=1", "curve_episode_length=20", "min_transitions=4", f"hydra.run.dir={tmp_path}"],
+        capture_output=True, text=True, timeout=300, check=True,
+    )  # fmt: skip
+    text = out.stdout
+    planted = re.search(r"held-out 1-step error, rotation ([0-9.]+) vs no change ([0-9.]+)", text)
+    assert planted and float(planted.group(1)) < 0.5 * float(
+        planted.group(2)
+    )  # rotations are rotations there
     rows = {
-        m.group(1).strip(): float(m.group(2))
+        m.group(1).strip(): [float(v) for v in m.group(2).split()]
         for m in re.finditer(
-            r"^(rotation \(SILEO\)|no change|least-squares affine)\s+([0-9.]+)", out.stdout, re.M
+            r"^(rotation \(one per skill\)|affine \(one per skill\))\s+([0-9. ]+)$", text, re.M
         )
     }
-    assert set(rows) == {"rotation (SILEO)", "no change", "least-squares affine"}
-    assert all(v > 0 for v in rows.values())
-    # the affine map is fitted by least squares on the training episodes: on held-out data it beats no change
-    assert rows["least-squares affine"] < rows["no change"]
-    assert "unique rotations 8/8" in out.stdout
-    assert (tmp_path / "demo_rotations.png").stat().st_size > 0
+    assert set(rows) == {"rotation (one per skill)", "affine (one per skill)"} and all(
+        len(v) == 2 for v in rows.values()
+    )
+    composite = re.search(r"composite \(product\) ([0-9.]+), primitives chained ([0-9.]+)", text)
+    # a composite's rotation is its primitives' product: it predicts what they predict chained
+    assert composite and abs(float(composite.group(1)) - float(composite.group(2))) < 1e-3 * float(
+        composite.group(2)
+    )
+    for policy in ("planner", "random skills", "random actions", "planner, refitted online"):
+        assert re.search(rf"^  {re.escape(policy)}\s+[0-9.]+ \+-", text, re.M), policy
+    assert "learning curve of the recorded run benchmarks/fidelity/walker-walk-1M-seed1" in text
+    assert (tmp_path / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "demo.txt").read_text().strip() in text
+
+
+def test_demo_refuses_bad_settings(tmp_path):
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "demo.py"), "held_out_episodes=5", "episodes=3",
+         f"hydra.run.dir={tmp_path}"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode != 0 and "held_out_episodes must lie in (0, episodes=3), got 5" in result.stderr
