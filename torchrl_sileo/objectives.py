@@ -77,8 +77,17 @@ class GeodesicLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Return a TensorDict with ``"loss_geodesic"`` from a TensorDict holding both rotation keys."""
-        rotation = tensordict.get(self.tensor_keys.rotation)
-        target = tensordict.get(self.tensor_keys.target_rotation)
+        keys = self.tensor_keys
+        rotation, target = tensordict.get(keys.rotation, None), tensordict.get(keys.target_rotation, None)
+        for name, key, value in (
+            ("rotation", keys.rotation, rotation),
+            ("target_rotation", keys.target_rotation, target),
+        ):
+            if value is None:
+                raise ValueError(
+                    f"the input has no {name} at key {key!r} (keys: {list(tensordict.keys(True, True))}); rename the "
+                    f"key with set_keys({name}=...)."
+                )
         if rotation.shape != target.shape:
             raise ValueError(
                 f"{self.tensor_keys.rotation!r} and {self.tensor_keys.target_rotation!r} must have the same shape, "

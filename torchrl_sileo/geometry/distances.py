@@ -19,6 +19,20 @@ from torchrl_sileo.geometry._checks import check_rotation
 __all__ = ["chordal_distance", "geodesic_distance", "pairwise_geodesic_distance", "rotation_angles"]
 
 
+def _check_pair(a: torch.Tensor, b: torch.Tensor) -> None:
+    """Two batches of rotations of the same size whose batch shapes broadcast."""
+    na = check_rotation(a, "a")
+    nb = check_rotation(b, "b")
+    if na != nb:
+        raise ValueError(f"a and b must have the same size n, got {tuple(a.shape)} and {tuple(b.shape)}.")
+    try:
+        torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    except RuntimeError:
+        raise ValueError(
+            f"a and b must have broadcasting batch shapes, got {tuple(a.shape[:-2])} and {tuple(b.shape[:-2])}."
+        ) from None
+
+
 def _angles_from_half_chords(s: torch.Tensor) -> torch.Tensor:
     """Angles ``2 asin(s / 2)`` from half-chord lengths ``s = 2 sin(angle / 2)`` in ``[0, 2]``."""
     return 2 * torch.asin((s / 2).clamp(0, 1))
@@ -100,10 +114,7 @@ def geodesic_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         >>> math.isclose(float(geodesic_distance(torch.eye(2, dtype=torch.float64), r)), math.sqrt(2) * t)
         True
     """
-    na = check_rotation(a, "a")
-    nb = check_rotation(b, "b")
-    if na != nb:
-        raise ValueError(f"a and b must have the same size n, got {tuple(a.shape)} and {tuple(b.shape)}.")
+    _check_pair(a, b)
     return _geodesic_from_difference(a - b)
 
 
@@ -116,10 +127,7 @@ def chordal_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         >>> chordal_distance(torch.eye(2), -torch.eye(2))
         tensor(2.8284)
     """
-    na = check_rotation(a, "a")
-    nb = check_rotation(b, "b")
-    if na != nb:
-        raise ValueError(f"a and b must have the same size n, got {tuple(a.shape)} and {tuple(b.shape)}.")
+    _check_pair(a, b)
     return torch.linalg.matrix_norm(a - b)
 
 

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 
-from torchrl_sileo.geometry._checks import check_finite, check_square, orthogonal_det
+from torchrl_sileo.geometry._checks import check_finite, check_rotation, check_square, orthogonal_det
 from torchrl_sileo.geometry.wahba import solve_wahba
 
 __all__ = ["compose", "invert", "project_to_so", "random_rotation"]
@@ -23,9 +23,7 @@ def compose(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         >>> torch.allclose(compose(a, b) @ x, b @ (a @ x), atol=1e-6)
         True
     """
-    check_square(a, "a")
-    check_square(b, "b")
-    if a.shape[-1] != b.shape[-1]:
+    if check_rotation(a, "a") != check_rotation(b, "b"):
         raise ValueError(f"a and b must have the same size n, got {tuple(a.shape)} and {tuple(b.shape)}.")
     return b @ a
 

@@ -66,8 +66,12 @@ def solve_wahba(b: torch.Tensor, *, rtol: float | None = None) -> tuple[torch.Te
 def _check_pairs(before: torch.Tensor, after: torch.Tensor, weights: torch.Tensor | None) -> None:
     for name, x in (("before", before), ("after", after)):
         check_finite(x, name)
+        if not x.is_floating_point():
+            raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}.")
         if x.ndim < 2:
             raise ValueError(f"{name} must have shape (..., N, n), got {tuple(x.shape)}.")
+    if before.dtype != after.dtype:
+        raise ValueError(f"before and after must have the same dtype, got {before.dtype} and {after.dtype}.")
     if before.shape != after.shape:
         raise ValueError(
             f"before and after must have the same shape, got {tuple(before.shape)} and {tuple(after.shape)}."
