@@ -195,8 +195,10 @@ def test_resume_through_a_pruning_continues(tmp_path):
     assert second.step == 40 and bool(second.agent.policy.skills_enabled)
     for key, value in library.items():
         assert torch.equal(second.agent.library.state_dict()[key], value), key
+    second.agent.dynamics.verify()  # the library and the rotations agree after the resume
     second.train()
     assert second.step == 48 and len(second.buffer) == second.capacity  # the first run's capacity is kept
+    second.agent.dynamics.verify()
 
 
 def test_held_out_episodes_are_never_observed_and_score_the_metrics():
