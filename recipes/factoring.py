@@ -1,31 +1,12 @@
 """Factoring-based planning (paper, section 3.4): how close does a short sequence of skills get to a task's rotation?
 
-The paper leaves "factoring-based long-horizon planning" to future work. This notebook-like script runs its
-simplest form, :func:`torchrl_sileo.factor_rotation` (a beam search on the geodesic distance), in two worlds.
-
-1. **Synthetic rotation world** (``synthetic.*``). ``num_skills`` random skill rotations in SO(n), each at
-   geodesic distance ``skill_angle`` from the identity, held by a :class:`~torchrl_sileo.RotationWorldModel`.
-   Targets: products of planted random sequences of length 1..L ("planted"), the same times a random rotation
-   ``noise_angle`` from the identity ("noisy"), and Haar-random rotations ("random"). As in section 3.4 a
-   target is not given but fitted: standard-normal start observations are mapped onto the sphere, moved by the
-   target rotation, mapped back and perturbed by ``observation_noise`` (the goal observations), and the target
-   is Wahba's solution on the matched pairs (:func:`~torchrl_sileo.factoring.fit_target_rotation`). Each fitted
-   target is factored with every beam width, by a hill climber (best single-position substitution from random
-   sequences of each length, ``hill_restarts`` restarts; the paper's "(reversed) hill-climber"), and by the best
-   of as many random sequences of the planted length as the widest beam evaluates. Reported: how often the
-   planted sequence is recovered, and the distance reached as a fraction of the identity's distance.
-2. **Walker** (``walker.*``). The skill rotations of a SILEO agent trained on walker-walk (``walker.run``, or a
-   small run trained here in a few minutes), and targets fitted from its replay buffer: the start region is
-   ``window`` consecutive observations of an episode, the goal region the observations ``L`` agent steps later,
-   both in the world model's own embedding (its normalisation, then its sphere map). Each target is factored
-   over the model's usable skills (primitives and composites). Reported: the geodesic distance reached against
-   the identity's and the best single skill's, and the ``L``-step prediction error (normalised observation
-   space, in-sample) of applying the factored sequence to the start observations, against "no change", the
-   fitted target rotation itself, the best single skill and the skills the agent actually executed. A planted
-   check factors products of random sequences of walker's own primitives, given and fitted from buffer states.
-
-Prints the tables and writes them with the figure (``factoring.md``, ``factoring.png``, ``synthetic.csv``) to the
-hydra run directory::
+Runs :func:`torchrl_sileo.factor_rotation` (beam search, hill climbing and random sequences) in two worlds: a
+synthetic world of ``synthetic.num_skills`` rotations in SO(``synthetic.dim``), with targets fitted from matched
+observations of planted sequences (exact, noisy) or Haar-random rotations; and the skills of a SILEO agent on
+walker-walk (``walker.run``, or a small run trained here), with targets fitted from its replay buffer's
+observations ``L`` agent steps apart (:func:`~torchrl_sileo.factoring.matched_windows`). Prints the tables
+(README, "Factoring a rotation into skills") and writes them with the figure (``factoring.md``,
+``factoring.png``, ``synthetic.csv``) to the hydra run directory::
 
     python recipes/factoring.py                                   # synthetic + a small walker run, CPU minutes
     python recipes/factoring.py walker.run=outputs/walker-walk/sileo-1M/seed1   # a trained SILEO run
@@ -38,7 +19,6 @@ import csv
 import logging
 import math
 import os
-from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,6 +35,7 @@ from torchrl_sileo import RotationWorldModel  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer  # noqa: E402
 from torchrl_sileo.config import register_configs  # noqa: E402
 from torchrl_sileo.factoring import (  # noqa: E402
+    beam_evaluations,
     factor_rotation,
     fit_target_rotation,
     matched_windows,
@@ -62,7 +43,7 @@ from torchrl_sileo.factoring import (  # noqa: E402
 )
 from torchrl_sileo.geometry import geodesic_distance, project_to_so, random_rotation  # noqa: E402
 from torchrl_sileo.imagination import rollout  # noqa: E402
-from torchrl_sileo.plotting import plot_factoring  # noqa: E402
+from torchrl_sileo.plotting.factoring import plot_factoring, synthetic_tables, walker_tables  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -112,31 +93,17 @@ KINDS = ("planted", "noisy", "random")
 def validate(cfg: FactoringConfig) -> None:
     """Raise a ``ValueError`` naming the first setting out of range, before anything runs."""
     s, w = cfg.synthetic, cfg.walker
-    checks = {
-        "synthetic.dim": (s.dim, s.dim >= 3, ">= 3"),
-        "synthetic.num_skills": (s.num_skills, s.num_skills >= 1, ">= 1"),
-        "synthetic.max_length": (s.max_length, s.max_length >= 1, ">= 1"),
-        "synthetic.points": (s.points, s.points >= 2, ">= 2"),
-        "synthetic.skill_angle": (s.skill_angle, s.skill_angle > 0, "> 0"),
-        "synthetic.beam_widths": (
-            s.beam_widths,
-            len(s.beam_widths) > 0 and min(s.beam_widths) >= 1,
-            "all >= 1",
-        ),
-        "synthetic.hill_restarts": (s.hill_restarts, s.hill_restarts >= 1, ">= 1"),
-        "walker.lengths": (w.lengths, len(w.lengths) > 0 and min(w.lengths) >= 1, "all >= 1"),
-        "walker.window": (w.window, w.window >= 2, ">= 2"),
-        "walker.max_length": (w.max_length, w.max_length >= 1, ">= 1"),
-        "walker.beam_width": (w.beam_width, w.beam_width >= 1, ">= 1"),
-    }
-    for name, (value, ok, rule) in checks.items():
-        if not ok:
-            raise ValueError(f"{name} must be {rule}, got {value!r}.")
-
-
-def beam_evaluations(num_skills: int, max_length: int, beam_width: int) -> int:
-    """Sequences scored by the beam search: ``min(beam_width, K ** (depth - 1)) * K`` per depth."""
-    return sum(min(beam_width, num_skills**depth) * num_skills for depth in range(max_length))
+    for name, value, minimum in (("synthetic.dim", s.dim, 3), ("synthetic.num_skills", s.num_skills, 1),
+                                 ("synthetic.max_length", s.max_length, 1), ("synthetic.points", s.points, 2),
+                                 ("synthetic.hill_restarts", s.hill_restarts, 1), ("walker.window", w.window, 2),
+                                 ("walker.max_length", w.max_length, 1), ("walker.beam_width", w.beam_width, 1)):  # fmt: skip
+        if value < minimum:
+            raise ValueError(f"{name} must be >= {minimum}, got {value!r}.")
+    if not s.skill_angle > 0:
+        raise ValueError(f"synthetic.skill_angle must be > 0, got {s.skill_angle!r}.")
+    for name, values in (("synthetic.beam_widths", s.beam_widths), ("walker.lengths", w.lengths)):
+        if not values or min(values) < 1:
+            raise ValueError(f"{name} must be all >= 1, got {values!r}.")
 
 
 # ----------------------------------------------------------------------------------------- synthetic world
@@ -201,56 +168,6 @@ def run_synthetic(cfg: SyntheticConfig, generator: torch.Generator) -> list[dict
         ).distance
         records.append(record)
     return records
-
-
-def synthetic_tables(cfg: SyntheticConfig, records: list[dict]) -> str:
-    """Markdown tables: recovery rate of the planted sequence, and distance reached / identity distance."""
-    widths = cfg.beam_widths
-    groups = defaultdict(list)
-    for r in records:
-        groups[r["kind"], r["length"]].append(r)
-
-    def mean(rows, key):
-        return sum(float(r[key]) for r in rows) / len(rows)
-
-    evaluations = ", ".join(f"{w}: {beam_evaluations(cfg.num_skills, cfg.max_length, w)}" for w in widths)
-    hill = mean(records, "hill_scored")
-    lines = [
-        f"Synthetic world: K = {cfg.num_skills} skills in SO({cfg.dim}) at distance {cfg.skill_angle} from the "
-        f"identity; targets fitted from {cfg.points} matched points (goal noise {cfg.observation_noise}); "
-        f"noisy targets {cfg.noise_angle} off the planted product; searches up to {cfg.max_length} skills. "
-        f"Sequences scored per target: beam {evaluations}; hill climb {hill:.0f} on average; random sequences "
-        f"{beam_evaluations(cfg.num_skills, cfg.max_length, max(widths))}.",
-        "",
-        "Planted sequence recovered (fraction of targets):",
-        "",
-        "| targets | length | n | " + " | ".join(f"beam {w}" for w in widths) + " | hill climb |",
-        "|---" * (4 + len(widths)) + "|",
-    ]
-    for (kind, length), rows in sorted(groups.items()):
-        if kind == "random":
-            continue
-        rates = [mean(rows, f"beam{w}_recovered") for w in widths] + [mean(rows, "hill_recovered")]
-        lines.append(f"| {kind} | {length} | {len(rows)} | " + " | ".join(f"{x:.2f}" for x in rates) + " |")
-    lines += [
-        "",
-        "Geodesic distance to the fitted target (mean; in parentheses, as a fraction of the identity's):",
-        "",
-        "| targets | length | identity | fit error | planted seq. | "
-        + " | ".join(f"beam {w}" for w in widths)
-        + " | hill climb | random seq. |",
-        "|---" * (7 + len(widths)) + "|",
-    ]
-    for (kind, length), rows in sorted(groups.items()):
-        ident = mean(rows, "identity")
-        cells = [f"{ident:.3f}", f"{mean(rows, 'fit_error'):.3f}"]
-        keys = (["truth_distance"] if kind != "random" else []) + [f"beam{w}" for w in widths]
-        keys += ["hill", "random_sequences"]
-        values = {key: mean(rows, key) for key in keys}
-        cells.append(f"{values['truth_distance']:.3f}" if kind != "random" else "-")
-        cells += [f"{values[k]:.3f} ({values[k] / ident:.2f})" for k in keys if k != "truth_distance"]
-        lines.append(f"| {kind} | {length} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------------------ walker
@@ -362,63 +279,6 @@ def run_walker(cfg: WalkerConfig, trainer: OnlineTrainer, generator: torch.Gener
         "skill_identity": geodesic_distance(skills[usable], eye).tolist(),
         "steps": trainer.step,
     }
-
-
-def walker_tables(cfg: WalkerConfig, result: dict) -> str:
-    """Markdown tables of the walker targets and of the planted check."""
-
-    def mean(rows, key):
-        values = [r[key] for r in rows if not math.isnan(float(r[key]))]
-        return sum(float(v) for v in values) / len(values) if values else math.nan
-
-    identity = result["skill_identity"]
-    lines = [
-        f"Walker-walk SILEO agent after {result['steps']} agent steps: {result['usable']} usable skills "
-        f"({result['primitives']} primitives), geodesic distance from the identity {min(identity):.2f} to "
-        f"{max(identity):.2f}. Targets fitted from {cfg.window} matched buffer pairs L agent steps apart; beam "
-        f"width {cfg.beam_width}, up to {cfg.max_length} skills.",
-        "",
-        "Geodesic distance to the fitted target (identity, best single skill, factored sequence), the primitive "
-        "steps of the factored sequence, and the mean L-step prediction error of the goal observations "
-        "(normalised observation space, in-sample): no change, the fitted target rotation, the factored "
-        "sequence, the best single skill, the sequence found by scoring Wahba's cost on the matched points "
-        "instead, and the skills the agent executed (where it executed skills: number of windows).",
-        "",
-        "| L | targets | unique | identity | best single | factored | steps | error: no change | fitted target |"
-        " factored | best single | factored on points | executed skills |",
-        "|---" * 13 + "|",
-    ]
-    for length in cfg.lengths:
-        rows = [r for r in result["targets"] if r["length"] == length]
-        if not rows:
-            lines.append(f"| {length} | 0 |" + " - |" * 11)
-            continue
-        executed = sum(not math.isnan(r["error_executed"]) for r in rows)
-        cells = [f"{mean(rows, 'unique'):.2f}"] + [
-            f"{mean(rows, k):.3f}" for k in ("identity", "single", "factored")
-        ]
-        cells.append(f"{mean(rows, 'steps'):.1f}")
-        cells += [
-            f"{mean(rows, k):.3f}"
-            for k in ("error_no_change", "error_target", "error_factored", "error_single", "error_points")
-        ]
-        cells.append(f"{mean(rows, 'error_executed'):.3f} ({executed})" if executed else "-")
-        lines.append(f"| {length} | {len(rows)} | " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "Planted check on walker's primitives (fraction recovered; mean distance reached):",
-        "",
-        "| length | n | given target | fitted target | fit error | distance (given) | distance (fitted) |",
-        "|---" * 7 + "|",
-    ]
-    for length in range(1, cfg.max_length + 1):
-        rows = [r for r in result["planted"] if r["length"] == length]
-        lines.append(
-            f"| {length} | {len(rows)} | {mean(rows, 'given'):.2f} | {mean(rows, 'fitted'):.2f} | "
-            f"{mean(rows, 'fit_error'):.2e} | {mean(rows, 'given_distance'):.2e} | "
-            f"{mean(rows, 'fitted_distance'):.2e} |"
-        )
-    return "\n".join(lines)
 
 
 @hydra.main(config_path=CONFIG_DIR, config_name="factoring", version_base="1.3")

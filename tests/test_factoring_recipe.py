@@ -14,8 +14,9 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_sileo import RotationWorldModel, SkillLibrary
-from torchrl_sileo.factoring import factor_rotation
+from torchrl_sileo.factoring import beam_evaluations, factor_rotation
 from torchrl_sileo.geometry import geodesic_distance
+from torchrl_sileo.plotting.factoring import walker_tables
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = importlib.util.spec_from_file_location("factoring_recipe", ROOT / "recipes" / "factoring.py")
@@ -61,11 +62,11 @@ def test_beam_evaluations_count_what_the_beam_scores():
     skills = recipe.skill_rotations(6, 0.8, 5, g)
     torch.testing.assert_close(geodesic_distance(skills, torch.eye(6, dtype=torch.float64)),
                                torch.full((5,), 0.8, dtype=torch.float64))  # fmt: skip
-    assert recipe.beam_evaluations(5, 3, 25) == 5 + 25 + 125
-    assert recipe.beam_evaluations(5, 3, 4) == 5 + 20 + 20
+    assert beam_evaluations(5, 3, 25) == 5 + 25 + 125
+    assert beam_evaluations(5, 3, 4) == 5 + 20 + 20
     for width in (4, 25):
         result = factor_rotation(skills[0], skills, max_length=3, beam_width=width)
-        assert result.scored == recipe.beam_evaluations(5, 3, width)
+        assert result.scored == beam_evaluations(5, 3, width)
 
 
 def test_walker_part_on_a_planted_buffer_fits_and_factors_the_executed_skills():
@@ -100,7 +101,7 @@ def test_walker_part_on_a_planted_buffer_fits_and_factors_the_executed_skills():
         assert r["error_no_change"] > 0.1 and r["steps"] == r["length"]
     assert result["usable"] == result["primitives"] == 3
     assert all(row["given"] and row["fitted"] for row in result["planted"])
-    assert "| 2 | 6 | 1.00 |" in recipe.walker_tables(cfg, result)
+    assert "| 2 | 6 | 1.00 |" in walker_tables(cfg, result)
 
 
 @pytest.mark.parametrize(

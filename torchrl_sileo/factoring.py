@@ -218,6 +218,16 @@ def _random(cost, skills, allowed, max_length, samples, generator) -> FactoringR
     return FactoringResult(index[best].tolist(), float(scores[best]), per_length, samples)
 
 
+def beam_evaluations(num_skills: int, max_length: int, beam_width: int) -> int:
+    """Sequences the beam search scores: ``min(beam_width, K ** (depth - 1)) * K`` per depth.
+
+    Examples:
+        >>> beam_evaluations(5, 3, 4)  # 5, then 4 x 5, then 4 x 5
+        45
+    """
+    return sum(min(beam_width, num_skills**depth) * num_skills for depth in range(max_length))
+
+
 def sequence_rotation(skills: torch.Tensor, sequence: Sequence[int] | torch.Tensor) -> torch.Tensor:
     """The rotation ``R_sL ... R_s1`` of executing ``sequence`` (first skill first); the identity when empty.
 

@@ -1,13 +1,15 @@
-"""The factoring recipe's figure."""
+"""The factoring recipe's figure and tables."""
 
 from __future__ import annotations
 
 import math
+from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 
 from matplotlib.figure import Figure
 
+from torchrl_sileo.factoring import beam_evaluations
 from torchrl_sileo.plotting._common import _save
 
 
@@ -138,3 +140,112 @@ def plot_factoring(
             ax.set_axis_off()
     fig.suptitle("Factoring target rotations into skills (paper, section 3.4)")
     return _save(fig, out)
+
+
+def synthetic_tables(cfg, records: list[dict]) -> str:
+    """The synthetic world's Markdown tables (``recipes/factoring.py``): recovery rate of the planted sequence,
+    and distance reached / identity distance. ``cfg`` is the recipe's synthetic settings."""
+    widths = cfg.beam_widths
+    groups = defaultdict(list)
+    for r in records:
+        groups[r["kind"], r["length"]].append(r)
+
+    def mean(rows, key):
+        return sum(float(r[key]) for r in rows) / len(rows)
+
+    evaluations = ", ".join(f"{w}: {beam_evaluations(cfg.num_skills, cfg.max_length, w)}" for w in widths)
+    hill = mean(records, "hill_scored")
+    lines = [
+        f"Synthetic world: K = {cfg.num_skills} skills in SO({cfg.dim}) at distance {cfg.skill_angle} from the "
+        f"identity; targets fitted from {cfg.points} matched points (goal noise {cfg.observation_noise}); "
+        f"noisy targets {cfg.noise_angle} off the planted product; searches up to {cfg.max_length} skills. "
+        f"Sequences scored per target: beam {evaluations}; hill climb {hill:.0f} on average; random sequences "
+        f"{beam_evaluations(cfg.num_skills, cfg.max_length, max(widths))}.",
+        "",
+        "Planted sequence recovered (fraction of targets):",
+        "",
+        "| targets | length | n | " + " | ".join(f"beam {w}" for w in widths) + " | hill climb |",
+        "|---" * (4 + len(widths)) + "|",
+    ]
+    for (kind, length), rows in sorted(groups.items()):
+        if kind == "random":
+            continue
+        rates = [mean(rows, f"beam{w}_recovered") for w in widths] + [mean(rows, "hill_recovered")]
+        lines.append(f"| {kind} | {length} | {len(rows)} | " + " | ".join(f"{x:.2f}" for x in rates) + " |")
+    lines += [
+        "",
+        "Geodesic distance to the fitted target (mean; in parentheses, as a fraction of the identity's):",
+        "",
+        "| targets | length | identity | fit error | planted seq. | "
+        + " | ".join(f"beam {w}" for w in widths)
+        + " | hill climb | random seq. |",
+        "|---" * (7 + len(widths)) + "|",
+    ]
+    for (kind, length), rows in sorted(groups.items()):
+        ident = mean(rows, "identity")
+        cells = [f"{ident:.3f}", f"{mean(rows, 'fit_error'):.3f}"]
+        keys = (["truth_distance"] if kind != "random" else []) + [f"beam{w}" for w in widths]
+        keys += ["hill", "random_sequences"]
+        values = {key: mean(rows, key) for key in keys}
+        cells.append(f"{values['truth_distance']:.3f}" if kind != "random" else "-")
+        cells += [f"{values[k]:.3f} ({values[k] / ident:.2f})" for k in keys if k != "truth_distance"]
+        lines.append(f"| {kind} | {length} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def walker_tables(cfg, result: dict) -> str:
+    """The walker part's Markdown tables (``recipes/factoring.py``): its targets and the planted check. ``cfg``
+    is the recipe's walker settings."""
+
+    def mean(rows, key):
+        values = [r[key] for r in rows if not math.isnan(float(r[key]))]
+        return sum(float(v) for v in values) / len(values) if values else math.nan
+
+    identity = result["skill_identity"]
+    lines = [
+        f"Walker-walk SILEO agent after {result['steps']} agent steps: {result['usable']} usable skills "
+        f"({result['primitives']} primitives), geodesic distance from the identity {min(identity):.2f} to "
+        f"{max(identity):.2f}. Targets fitted from {cfg.window} matched buffer pairs L agent steps apart; beam "
+        f"width {cfg.beam_width}, up to {cfg.max_length} skills.",
+        "",
+        "Geodesic distance to the fitted target (identity, best single skill, factored sequence), the primitive "
+        "steps of the factored sequence, and the mean L-step prediction error of the goal observations "
+        "(normalised observation space, in-sample): no change, the fitted target rotation, the factored "
+        "sequence, the best single skill, the sequence found by scoring Wahba's cost on the matched points "
+        "instead, and the skills the agent executed (where it executed skills: number of windows).",
+        "",
+        "| L | targets | unique | identity | best single | factored | steps | error: no change | fitted target |"
+        " factored | best single | factored on points | executed skills |",
+        "|---" * 13 + "|",
+    ]
+    for length in cfg.lengths:
+        rows = [r for r in result["targets"] if r["length"] == length]
+        if not rows:
+            lines.append(f"| {length} | 0 |" + " - |" * 11)
+            continue
+        executed = sum(not math.isnan(r["error_executed"]) for r in rows)
+        cells = [f"{mean(rows, 'unique'):.2f}"] + [
+            f"{mean(rows, k):.3f}" for k in ("identity", "single", "factored")
+        ]
+        cells.append(f"{mean(rows, 'steps'):.1f}")
+        cells += [
+            f"{mean(rows, k):.3f}"
+            for k in ("error_no_change", "error_target", "error_factored", "error_single", "error_points")
+        ]
+        cells.append(f"{mean(rows, 'error_executed'):.3f} ({executed})" if executed else "-")
+        lines.append(f"| {length} | {len(rows)} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Planted check on walker's primitives (fraction recovered; mean distance reached):",
+        "",
+        "| length | n | given target | fitted target | fit error | distance (given) | distance (fitted) |",
+        "|---" * 7 + "|",
+    ]
+    for length in range(1, cfg.max_length + 1):
+        rows = [r for r in result["planted"] if r["length"] == length]
+        lines.append(
+            f"| {length} | {len(rows)} | {mean(rows, 'given'):.2f} | {mean(rows, 'fitted'):.2f} | "
+            f"{mean(rows, 'fit_error'):.2e} | {mean(rows, 'given_distance'):.2e} | "
+            f"{mean(rows, 'fitted_distance'):.2e} |"
+        )
+    return "\n".join(lines)
