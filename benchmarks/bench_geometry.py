@@ -1,4 +1,4 @@
-"""Geometry-core benchmarks (issue 2): each figure is a ratio against a baseline timed in the same run.
+"""Geometry-core benchmarks: each figure is a ratio against a baseline timed in the same run.
 
 1. ``solve``: 512 rotations at n = 224 from their accumulated B, over a bare batched ``torch.linalg.svd`` of the
    same matrices (goal <= 1.3).

@@ -1,4 +1,4 @@
-"""Transfer benchmarks (issue 7): each figure is a ratio against a scipy baseline timed in the same run.
+"""Transfer benchmarks: each figure is a ratio against a scipy baseline timed in the same run.
 
 1. ``basis``: the basis change between two embeddings of ``N`` observations at dog size (S^223, n = 224),
    ``estimate_basis_change`` against ``scipy.linalg.orthogonal_procrustes`` on the same points, and the error

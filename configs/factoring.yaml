@@ -1,4 +1,4 @@
-# Factoring-based planning (issue 7, paper section 3.4): what a beam search over skill sequences finds, on a
+# Factoring-based planning (paper section 3.4): what a beam search over skill sequences finds, on a
 # synthetic rotation world and on the skills of a SILEO agent trained on walker-walk. Typed by FactoringConfig in
 # recipes/factoring.py; `python recipes/factoring.py walker.run=<run_dir>` uses a trained run instead of training.
 defaults:

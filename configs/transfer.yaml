@@ -1,4 +1,4 @@
-# recipes/transfer.py (issue 7): skill transfer and task distance, the paper's Table 1 (section 4.4). Typed by
+# recipes/transfer.py: skill transfer and task distance, the paper's Table 1 (section 4.4). Typed by
 # TransferConfig in recipes/transfer.py. The default is the pair this CPU can train: walker-walk (current) vs
 # walker-run (reference), SILEO at a CPU-small budget (3000 agent steps, minutes per run); runs trained here go
 # to <output dir>/<task> and are resumed or reused by a second call. --config-name transfer_paper has the
