@@ -200,7 +200,7 @@ class TestRotationAccumulator:
             acc.add(torch.tensor([0, 3]), torch.randn(2, 4), torch.randn(2, 4))
         with pytest.raises(ValueError, match=r"shape \(N, 4\)"):
             acc.add(torch.tensor([0, 1]), torch.randn(2, 5), torch.randn(2, 5))
-        with pytest.raises(ValueError, match=r"forgetting must lie in \(0, 1\]"):
+        with pytest.raises(ValueError, match=r"forgetting must be a finite number in \(0.0, 1.0\]"):
             RotationAccumulator(3, 4, forgetting=1.5)
         for k, v in acc.state_dict().items():
             torch.testing.assert_close(v, state[k])

@@ -30,6 +30,7 @@ from torchrl.envs import (
 from torchrl.envs.libs.dm_control import DMControlEnv
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from torchrl_sileo._validation import check_integer
 from torchrl_sileo.config import DMC_TASKS
 from torchrl_sileo.imagination import SkillDynamics, imagine_step
 
@@ -76,8 +77,7 @@ def make_dmc_env(
 
 def make_batched_env(task: str, num_envs: int, *, parallel: bool, **kwargs) -> EnvBase:
     """``num_envs`` copies of :func:`make_dmc_env`, in worker processes (``parallel``) or in this one."""
-    if num_envs <= 0:
-        raise ValueError(f"num_envs must be positive, got {num_envs}.")
+    check_integer("num_envs", num_envs)
     cls = ParallelEnv if parallel else SerialEnv
     return cls(num_envs, partial(make_dmc_env, task, **kwargs))
 

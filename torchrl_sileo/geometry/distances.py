@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import torch
 
+from torchrl_sileo._validation import check_integer
 from torchrl_sileo.geometry._checks import check_rotation
 
 __all__ = ["chordal_distance", "geodesic_distance", "pairwise_geodesic_distance", "rotation_angles"]
@@ -161,8 +162,7 @@ def pairwise_geodesic_distance(
     nb = check_rotation(b, "b")
     if na != nb:
         raise ValueError(f"a and b must have the same size n, got {tuple(a.shape)} and {tuple(b.shape)}.")
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}.")
+    check_integer("chunk_size", chunk_size)
     m, k = a.shape[0], b.shape[0]
     out = torch.empty(m * k, dtype=a.dtype, device=a.device)
     if m * k == 0:

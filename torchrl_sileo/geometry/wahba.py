@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from torchrl_sileo._validation import check_integer, check_real
 from torchrl_sileo.geometry._checks import check_finite, check_square, orthogonal_det
 
 __all__ = ["RotationAccumulator", "solve_wahba", "wahba"]
@@ -176,12 +177,9 @@ class RotationAccumulator(nn.Module):
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
-        if num_actions < 1:
-            raise ValueError(f"num_actions must be >= 1, got {num_actions}.")
-        if n < 2:
-            raise ValueError(f"n must be >= 2, got {n}.")
-        if not 0 < forgetting <= 1:
-            raise ValueError(f"forgetting must lie in (0, 1], got {forgetting}.")
+        check_integer("num_actions", num_actions)
+        check_integer("n", n, minimum=2)
+        check_real("forgetting", forgetting, minimum=0.0, maximum=1.0, open_minimum=True)
         self.num_actions = num_actions
         self.n = n
         self.forgetting = float(forgetting)

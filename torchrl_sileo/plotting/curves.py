@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from torchrl_sileo._validation import check_integer
 from torchrl_sileo.plotting._common import X_LABELS, _band, _save, _series, _x_column, curve, read_reference
 
 
@@ -78,8 +79,7 @@ def plot_learning_curves(
         ([0, 100000], [0, 50000, 100000], 'None')
     """
     _x_column(x)
-    if not isinstance(action_repeat, int) or action_repeat < 1:
-        raise ValueError(f"action_repeat must be a positive integer, got {action_repeat!r}.")
+    check_integer("action_repeat", action_repeat)
     scale = action_repeat if x == "updates" else 1
     reference = read_reference(task)
     fig = Figure(figsize=(6, 4))

@@ -33,6 +33,8 @@ from typing import NamedTuple
 
 import torch
 
+from torchrl_sileo._validation import check_integer
+
 __all__ = ["KMedoidsResult", "kmedoids"]
 
 logger = logging.getLogger(__name__)
@@ -184,12 +186,10 @@ def _validate(x: torch.Tensor, k: int, max_iter: int, sample_size: int | None, n
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).any(1).sum())
         raise ValueError(f"x must be finite, got {bad} rows with NaN or inf.")
-    if max_iter < 1:
-        raise ValueError(f"max_iter must be >= 1, got {max_iter}.")
+    check_integer("max_iter", max_iter)
     if sample_size is not None and sample_size < k:
         raise ValueError(f"sample_size must be >= k={k}, got {sample_size}.")
-    if num_samples < 1:
-        raise ValueError(f"num_samples must be >= 1, got {num_samples}.")
+    check_integer("num_samples", num_samples)
 
 
 def kmedoids(
