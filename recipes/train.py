@@ -33,6 +33,9 @@ CONFIG_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "con
 def main(cfg: DictConfig) -> float:
     """Compose, validate and run; returns the last evaluation return (for sweepers).
 
+    A bad setting, or a ``resume=true`` without a usable checkpoint, prints one line (``error: ...``) and exits
+    with status 1.
+
     The runs of one multirun share a wandb group, the sweep dir's name, unless ``logger.group`` is set.
     """
     hydra_cfg = HydraConfig.get()
@@ -41,7 +44,10 @@ def main(cfg: DictConfig) -> float:
     if cfg.logger.group is None and hydra_cfg.mode == RunMode.MULTIRUN:
         cfg.logger.group = Path(hydra_cfg.sweep.dir).name
     train_cfg: TrainConfig = OmegaConf.to_object(cfg)
-    trainer = OnlineTrainer(train_cfg)
+    try:
+        trainer = OnlineTrainer(train_cfg)
+    except ValueError as err:  # a bad setting or checkpoint: one line that names it, exit status 1
+        raise SystemExit(f"error: {err}") from None
     trainer.train()
     return trainer.last_eval
 

@@ -45,7 +45,7 @@ os.environ.setdefault("WANDB_MODE", "offline")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from torchrl_sileo.agents import SileoAgent  # noqa: E402
-from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa: E402
+from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns, has_checkpoint  # noqa: E402
 from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
 from torchrl_sileo.geometry import random_rotation, task_distance  # noqa: E402
@@ -103,7 +103,8 @@ def trained_agent(task: str, run: str | None, overrides: list[str], out: Path, c
     else:
         composed = hydra.compose(
             "train",
-            overrides=[f"task={task}", f"seed={cfg.seed}", *overrides, f"run_dir={out / task}", "resume=true"],
+            overrides=[f"task={task}", f"seed={cfg.seed}", *overrides, f"run_dir={out / task}",
+                       f"resume={str(has_checkpoint(out / task)).lower()}"],
         )  # fmt: skip
         train_cfg: TrainConfig = OmegaConf.to_object(composed)
         trainer = OnlineTrainer(train_cfg)

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import csv
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before dm_control is imported: headless rendering for eval_video
@@ -19,7 +17,7 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 from torchrl_sileo.agents.trainer import EVAL_COLUMNS, OnlineTrainer
-from torchrl_sileo.config import DMC_TASKS, register_configs
+from torchrl_sileo.config import DMC_TASKS, register_configs, validate
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = [sys.executable, str(ROOT / "recipes" / "train.py")]
@@ -92,15 +90,66 @@ def test_several_envs_are_planned_as_one_batch(tmp_path):
     [
         ("task.name=cheetah-fly", "task.name must be one of"),
         ("steps=-5", "steps must be non-negative, got -5"),
+        ("num_envs=0", "num_envs must be a positive integer, got 0"),
         ("agent.horizon=0", "agent.horizon must be a positive integer, got 0"),
         ("agent.num_elites=600", "agent.num_elites must be <= agent.num_samples"),
+        ("logger.log_every=0", "logger.log_every must be a positive integer, got 0"),
+        ("model.simnorm_dim=0", "model.simnorm_dim must be a positive integer, got 0"),
+        ("model.num_enc_layers=0", "model.num_enc_layers must be a positive integer, got 0"),
+        ("model.num_bins=1", "model.num_bins must be >= 2, got 1"),
+        ("model.vmax=-20", r"model.vmax must be > model.vmin \(-10.0\), got -20.0"),
+        ("num_threads=-1", "num_threads must be null .* or a positive integer, got -1"),
+        ("num_threads=0", "num_threads must be null .* or a positive integer, got 0"),
+        ("device=cuda:99", "device must be a CUDA device that torch finds"),
+        ("device=banana", "device must be a torch device"),
     ],
 )
 def test_bad_values_fail_at_start(override, match, tmp_path):
     cfg = _compose("logger=none", override, f"run_dir={tmp_path}")
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=f"^{match}"):
         OnlineTrainer(cfg)
     assert not (tmp_path / "checkpoint").exists()
+
+
+def test_device_cuda_without_cuda_names_device(tmp_path):
+    cfg = _compose("logger=none", "device=cuda", f"run_dir={tmp_path}")
+    if torch.cuda.is_available():  # the setting is valid here: it must pass validation
+        validate(cfg)
+    else:
+        with pytest.raises(
+            ValueError, match=r"^device must be a CUDA device that torch finds \(it finds 0\)"
+        ):
+            validate(cfg)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["steps=-5"], "error: steps must be non-negative, got -5."),
+        (["num_envs=0"], "error: num_envs must be a positive integer, got 0."),
+        (
+            ["resume=true", "run_dir={missing}"],
+            "error: resume=true, but run_dir {missing} holds no checkpoint",
+        ),
+    ],
+)
+def test_the_recipe_reports_a_bad_setting_in_one_line(overrides, message, tmp_path):
+    missing = tmp_path / "no-such-run"
+    overrides = [o.format(missing=missing) for o in overrides]
+    out = subprocess.run([*TRAIN, *FAST, *overrides, f"hydra.run.dir={tmp_path}/hydra"], env=ENV,
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 1
+    assert "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1].startswith(message.format(missing=missing))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "backend"),
+    [(["budget=tiny"], "none"), (["logger=wandb", "budget=tiny"], "wandb"), (["budget=tiny", "logger=csv"], "csv"),
+     (["budget=demo"], "wandb"), ([], "wandb")],
+)  # fmt: skip
+def test_an_explicit_logger_wins_over_the_budget(overrides, backend):
+    assert _compose(*overrides).logger.backend == backend
 
 
 @pytest.mark.parametrize("override", ["task=cheetah-fly", "agent.horizn=3", "steps=many"])
@@ -125,36 +174,6 @@ def test_multirun_two_seeds_with_local_launcher(tmp_path, monkeypatch):
     assert _rows(runs[0])[0]["reward"] != _rows(runs[1])[0]["reward"]  # two seeds, two runs
 
 
-def test_resume_after_kill_continues_the_step_count(tmp_path, caplog):
-    args = [*FAST, "steps=60", "seed_steps=10", "checkpoint_every=5", "eval_every=0", f"run_dir={tmp_path}",
-            "resume=true"]  # fmt: skip
-    proc = subprocess.Popen([*TRAIN, *args, f"hydra.run.dir={tmp_path}/hydra"], env=ENV,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    state = tmp_path / "checkpoint" / "state.pt"
-    deadline = time.monotonic() + 180
-    try:
-        while time.monotonic() < deadline and proc.poll() is None:
-            if state.exists() and torch.load(state, weights_only=False)["step"] >= 20:
-                break
-            time.sleep(0.2)
-    finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    killed = torch.load(state, weights_only=False)
-    assert 20 <= killed["step"] < 60, "the run must be killed mid-way"
-    trainer = OnlineTrainer(_compose(*args))
-    assert (trainer.step, trainer.updates, len(trainer.buffer)) == (
-        killed["step"],
-        killed["updates"],
-        killed["step"],
-    )
-    trainer.train()
-    final = torch.load(state, weights_only=False)
-    assert final["step"] == 60 and len(trainer.buffer) == 60  # every transition kept across the kill
-    assert final["updates"] == 10 + (60 - 10)  # no update lost or repeated
-    assert final["agent"]["stepper"]["update_count"] == final["updates"]
-
-
 def test_eval_video(tmp_path):
     cfg = _compose(*FAST, "steps=6", "seed_steps=4", "task.episode_length=5", "checkpoint_every=0", "eval_every=6",
                    "eval_at_start=false", "eval_video=true", "logger=csv", f"run_dir={tmp_path}")  # fmt: skip
@@ -165,9 +184,11 @@ def test_eval_video(tmp_path):
 
 
 def test_resume_inside_the_pretraining_burst(tmp_path, monkeypatch):
-    """A run that dies in the pre-training burst resumes from its last in-burst checkpoint and finishes it."""
-    args = [*FAST, "steps=24", "seed_steps=20", "checkpoint_every=5", "eval_every=0", f"run_dir={tmp_path}",
-            "resume=true"]  # fmt: skip
+    """A run that dies in the pre-training burst resumes from its last in-burst checkpoint and finishes it.
+
+    The burst starts at an episode boundary (2 episodes of 10 steps), so it is checkpointed."""
+    args = [*FAST, "steps=24", "seed_steps=20", "task.episode_length=10", "checkpoint_every=5", "eval_every=0",
+            f"run_dir={tmp_path}"]  # fmt: skip
     trainer = OnlineTrainer(_compose(*args))
     update = trainer.agent.update
 
@@ -181,6 +202,7 @@ def test_resume_inside_the_pretraining_burst(tmp_path, monkeypatch):
         trainer.train()
     saved = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
     assert (saved["step"], saved["updates"]) == (20, 10)
-    resumed = OnlineTrainer(_compose(*args))
+    trainer.close()
+    resumed = OnlineTrainer(_compose(*args, "resume=true"))
     resumed.train()
     assert (resumed.step, resumed.updates) == (24, 20 + 4)

@@ -143,8 +143,8 @@ class TrainConfig:
     eval_video: bool = (
         False  # save_video (official default true; off here): first eval episode, 64x64 (MUJOCO_GL)
     )
-    checkpoint_every: int = 10_000  # ours: agent steps between checkpoints (0: only at the end)
-    resume: bool = False  # continue from <run_dir>/checkpoint if present
+    checkpoint_every: int = 10_000  # ours: agent steps between checkpoints, at episode ends (0: at the end)
+    resume: bool = False  # continue from <run_dir>/checkpoint (an error if there is none); false: a new run
     run_dir: str = "."  # outputs; hydra's run dir by default
     device: str = "cpu"  # torch device of the networks and of the replay buffer
     num_threads: int | None = None  # torch.set_num_threads (None: torch's default)
@@ -161,10 +161,15 @@ def validate(cfg: TrainConfig) -> None:
     check("task.name", cfg.task.name, cfg.task.name in DMC_TASKS, f"one of {sorted(DMC_TASKS)}")
     for name in ("task.action_repeat", "task.episode_length", "agent.horizon", "agent.num_samples",
                  "agent.num_elites", "agent.iterations", "agent.batch_size", "agent.buffer_size",
-                 "model.latent_dim", "model.mlp_dim", "model.enc_dim", "model.num_q", "num_envs",
-                 "eval_episodes"):  # fmt: skip
+                 "model.latent_dim", "model.mlp_dim", "model.enc_dim", "model.num_enc_layers", "model.num_q",
+                 "model.simnorm_dim", "num_envs", "eval_episodes", "logger.log_every"):  # fmt: skip
         value = _get(cfg, name)
         check(name, value, isinstance(value, int) and value > 0, "a positive integer")
+    check("num_threads", cfg.num_threads, cfg.num_threads is None or cfg.num_threads > 0,
+          "null (torch's default) or a positive integer")  # fmt: skip
+    check("model.num_bins", cfg.model.num_bins, cfg.model.num_bins >= 2, ">= 2")
+    check("model.vmax", cfg.model.vmax, cfg.model.vmax > cfg.model.vmin, f"> model.vmin ({cfg.model.vmin})")
+    _validate_device(cfg.device, check)
     for name in ("steps", "eval_every", "checkpoint_every"):
         value = _get(cfg, name)
         check(name, value, value >= 0, "non-negative")
@@ -186,6 +191,24 @@ def validate(cfg: TrainConfig) -> None:
           f"> agent.horizon ({cfg.agent.horizon})")  # fmt: skip
     if cfg.agent.name.startswith("sileo"):
         _validate_skills(cfg, check)
+
+
+def _validate_device(name: str, check) -> None:
+    """The device must parse as a torch device, and a cuda or mps device must be present."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        device = None
+    check("device", name, device is not None and device.type in ("cpu", "cuda", "mps"),
+          "a torch device: 'cpu', 'cuda', 'cuda:<index>' or 'mps'")  # fmt: skip
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        check("device", name, (device.index or 0) < count,
+              f"a CUDA device that torch finds (it finds {count})")  # fmt: skip
+    elif device.type == "mps":
+        check("device", name, torch.backends.mps.is_available(), "an available device (torch finds no mps)")
 
 
 def _validate_skills(cfg: TrainConfig, check) -> None:

@@ -1,5 +1,10 @@
 # @package _global_
-# Seconds per run, for tests: tiny networks, a tiny search, 25-step episodes, one eval episode.
+# Seconds per run, for tests: tiny networks, a tiny search, 25-step episodes, one eval episode. No training
+# metrics by default (the logger group's default becomes `none`); an explicit `logger=...` still wins.
+defaults:
+  - override /logger: none
+  - _self_
+
 steps: 60
 seed_steps: 30
 eval_every: 60
@@ -20,6 +25,4 @@ agent:
   num_pi_trajs: 2
   iterations: 1
   batch_size: 8
-logger:
-  backend: none
 num_threads: 1

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import csv
+import hashlib
+import json
 import logging
 import math
+import os
 import random
 import shutil
 import time
@@ -16,6 +19,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
+from torchrl.envs import Compose, Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
@@ -27,6 +31,11 @@ from torchrl_sileo.envs import make_batched_env, make_dmc_env
 log = logging.getLogger(__name__)
 
 EVAL_COLUMNS = ["step", "reward", "seed", "agent_step", "reward_std", "wall_time"]
+MANIFEST = "manifest.json"  # written last into a checkpoint: the size and sha1 of every other file
+
+
+class CheckpointError(ValueError):
+    """A run directory's checkpoint is missing, incomplete, corrupt or does not fit the config."""
 
 
 class OnlineTrainer:
@@ -36,11 +45,30 @@ class OnlineTrainer:
     step, after a pre-training burst of ``seed_steps`` updates at the end of the random seed phase (as the
     official trainer). Evaluation runs ``eval_episodes`` episodes as one batch of envs with the deterministic
     planner and appends a row to ``eval.csv``; ``step`` there counts environment steps (agent steps times the
-    action repeat), like the published curves. ``checkpoint/`` holds the networks, optimisers, replay buffer,
-    counters and random states; with ``resume=True`` a run continues from it.
+    action repeat), like the published curves.
+
+    **Checkpoints.** ``checkpoint/`` holds the networks, optimisers, replay buffer, counters, the random states
+    (torch, numpy, python, and the dm_control task of every training and evaluation env) and the byte size of
+    every csv output, plus ``manifest.json`` (size and sha1 of each of those files, written last). A checkpoint
+    that is due (every ``checkpoint_every`` agent steps) is written at the first step where every training
+    env's episode has just ended (DMControl episodes have a fixed length), so nothing of an unfinished episode
+    needs restoring: a kill loses at most ``checkpoint_every`` agent steps plus one episode. The last checkpoint
+    of a run is written at its last step, mid-episode or not. It is written as ``checkpoint.tmp``, then renamed
+    into place, so a kill at any moment leaves a complete checkpoint (``checkpoint``, or after a kill between
+    the two renames ``checkpoint.tmp``/``checkpoint.old``).
+
+    **Resume.** ``resume=True`` requires a checkpoint (:class:`CheckpointError` otherwise, naming the directory),
+    verifies every file against the manifest, truncates ``eval.csv``, ``skills.csv`` and the csv logger's files
+    to their size at the checkpoint (rows written after it are produced again), and restores everything. The
+    continued run then equals an uninterrupted one (same rows, same agent), a finished run resumed does nothing.
+    ``resume=False`` refuses a ``run_dir`` that already holds a run's outputs.
 
     Args:
         cfg: the composed :class:`~torchrl_sileo.config.TrainConfig` (validated here).
+
+    Raises:
+        ValueError: a bad setting (:func:`~torchrl_sileo.config.validate`).
+        CheckpointError: see above.
     """
 
     def __init__(self, cfg: TrainConfig) -> None:
@@ -49,8 +77,11 @@ class OnlineTrainer:
         self.run_dir = Path(cfg.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.ckpt_dir = self.run_dir / "checkpoint"
-        if cfg.num_threads:
-            torch.set_num_threads(cfg.num_threads)
+        if cfg.resume:
+            state = self._read_checkpoint()
+        else:
+            _refuse_prior_outputs(self.run_dir)
+            state = None
         _seed_everything(cfg.seed)
         task = cfg.task
         env_kwargs = {
@@ -70,24 +101,22 @@ class OnlineTrainer:
         )
         self.agent = make_agent(cfg, observation_dim, action_dim, self.discount)
         # The primer goes inside each env (and each ParallelEnv worker), so the planners' warm-start keys are
-        # part of the workers' shared data.
-        env_kwargs["primer"] = self.agent.planner.make_tensordict_primer()
+        # part of the workers' shared data; so does the keeper of the env's dm_control random state.
+        primer = self.agent.planner.make_tensordict_primer()
+        train_kwargs = {**env_kwargs, "primer": Compose(primer, TaskRandomState(replay_last_reset=True))}
         self.env = (
-            make_dmc_env(task.name, **env_kwargs)
+            make_dmc_env(task.name, **train_kwargs)
             if cfg.num_envs == 1
-            else make_batched_env(task.name, cfg.num_envs, parallel=True, **env_kwargs)
+            else make_batched_env(task.name, cfg.num_envs, parallel=True, **train_kwargs)
         )
         self.env.set_seed(cfg.seed)
+        eval_kwargs = {**env_kwargs, "primer": Compose(primer, TaskRandomState(replay_last_reset=False))}
         self.eval_env = make_batched_env(
-            task.name, cfg.eval_episodes, parallel=False, from_pixels=cfg.eval_video, **env_kwargs
+            task.name, cfg.eval_episodes, parallel=False, from_pixels=cfg.eval_video, **eval_kwargs
         )
         self.eval_env.set_seed(cfg.seed + 10_000)
+        self._set_threads()
         self.seed_steps = seed_steps(cfg)
-        state = (
-            torch.load(self.ckpt_dir / "state.pt", weights_only=False)
-            if cfg.resume and (self.ckpt_dir / "state.pt").exists()
-            else None
-        )
         # The buffer keeps the capacity it was created with (a resumed run may ask for more steps).
         capacity = state["capacity"] if state else min(a.buffer_size, cfg.steps + cfg.num_envs)
         self.buffer = ReplayBuffer(
@@ -105,6 +134,9 @@ class OnlineTrainer:
         self.eval_step = -1  # agent step of the last evaluation
         self.wall_time = 0.0
         self.capacity = capacity
+        self.at_boundary = True  # every training env's episode has just ended (or none has begun)
+        self.checkpoint_due = False  # a checkpoint waits for the next episode boundary
+        self._saved = None  # (step, updates, eval_step) of the last checkpoint written or loaded
         if state:
             self._load(state)
         self.logger = _make_logger(cfg, self.run_dir)
@@ -116,14 +148,15 @@ class OnlineTrainer:
         The run's saved config is used, with ``overrides`` (top-level fields, e.g. ``eval_episodes=10``).
 
         Raises:
-            ValueError: if ``run_dir`` holds no checkpoint.
+            CheckpointError: if ``run_dir`` holds no checkpoint, or a corrupt one.
         """
-        path = Path(run_dir) / "checkpoint" / "state.pt"
-        if not path.exists():
-            raise ValueError(f"run_dir must hold a checkpoint of the train recipe, found no {path}.")
-        saved = torch.load(path, weights_only=False, mmap=True)[
-            "config"
-        ]  # the weights are read once, in __init__
+        path = find_checkpoint(run_dir)
+        if path is None:
+            raise CheckpointError(
+                f"run_dir must hold a checkpoint of the train recipe, found none in {run_dir}"
+            )
+        # the weights are read once, in __init__
+        saved = torch.load(path / "state.pt", weights_only=False, mmap=True)["config"]
         cfg = OmegaConf.merge(
             OmegaConf.structured(TrainConfig), saved, {**overrides, "run_dir": str(run_dir), "resume": True}
         )
@@ -131,62 +164,111 @@ class OnlineTrainer:
 
     # --- loop -----------------------------------------------------------------------------------------------
     def train(self) -> None:
-        """Run until ``cfg.steps`` agent steps, evaluating and checkpointing on the way."""
+        """Run until ``cfg.steps`` agent steps, evaluating and checkpointing on the way.
+
+        A resumed run first finishes what the kill interrupted (the pre-training burst and what followed it in
+        that step, or an evaluation); a finished run only reports.
+        """
         cfg = self.cfg
-        collector = Collector(
-            self.env,
-            self.agent.planner,
-            frames_per_batch=cfg.num_envs,
-            total_frames=-1,
-            init_random_frames=max(0, self.seed_steps - self.step),
-            exploration_type=ExplorationType.RANDOM,
-            trust_policy=True,
-        )
-        bar = tqdm(
+        self._session_start, self._start_step = time.perf_counter(), self.step
+        self._wall_before = self.wall_time
+        self._timings = {"collect": 0.0, "update": 0.0}
+        self._set_threads()
+        self._bar = tqdm(
             total=cfg.steps, initial=self.step, unit="step", disable=not cfg.progress, dynamic_ncols=True
         )
-        session_start, start_step, wall_before = time.perf_counter(), self.step, self.wall_time
-        timings = {"collect": 0.0, "update": 0.0}
-        if self.seed_steps <= self.step and self.updates < self.seed_steps:
-            self._update()  # finish a pre-training burst that a kill interrupted
-        due = self.step % cfg.eval_every < cfg.num_envs if cfg.eval_every else False
-        if due and self.eval_step != self.step and (self.step > 0 or cfg.eval_at_start):
-            self.evaluate()  # at start, or an evaluation that a kill interrupted
+        # Built first: building it draws random numbers (see _make_collector), before the first evaluation.
+        collector = self._make_collector() if self.step < cfg.steps else None
         try:
-            tic = time.perf_counter()
-            for data in collector:
-                self._store(data)
-                self.step += cfg.num_envs
-                self._after_collect(data)
-                timings["collect"] += time.perf_counter() - tic
-                tic = time.perf_counter()
-                metrics = self._update() if self.step >= self.seed_steps else None
-                timings["update"] += time.perf_counter() - tic
-                session = time.perf_counter() - session_start
-                self.wall_time = wall_before + session
-                sps = cfg.task.action_repeat * (self.step - start_step) / max(session, 1e-9)
-                bar.update(cfg.num_envs)
-                bar.set_postfix(env_sps=f"{sps:.1f}", eval=f"{self.last_eval:.1f}", refresh=False)
-                if (
-                    metrics is not None
-                    and self.logger is not None
-                    and self.step % cfg.logger.log_every < cfg.num_envs
-                ):
-                    self._log({**{f"train/{k}": v for k, v in metrics.items()}, "time/env_sps": sps,
-                               **{f"time/{k}_s": v for k, v in timings.items()}})  # fmt: skip
-                if cfg.checkpoint_every and self.step % cfg.checkpoint_every < cfg.num_envs:
-                    self.save()  # before evaluating: a kill during a long evaluation loses no training
-                if cfg.eval_every and self.step % cfg.eval_every < cfg.num_envs:
-                    self.evaluate()
-                if self.step >= cfg.steps:
-                    break
-                tic = time.perf_counter()
+            if self.seed_steps <= self.step and self.updates < self.seed_steps:
+                # a pre-training burst that a kill interrupted, then the rest of its step
+                self._end_step(self._update())
+            elif self._eval_due() and self.eval_step != self.step and (self.step > 0 or cfg.eval_at_start):
+                self.evaluate()  # at start, or an evaluation that a kill interrupted
+            if collector is not None and self.step < cfg.steps:
+                self._collect_and_learn(collector)
         finally:
-            collector.shutdown()
-            bar.close()
-        self.save()
+            self._bar.close()
+            if collector is not None:
+                collector.shutdown(close_env=False)  # the checkpoints still read the envs' random states
+        if self._saved != (self.step, self.updates, self.eval_step):
+            self.save()
+        else:
+            log.info("the run in %s is complete at agent step %d (steps=%d): nothing to do; last eval return "
+                     "%.2f", self.run_dir, self.step, cfg.steps, self.last_eval)  # fmt: skip
+        self.env.close(raise_if_closed=False)
         if self.logger is not None and hasattr(self.logger, "experiment") and cfg.logger.backend == "wandb":
             self.logger.experiment.finish()
+
+    def _make_collector(self) -> Collector:
+        """The collector of the training envs, from the current step on (random actions until ``seed_steps``).
+
+        It calls the policy once when it is built, which draws random numbers. A run builds it at step 0; a
+        resumed run builds it again, so there it must not move the random state.
+        """
+        cfg = self.cfg
+        device = torch.device(cfg.device)
+        cuda = [device.index or 0] if device.type == "cuda" else []
+        with torch.random.fork_rng(devices=cuda, enabled=self.step > 0):
+            return Collector(
+                self.env,
+                self.agent.planner,
+                frames_per_batch=cfg.num_envs,
+                total_frames=-1,
+                init_random_frames=max(0, self.seed_steps - self.step),
+                exploration_type=ExplorationType.RANDOM,
+                trust_policy=True,
+            )
+
+    def _collect_and_learn(self, collector: Collector) -> None:
+        cfg = self.cfg
+        tic = time.perf_counter()
+        for data in collector:
+            self._store(data)
+            self.step += cfg.num_envs
+            self.at_boundary = bool(data.get(("next", "done")).all())
+            self._after_collect(data)
+            self._timings["collect"] += time.perf_counter() - tic
+            tic = time.perf_counter()
+            metrics = self._update() if self.step >= self.seed_steps else None
+            self._timings["update"] += time.perf_counter() - tic
+            self._end_step(metrics)
+            if self.step >= cfg.steps:
+                break
+            tic = time.perf_counter()
+
+    def _end_step(self, metrics: dict[str, float] | None) -> None:
+        """After a step's update: log, checkpoint (at an episode boundary, when due), evaluate."""
+        cfg = self.cfg
+        session = time.perf_counter() - self._session_start
+        self.wall_time = self._wall_before + session
+        sps = cfg.task.action_repeat * (self.step - self._start_step) / max(session, 1e-9)
+        self._bar.update(cfg.num_envs)
+        self._bar.set_postfix(env_sps=f"{sps:.1f}", eval=f"{self.last_eval:.1f}", refresh=False)
+        logging_due = self.step % cfg.logger.log_every < cfg.num_envs
+        if metrics is not None and self.logger is not None and logging_due:
+            self._log({**{f"train/{k}": v for k, v in metrics.items()}, "time/env_sps": sps,
+                       **{f"time/{k}_s": v for k, v in self._timings.items()}})  # fmt: skip
+        if cfg.checkpoint_every and self.step % cfg.checkpoint_every < cfg.num_envs:
+            self.checkpoint_due = True
+        if self.checkpoint_due and self.at_boundary:
+            self.save()  # before evaluating: a kill during a long evaluation loses no training
+        if self._eval_due():
+            self.evaluate()
+
+    def _set_threads(self) -> None:
+        """Apply ``num_threads``: torchrl's batched envs change this process's thread count when they start
+        and close, and the thread count changes the float round-off of the updates."""
+        if self.cfg.num_threads:
+            torch.set_num_threads(self.cfg.num_threads)
+
+    def close(self) -> None:
+        """Close the training and evaluation envs (``train`` closes the training envs when it returns)."""
+        self.env.close(raise_if_closed=False)
+        self.eval_env.close(raise_if_closed=False)
+
+    def _eval_due(self) -> bool:
+        return bool(self.cfg.eval_every) and self.step % self.cfg.eval_every < self.cfg.num_envs
 
     def _store(self, data: TensorDictBase) -> None:
         episode = self.episode_offset + data.get(("collector", "traj_ids"))
@@ -215,8 +297,15 @@ class OnlineTrainer:
             self.updates += 1
             if pretrain and (i + 1) % 500 == 0:
                 log.info("pre-training: %d / %d updates", i + 1, n)
-            if pretrain and self.cfg.checkpoint_every and self.updates % self.cfg.checkpoint_every == 0:
-                self.save()  # the burst is long on a CPU: a kill in it loses at most checkpoint_every updates
+            # The burst is long on a CPU: a kill in it loses at most checkpoint_every updates, when it begins at
+            # an episode boundary (the default seed_steps, 5 episodes, does); else it is not checkpointed.
+            if (
+                pretrain
+                and self.at_boundary
+                and self.cfg.checkpoint_every
+                and self.updates % self.cfg.checkpoint_every == 0
+            ):
+                self.save()
         return {k: float(v) for k, v in out.items()}
 
     # --- evaluation -----------------------------------------------------------------------------------------
@@ -253,40 +342,85 @@ class OnlineTrainer:
 
     # --- checkpoints ----------------------------------------------------------------------------------------
     def save(self) -> None:
-        """Write ``checkpoint/`` (atomically: a new folder replaces the old one)."""
+        """Write ``checkpoint/``: a new folder, ``checkpoint.tmp``, completed by its manifest, replaces the old."""
         tmp = self.run_dir / "checkpoint.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
-        self.buffer.dumps(tmp / "buffer")
+        if len(self.buffer):  # torchrl cannot dump a buffer that holds nothing yet (steps=0)
+            self.buffer.dumps(tmp / "buffer")
         state = {
             "agent": self.agent.state_dict(),
             "step": self.step,
             "capacity": self.capacity,
+            "transitions": len(self.buffer),
             "updates": self.updates,
             "episode_offset": int(self.max_episode) + 1,
             "last_eval": self.last_eval,
             "eval_step": self.eval_step,
             "wall_time": self.wall_time,
+            "at_boundary": self.at_boundary,
+            # a checkpoint at an episode boundary is the one that was due; the last one, mid-episode, is not
+            "checkpoint_due": self.checkpoint_due and not self.at_boundary,
             "rng": _rng_state(),
+            "env": self.env.state_dict(),
+            "eval_env": self.eval_env.state_dict(),
+            "eval_episodes": self.cfg.eval_episodes,
+            "outputs": {name: (self.run_dir / name).stat().st_size for name in _csv_outputs(self.run_dir)},
             "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
         }
         torch.save(state, tmp / "state.pt")
+        _write_manifest(tmp)
         old = self.run_dir / "checkpoint.old"
         if self.ckpt_dir.exists():
+            shutil.rmtree(old, ignore_errors=True)  # left by a kill before the last clean-up
             self.ckpt_dir.rename(old)
         tmp.rename(self.ckpt_dir)
         shutil.rmtree(old, ignore_errors=True)
+        self.checkpoint_due = state["checkpoint_due"]
+        self._saved = (self.step, self.updates, self.eval_step)
+
+    def _read_checkpoint(self) -> dict:
+        """The verified state of the run's checkpoint; raises :class:`CheckpointError` if there is none."""
+        path = find_checkpoint(self.run_dir)
+        if path is None:
+            raise CheckpointError(
+                f"resume=true, but run_dir {self.run_dir} holds no checkpoint (no checkpoint/ folder): check the "
+                "path, or pass resume=false to start a new run there."
+            )
+        state = torch.load(path / "state.pt", weights_only=False)
+        saved = state["config"]["num_envs"]
+        if saved != self.cfg.num_envs:
+            raise CheckpointError(
+                f"num_envs must be the checkpoint's ({saved}) to resume, got {self.cfg.num_envs}"
+            )
+        return state
 
     def _load(self, state: dict) -> None:
         self.agent.load_state_dict(state["agent"])
-        self.buffer.loads(self.ckpt_dir / "buffer")
+        if state["transitions"]:
+            self.buffer.loads(self.ckpt_dir / "buffer")
         self.step, self.updates = state["step"], state["updates"]
         self.episode_offset, self.last_eval, self.wall_time = (
             state["episode_offset"], state["last_eval"], state["wall_time"],
         )  # fmt: skip
-        self.eval_step = state.get("eval_step", -1)
+        self.eval_step = state["eval_step"]
         self.max_episode = self.episode_offset - 1
+        self.at_boundary, self.checkpoint_due = state["at_boundary"], state["checkpoint_due"]
+        self._saved = (self.step, self.updates, self.eval_step)
         _set_rng_state(state["rng"])
+        self.env.load_state_dict(state["env"])
+        if state["eval_episodes"] == self.cfg.eval_episodes:
+            self.eval_env.load_state_dict(state["eval_env"])
+        else:
+            log.warning("eval_episodes changed (%d -> %d): the evaluation envs start from their seed",
+                        state["eval_episodes"], self.cfg.eval_episodes)  # fmt: skip
+        if not self.at_boundary and self.step < self.cfg.steps:
+            log.warning(
+                "the checkpoint at agent step %d was written mid-episode (the end of a run of steps=%d): the "
+                "continued run starts new episodes there, unlike one run of steps=%d",
+                self.step, state["config"]["steps"], self.cfg.steps,
+            )  # fmt: skip
+        _trim_outputs(self.run_dir, state["outputs"])
         log.info("resumed from %s at agent step %d (%d updates)", self.ckpt_dir, self.step, self.updates)
 
     def _log(self, metrics: dict[str, float]) -> None:
@@ -294,6 +428,160 @@ class OnlineTrainer:
             return
         for name, value in metrics.items():
             self.logger.log_scalar(name, value, step=self.step * self.cfg.task.action_repeat)
+
+
+class TaskRandomState(Transform):
+    """Keeps the random state of a DMControl env's task (its episode initialisations) for checkpoints.
+
+    The state is the env's ``state_dict`` (its ``_extra_state``), so that a :class:`~torchrl.envs.ParallelEnv`
+    fetches it from, and restores it into, its worker processes. With ``replay_last_reset`` (training envs, whose
+    collector resets an env in the step that ends its episode) the state kept is the one before the env's last
+    reset: restored into a new env, the first reset there initialises the episode that the last reset began.
+    Otherwise (evaluation envs, reset at the start of each evaluation) it is the current state.
+    """
+
+    def __init__(self, replay_last_reset: bool) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.replay_last_reset = replay_last_reset
+        self._before_reset = None
+
+    def _random(self) -> np.random.RandomState:
+        return self.parent.base_env._env.task.random  # dm_control's task; a pixels wrapper forwards .task
+
+    def _reset_env_preprocess(self, tensordict):
+        self._before_reset = self._random().get_state()
+        return super()._reset_env_preprocess(tensordict)
+
+    def get_extra_state(self) -> tuple:
+        """The random state to restore (see the class doc)."""
+        if self.replay_last_reset and self._before_reset is not None:
+            return self._before_reset
+        return self._random().get_state()
+
+    def set_extra_state(self, state: tuple) -> None:
+        """Set the task's random state to ``state``."""
+        self._random().set_state(state)
+        self._before_reset = state
+
+
+def has_checkpoint(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a checkpoint of the train recipe, complete or not (then ``resume=true``)."""
+    return any((Path(run_dir) / name).is_dir() for name in ("checkpoint", "checkpoint.tmp", "checkpoint.old"))
+
+
+def find_checkpoint(run_dir: str | Path) -> Path | None:
+    """The run's checkpoint folder, verified against its manifest; ``None`` if ``run_dir`` holds none.
+
+    ``checkpoint/`` is used when it exists (a ``checkpoint.tmp`` beside it is an interrupted write). Without it,
+    a kill came between the two renames of :meth:`OnlineTrainer.save`: the complete ``checkpoint.tmp`` (the
+    newer), else ``checkpoint.old``, is verified and renamed ``checkpoint/``.
+
+    Raises:
+        CheckpointError: if the checkpoint used is incomplete or corrupt (naming the file).
+    """
+    run_dir = Path(run_dir)
+    current, tmp, old = (run_dir / name for name in ("checkpoint", "checkpoint.tmp", "checkpoint.old"))
+    if current.is_dir():
+        _verify(current)
+        return current
+    for candidate in (tmp, old):
+        if candidate.is_dir() and (candidate / MANIFEST).exists():
+            _verify(candidate)
+            log.warning(
+                "%s is missing (a kill interrupted a checkpoint's renames): using %s", current, candidate
+            )
+            candidate.rename(current)
+            return current
+    if old.is_dir() or tmp.is_dir():
+        raise CheckpointError(
+            f"{run_dir} holds only incomplete checkpoints (no {MANIFEST} in {tmp} or {old})."
+        )
+    return None
+
+
+def _write_manifest(folder: Path) -> None:
+    files = {
+        path.relative_to(folder).as_posix(): {"bytes": path.stat().st_size, "sha1": _sha1(path)}
+        for path in sorted(folder.rglob("*"))
+        if path.is_file()
+    }
+    tmp = folder / f"{MANIFEST}.part"
+    tmp.write_text(json.dumps({"files": files}, indent=1))
+    os.replace(tmp, folder / MANIFEST)
+
+
+def _verify(folder: Path) -> None:
+    """Check every file of a checkpoint against its manifest (size, then sha1); raise naming the first bad one."""
+    manifest = folder / MANIFEST
+    if not manifest.exists():
+        raise CheckpointError(
+            f"{folder} has no {MANIFEST}: it was not completely written (or comes from an older version of the "
+            "trainer), so it cannot be verified."
+        )
+    try:
+        files = json.loads(manifest.read_text())["files"]
+    except (json.JSONDecodeError, KeyError) as err:
+        raise CheckpointError(f"{manifest} is corrupt: {err}.") from err
+    present = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()} - {MANIFEST}
+    extra = sorted(present - set(files))
+    if extra:
+        raise CheckpointError(
+            f"{folder / extra[0]} is not listed in {manifest}: the checkpoint was modified."
+        )
+    for name, expected in files.items():
+        path = folder / name
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint file {path} is missing.")
+        size = path.stat().st_size
+        if size != expected["bytes"]:
+            raise CheckpointError(
+                f"checkpoint file {path} has {size} bytes, its manifest says {expected['bytes']}: it is truncated "
+                "or was modified."
+            )
+        if _sha1(path) != expected["sha1"]:
+            raise CheckpointError(f"checkpoint file {path} fails its sha1 check: it is corrupt.")
+
+
+def _sha1(path: Path) -> str:
+    digest = hashlib.sha1()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _csv_outputs(run_dir: Path) -> list[str]:
+    """The csv files the trainer writes under ``run_dir`` (relative paths): eval, skills and csv-logger files."""
+    names = [name for name in ("eval.csv", "skills.csv") if (run_dir / name).is_file()]
+    return names + sorted(p.relative_to(run_dir).as_posix() for p in (run_dir / "logs").rglob("*.csv"))
+
+
+def _trim_outputs(run_dir: Path, sizes: dict[str, int]) -> None:
+    """Cut each csv output back to its size at the checkpoint; remove those created after it."""
+    for name in _csv_outputs(run_dir):
+        path, size = run_dir / name, sizes.get(name)
+        if size is None:
+            path.unlink()
+            log.info("removed %s: written after the checkpoint", path)
+        elif path.stat().st_size > size:
+            os.truncate(path, size)
+            log.info("cut %s to its %d bytes at the checkpoint", path, size)
+        elif path.stat().st_size < size:
+            log.warning("%s is shorter than at the checkpoint (%d bytes): rows are missing", path, size)
+    for name in sorted(set(sizes) - set(_csv_outputs(run_dir))):
+        log.warning("%s is missing (%d bytes at the checkpoint): new rows start a new file", run_dir / name,
+                    sizes[name])  # fmt: skip
+
+
+def _refuse_prior_outputs(run_dir: Path) -> None:
+    """Raise :class:`CheckpointError` if ``run_dir`` already holds a run's checkpoint or csv outputs."""
+    names = [n for n in ("checkpoint", "checkpoint.tmp", "checkpoint.old") if (run_dir / n).exists()]
+    names += _csv_outputs(run_dir)
+    if names:
+        raise CheckpointError(
+            f"run_dir {run_dir} already holds the outputs of a run ({', '.join(names[:4])}): pass resume=true to "
+            "continue it, or choose an empty run_dir."
+        )
 
 
 def evaluate_returns(env, policy, episode_length: int) -> tuple[torch.Tensor, TensorDictBase]:
@@ -344,10 +632,18 @@ def _seed_everything(seed: int) -> None:
 
 
 def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": cuda,
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
 
 
 def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
+    if state["cuda"] is not None:
+        torch.cuda.set_rng_state_all(state["cuda"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
