@@ -24,6 +24,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel, SkillLibrary
 from torchrl_sileo.geometry import random_rotation
+from torchrl_sileo.planners import _PrefixTree
 
 
 def _rotation_world(num_skills: int, n: int, generator: torch.Generator, angle: float = 0.7):
@@ -488,3 +489,64 @@ def test_non_finite_imagined_rewards_are_never_preferred(temperature):
         out = planner(TensorDict({"observation": torch.zeros(3, 1)}, [3]))
     assert out["skill"].tolist() == [2, 2, 2]  # right, right; never left into nan
     assert bool(torch.isfinite(out["next", "_sileo_prev_logits"]).all())
+
+
+class _Counting(TensorDictModule):
+    """A TensorDictModule that counts the rows it is called on."""
+
+    rows = 0
+
+    def forward(self, tensordict, *args, **kwargs):
+        self.rows += tensordict.shape[0]
+        return super().forward(tensordict, *args, **kwargs)
+
+
+@pytest.mark.parametrize("batch,prior", [(1, False), (3, True)])
+def test_deduplicated_search_scores_and_decides_as_the_per_sample_search(batch, prior):
+    """Same seed, same draws: the prefix tree returns the per-sample search's skill and logits, imagining each
+    distinct prefix once (here far fewer rows than samples x horizon)."""
+    generator = torch.Generator().manual_seed(7)
+    rotations, goal, world_model, reward, value = _rotation_world(6, 5, generator)
+    starts = _starts(batch, 5, generator)
+    td = TensorDict({"observation": starts}, [batch])
+    if prior:
+        td["skill_prior"] = torch.randint(6, (batch, 2, 3), generator=generator)
+    results = {}
+    sequences = torch.randint(6, (batch, 40, 3), generator=generator)
+    for dedup in (False, True):
+        counting = _Counting(world_model.module, world_model.in_keys, world_model.out_keys)
+        planner = DiscreteMPPIPlanner(counting, reward, value, num_skills=6, num_samples=128, num_elites=16,
+                                      iterations=4, deduplicate=dedup)  # fmt: skip
+        for mode in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+            torch.manual_seed(11)
+            with set_exploration_type(mode):
+                out = planner(td.clone())
+            results[dedup, mode] = (out["skill"], out["next", "_sileo_prev_logits"], counting.rows)
+        tree = _PrefixTree(planner, starts)
+        results[dedup, "score"] = tree.score(sequences) if dedup else planner._score(starts, sequences, None)
+    for mode in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+        assert torch.equal(results[False, mode][0], results[True, mode][0])
+        torch.testing.assert_close(results[False, mode][1], results[True, mode][1])
+    torch.testing.assert_close(results[False, "score"], results[True, "score"])
+    per_sample = results[False, ExplorationType.DETERMINISTIC][2]
+    deduplicated = results[True, ExplorationType.DETERMINISTIC][2]
+    assert deduplicated < per_sample / 4, (deduplicated, per_sample)
+
+
+def test_convergence_tolerance_stops_early_and_is_off_by_default():
+    generator = torch.Generator().manual_seed(8)
+    rotations, goal, world_model, reward, value = _rotation_world(4, 5, generator)
+    starts = _starts(4, 5, generator)
+    calls = {}
+    for tol in (None, 1.0):
+        counting = _Counting(value.module, value.in_keys, value.out_keys)
+        planner = DiscreteMPPIPlanner(world_model, reward, counting, num_skills=4, num_samples=64, num_elites=8,
+                                      iterations=5, convergence_tol=tol)  # fmt: skip
+        torch.manual_seed(0)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            planner(TensorDict({"observation": starts}, [4]))
+        calls[tol] = planner.value_module.rows
+    assert DiscreteMPPIPlanner(world_model, reward, num_skills=4).convergence_tol is None
+    assert calls[1.0] < calls[None]  # one iteration's values against five
+    with pytest.raises(ValueError, match="convergence_tol"):
+        DiscreteMPPIPlanner(world_model, reward, num_skills=4, convergence_tol=-1.0)

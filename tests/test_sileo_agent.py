@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
 from tests.test_train_recipe import _compose, _rows
@@ -238,3 +239,57 @@ def test_held_out_episodes_are_never_observed_and_score_the_metrics():
     buffer = ReplayBuffer(storage=LazyTensorStorage(100))
     buffer.extend(episode(3))
     assert math.isnan(agent.metrics(buffer)["skills/model_error_1_step"])
+
+
+@pytest.mark.parametrize("num_q", [2, 5])
+def test_heads_take_latents_and_the_value_runs_only_the_drawn_pair(num_q):
+    """Handing the heads the encoded observation, and evaluating only the two drawn Q-functions, changes no value;
+    the planner through the agent's heads decides as the per-sample search with the same seed."""
+    from torchrl_sileo.agents.skill_heads import SkillValue
+
+    modules = make_tdmpc2_modules(
+        observation_dim=5, action_dim=2, latent_dim=16, enc_dim=16, mlp_dim=16, num_q=num_q
+    )
+    tdmpc2 = TdMpc2Agent(*modules, num_samples=16, num_elites=4, num_pi_trajs=2, iterations=1)
+    agent = SileoAgent(tdmpc2, 5, 2, pretrain_steps=10, max_skills=16, num_samples=64, num_elites=8,
+                       iterations=3, pruning=PruningConfig(num_primitives=2))  # fmt: skip
+    lib, dynamics = agent.library, agent.dynamics
+    g = torch.Generator().manual_seed(5)
+    skills = [lib.add_primitive(torch.rand(2, generator=g) * 2 - 1, step=0) for _ in range(4)]
+    lib.add_composite(skills[0], skills[1], step=0)
+    dynamics.fit_normalization(torch.randn(50, 5, generator=g))
+    for k in skills:
+        dynamics.set_rotation(k, random_rotation(6, generator=g))
+    wm, prior, qs = modules
+    for p in list(wm.reward_head.parameters()) + list(qs.parameters()):
+        p.data.normal_(generator=g)
+    x = torch.randn(8, 5, generator=g)
+    value = SkillValue(wm, prior, qs).eval()
+    torch.manual_seed(3)
+    fast = value(TensorDict({"observation": x}, [8]))["state_value"]
+    z = value.encode(x)
+    mean = prior(TensorDict({"latent": z}, [8]))["mean"]  # the prior's mean action, as documented
+    torch.manual_seed(3)
+    reference = qs.reduce(TensorDict({"latent": z, "action": mean}, [8]), reduction="avg")["q_value"]
+    torch.testing.assert_close(fast, reference, rtol=1e-5, atol=1e-5)
+    torch.manual_seed(3)
+    given = value(TensorDict({"observation": x, "skill_latent": z}, [8]))["state_value"]
+    torch.testing.assert_close(given, fast)
+    reward = agent.skill_reward
+    step = TensorDict({"observation": x, "skill": torch.tensor([0, 1, 2, 3, 4, 4, 0, 1])}, [8])
+    dynamics(step)
+    encoded = reward(step.clone().set("skill_latent", z))["next", "reward"]
+    torch.testing.assert_close(encoded, reward(step.clone())["next", "reward"], rtol=1e-5, atol=1e-5)
+    # the planner hands latents to the heads, imagines distinct prefixes once, and decides the same
+    agent.policy.skills_enabled.fill_(True)
+    planner = agent.skill_planner
+    assert planner._latent_heads() is reward
+    out = {}
+    for dedup in (False, True):
+        planner.deduplicate = dedup
+        torch.manual_seed(0)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            out[dedup] = planner(TensorDict({"observation": x[:3]}, [3]))
+    assert torch.equal(out[False]["skill"], out[True]["skill"])
+    torch.testing.assert_close(out[False]["next", "_sileo_prev_logits"], out[True]["next", "_sileo_prev_logits"],
+                               rtol=1e-4, atol=1e-4)  # fmt: skip

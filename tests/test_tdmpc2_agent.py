@@ -183,3 +183,16 @@ def test_sampled_pair_loss_equals_torchrl_loss_for_the_same_pair(monkeypatch):
     torch.testing.assert_close((m1, a1), (m0, a0))
     assert g0.keys() == g1.keys() and len(g0) > 0
     torch.testing.assert_close(g1, g0)
+
+
+def test_fast_mish_gradient_is_hand_written_and_works_under_vmap():
+    x = torch.cat([torch.linspace(-30, 30, 61), torch.randn(20)]).double().requires_grad_()
+    assert torch.autograd.gradcheck(FastMish(), (x,))
+    y = FastMish()(torch.randn(8, requires_grad=True))
+    assert type(y.grad_fn).__name__.startswith("_MishFunction")  # one autograd node, not eight
+    batch = torch.randn(3, 5, requires_grad=True)
+    per_row = torch.vmap(FastMish())(batch)
+    per_row.sum().backward()
+    reference = batch.detach().clone().requires_grad_()
+    F.mish(reference).sum().backward()
+    torch.testing.assert_close(batch.grad, reference.grad, atol=2e-6, rtol=1e-5)

@@ -480,3 +480,59 @@ def test_a_fitted_skill_is_usable_from_min_transitions_a_planted_one_at_once():
     assert bool(model.usable_mask[1]) and int(model.transitions[1]) == 0
     model.reset([0])
     assert not bool(model.usable_mask[0]) and int(model.transitions[0]) == 0
+
+
+@pytest.mark.parametrize("sphere", ["stereographic", "geodesic"])
+@pytest.mark.parametrize("dim,num_skills", [(1, 2), (6, 3), (120, 5)])
+def test_every_prediction_path_gives_the_reference_prediction(sphere, dim, num_skills):
+    """The sparse, bucketed and dense products and the fused embedding agree with the plain formula
+    ``p^-1(R_k p(x))`` (float64), for primitives, composites and trajectories; ``auto`` picks one by shape."""
+    g = torch.Generator().manual_seed(21)
+    library = SkillLibrary(1, max_skills=num_skills + 2, max_length=3)
+    model = _planted(dim, num_skills, g, torch.float64, library=library, sphere_map=sphere)
+    composite = library.add_composite(0, num_skills - 1, step=0)
+    x = _observations(64, dim, g, torch.float64)
+    x[0] = model.loc  # the sphere map's pole of the origin
+    skill = torch.randint(num_skills, (64,), generator=g)
+    skill[::7] = composite
+    rotations = model.skill_rotations()
+    reference = model.unembed((rotations[skill] @ model.embed(x)[..., None])[..., 0])
+    model.set_keys(trajectory="trajectory")
+    outputs = {}
+    for path in ("sparse", "buckets", "dense", "auto"):
+        model.prediction_path = path
+        outputs[path] = model(TensorDict({"observation": x, "skill": skill}, [64]))
+        torch.testing.assert_close(model.predict(x, skill), reference, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(outputs[path]["next", "observation"], reference, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(outputs[path]["trajectory"], outputs["sparse"]["trajectory"])
+    # the prediction path's embedding is the embedding's, also for a point 1e20 standard deviations away
+    far = x[:2].clone()
+    far[1, 0] = model.loc[0] + 1e20 * model.scale[0]
+    torch.testing.assert_close(model._embed_points(far), model.embed(far))
+    torch.testing.assert_close(model._unembed_points(model.embed(x)), model.unembed(model.embed(x)))
+    assert model.rotation_path(512, 64) in ("sparse", "buckets")
+    with pytest.raises(ValueError, match="prediction_path"):
+        RotationWorldModel(3, max_skills=2, prediction_path="fast")
+
+
+def test_checked_call_raises_as_before_with_one_synchronisation():
+    g = torch.Generator().manual_seed(22)
+    model = _planted(4, 2, g)
+    x = _observations(8, 4, g)
+    td = TensorDict({"observation": x, "skill": torch.zeros(8, dtype=torch.long)}, [8])
+    assert model(td)["next", "observation"].shape == (8, 4)
+    for skill, match in ((torch.full((8,), 9), r"in \[0, 5\)"), (torch.full((8,), 3), "not usable: \\[3\\]")):
+        with pytest.raises(ValueError, match=match):
+            model(TensorDict({"observation": x, "skill": skill}, [8]))
+    bad = x.clone()
+    bad[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        model(TensorDict({"observation": bad, "skill": torch.zeros(8, dtype=torch.long)}, [8]))
+    # the cached usability follows a change of the rotations' state
+    model.set_rotation(3, torch.eye(5))
+    assert model(TensorDict({"observation": x, "skill": torch.full((8,), 3)}, [8]))[
+        "next", "observation"
+    ].shape
+    model.reset([3])
+    with pytest.raises(ValueError, match="not usable"):
+        model(TensorDict({"observation": x, "skill": torch.full((8,), 3)}, [8]))

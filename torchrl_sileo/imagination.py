@@ -133,16 +133,19 @@ def imagine_step(
     reward_key: NestedKey = ("next", "reward"),
     done_key: NestedKey = ("next", "done"),
     done_module: TensorDictModuleBase | None = None,
+    inputs: dict[NestedKey, torch.Tensor] | None = None,
 ) -> ImaginedStep:
     """Imagine skills ``(M,)`` from states ``(M, d)``: the dynamics predicts, then the reward module scores.
 
-    The reward (and optional done) module reads the step's TensorDict: the observation, the skill and what the
-    dynamics wrote (the next observation, and its trajectory when it writes one). A done flag written by any of
-    them under ``done_key`` is returned.
+    The reward (and optional done) module reads the step's TensorDict: the observation, the skill, the optional
+    extra ``inputs`` (entries of batch size ``M``, such as the encoded observation a
+    :class:`~torchrl_sileo.planners.TakesLatent` reward reads) and what the dynamics wrote (the next observation,
+    and its trajectory when it writes one). A done flag written by any of them under ``done_key`` is returned.
     """
     keys = dynamics.tensor_keys
     flat = state.shape[0]
-    step = TensorDict({keys.observation: state, keys.skill: skill}, batch_size=[flat], device=state.device)
+    entries = {keys.observation: state, keys.skill: skill, **(inputs or {})}
+    step = TensorDict(entries, batch_size=[flat], device=state.device)
     dynamics(step)
     reward_module(step)
     if done_module is not None:

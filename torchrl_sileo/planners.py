@@ -6,7 +6,7 @@ import dataclasses
 import math
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Protocol, runtime_checkable
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -20,7 +20,23 @@ from torchrl_sileo.imagination import SkillDynamics, SkillModule, imagine_step
 if TYPE_CHECKING:
     from torchrl.envs.transforms import TensorDictPrimer
 
-__all__ = ["DiscreteMPPIPlanner", "UniformSkillPlanner"]
+__all__ = ["DiscreteMPPIPlanner", "TakesLatent", "UniformSkillPlanner"]
+
+
+@runtime_checkable
+class TakesLatent(Protocol):
+    """A reward or value module that can be handed its observation already encoded.
+
+    ``latent_encoder`` is the encoder module (the planner hands latents over only when the reward and value
+    modules share one), ``encode(observation)`` applies it, and ``tensor_keys.latent`` is where the module reads
+    the encoding of its ``observation`` when the input holds it (it encodes the observation itself otherwise).
+    :class:`~torchrl_sileo.SkillReward` and :class:`~torchrl_sileo.SkillValue` are such modules.
+    """
+
+    latent_encoder: torch.nn.Module
+    tensor_keys: object
+
+    def encode(self, observation: torch.Tensor) -> torch.Tensor: ...
 
 
 class _Inputs(NamedTuple):
@@ -54,9 +70,21 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
     The first skill of the plan is returned under ``skill``: while exploring (``ExplorationType.RANDOM``, or
     training mode outside any exploration context) that of an elite drawn with the MPPI weights, otherwise that
     of the best sequence found in all iterations. All environments of a batch are planned at once; the inputs
-    are validated once per call and the search adds no host synchronisation. The first imagined step depends only
-    on the skill: with fewer skills than samples it is imagined once per skill and gathered in each iteration, so
-    the dynamics, reward and value modules must be deterministic (they are put in eval mode while planning).
+    are validated once per call. The dynamics, reward and value modules must be deterministic (they are put in
+    eval mode while planning): the search evaluates a state once and reuses it.
+
+    **Cost.** A sequence's score is a sum over its prefixes, and the samples repeat: there are only ``K`` first
+    steps, ``K^2`` two-step prefixes, and once the categoricals concentrate many of the samples of an iteration
+    are the same sequence. With ``deduplicate`` (default) the search keeps a tree of the prefixes seen during the
+    plan (the imagined state, return, survival and elapsed steps after each) and imagines only the prefixes it has
+    not seen, each once: one dynamics and reward call per level and iteration, on the new prefixes only, and one
+    value call per iteration on the distinct full sequences (the value is drawn anew each iteration: TD-MPC2's
+    two random Q-functions). When the reward and value modules take an encoded observation (``encode``,
+    ``latent_encoder`` and a ``latent`` key, as :class:`~torchrl_sileo.SkillReward` and
+    :class:`~torchrl_sileo.SkillValue` do, with the same encoder), each imagined state is also encoded once, when
+    it is created, and handed to the reward of the next step and to the value. The distinct prefixes have
+    data-dependent sizes, so on an accelerator the search synchronises once per level and iteration;
+    ``deduplicate=False`` avoids that.
 
     Keys (``set_keys``): ``observation`` and ``skill`` (default: the dynamics' own), ``reward``
     (``("next", "reward")``, written by the reward module), ``value`` (``"state_value"``), ``done``
@@ -85,6 +113,12 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         temperature: MPPI temperature of the elite weights. Defaults to 0.5.
         uniform_weight: weight of the uniform distribution mixed into each refitted distribution, in
             ``[0, 1]``. Defaults to 0.1.
+        deduplicate: imagine every distinct prefix of the sampled sequences once per plan (see "Cost" above).
+            ``False`` imagines each sample on its own (and the first step once per skill), with no host
+            synchronisation. Both give the same scores. Defaults to ``True``.
+        convergence_tol: stop refitting early once no probability of the categoricals moved by more than this in
+            an iteration (one host synchronisation per iteration; fewer random draws than the full search).
+            ``None`` (default): always run ``iterations``.
 
     Examples:
         >>> import torch
@@ -136,6 +170,8 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         iterations: int = 6,
         temperature: float = 0.5,
         uniform_weight: float = 0.1,
+        deduplicate: bool = True,
+        convergence_tol: float | None = None,
     ) -> None:
         super().__init__()
         if reward_module is None and type(self)._plan is DiscreteMPPIPlanner._plan:
@@ -151,6 +187,10 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         self.iterations = check_integer("iterations", iterations)
         self.temperature = check_real("temperature", temperature, minimum=0.0)
         self.uniform_weight = check_probability("uniform_weight", uniform_weight)
+        self.deduplicate = bool(deduplicate)
+        if convergence_tol is not None:
+            convergence_tol = check_real("convergence_tol", convergence_tol, minimum=0.0)
+        self.convergence_tol = convergence_tol
         self._init_keys()
 
     def _keys_changed(self) -> None:
@@ -180,21 +220,33 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         return TensorDictPrimer({self.tensor_keys.prev_logits: Unbounded(shape=shape)}, expand_specs=True)
 
     # --------------------------------------------------------------------------------------------- search
-    def _imagine(self, state: torch.Tensor, skill: torch.Tensor):
+    def _imagine(self, state: torch.Tensor, skill: torch.Tensor, inputs: dict | None = None):
         return imagine_step(
             self.dynamics, self.reward_module, state, skill, reward_key=self.tensor_keys.reward,
-            done_key=self.tensor_keys.done,
+            done_key=self.tensor_keys.done, inputs=inputs,
         )  # fmt: skip
 
-    def _value(self, state: torch.Tensor) -> torch.Tensor:
+    def _value(self, state: torch.Tensor, inputs: dict | None = None) -> torch.Tensor:
         td = TensorDict(
-            {self.tensor_keys.observation: state}, batch_size=state.shape[:1], device=state.device
+            {self.tensor_keys.observation: state, **(inputs or {})},
+            batch_size=state.shape[:1],
+            device=state.device,
         )
         return self.value_module(td).get(self.tensor_keys.value).reshape(state.shape[0]).to(state.dtype)
 
+    def _latent_heads(self) -> TakesLatent | None:
+        """The reward module when it and the value module take encoded observations from one shared encoder."""
+        heads = [m for m in (self.reward_module, self.value_module) if m is not None]
+        if not heads or not all(isinstance(m, TakesLatent) for m in heads):
+            return None
+        if any(m.latent_encoder is not heads[0].latent_encoder for m in heads):
+            return None
+        return heads[0]
+
     def _score(self, start: torch.Tensor, sequences: torch.Tensor, first) -> torch.Tensor:
-        """Discounted imagined returns ``(B, N)`` of ``sequences`` ``(B, N, H)`` from ``start`` ``(B, d)``;
-        ``first`` holds the first step of every skill, so step 0 is a gather."""
+        """Discounted imagined returns ``(B, N)`` of ``sequences`` ``(B, N, H)`` from ``start`` ``(B, d)``, each
+        sample imagined on its own (``deduplicate=False``); ``first`` holds the first step of every skill, so
+        step 0 is a gather."""
         batch, num, horizon = sequences.shape
         flat = batch * num
         durations = self.dynamics.duration.to(start.device, start.dtype)[sequences].reshape(flat, horizon)
@@ -227,9 +279,11 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         best_score = observation.new_full((batch,), -math.inf)
         best_first = torch.zeros(batch, dtype=torch.long, device=device)
         low = torch.finfo(observation.dtype).min
-        # 1. The first step depends on the skill only: imagine it once per skill when that is cheaper.
-        first = None
-        if num_skills < self.num_samples:
+        # 1. The prefixes imagined so far (deduplicate), or the first step of every skill, imagined once.
+        tree, first = None, None
+        if self.deduplicate:
+            tree = _PrefixTree(self, observation)
+        elif num_skills < self.num_samples:
             state = observation.unsqueeze(1).expand(batch, num_skills, -1).reshape(batch * num_skills, -1)
             step = self._imagine(state, torch.arange(num_skills, device=device).repeat(batch))
             first = step._replace(
@@ -245,9 +299,8 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
                 fill = sequences[:, torch.arange(prior.shape[1], device=device) % self.num_samples]
                 sequences = torch.cat([torch.where(allowed, prior, fill), sequences], dim=1)
             # 3. Score them, keep the elites and weight them.
-            score = torch.nan_to_num(
-                self._score(observation, sequences, first), nan=low, posinf=-low, neginf=low
-            )
+            raw = tree.score(sequences) if tree is not None else self._score(observation, sequences, first)
+            score = torch.nan_to_num(raw, nan=low, posinf=-low, neginf=low)
             elite_score, elite_index = score.topk(self.num_elites, dim=1)
             elites = sequences.gather(1, elite_index.unsqueeze(-1).expand(-1, -1, horizon))
             gap = elite_score - elite_score[:, :1]  # -inf where a non-finite score overflowed
@@ -258,10 +311,15 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
             frequency = torch.zeros_like(probs).scatter_add_(
                 2, elites.transpose(1, 2), weights.unsqueeze(1).expand(batch, horizon, -1)
             )
+            previous = probs
             probs = (1.0 - self.uniform_weight) * frequency + self.uniform_weight * uniform
             improved = elite_score[:, 0] > best_score
             best_score = torch.where(improved, elite_score[:, 0], best_score)
             best_first = torch.where(improved, elites[:, 0, 0], best_first)
+            if self.convergence_tol is not None and bool(
+                (probs - previous).abs().max() <= self.convergence_tol
+            ):
+                break
         # 5. Act: an elite drawn with the weights while exploring, else the best sequence found.
         if explore:
             skill = elites[torch.arange(batch, device=device), torch.multinomial(weights, 1).squeeze(1), 0]
@@ -304,6 +362,111 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
                 module.train(was_training)
             for module, value in checks:
                 module.validate_inputs = value
+
+
+class _Level:
+    """The prefixes of one length imagined during a plan: rows of state, latent, return, survival and elapsed
+    primitive steps, found by key ``parent row * K + skill`` (``sorted_keys``, ``sorted_rows``)."""
+
+    def __init__(self, state, latent, ret, alive, elapsed, keys) -> None:
+        self.state, self.latent, self.ret, self.alive, self.elapsed = state, latent, ret, alive, elapsed
+        order = torch.argsort(keys)
+        self.sorted_keys, self.sorted_rows = keys[order], order
+
+    def find(self, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which ``keys`` (sorted, distinct) have rows, and those rows (garbage where not found)."""
+        size = self.sorted_keys.shape[0]
+        position = torch.searchsorted(self.sorted_keys, keys).clamp_max_(max(size - 1, 0))
+        if size == 0:
+            return torch.zeros_like(keys, dtype=torch.bool), torch.zeros_like(keys)
+        return self.sorted_keys[position] == keys, self.sorted_rows[position]
+
+    def append(self, state, latent, ret, alive, elapsed, keys) -> torch.Tensor:
+        """Add rows; returns their indices."""
+        start = self.state.shape[0]
+        self.state = torch.cat([self.state, state])
+        self.latent = None if latent is None else torch.cat([self.latent, latent])
+        self.ret, self.alive = torch.cat([self.ret, ret]), torch.cat([self.alive, alive])
+        self.elapsed = torch.cat([self.elapsed, elapsed])
+        rows = torch.arange(start, start + keys.shape[0], device=keys.device)
+        merged_keys, merged_rows = torch.cat([self.sorted_keys, keys]), torch.cat([self.sorted_rows, rows])
+        order = torch.argsort(merged_keys)
+        self.sorted_keys, self.sorted_rows = merged_keys[order], merged_rows[order]
+        return rows
+
+
+class _PrefixTree:
+    """Every distinct prefix of the sampled sequences of a plan, imagined once (``deduplicate=True``).
+
+    Level ``h`` holds the prefixes of ``h + 1`` skills; the root (level -1) holds the start of each environment.
+    A prefix's return is its parent's plus the parent's ``alive * discount ** elapsed`` times the step's reward,
+    the same arithmetic, in the same order, as the per-sample search.
+    """
+
+    def __init__(self, planner: DiscreteMPPIPlanner, observation: torch.Tensor) -> None:
+        self.planner = planner
+        self.heads = planner._latent_heads()
+        batch = observation.shape[0]
+        self.num_skills = planner.num_skills
+        self.durations = planner.dynamics.duration.to(observation.device, observation.dtype)
+        zeros = observation.new_zeros(batch)
+        latent = None if self.heads is None else self.heads.encode(observation)
+        self.root = _Level(observation, latent, zeros, torch.ones_like(zeros), zeros.clone(),
+                           torch.arange(batch, device=observation.device))  # fmt: skip
+        self.levels: list[_Level] = []
+
+    def _inputs(self, module, latent: torch.Tensor | None) -> dict | None:
+        return None if latent is None else {module.tensor_keys.latent: latent}
+
+    def _extend(
+        self, level: int, parent: _Level, parent_rows: torch.Tensor, skills: torch.Tensor
+    ) -> torch.Tensor:
+        """Rows at ``level`` of the prefixes (parent row, skill), imagining the ones not seen yet."""
+        planner, num_skills = self.planner, self.num_skills
+        keys, inverse = torch.unique(parent_rows * num_skills + skills, return_inverse=True)
+        if level == len(self.levels):
+            found = torch.zeros_like(keys, dtype=torch.bool)
+            rows = torch.zeros_like(keys)
+        else:
+            found, rows = self.levels[level].find(keys)
+        new = keys[~found]
+        if new.numel():
+            parents, skill = new // num_skills, new % num_skills
+            latent = None if parent.latent is None else parent.latent[parents]
+            state, reward, done = planner._imagine(
+                parent.state[parents], skill, self._inputs(planner.reward_module, latent)
+            )
+            alive = parent.alive[parents]
+            ret = parent.ret[parents] + alive * planner.discount ** parent.elapsed[parents] * reward
+            alive = alive if done is None else alive * (~done).to(alive.dtype)
+            elapsed = parent.elapsed[parents] + self.durations[skill]
+            last = level == planner.horizon - 1
+            encode = self.heads is not None and (not last or planner.value_module is not None)
+            latent = self.heads.encode(state) if encode else None
+            if level == len(self.levels):
+                self.levels.append(_Level(state, latent, ret, alive, elapsed, new))
+                new_rows = torch.arange(new.shape[0], device=new.device)
+            else:
+                new_rows = self.levels[level].append(state, latent, ret, alive, elapsed, new)
+            rows = rows.masked_scatter(~found, new_rows)
+        return rows[inverse]
+
+    def score(self, sequences: torch.Tensor) -> torch.Tensor:
+        """Discounted imagined returns ``(B, N)`` of ``sequences`` ``(B, N, H)``, as :meth:`_score`."""
+        planner = self.planner
+        batch, num, horizon = sequences.shape
+        rows = torch.arange(batch, device=sequences.device).repeat_interleave(num)
+        parent = self.root
+        for level in range(horizon):
+            rows = self._extend(level, parent, rows, sequences[:, :, level].reshape(-1))
+            parent = self.levels[level]
+        score = parent.ret[rows]
+        if planner.value_module is not None:
+            final, inverse = torch.unique(rows, return_inverse=True)
+            latent = None if parent.latent is None else parent.latent[final]
+            value = planner._value(parent.state[final], self._inputs(planner.value_module, latent))[inverse]
+            score = score + parent.alive[rows] * planner.discount ** parent.elapsed[rows] * value
+        return score.reshape(batch, num)
 
 
 def _as_dynamics(dynamics: SkillDynamics | TensorDictModuleBase, num_skills: int | None) -> SkillDynamics:

@@ -21,14 +21,52 @@ from torchrl_sileo._keys import AcceptsKeys
 from torchrl_sileo._validation import check_finite_tensor, check_integer, check_one_of, check_real
 from torchrl_sileo.embedding import SphereEmbedding
 from torchrl_sileo.geometry._checks import check_rotation
+from torchrl_sileo.geometry.sphere import _SQUARE_SAFE, POLE_EPS
 from torchrl_sileo.skills.library import SkillLibrary
 
 __all__ = ["RotationWorldModel"]
 
 logger = logging.getLogger(__name__)
 
-# The one sparse CSR product of RotationWorldModel._rotate is a stable use of a "beta" API; keep its notice quiet.
+# The sparse CSR product of RotationWorldModel._rotate is a stable use of a "beta" API; keep its notice quiet.
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
+
+#: Prediction paths of :meth:`RotationWorldModel.rotation_path`.
+PREDICTION_PATHS = ("auto", "sparse", "buckets", "dense")
+# Thresholds of the "auto" path, measured by benchmarks/bench_scaling.py (see benchmarks/speed.md).
+_DENSE_MAX_WIDTH = 64  # K n up to this: one dense product against every skill
+_BUCKETS_MIN_DIM = 100  # n from this: one GEMM per skill bucket
+
+
+def _rotate_sparse(y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
+    """``R_skill y`` as one sparse (N, K n) x dense (K n, n) product: sample i fills the n columns of its skill."""
+    num, n = y.shape
+    columns = (skill.unsqueeze(-1) * n + torch.arange(n, device=y.device)).reshape(-1)
+    rows = torch.arange(0, num * n + 1, n, device=y.device)
+    samples = torch.sparse_csr_tensor(
+        rows, columns, y.reshape(-1), size=(num, transposed.shape[0] * n), check_invariants=False
+    )
+    return samples @ transposed.reshape(-1, n)
+
+
+def _rotate_buckets(y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
+    """``R_skill y`` with the samples sorted by skill: one ``(N_k, n) x (n, n)`` GEMM per skill present."""
+    order = torch.argsort(skill)
+    used, counts = torch.unique_consecutive(skill[order], return_counts=True)
+    ordered = y[order]
+    out = torch.empty_like(ordered)
+    start = 0
+    for k, count in zip(used.tolist(), counts.tolist(), strict=True):
+        torch.mm(ordered[start : start + count], transposed[k], out=out[start : start + count])
+        start += count
+    return torch.empty_like(y).index_copy_(0, order, out)
+
+
+def _rotate_dense(y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
+    """``R_skill y`` as one GEMM against every skill, ``(N, n) x (n, K n)``, then a gather of each sample's block."""
+    num_skills, n = transposed.shape[:2]
+    every = y @ transposed.permute(1, 0, 2).reshape(n, num_skills * n)
+    return every.view(-1, num_skills, n)[torch.arange(y.shape[0], device=y.device), skill]
 
 
 class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
@@ -36,7 +74,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
 
     An observation ``x`` in R^d is embedded on the unit sphere S^d by a :class:`~torchrl_sileo.SphereEmbedding`
     ``p`` (standardisation, then the stereographic map of the paper's A.1.1 or the geodesic map of A.1.2),
-    rotated and mapped back: ``x' = p^-1(R_k p(x))``. A prediction costs one batched mat-vec, O(d^2) (A.4).
+    rotated and mapped back: ``x' = p^-1(R_k p(x))``. A prediction costs one mat-vec per sample, O(d^2) (A.4), computed
+    by the product that is fastest for the shape (:meth:`rotation_path`).
 
     **Primitive skills** own a rotation in SO(d+1). :meth:`observe` streams (observation, skill, next
     observation) triples into per-skill Wahba accumulators (A.3), ``B_k = sum w p(x') p(x)^T``, decayed by
@@ -80,6 +119,9 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         allow_non_unique: whether skills with a non-unique rotation are usable. Defaults to ``False``.
         validate_inputs: whether :meth:`forward` checks its inputs (one host synchronisation per call). The
             planner validates once per plan and turns it off inside its search. Defaults to ``True``.
+        prediction_path: the product of the rotations with the embedded points, one of ``"auto"`` (default: by
+            shape, :meth:`rotation_path`), ``"sparse"``, ``"buckets"`` or ``"dense"``; every path gives the same
+            predictions up to float rounding.
         dtype: ``torch.float32`` (default) or ``torch.float64``.
         device: device of the buffers.
 
@@ -151,6 +193,7 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         min_transitions: int | None = None,
         allow_non_unique: bool = False,
         validate_inputs: bool = True,
+        prediction_path: str = "auto",
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
     ) -> None:
@@ -179,6 +222,7 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         self.min_transitions = check_integer("min_transitions", min_transitions, minimum=0)
         self.allow_non_unique = bool(allow_non_unique)
         self.validate_inputs = validate_inputs
+        self.prediction_path = check_one_of("prediction_path", prediction_path, PREDICTION_PATHS)
         check_one_of("dtype", dtype, (torch.float32, torch.float64))
         self.embedding = SphereEmbedding(
             observation_dim, sphere_map=sphere_map, sphere_scale=sphere_scale, normalization=normalization,
@@ -307,20 +351,49 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
 
     def _stack(self) -> torch.Tensor:
         """``(K n, n)`` stack of the transposed skill rotations (cached with them)."""
-        rotations = self.skill_rotations()
-        if self._cache.get("stack") is None:
-            self._cache["stack"] = rotations.mT.reshape(-1, self.sphere_dim).contiguous()
-        return self._cache["stack"]
+        return self._transposed(self.skill_rotations(), "skill").reshape(-1, self.sphere_dim)
 
-    def _rotate(self, y: torch.Tensor, skill: torch.Tensor, stack: torch.Tensor) -> torch.Tensor:
-        """``R_skill @ y`` for ``y (N, n)`` as one sparse-dense product (no per-sample copy of an n x n matrix)."""
-        num, n = y.shape
-        columns = (skill.unsqueeze(-1) * n + torch.arange(n, device=y.device)).reshape(-1)
-        rows = torch.arange(0, num * n + 1, n, device=y.device)
-        samples = torch.sparse_csr_tensor(
-            rows, columns, y.reshape(-1), size=(num, stack.shape[0]), check_invariants=False
-        )
-        return samples @ stack
+    def _transposed(self, rotations: torch.Tensor, name: str) -> torch.Tensor:
+        """``(K, n, n)`` contiguous ``R_k^T`` of ``rotations`` (the skills' or the primitives'), cached until they
+        change: the products of :meth:`_rotate` read them as right-hand operands."""
+        key = (id(rotations), rotations._version)
+        if self._cache.get(f"{name}_transposed_key") != key:
+            self._cache.update(
+                {f"{name}_transposed_key": key, f"{name}_transposed": rotations.mT.contiguous()}
+            )
+        return self._cache[f"{name}_transposed"]
+
+    def _rotate(self, y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
+        """``R_skill @ y`` for ``y (N, n)`` and ``transposed`` ``(K, n, n)`` holding ``R_k^T``, by the path
+        :meth:`rotation_path` picks for the shape."""
+        path = self.rotation_path(y.shape[0], transposed.shape[0])
+        if path == "buckets":
+            return _rotate_buckets(y, skill, transposed)
+        if path == "dense":
+            return _rotate_dense(y, skill, transposed)
+        return _rotate_sparse(y, skill, transposed)
+
+    def rotation_path(self, samples: int, skills: int) -> str:
+        """The product :meth:`predict` uses for ``samples`` points and ``skills`` rotations: ``prediction_path``
+        unless ``"auto"``, then by shape (``benchmarks/bench_scaling.py`` measures each path):
+
+        - ``"sparse"``: one sparse (N, K n) x dense (K n, n) product, each row of the left factor holding one
+          sample in the columns of its skill (no copy of any n x n matrix); fastest for small n, where a
+          prediction is bounded by per-operation overhead, not arithmetic.
+        - ``"buckets"``: the samples sorted by skill, one dense GEMM ``Y_k R_k^T`` per skill present (each rotation
+          read once, at the GEMM rate); fastest from n of about 100 when buckets hold several samples.
+        - ``"dense"``: one GEMM against all the skills (``N K n^2`` multiply-adds), then a gather; only for a
+          handful of small rotations (``K n <= 64``).
+        """
+        path = self.prediction_path
+        if path != "auto":
+            return path
+        n = self.sphere_dim
+        if skills * n <= _DENSE_MAX_WIDTH:
+            return "dense"
+        if n >= _BUCKETS_MIN_DIM and samples >= 2 * min(skills, samples):
+            return "buckets"
+        return "sparse"
 
     def embed(self, observation: torch.Tensor) -> torch.Tensor:
         """The points ``p(x)`` of S^d that the rotations act on (:meth:`SphereEmbedding.embed`)."""
@@ -343,30 +416,82 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         return self.embedding.scale
 
     # ------------------------------------------------------------------ prediction
+    def _affine(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """The stereographic embedding folded into ``(loc, 1 / (scale s), scale s)`` (cached until the statistics
+        change); ``None`` for the geodesic map, which keeps :class:`SphereEmbedding`'s own code."""
+        emb = self.embedding
+        if emb.sphere_map_name != "stereographic":
+            return None
+        key = (id(emb.loc), emb.loc._version, id(emb.scale), emb.scale._version, emb.sphere_scale)
+        if self._cache.get("affine_key") != key:
+            out_scale = emb.scale * emb.sphere_scale
+            self._cache.update(affine_key=key, affine=(emb.loc.clone(), 1.0 / out_scale, out_scale))
+        return self._cache["affine"]
+
+    def _embed_points(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`embed` of ``x (N, d)`` on the prediction path: the same map in fewer passes over the data
+        (standardisation and the sphere map's scale in one product, the overflow guard of
+        :func:`~torchrl_sileo.geometry.to_sphere` kept)."""
+        affine = self._affine()
+        if affine is None:
+            return self.embedding.embed(x)
+        loc, inverse, _ = affine
+        z = (x.to(loc.dtype) - loc).mul_(inverse)
+        m = z.abs().amax(-1, keepdim=True).mul_(1.0 / _SQUARE_SAFE).clamp_min_(1.0)
+        z = z.div_(m)
+        sq = torch.linalg.vecdot(z, z).unsqueeze(-1)
+        inv = m.reciprocal()
+        inv2 = inv * inv
+        out = torch.empty(*z.shape[:-1], z.shape[-1] + 1, dtype=z.dtype, device=z.device)
+        torch.div(z, m * sq + inv, out=out[..., :-1]).mul_(2.0)
+        torch.div(sq - inv2, sq + inv2, out=out[..., -1:])
+        return out
+
+    def _unembed_points(self, y: torch.Tensor) -> torch.Tensor:
+        """:meth:`unembed` on the prediction path (the cancellation-free denominator of
+        :func:`~torchrl_sileo.geometry.from_sphere` and its clamp at the pole kept)."""
+        affine = self._affine()
+        if affine is None:
+            return self.embedding.unembed(y)
+        loc, _, out_scale = affine
+        head, last = y[..., :-1], y[..., -1:]
+        north = torch.linalg.vecdot(head, head).unsqueeze(-1).div_((1 + last).clamp_min_(1.0))
+        denom = torch.where(last > 0, north, 1 - last).clamp_min_(POLE_EPS)
+        return torch.addcmul(loc, head / denom, out_scale)
+
     def predict(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """The predicted observation after ``skill`` (a composite runs to its end); no input checks."""
         batch = observation.shape[:-1]
-        y = self.embed(observation.reshape(-1, self.observation_dim))
-        y = self._rotate(y, skill.reshape(-1).to(y.device, torch.long), self._stack())
-        return self.unembed(y).reshape(*batch, self.observation_dim).to(observation.dtype)
+        y = self._embed_points(observation.reshape(-1, self.observation_dim))
+        transposed = self._transposed(self.skill_rotations(), "skill")
+        y = self._rotate(y, skill.reshape(-1).to(y.device, torch.long), transposed)
+        return self._unembed_points(y).reshape(*batch, self.observation_dim).to(observation.dtype)
 
     def predict_trajectory(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """The observations after each primitive step of ``skill``: ``(..., L, d)`` with ``L`` the longest
         duration in the library; entries past a skill's duration repeat its last observation. No input checks."""
         batch = observation.shape[:-1]
         seq = self._sequences()[skill.reshape(-1).to(self.rotations.device, torch.long)]
-        y = self.embed(observation.reshape(-1, self.observation_dim))
-        stack = self.rotations.mT.reshape(-1, self.sphere_dim)
-        states = []
-        for step in range(seq.shape[1]):
-            index = seq[:, step]
-            y = torch.where((index >= 0)[:, None], self._rotate(y, index.clamp_min(0), stack), y)
-            states.append(y)
-        points = torch.stack(states, dim=1)
-        return self.unembed(points).reshape(*batch, seq.shape[1], self.observation_dim).to(observation.dtype)
+        y = self._embed_points(observation.reshape(-1, self.observation_dim))
+        transposed = self._transposed(self.rotations, "primitive")
+        if seq.shape[1] == 1:
+            points = self._rotate(y, seq[:, 0], transposed).unsqueeze(1)
+        else:
+            points = y.new_empty(y.shape[0], seq.shape[1], y.shape[1])
+            for step in range(seq.shape[1]):
+                index = seq[:, step]
+                y = torch.where((index >= 0)[:, None], self._rotate(y, index.clamp_min(0), transposed), y)
+                points[:, step] = y
+        return (
+            self._unembed_points(points)
+            .reshape(*batch, seq.shape[1], self.observation_dim)
+            .to(observation.dtype)
+        )
 
     def check_inputs(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """Validate an observation ``(..., d)`` and skill indices of its batch shape; return the skills (long).
+
+        One host synchronisation when the inputs are valid (the checks are reduced together).
 
         Raises:
             ValueError: on a wrong dtype or shape, a non-finite observation, or a skill that is out of range or
@@ -383,18 +508,37 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
                 f"{key.observation!r} must have shape (..., {self.observation_dim}), got {tuple(observation.shape)}."
             )
         skill = self._check_skill(skill, observation.shape[:-1])
-        check_finite_tensor(repr(key.observation), observation)
         if skill.numel():
-            usable = self.usable_mask
-            if int(skill.min()) < 0 or int(skill.max()) >= self.max_skills:
-                raise ValueError(
-                    f"{key.skill!r} must be in [0, {self.max_skills}), got {skill.unique().tolist()}."
-                )
-            if not bool(usable[skill].all()):
-                raise ValueError(
-                    f"{key.skill!r} holds skills that are not usable: {skill[~usable[skill]].unique().tolist()}."
-                )
-        return skill
+            usable = self._usable()
+            inside = (skill >= 0) & (skill < self.max_skills)
+            valid = torch.isfinite(observation).all() & inside.all()
+            valid &= usable[skill.clamp(0, self.max_skills - 1)].all()
+        else:
+            valid = torch.isfinite(observation).all()
+        if bool(valid):
+            return skill
+        check_finite_tensor(repr(key.observation), observation)
+        if int(skill.min()) < 0 or int(skill.max()) >= self.max_skills:
+            raise ValueError(
+                f"{key.skill!r} must be in [0, {self.max_skills}), got {skill.unique().tolist()}."
+            )
+        raise ValueError(
+            f"{key.skill!r} holds skills that are not usable: {skill[~usable[skill]].unique().tolist()}."
+        )
+
+    def _usable(self) -> torch.Tensor:
+        """:attr:`usable_mask`, cached until a rotation's state, the usability rule or the library changes
+        (for :meth:`check_inputs`; the public property returns a fresh tensor)."""
+        lib = self.library
+        self._sequences()  # refreshes the sequences' cache key
+        key = (
+            tuple((id(t), t._version) for t in (self.fitted, self.planted, self.transitions, self.unique)),
+            self.min_transitions, self.allow_non_unique, self._cache.get("sequences_key"),
+            None if lib is None else (id(lib.active), lib.active._version),
+        )  # fmt: skip
+        if self._cache.get("usable_key") != key:
+            self._cache.update(usable_key=key, usable=self.usable_mask)
+        return self._cache["usable"]
 
     def _check_skill(self, skill: torch.Tensor, batch_shape: torch.Size) -> torch.Tensor:
         name = repr(self.tensor_keys.skill)

@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TdMpc2QEnsemble
-from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
+from torchrl.modules.models.tdmpc2 import _TdMpc2PolicyPrior, symlog_two_hot_decode
 
 from torchrl_sileo._keys import AcceptsKeys
 from torchrl_sileo._validation import check_probability
@@ -24,11 +24,30 @@ __all__ = ["SkillReward", "SkillValue"]
 
 
 def _encode(world_model: TensorDictModuleBase, observation: torch.Tensor) -> torch.Tensor:
-    td = TensorDict({world_model.encoder.in_keys[0]: observation}, batch_size=observation.shape[:-1])
-    return world_model.encoder(td).get(world_model.encoder.out_keys[0])
+    encoder = world_model.encoder
+    module = getattr(encoder, "module", None)
+    if module is not None and len(encoder.in_keys) == 1 and len(encoder.out_keys) == 1:
+        return module(observation)  # the TensorDictModule's own network, without a TensorDict per call
+    td = TensorDict({encoder.in_keys[0]: observation}, batch_size=observation.shape[:-1])
+    return encoder(td).get(encoder.out_keys[0])
 
 
-class SkillReward(AcceptsKeys, TensorDictModuleBase):
+class _Encodes:
+    """The :class:`~torchrl_sileo.planners.TakesLatent` side of the heads: TD-MPC2's encoder, shared."""
+
+    world_model: TensorDictModuleBase
+
+    @property
+    def latent_encoder(self) -> torch.nn.Module:
+        """TD-MPC2's encoder (the planner hands over latents when the reward and value share it)."""
+        return self.world_model.encoder
+
+    def encode(self, observation: torch.Tensor) -> torch.Tensor:
+        """TD-MPC2's latent of ``observation`` ``(..., d)``."""
+        return _encode(self.world_model, observation)
+
+
+class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
     """Reward of a skill from TD-MPC2's reward head, scored at every primitive step (SILEO, section 3.2).
 
     For a skill of duration ``L`` executing primitives ``a_1 .. a_L`` from observation ``x_0``:
@@ -48,7 +67,8 @@ class SkillReward(AcceptsKeys, TensorDictModuleBase):
         discount: the per-primitive-step discount.
 
     Keys (``set_keys``): ``observation``, ``skill``, ``trajectory`` (read; the dynamics' trajectory key, default
-    ``("next", "skill_trajectory")``) and ``reward`` (written).
+    ``("next", "skill_trajectory")``), ``latent`` (read when present: the encoding of ``observation``, which is
+    then not encoded again; default ``"skill_latent"``) and ``reward`` (written).
     """
 
     @dataclasses.dataclass
@@ -56,6 +76,7 @@ class SkillReward(AcceptsKeys, TensorDictModuleBase):
         observation: NestedKey = "observation"
         skill: NestedKey = "skill"
         trajectory: NestedKey = ("next", "skill_trajectory")
+        latent: NestedKey = "skill_latent"
         reward: NestedKey = ("next", "reward")
 
     def __init__(
@@ -88,34 +109,57 @@ class SkillReward(AcceptsKeys, TensorDictModuleBase):
         skill = tensordict.get(keys.skill).long()
         observation = tensordict.get(keys.observation)
         trajectory = tensordict.get(keys.trajectory, None)
+        latent = tensordict.get(keys.latent, None)
         steps = 1 if trajectory is None else trajectory.shape[-2]
         # x_0, then the observations after each primitive step but the last: (steps, ..., d)
         states = [observation] + (
             [] if trajectory is None else list(trajectory[..., : steps - 1, :].unbind(-2))
         )
-        actions = torch.stack([self.library.primitive_at(skill, j)[1] for j in range(steps)])
-        inside = torch.stack([self.library.primitive_at(skill, j)[0] >= 0 for j in range(steps)])
-        rewards = self._reward(_encode(self.world_model, torch.stack(states)), actions.to(observation))
+        if latent is None:
+            latents = self.encode(torch.stack(states))
+        elif steps == 1:
+            latents = latent.unsqueeze(0)
+        else:
+            latents = torch.cat([latent.unsqueeze(0), self.encode(torch.stack(states[1:]))])
+        primitives = [self.library.primitive_at(skill, j) for j in range(steps)]
+        actions = torch.stack([action for _, action in primitives])
+        inside = torch.stack([primitive >= 0 for primitive, _ in primitives])
+        rewards = self._reward(latents, actions.to(observation))
         discount = self.discount ** torch.arange(steps, dtype=observation.dtype, device=observation.device)
         weight = inside.to(observation.dtype) * discount.reshape(steps, *([1] * skill.ndim))
         tensordict.set(keys.reward, (weight.unsqueeze(-1) * rewards).sum(0))
         return tensordict
 
 
-class SkillValue(AcceptsKeys, TensorDictModuleBase):
+class SkillValue(_Encodes, AcceptsKeys, TensorDictModuleBase):
     """Terminal value of an imagined observation: TD-MPC2's ``Q(z, pi(z))``, averaged over two random heads.
+
+    ``pi(z)`` is the policy prior's mean action ``tanh(mu(z))``, so that the value of a state is a function of the
+    state (and of the drawn pair of Q-functions), as the planner's reuse of imagined states requires; torchrl's
+    prior module samples ``mu + sigma * eps`` whatever the exploration type, which ``sample_action=True`` restores
+    (one normal draw per row: a planner that imagines each distinct sequence once then draws fewer numbers than a
+    per-sample search).
 
     Args:
         world_model: TD-MPC2's world model (its ``encoder``).
         policy_prior: TD-MPC2's policy prior (its mean action is used).
         q_ensemble: TD-MPC2's Q ensemble.
 
-    Keys (``set_keys``): ``observation`` (read) and ``value`` (written, default ``"state_value"``).
+    Keyword Args:
+        sample_action: use the prior's sampled action instead of its mean. Defaults to ``False``.
+
+    In eval mode only the two drawn Q-functions are evaluated (the same draw, ``torch.randperm(num_q)[:2]``, as
+    torchrl's :meth:`~torchrl.modules.TdMpc2QEnsemble.reduce`, and the same value); in training mode, where the
+    Q-functions' dropout draws random numbers first, the ensemble's own ``reduce`` runs.
+
+    Keys (``set_keys``): ``observation`` (read), ``latent`` (read when present: the encoding of ``observation``;
+    default ``"skill_latent"``) and ``value`` (written, default ``"state_value"``).
     """
 
     @dataclasses.dataclass
     class _AcceptedKeys:
         observation: NestedKey = "observation"
+        latent: NestedKey = "skill_latent"
         value: NestedKey = "state_value"
 
     def __init__(
@@ -123,25 +167,43 @@ class SkillValue(AcceptsKeys, TensorDictModuleBase):
         world_model: TensorDictModuleBase,
         policy_prior: TensorDictModuleBase,
         q_ensemble: TdMpc2QEnsemble,
+        *,
+        sample_action: bool = False,
     ) -> None:
         super().__init__()
         self.world_model = world_model
         self.policy_prior = policy_prior
         self.q_ensemble = q_ensemble
+        self.sample_action = bool(sample_action)
         self._init_keys()
+
+    def _action(self, z: torch.Tensor) -> torch.Tensor:
+        prior = getattr(self.policy_prior, "module", None)
+        if not self.sample_action and isinstance(prior, _TdMpc2PolicyPrior):
+            return torch.tanh(prior.network(z).chunk(2, dim=-1)[0])  # the mean, without the prior's draw
+        pi_td = TensorDict({self.policy_prior.in_keys[0]: z}, batch_size=z.shape[:-1])
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return self.policy_prior(pi_td).get("action")
 
     def _keys_changed(self) -> None:
         self.in_keys = [self.tensor_keys.observation]
         self.out_keys = [self.tensor_keys.value]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        z = _encode(self.world_model, tensordict.get(self.tensor_keys.observation))
-        pi_td = TensorDict({self.policy_prior.in_keys[0]: z}, batch_size=z.shape[:-1])
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            action = self.policy_prior(pi_td).get("action")
-        q_td = TensorDict(
-            {self.q_ensemble.in_keys[0]: z, self.q_ensemble.in_keys[1]: action}, batch_size=z.shape[:-1]
-        )
-        self.q_ensemble.reduce(q_td, reduction="avg", source="online")
-        tensordict.set(self.tensor_keys.value, q_td.get(self.q_ensemble.q_value_key))
+        z = tensordict.get(self.tensor_keys.latent, None)
+        if z is None:
+            z = self.encode(tensordict.get(self.tensor_keys.observation))
+        action = self._action(z)
+        q = self.q_ensemble
+        if q.training:
+            q_td = TensorDict({q.in_keys[0]: z, q.in_keys[1]: action}, batch_size=z.shape[:-1])
+            value = q.reduce(q_td, reduction="avg", source="online").get(q.q_value_key)
+        else:
+            pair = torch.randperm(q.num_q, device=z.device)[:2]
+            params = q.q_params if q.num_q == 2 else q.q_params[pair]
+            logits = torch.vmap(q._call, in_dims=(0, None, None), randomness="different")(
+                params, q._q_template, torch.cat((z, action), dim=-1)
+            )
+            value = symlog_two_hot_decode(logits, q.vmin, q.vmax, q.num_bins).sum(dim=0) / 2
+        tensordict.set(self.tensor_keys.value, value)
         return tensordict
