@@ -10,6 +10,13 @@ skills and scores a step with the SILEO agent's own heads (:class:`~torchrl_sile
 the encoded observation and the skill's primitive action; :class:`~torchrl_sileo.SkillValue`). Tasks: walker (d = 24, 6 actions) and dog (223, 38), for 1 and 4 environments
 (torchrl's planner loops over environments; ours plans them in one batch).
 
+``--heads zero`` (default) keeps torchrl's initialisation, whose reward head and Q-functions end in zero layers:
+every imagined return is 0, the elites are weighted uniformly and the categoricals never concentrate (the worst
+case for :class:`~torchrl_sileo.DiscreteMPPIPlanner`'s reuse of distinct prefixes); ``--heads informative``
+re-draws those zero layers from N(0, 0.02^2), so returns differ and the search concentrates as it does with
+trained heads. The time of ``TdMpc2Planner`` does not depend on the values. The line also gives the distinct
+sequences our planner evaluated per iteration (of 512).
+
 Timings are best-of-``repeats``, alternating the planners, on one intra-op thread (the machine is shared).
 
 Usage::
@@ -39,7 +46,15 @@ from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel, SkillLibrary,
 TASKS = {"walker": (24, 6), "dog": (223, 38)}
 
 
-def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> None:
+def _informative(*modules: torch.nn.Module, std: float = 0.02, generator=None) -> None:
+    """Re-draw the all-zero parameters (TD-MPC2's zero-initialised last layers) from N(0, std^2)."""
+    for module in modules:
+        for p in module.parameters():
+            if p.numel() > 1 and not bool(p.any()):
+                p.data.normal_(0.0, std, generator=generator)
+
+
+def bench_task(task: str, envs: list[int], num_skills: int, repeats: int, heads: str = "zero") -> None:
     dim, action_dim = TASKS[task]
     g = torch.Generator().manual_seed(0)
     world_model = _make_tdmpc2_world_model(
@@ -47,6 +62,8 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> Non
     )
     q_ensemble = _make_tdmpc2_q_ensemble(latent_dim=512, action_dim=action_dim)
     policy_prior = _make_tdmpc2_policy_prior(latent_dim=512, action_dim=action_dim)
+    if heads == "informative":
+        _informative(world_model.reward_head, q_ensemble, generator=g)
     tdmpc2 = TdMpc2Planner(
         world_model,
         policy_prior,
@@ -78,6 +95,14 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> Non
         temperature=0.5,
     )
     assert tdmpc2.iterations == ours.iterations == 6
+    distinct: list[int] = []
+    value_call = ours._value
+
+    def counted_value(state, inputs=None):
+        distinct.append(state.shape[0])
+        return value_call(state, inputs)
+
+    ours._value = counted_value
     for count in envs:
         td = TensorDict(
             {
@@ -86,13 +111,16 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int) -> Non
             },
             [count],
         )
+        distinct.clear()
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             ours_time, base_time = race(
                 lambda td=td: ours(td.clone()), lambda td=td: tdmpc2(td.clone()), repeats
             )
+        per_iteration = sum(distinct) / len(distinct) / count
         print(
-            f"plan  {task:6s} d={dim:3d} {count:2d} env(s): DiscreteMPPIPlanner {ours_time * 1e3:8.1f} ms, "
-            f"TdMpc2Planner {base_time * 1e3:8.1f} ms, speed-up {base_time / ours_time:5.2f}x"
+            f"plan  {task:6s} d={dim:3d} {count:2d} env(s) heads {heads}: DiscreteMPPIPlanner "
+            f"{ours_time * 1e3:8.1f} ms, TdMpc2Planner {base_time * 1e3:8.1f} ms, speed-up "
+            f"{base_time / ours_time:5.2f}x ({per_iteration:5.1f} distinct sequences / iteration / env)"
         )
 
 
@@ -105,13 +133,17 @@ def main() -> None:
     parser.add_argument("--skills", type=int, default=64)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--tasks", nargs="*", choices=list(TASKS), default=list(TASKS))
+    parser.add_argument(
+        "--heads", nargs="*", choices=["zero", "informative"], default=["zero", "informative"]
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(
         f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)"
     )
-    for task in args.tasks:
-        bench_task(task, args.envs, args.skills, args.repeats)
+    for heads in args.heads:
+        for task in args.tasks:
+            bench_task(task, args.envs, args.skills, args.repeats, heads)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,15 @@ torchrl / ours (loop: env steps per CPU second).
 
     python benchmarks/bench_tdmpc2_loop.py                    # walker and dog, 1M and 5M, short
     python benchmarks/bench_tdmpc2_loop.py --reps 5 --loop-steps 40 --envs 1 4
+    python benchmarks/bench_tdmpc2_loop.py --tasks walker-walk --sizes 1M --loop-steps 0 --sileo --compile
+
+``--sileo`` adds the SILEO agent against our TD-MPC2 agent at the same settings (same networks, 512 samples, 6
+iterations, 1 env), from their components: one agent step is a plan plus an update (the update is TD-MPC2's in
+both), so env steps per CPU second = action repeat (2) / (plan + update), environment stepping left out (the same
+for both). The skill planner plans over 64 primitive skills (a plan per agent step: composites would plan less
+often) with the agent's own heads, zero-initialised as built and "informative" (their zero layers re-drawn,
+``bench_planner.py``). ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
+and CPU seconds of this process; inductor compiles in worker processes) and its plans after that.
 """
 
 from __future__ import annotations
@@ -39,13 +48,13 @@ TASKS = {"walker-walk": (24, 6), "dog-run": (223, 38)}
 log = logging.getLogger("bench")
 
 
-def _agent(task: str, size: str, optimized: bool) -> TdMpc2Agent:
+def _agent(task: str, size: str, optimized: bool, compile: bool = False) -> TdMpc2Agent:
     obs_dim, act_dim = TASKS[task]
     torch.manual_seed(0)
     modules = make_tdmpc2_modules(
         observation_dim=obs_dim, action_dim=act_dim, fast_mish=optimized, **SIZES[size]
     )
-    return TdMpc2Agent(*modules, optimized=optimized)
+    return TdMpc2Agent(*modules, optimized=optimized, compile=compile)
 
 
 def _plan_input(task: str, envs: int) -> TensorDict:
@@ -89,6 +98,61 @@ def bench_components(task: str, size: str, envs: int, reps: int) -> dict[str, fl
                     times[f"plan_{side}"].append(plan)
                     times[f"update_{side}"].append(update)
     return {k: statistics.median(v) for k, v in times.items()}
+
+
+def bench_sileo(task: str, size: str, reps: int) -> list[dict[str, float]]:
+    """CPU seconds per plan of the SILEO agent's skill planner and of our TD-MPC2 planner, and per update."""
+    from bench_planner import _informative
+
+    from torchrl_sileo.agents.sileo import SileoAgent
+    from torchrl_sileo.skills import PruningConfig
+
+    obs_dim, act_dim = TASKS[task]
+    rows = []
+    for heads in ("zero", "informative"):
+        tdmpc2 = _agent(task, size, True)
+        agent = SileoAgent(tdmpc2, obs_dim, act_dim, pretrain_steps=1, max_skills=64,
+                           pruning=PruningConfig(num_primitives=16))  # fmt: skip
+        g = torch.Generator().manual_seed(0)
+        for action in torch.rand(64, act_dim, generator=g) * 2 - 1:
+            agent.library.add_primitive(action, step=0)
+        agent.dynamics.fit_normalization(torch.randn(1024, obs_dim, generator=g))
+        for k in range(64):
+            skew = torch.randn(obs_dim + 1, obs_dim + 1, generator=g)
+            agent.dynamics.set_rotation(k, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
+        if heads == "informative":
+            _informative(tdmpc2.loss.world_model.reward_head, tdmpc2.loss.q_ensemble, generator=g)
+        td, batch = _plan_input(task, 1), _update_batch(task)
+        times: dict[str, list[float]] = {"sileo": [], "tdmpc2": [], "update": []}
+        with set_exploration_type(ExplorationType.RANDOM):
+            for rep in range(reps + 1):
+                plans = {"sileo": lambda: agent.skill_planner(td.clone()), "tdmpc2": lambda: tdmpc2.planner(td.clone()),  # noqa: B023 (called inside the loop)
+                         "update": lambda: tdmpc2.update(batch)}  # fmt: skip  # noqa: B023 (called inside the loop)
+                for key, fn in plans.items():
+                    elapsed = _timed(fn)
+                    if rep:
+                        times[key].append(elapsed)
+        r = {k: statistics.median(v) for k, v in times.items()}
+        r["heads"] = heads
+        rows.append(r)
+    return rows
+
+
+def bench_compile(task: str, size: str, reps: int) -> dict[str, float]:
+    """The first plan of a compiled agent (wall and CPU s), then median CPU s per plan, eager and compiled."""
+    eager, compiled = _agent(task, size, True), _agent(task, size, True, compile=True)
+    td = _plan_input(task, 1)
+    with set_exploration_type(ExplorationType.RANDOM):
+        wall = time.perf_counter()
+        first_cpu = _timed(lambda: compiled.planner(td.clone()))
+        first_wall = time.perf_counter() - wall
+        compiled.planner(td.clone())
+        times: dict[str, list[float]] = {"eager": [], "compiled": []}
+        for _ in range(reps):
+            times["eager"].append(_timed(lambda: eager.planner(td.clone())))
+            times["compiled"].append(_timed(lambda: compiled.planner(td.clone())))
+    return {"first_wall": first_wall, "first_cpu": first_cpu,
+            **{k: statistics.median(v) for k, v in times.items()}}  # fmt: skip
 
 
 def _torchrl_trainer(task: str, size: str, seed_steps: int, steps: int):
@@ -155,6 +219,8 @@ def main() -> None:
     )
     parser.add_argument("--loop-seed-steps", type=int, default=10)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--sileo", action="store_true", help="the SILEO agent's step against TD-MPC2's")
+    parser.add_argument("--compile", action="store_true", help="time TdMpc2Agent(compile=True)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("torchrl").setLevel(logging.WARNING)
@@ -170,6 +236,22 @@ def main() -> None:
                 log.info("%-12s %-3s %4d | %6.3f %6.3f %5.2fx | %6.3f %6.3f %5.2fx", task, size, envs,
                          r["plan_torchrl"], r["plan_ours"], r["plan_torchrl"] / r["plan_ours"],
                          r["update_torchrl"], r["update_ours"], r["update_torchrl"] / r["update_ours"])  # fmt: skip
+    if args.sileo:
+        for task in args.tasks:
+            for size in args.sizes:
+                for r in bench_sileo(task, size, args.reps):
+                    sileo, tdmpc2 = 2 / (r["sileo"] + r["update"]), 2 / (r["tdmpc2"] + r["update"])
+                    log.info("sileo %s %s heads %-11s: plan s SILEO %.3f TD-MPC2 %.3f (%.2fx), update %.3f; "
+                             "env steps/CPU-s SILEO %.2f TD-MPC2 %.2f: %.2fx", task, size, r["heads"], r["sileo"],
+                             r["tdmpc2"], r["tdmpc2"] / r["sileo"], r["update"], sileo, tdmpc2,
+                             sileo / tdmpc2)  # fmt: skip
+    if args.compile:
+        for task in args.tasks:
+            for size in args.sizes:
+                r = bench_compile(task, size, args.reps)
+                log.info("compile %s %s: first plan %.1f s wall (%.1f CPU s of this process), then plan CPU s "
+                         "eager %.3f compiled %.3f: %.2fx", task, size, r["first_wall"], r["first_cpu"],
+                         r["eager"], r["compiled"], r["eager"] / r["compiled"])  # fmt: skip
     if args.loop_steps:
         for size in args.sizes:
             r = bench_loop("walker-walk", size, args.loop_seed_steps, args.loop_steps, 1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -185,14 +187,12 @@ def test_sampled_pair_loss_equals_torchrl_loss_for_the_same_pair(monkeypatch):
     torch.testing.assert_close(g1, g0)
 
 
-def test_fast_mish_gradient_is_hand_written_and_works_under_vmap():
-    x = torch.cat([torch.linspace(-30, 30, 61), torch.randn(20)]).double().requires_grad_()
-    assert torch.autograd.gradcheck(FastMish(), (x,))
-    y = FastMish()(torch.randn(8, requires_grad=True))
-    assert type(y.grad_fn).__name__.startswith("_MishFunction")  # one autograd node, not eight
-    batch = torch.randn(3, 5, requires_grad=True)
-    per_row = torch.vmap(FastMish())(batch)
-    per_row.sum().backward()
-    reference = batch.detach().clone().requires_grad_()
-    F.mish(reference).sum().backward()
-    torch.testing.assert_close(batch.grad, reference.grad, atol=2e-6, rtol=1e-5)
+def test_fast_mish_trains_with_atens_kernel_and_plans_under_vmap_without_fallback():
+    x = torch.randn(8, requires_grad=True)
+    assert type(FastMish()(x).grad_fn).__name__ == "MishBackward0"  # training: ATen's fused mish
+    batch = torch.randn(3, 5)
+    assert type(FastMish().train()(batch.requires_grad_(False)).grad_fn).__name__ == "NoneType"
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("error")  # no "performance drop" fallback of an op without a batching rule
+        per_row = torch.vmap(FastMish().eval())(batch)
+    torch.testing.assert_close(per_row, F.mish(batch), atol=2e-6, rtol=1e-5)

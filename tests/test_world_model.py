@@ -499,7 +499,7 @@ def test_every_prediction_path_gives_the_reference_prediction(sphere, dim, num_s
     reference = model.unembed((rotations[skill] @ model.embed(x)[..., None])[..., 0])
     model.set_keys(trajectory="trajectory")
     outputs = {}
-    for path in ("sparse", "buckets", "dense", "auto"):
+    for path in ("sparse", "padded", "buckets", "dense", "auto"):
         model.prediction_path = path
         outputs[path] = model(TensorDict({"observation": x, "skill": skill}, [64]))
         torch.testing.assert_close(model.predict(x, skill), reference, rtol=1e-10, atol=1e-10)
@@ -510,7 +510,9 @@ def test_every_prediction_path_gives_the_reference_prediction(sphere, dim, num_s
     far[1, 0] = model.loc[0] + 1e20 * model.scale[0]
     torch.testing.assert_close(model._embed_points(far), model.embed(far))
     torch.testing.assert_close(model._unembed_points(model.embed(x)), model.unembed(model.embed(x)))
-    assert model.rotation_path(512, 64) in ("sparse", "buckets")
+    assert model.rotation_path(512, 64) == (
+        "sparse" if dim + 1 < 40 else "padded" if dim + 1 < 128 else "buckets"
+    )
     with pytest.raises(ValueError, match="prediction_path"):
         RotationWorldModel(3, max_skills=2, prediction_path="fast")
 

@@ -32,10 +32,11 @@ logger = logging.getLogger(__name__)
 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
 
 #: Prediction paths of :meth:`RotationWorldModel.rotation_path`.
-PREDICTION_PATHS = ("auto", "sparse", "buckets", "dense")
+PREDICTION_PATHS = ("auto", "sparse", "padded", "buckets", "dense")
 # Thresholds of the "auto" path, measured by benchmarks/bench_scaling.py (see benchmarks/speed.md).
 _DENSE_MAX_WIDTH = 64  # K n up to this: one dense product against every skill
-_BUCKETS_MIN_DIM = 100  # n from this: one GEMM per skill bucket
+_PADDED_MIN_DIM = 40  # n from this: one batched product over padded skill buckets
+_BUCKETS_MIN_DIM = 128  # n from this: one GEMM per skill bucket
 
 
 def _rotate_sparse(y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
@@ -60,6 +61,21 @@ def _rotate_buckets(y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tens
         torch.mm(ordered[start : start + count], transposed[k], out=out[start : start + count])
         start += count
     return torch.empty_like(y).index_copy_(0, order, out)
+
+
+def _rotate_padded(y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
+    """``R_skill y`` as one batched product: the samples of each skill in a ``(K, m, n)`` block (``m`` the largest
+    bucket, zero padding), times ``(K, n, n)``, then gathered back."""
+    num_skills, n = transposed.shape[:2]
+    order = torch.argsort(skill)
+    counts = torch.bincount(skill, minlength=num_skills)
+    ordered_skill = skill[order]
+    position = torch.arange(y.shape[0], device=y.device) - (torch.cumsum(counts, 0) - counts)[ordered_skill]
+    width = int(counts.max()) if y.shape[0] else 0
+    slot = ordered_skill * width + position
+    blocks = y.new_zeros(num_skills * width, n).index_copy_(0, slot, y[order])
+    out = torch.bmm(blocks.view(num_skills, width, n), transposed).view(-1, n)
+    return torch.empty_like(y).index_copy_(0, order, out.index_select(0, slot))
 
 
 def _rotate_dense(y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
@@ -120,7 +136,7 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         validate_inputs: whether :meth:`forward` checks its inputs (one host synchronisation per call). The
             planner validates once per plan and turns it off inside its search. Defaults to ``True``.
         prediction_path: the product of the rotations with the embedded points, one of ``"auto"`` (default: by
-            shape, :meth:`rotation_path`), ``"sparse"``, ``"buckets"`` or ``"dense"``; every path gives the same
+            shape, :meth:`rotation_path`), ``"sparse"``, ``"padded"``, ``"buckets"`` or ``"dense"``; every path gives the same
             predictions up to float rounding.
         dtype: ``torch.float32`` (default) or ``torch.float64``.
         device: device of the buffers.
@@ -371,6 +387,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
             return _rotate_buckets(y, skill, transposed)
         if path == "dense":
             return _rotate_dense(y, skill, transposed)
+        if path == "padded":
+            return _rotate_padded(y, skill, transposed)
         return _rotate_sparse(y, skill, transposed)
 
     def rotation_path(self, samples: int, skills: int) -> str:
@@ -380,8 +398,11 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         - ``"sparse"``: one sparse (N, K n) x dense (K n, n) product, each row of the left factor holding one
           sample in the columns of its skill (no copy of any n x n matrix); fastest for small n, where a
           prediction is bounded by per-operation overhead, not arithmetic.
+        - ``"padded"``: the samples sorted into one zero-padded ``(K, m, n)`` block per skill and one batched
+          product with the ``(K, n, n)`` rotations (one call, each rotation read once, up to about twice the
+          multiply-adds); fastest for medium n (about 40 to 128).
         - ``"buckets"``: the samples sorted by skill, one dense GEMM ``Y_k R_k^T`` per skill present (each rotation
-          read once, at the GEMM rate); fastest from n of about 100 when buckets hold several samples.
+          read once, no padding); fastest from n of about 128 when buckets hold several samples.
         - ``"dense"``: one GEMM against all the skills (``N K n^2`` multiply-adds), then a gather; only for a
           handful of small rotations (``K n <= 64``).
         """
@@ -391,9 +412,9 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         n = self.sphere_dim
         if skills * n <= _DENSE_MAX_WIDTH:
             return "dense"
-        if n >= _BUCKETS_MIN_DIM and samples >= 2 * min(skills, samples):
-            return "buckets"
-        return "sparse"
+        if samples < 2 * skills or n < _PADDED_MIN_DIM:
+            return "sparse"
+        return "buckets" if n >= _BUCKETS_MIN_DIM else "padded"
 
     def embed(self, observation: torch.Tensor) -> torch.Tensor:
         """The points ``p(x)`` of S^d that the rotations act on (:meth:`SphereEmbedding.embed`)."""

@@ -130,6 +130,10 @@ class TdMpc2Agent:
         optimized: use :class:`BatchedTdMpc2Planner` and :class:`SampledPairTdMpc2Loss` (same algorithm, less
             work); ``False`` uses torchrl's :class:`~torchrl.modules.TdMpc2Planner` and
             :class:`~torchrl.objectives.TdMpc2Loss` as they are.
+        compile: compile the planner's imagined rollout (the dynamics, reward, policy prior and Q-functions of
+            :meth:`BatchedTdMpc2Planner._value`, nearly all of a plan) with :func:`torch.compile`; the first plans
+            pay the compilation (``benchmarks/speed.md`` reports it beside the speed-up). Needs ``optimized``.
+            Defaults to ``False``.
 
     Examples:
         >>> wm, pi, qs = make_tdmpc2_modules(observation_dim=5, action_dim=2, latent_dim=16, enc_dim=16,
@@ -164,11 +168,16 @@ class TdMpc2Agent:
         grad_clip_norm: float = 20.0,
         tau: float = 0.01,
         optimized: bool = True,
+        compile: bool = False,
     ) -> None:
         if not (math.isfinite(lr) and lr > 0):
             raise ValueError(f"lr must be positive, got {lr}.")
         if not (math.isfinite(grad_clip_norm) and grad_clip_norm > 0):
             raise ValueError(f"grad_clip_norm must be positive, got {grad_clip_norm}.")
+        if compile and not optimized:
+            raise ValueError(
+                "compile=True needs optimized=True (it compiles BatchedTdMpc2Planner's rollout)."
+            )
         planner_cls = BatchedTdMpc2Planner if optimized else TdMpc2Planner
         loss_cls = SampledPairTdMpc2Loss if optimized else TdMpc2Loss
         self.planner = planner_cls(
@@ -176,6 +185,8 @@ class TdMpc2Agent:
             num_elites=num_elites, num_pi_trajs=num_pi_trajs, iterations=iterations, min_std=min_std,
             max_std=max_std, temperature=temperature,
         )  # fmt: skip
+        if compile:
+            self.planner.compile_rollout()
         self.loss = loss_cls(
             world_model, policy_prior, q_ensemble, horizon=horizon, discount=discount, rho=rho,
             consistency_coef=consistency_coef, reward_coef=reward_coef, value_coef=value_coef,

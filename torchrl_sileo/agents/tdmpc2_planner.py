@@ -42,6 +42,14 @@ class BatchedTdMpc2Planner(TdMpc2Planner):
         torch.Size([3, 2])
     """
 
+    def compile_rollout(self, **options) -> None:
+        """Compile the imagined rollout (the dynamics and reward head over the horizon, about two thirds of a
+        plan's arithmetic) with :func:`torch.compile` (``options`` are passed on; default ``dynamic=False``: one
+        graph per batch shape). The policy prior's sample and the draw of two Q-functions stay eager, after it,
+        so the random numbers are those of the eager search."""
+        options.setdefault("dynamic", False)
+        self._rollout = torch.compile(self._rollout_impl, **options)
+
     def _mlp_inputs(self, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return torch.cat((latent, action), dim=-1)
 
@@ -60,8 +68,8 @@ class BatchedTdMpc2Planner(TdMpc2Planner):
         )
         return symlog_two_hot_decode(logits, q.vmin, q.vmax, q.num_bins).mean(0)
 
-    def _value(self, latent: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Discounted imagined return of ``actions`` ``[B, H, N, A]`` from ``latent`` ``[B, N, L]``."""
+    def _rollout_impl(self, latent: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The imagined rewards of ``actions``: their discounted sum and the final latent (no random draw)."""
         q = self.q_ensemble
         value, discount = 0.0, 1.0
         for t in range(self.horizon):
@@ -71,6 +79,14 @@ class BatchedTdMpc2Planner(TdMpc2Planner):
             )
             latent = self.world_model.dynamics.module(inputs)
             value = value + discount * reward
+            discount = discount * self.discount
+        return value, latent
+
+    def _value(self, latent: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Discounted imagined return of ``actions`` ``[B, H, N, A]`` from ``latent`` ``[B, N, L]``."""
+        value, latent = getattr(self, "_rollout", self._rollout_impl)(latent, actions)
+        discount = 1.0
+        for _ in range(self.horizon):
             discount = discount * self.discount
         return value + discount * self._q_avg(latent, self._pi(latent))
 
