@@ -302,7 +302,7 @@ def fit_rotation_model(train: Split, k: int, d: int, **kwargs) -> RotationWorldM
 
 def priored(model: RotationWorldModel, prior, rule=None, b=None, count=None) -> RotationPredictor:
     """Solve the model's accumulators with a prior (float64); optionally gate by ``rule = (c, tau)``."""
-    acc = model.accumulator
+    acc = model.primitives.accumulator
     b = acc.B.double() if b is None else b
     count = acc.count.double() if count is None else count
     rotation, unique = solve_wahba(add_prior(b, count, prior))
@@ -476,10 +476,10 @@ def evaluate(ds: Dataset, args) -> tuple[list[Row], dict]:
     default.validate_inputs = False
     rot_us = per_sample_us(default.predict, d, k, norm, args.repeats)
     base = RotationPredictor(default, default.rotations, default.usable_mask)
-    cond = conditioning(default.accumulator.B.double())
+    cond = conditioning(default.primitives.accumulator.B.double())
     angle = angle_from_identity(default.rotations)
     diag = {"count_over_d": (counts / d).tolist(), "cond": cond.tolist(), "angle": angle.tolist(),
-            "unique": default.unique.tolist()}  # fmt: skip
+            "unique": default.primitives.unique.tolist()}  # fmt: skip
     add("rotation, defaults", base, base.usable, rot_us)
     for prior in PRIORS:
         p = priored(default, prior)

@@ -96,8 +96,8 @@ def record() -> dict:
             "library": _skill_graph(agent.library),
             "primitive_rotations": model.rotations[agent.library.is_primitive].clone(),
             "skill_rotations": _skill_rotations(model)[agent.library.active].clone(),
-            "B": model.accumulator.B.clone(),
-            "count": model.accumulator.count.clone(),
+            "B": getattr(model, "primitives", model).accumulator.B.clone(),
+            "count": getattr(model, "primitives", model).accumulator.count.clone(),
             "loc": model.loc.clone(),
             "scale": model.scale.clone(),
         }

@@ -315,7 +315,7 @@ def test_trainer_hook_prunes_every_n_frames():
     assert summary.num_transitions == 500 and len(summary.primitives) > 0
     assert int(pruner.library.created_step[summary.primitives[0]]) == 1500
     model.verify()  # the listener fitted the new primitives
-    assert bool(model.fitted[summary.primitives].all())
+    assert bool(model.primitives.fitted[summary.primitives].all())
     hook()  # next pruning at 2000
     assert len(hook.summaries) == 1
     restored = SkillPruningHook(pruner, every=1000)
@@ -391,7 +391,7 @@ def test_dmcontrol_walker_random_buffer_prunes_end_to_end():
     assert len(summary.primitives) == 16
     # Each primitive got a unique rotation in SO(25) from its transitions.
     prims = torch.tensor(summary.primitives)
-    assert bool(model.unique[prims].all()) and bool(model.defined[prims].all())
+    assert bool(model.primitives.unique[prims].all()) and bool(model.defined[prims].all())
     rot = model.rotations[prims].double()
     torch.testing.assert_close(
         rot @ rot.transpose(-1, -2), torch.eye(25, dtype=torch.float64).expand(16, 25, 25), atol=1e-4, rtol=0
@@ -440,7 +440,7 @@ def test_world_model_learns_the_planted_rotations():
     slots = _nearest_ids(lib, list(range(16)))
     for token, slot in enumerate(slots):
         torch.testing.assert_close(student.rotations[slot], teacher.rotations[token], atol=1e-3, rtol=0)
-    assert bool(student.unique[slots].all()) and bool(student.usable_mask[slots].all())
+    assert bool(student.primitives.unique[slots].all()) and bool(student.usable_mask[slots].all())
     # The composite "0 then 1" predicts what its primitives predict one after the other.
     ab = lib.find(slots[:2])
     assert ab in summary.composites and int(student.duration[ab]) == 2 and bool(student.usable_mask[ab])
@@ -470,7 +470,9 @@ def test_reused_slot_starts_empty_in_the_world_model():
     summary = _prune_and_fit(lib, data2, student, config=PruningConfig(num_primitives=4, min_distance=0.1))
     assert summary.retired == [old] and summary.primitives == [old]
     torch.testing.assert_close(student.rotations[old], teacher.rotations[6], atol=1e-3, rtol=0)
-    assert float(student.accumulator.count[old]) == float((summary.transitions["skill"] == old).sum())
+    assert float(student.primitives.accumulator.count[old]) == float(
+        (summary.transitions["skill"] == old).sum()
+    )
 
 
 def test_deprecated_world_model_argument_fits_the_new_primitives():
@@ -503,7 +505,7 @@ def test_composite_over_a_retired_primitive_still_occurs():
     assert ab not in summary.retired and bool(lib.active[ab])
     assert float(lib.occurrences[ab]) == 100
     # the world model still predicts ab with a's rotation (not reset), and ab stays usable
-    assert bool(model.fitted[a]) and bool(model.usable_mask[ab]) and not bool(model.usable_mask[a])
+    assert bool(model.primitives.fitted[a]) and bool(model.usable_mask[ab]) and not bool(model.usable_mask[a])
     torch.testing.assert_close(model.skill_rotations()[ab], model.rotations[b] @ model.rotations[a])
 
 

@@ -226,11 +226,11 @@ def test_held_out_episodes_are_never_observed_and_score_the_metrics():
             "skill_start": torch.ones(steps, dtype=torch.bool), "continuous": torch.zeros(steps, dtype=torch.bool),
             "episode": torch.full((steps,), e)}, [steps])  # fmt: skip
 
-    before = int(dynamics.transitions[a])
+    before = int(dynamics.primitives.transitions[a])
     agent.after_collect(episode(9)[:3], step=200, buffer=None)  # 9 % 10 == 9: held out
-    assert int(dynamics.transitions[a]) == before
+    assert int(dynamics.primitives.transitions[a]) == before
     agent.after_collect(episode(3)[:3], step=203, buffer=None)
-    assert int(dynamics.transitions[a]) == before + 3
+    assert int(dynamics.primitives.transitions[a]) == before + 3
     buffer = ReplayBuffer(storage=LazyTensorStorage(100))
     buffer.extend(torch.cat([episode(3), episode(9)]))
     dynamics.set_rotation(a, truth)  # the planted truth (the 3 observed transitions moved nothing)

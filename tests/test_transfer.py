@@ -187,7 +187,10 @@ def test_substitution_moves_fitted_statistics_and_refreshes_composites(substitut
         torch.testing.assert_close(current.dynamics.rotations, old_rotations)
     else:
         torch.testing.assert_close(current.dynamics.rotations[c], truth[r], atol=1e-8, rtol=0)
-        assert torch.equal(current.dynamics.accumulator.count[c], reference.dynamics.accumulator.count[r])
+        assert torch.equal(
+            current.dynamics.primitives.accumulator.count[c],
+            reference.dynamics.primitives.accumulator.count[r],
+        )
         current.dynamics.solve(c)  # re-solving keeps the substituted skills: their statistics moved too
         torch.testing.assert_close(current.dynamics.rotations[c], truth[r], atol=1e-8, rtol=0)
         expected = current.dynamics.rotations[1] @ current.dynamics.rotations[0]  # 0 then 1

@@ -114,7 +114,7 @@ def test_uniqueness_needs_enough_transitions_and_gates_usability():
             _transitions(truth, torch.zeros(3, dtype=torch.long), generator)
         )  # 3 < d: rank deficient
         model.solve()
-        assert bool(model.defined[0]) and not bool(model.unique[0])
+        assert bool(model.defined[0]) and not bool(model.primitives.unique[0])
         assert bool(model.usable_mask[0]) == allow
         td = TensorDict({"observation": torch.zeros(2, dim), "skill": torch.zeros(2, dtype=torch.long)}, [2])
         if not allow:
@@ -122,7 +122,7 @@ def test_uniqueness_needs_enough_transitions_and_gates_usability():
                 model(td)
         model.observe(_transitions(truth, torch.zeros(12, dtype=torch.long), generator))
         model.solve([0])
-        assert bool(model.unique[0]) and bool(model.usable_mask[0])
+        assert bool(model.primitives.unique[0]) and bool(model.usable_mask[0])
         assert float(geodesic_distance(model.rotations[0], truth.rotations[0])) < 2e-3
 
 
@@ -132,9 +132,9 @@ def test_resolve_schedule_and_on_demand():
     model = RotationWorldModel(4, max_skills=2, normalization="fixed", resolve_every=10, identity_prior=0.0)
     model.load_state_dict({**model.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale})
     model.observe(_transitions(truth, torch.tensor([0] * 9 + [1] * 3), generator))
-    assert model.defined.tolist() == [False, False] and model.pending.tolist() == [9, 3]
+    assert model.defined.tolist() == [False, False] and model.primitives.pending.tolist() == [9, 3]
     model.observe(_transitions(truth, torch.tensor([0]), generator))
-    assert model.defined.tolist() == [True, False] and model.pending.tolist() == [0, 3]
+    assert model.defined.tolist() == [True, False] and model.primitives.pending.tolist() == [0, 3]
     on_demand = RotationWorldModel(4, max_skills=2, normalization="fixed", identity_prior=0.0)
     on_demand.load_state_dict(
         {**on_demand.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale}
@@ -235,9 +235,15 @@ def test_state_dict_round_trip():
         model(td.clone())["next", "observation"], clone(td.clone())["next", "observation"]
     )
     assert {
-        "accumulator.B", "accumulator.count", "rotations", "fitted", "unique", "pending", "embedding.loc",
-        "embedding.scale", "embedding.stat_m2", "embedding.stat_mean", "embedding.stat_count", "planted", "transitions",
+        "primitives.accumulator.B", "primitives.accumulator.count", "primitives.rotations", "primitives.fitted",
+        "primitives.unique", "primitives.pending", "primitives.planted", "primitives.transitions", "embedding.loc",
+        "embedding.scale", "embedding.stat_m2", "embedding.stat_mean", "embedding.stat_count",
     } == set(model.state_dict())  # fmt: skip
+    # a checkpoint written before the primitives' buffers moved under ``primitives`` still loads
+    old = {k.removeprefix("primitives."): v for k, v in model.state_dict().items()}
+    clone = RotationWorldModel(5, library=library, **kwargs)
+    clone.load_state_dict(old)
+    _assert_same_state(clone, _snapshot(model))
 
 
 def test_bad_input_raises_and_changes_nothing():
@@ -435,11 +441,11 @@ def test_identity_prior_is_pseudo_no_change_transitions_and_fades_with_data():
     # the prior is the Wahba solution with n pseudo-transitions e_i -> e_i of weight `prior` added to B
     model = fitted(5, 2.0)
     with_pseudo, unique = solve_wahba_reference(
-        model.accumulator.B[0] + 2.0 * torch.eye(n, dtype=torch.float64)
+        model.primitives.accumulator.B[0] + 2.0 * torch.eye(n, dtype=torch.float64)
     )
     torch.testing.assert_close(model.rotations[0], with_pseudo)
     # 5 transitions: no unique optimum without the prior, a unique one with it
-    assert not bool(fitted(5, 0.0).unique[0]) and bool(model.unique[0]) and bool(unique)
+    assert not bool(fitted(5, 0.0).primitives.unique[0]) and bool(model.primitives.unique[0]) and bool(unique)
     # few noisy transitions of a small rotation (0.3 rad): over 10 draws the prior halves the error; many: it fades
     few = [
         sum(
@@ -468,18 +474,20 @@ def test_a_fitted_skill_is_usable_from_min_transitions_a_planted_one_at_once():
     generator = torch.Generator().manual_seed(13)
     truth = _planted(4, 1, generator)
     model = RotationWorldModel(4, max_skills=2, normalization="fixed")
-    assert model.min_transitions == 8  # 2 d by default
+    assert model.primitives.min_transitions == 8  # 2 d by default
     model.load_state_dict({**model.state_dict(), "embedding.loc": truth.loc, "embedding.scale": truth.scale})
     model.observe(_transitions(truth, torch.zeros(7, dtype=torch.long), generator))
     model.solve()
-    assert bool(model.unique[0]) and not bool(model.usable_mask[0])  # the prior makes it unique, not usable
+    assert bool(model.primitives.unique[0]) and not bool(
+        model.usable_mask[0]
+    )  # the prior makes it unique, not usable
     model.observe(_transitions(truth, torch.zeros(1, dtype=torch.long), generator))
     model.solve()
-    assert int(model.transitions[0]) == 8 and bool(model.usable_mask[0])
+    assert int(model.primitives.transitions[0]) == 8 and bool(model.usable_mask[0])
     model.set_rotation(1, truth.rotations[0])
-    assert bool(model.usable_mask[1]) and int(model.transitions[1]) == 0
+    assert bool(model.usable_mask[1]) and int(model.primitives.transitions[1]) == 0
     model.reset([0])
-    assert not bool(model.usable_mask[0]) and int(model.transitions[0]) == 0
+    assert not bool(model.usable_mask[0]) and int(model.primitives.transitions[0]) == 0
 
 
 @pytest.mark.parametrize("sphere", ["stereographic", "geodesic"])
@@ -496,7 +504,16 @@ def test_every_prediction_path_gives_the_reference_prediction(sphere, dim, num_s
     skill = torch.randint(num_skills, (64,), generator=g)
     skill[::7] = composite
     rotations = model.skill_rotations()
-    reference = model.unembed((rotations[skill] @ model.embed(x)[..., None])[..., 0])
+    plain = sphere_map(sphere)
+    scale = model.embedding.sphere_scale
+
+    def embed(v):
+        return plain.to_sphere((v - model.loc) / model.scale, scale)
+
+    def unembed(y):
+        return plain.from_sphere(y, scale) * model.scale + model.loc
+
+    reference = unembed((rotations[skill] @ embed(x)[..., None])[..., 0])
     model.set_keys(trajectory="trajectory")
     outputs = {}
     for path in ("sparse", "padded", "buckets", "dense", "auto"):
@@ -505,11 +522,11 @@ def test_every_prediction_path_gives_the_reference_prediction(sphere, dim, num_s
         torch.testing.assert_close(model.predict(x, skill), reference, rtol=1e-10, atol=1e-10)
         torch.testing.assert_close(outputs[path]["next", "observation"], reference, rtol=1e-10, atol=1e-10)
         torch.testing.assert_close(outputs[path]["trajectory"], outputs["sparse"]["trajectory"])
-    # the prediction path's embedding is the embedding's, also for a point 1e20 standard deviations away
+    # the fused embedding is the plain map, also for a point 1e20 standard deviations away
     far = x[:2].clone()
     far[1, 0] = model.loc[0] + 1e20 * model.scale[0]
-    torch.testing.assert_close(model._embed_points(far), model.embed(far))
-    torch.testing.assert_close(model._unembed_points(model.embed(x)), model.unembed(model.embed(x)))
+    torch.testing.assert_close(model.embed(far), embed(far))
+    torch.testing.assert_close(model.unembed(model.embed(x)), unembed(embed(x)))
     assert model.rotation_path(512, 64) == (
         "sparse" if dim + 1 < 40 else "padded" if dim + 1 < 128 else "buckets"
     )
@@ -538,3 +555,12 @@ def test_checked_call_raises_as_before_with_one_synchronisation():
     model.reset([3])
     with pytest.raises(ValueError, match="not usable"):
         model(TensorDict({"observation": x, "skill": torch.full((8,), 3)}, [8]))
+
+
+def test_moved_attributes_warn_and_return_the_primitives():
+    model = RotationWorldModel(3, max_skills=2, min_transitions=5)
+    for name in ("fitted", "unique", "transitions", "accumulator", "min_transitions"):
+        with pytest.warns(FutureWarning, match=f"model.primitives.{name}"):
+            assert getattr(model, name) is getattr(model.primitives, name)
+    with pytest.raises(AttributeError, match="no attribute 'fited'"):
+        model.fited  # noqa: B018

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from torchrl_sileo._validation import check_finite_tensor, check_one_of, check_real
-from torchrl_sileo.geometry.sphere import SPHERE_MAPS
+from torchrl_sileo.geometry.sphere import _SQUARE_SAFE, POLE_EPS, SPHERE_MAPS
 
 __all__ = ["NORMALIZATIONS", "SphereEmbedding"]
 
@@ -82,6 +82,8 @@ class SphereEmbedding(nn.Module):
         self.register_buffer("stat_count", torch.zeros((), **factory))
         self.register_buffer("stat_mean", torch.zeros(observation_dim, **factory))
         self.register_buffer("stat_m2", torch.zeros(observation_dim, **factory))
+        self._cache: dict[str, object] = {}
+        self.register_load_state_dict_post_hook(lambda module, _: module._cache.clear())
 
     def extra_repr(self) -> str:
         return (
@@ -89,18 +91,48 @@ class SphereEmbedding(nn.Module):
             f"normalization={self.normalization!r}, sphere_scale={self.sphere_scale:.3g}"
         )
 
+    def _affine(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(loc, 1 / (scale s), scale s)`` with ``s`` the sphere map's scale, cached until the statistics change."""
+        key = (id(self.loc), self.loc._version, id(self.scale), self.scale._version, self.sphere_scale)
+        if self._cache.get("affine_key") != key:
+            out_scale = self.scale * self.sphere_scale
+            self._cache.update(affine_key=key, affine=(self.loc.clone(), 1.0 / out_scale, out_scale))
+        return self._cache["affine"]
+
     def embed(self, observation: torch.Tensor, *, sphere_map: str | None = None) -> torch.Tensor:
         """Points ``p(x)`` of S^d, ``(..., d + 1)``, in the embedding's dtype; ``sphere_map`` overrides the map.
 
-        No input checks (a hot path): callers validate their inputs once.
+        No input checks (a hot path): callers validate their inputs once. The stereographic map runs in few
+        passes over the data (standardisation and the map's scale in one product), with the overflow guard of
+        :func:`~torchrl_sileo.geometry.to_sphere`.
         """
-        z = (observation.to(self.loc.dtype) - self.loc) / self.scale
-        return SPHERE_MAPS[sphere_map or self.sphere_map_name].to_sphere(z, self.sphere_scale)
+        name = sphere_map or self.sphere_map_name
+        if name != "stereographic":
+            z = (observation.to(self.loc.dtype) - self.loc) / self.scale
+            return SPHERE_MAPS[name].to_sphere(z, self.sphere_scale)
+        loc, inverse, _ = self._affine()
+        z = (observation.to(loc.dtype) - loc).mul_(inverse)
+        m = z.abs().amax(-1, keepdim=True).mul_(1.0 / _SQUARE_SAFE).clamp_min_(1.0)
+        z = z.div_(m)
+        sq = torch.linalg.vecdot(z, z).unsqueeze(-1)
+        inv = m.reciprocal()
+        inv2 = inv * inv
+        out = torch.empty(*z.shape[:-1], z.shape[-1] + 1, dtype=z.dtype, device=z.device)
+        torch.div(z, m * sq + inv, out=out[..., :-1]).mul_(2.0)
+        torch.div(sq - inv2, sq + inv2, out=out[..., -1:])
+        return out
 
     def unembed(self, points: torch.Tensor) -> torch.Tensor:
-        """The inverse of :meth:`embed`: points ``(..., d + 1)`` of S^d back to observations ``(..., d)``."""
-        z = SPHERE_MAPS[self.sphere_map_name].from_sphere(points, self.sphere_scale)
-        return z * self.scale + self.loc
+        """The inverse of :meth:`embed`: points ``(..., d + 1)`` of S^d back to observations ``(..., d)`` (the
+        cancellation-free denominator of :func:`~torchrl_sileo.geometry.from_sphere` and its clamp at the pole)."""
+        if self.sphere_map_name != "stereographic":
+            z = SPHERE_MAPS[self.sphere_map_name].from_sphere(points, self.sphere_scale)
+            return z * self.scale + self.loc
+        loc, _, out_scale = self._affine()
+        head, last = points[..., :-1], points[..., -1:]
+        north = torch.linalg.vecdot(head, head).unsqueeze(-1).div_((1 + last).clamp_min_(1.0))
+        denom = torch.where(last > 0, north, 1 - last).clamp_min_(POLE_EPS)
+        return torch.addcmul(loc, head / denom, out_scale)
 
     # ------------------------------------------------------------------ statistics
     def _rows(self, observations: torch.Tensor, name: str, minimum: int) -> torch.Tensor:

@@ -290,10 +290,12 @@ def substitute_skills(
             current.library.primitive_action
         )
     if substitute in ("both", "rotations"):
-        i = transfer.basis.rotation.to(cur.accumulator.B)
-        cur.accumulator.B[c] = _conjugate(i, ref.accumulator.B[r])
-        cur.accumulator.count[c] = ref.accumulator.count[r].to(cur.accumulator.count)
-        fitted = ref.accumulator.count[r] > 0
+        cur_acc, ref_acc = cur.primitives.accumulator, ref.primitives.accumulator
+        i = transfer.basis.rotation.to(cur_acc.B)
+        cur_acc.B[c] = _conjugate(i, ref_acc.B[r])
+        cur_acc.count[c] = ref_acc.count[r].to(cur_acc.count)
+        cur.primitives.transitions[c] = ref.primitives.transitions[r].to(cur.primitives.transitions)
+        fitted = ref_acc.count[r] > 0
         cur.solve(c[fitted])
         # planted reference rotations (set_rotation, no statistics) are moved directly
         planted = _conjugate(i, ref.rotations[r[~fitted]]).to(cur.rotations)

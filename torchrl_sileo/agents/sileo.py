@@ -287,10 +287,10 @@ class SileoAgent:
             k for k in summary.primitives if self.library.active[k] and not self.dynamics.primitive_usable[k]
         ]
         if not_usable:
-            counts = self.dynamics.transitions[not_usable]
+            counts = self.dynamics.primitives.transitions[not_usable]
             warnings.warn(
                 f"skills {not_usable} ({counts.tolist()} transitions) have too few transitions for a usable "
-                f"rotation ({self.dynamics.min_transitions} needed): they are not usable until they have more.",
+                f"rotation ({self.dynamics.primitives.min_transitions} needed): they are not usable until they have more.",
                 stacklevel=2,
             )
         log.info(

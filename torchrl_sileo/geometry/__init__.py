@@ -1,4 +1,5 @@
-"""The SO(d) geometry core of SILEO: sphere maps, Wahba's problem, composition, distances and matching.
+"""The SO(d) geometry core of SILEO: sphere maps, Wahba's problem, composition, products with points, distances
+and matching.
 
 Pure, batched functions on ``torch`` tensors (paper, sections 2, 3.1, 3.3, appendices A.1 and A.3).
 """
@@ -12,6 +13,7 @@ from torchrl_sileo.geometry.distances import (
     rotation_angles,
 )
 from torchrl_sileo.geometry.matching import SkillMatching, match_skills, task_distance
+from torchrl_sileo.geometry.products import product_path, rotate_points
 from torchrl_sileo.geometry.rotations import compose, invert, project_to_so, random_rotation
 from torchrl_sileo.geometry.sphere import (
     SphereMap,
@@ -35,9 +37,11 @@ __all__ = [
     "invert",
     "match_skills",
     "pairwise_geodesic_distance",
+    "product_path",
     "project_to_so",
     "random_rotation",
     "rotation_angles",
+    "rotate_points",
     "solve_wahba",
     "sphere_map",
     "task_distance",

@@ -1,0 +1,16 @@
+"""SILEO's dynamics model: one rotation of the observation sphere per primitive skill (paper, 3.1-3.2, A.3, A.4).
+
+- :class:`RotationWorldModel` (``model.py``) predicts: it embeds observations on the sphere, rotates them by the
+  skill's rotation (a composite's is the product of its primitives' rotations, derived from the
+  :class:`~torchrl_sileo.skills.SkillLibrary` it reads) and maps them back.
+- :class:`PrimitiveRotations` (``primitives.py``) learns: one rotation per primitive slot, solved from its Wahba
+  statistics under an identity prior, and the rule that makes it usable.
+- ``inputs.py`` validates what the model is given, so that a bad batch raises before anything changes.
+"""
+
+from __future__ import annotations
+
+from torchrl_sileo.world_model.model import RotationWorldModel
+from torchrl_sileo.world_model.primitives import PrimitiveRotations
+
+__all__ = ["PrimitiveRotations", "RotationWorldModel"]

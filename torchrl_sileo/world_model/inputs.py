@@ -1,0 +1,105 @@
+"""The input checks of :class:`~torchrl_sileo.RotationWorldModel`: each raises a ``ValueError`` that names the
+key and the offending value before any state changes."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_sileo._validation import check_finite_tensor
+
+if TYPE_CHECKING:
+    from torchrl_sileo.world_model.model import RotationWorldModel
+
+
+def check_prediction(
+    model: RotationWorldModel, observation: torch.Tensor, skill: torch.Tensor
+) -> torch.Tensor:
+    """Validate an observation ``(..., d)`` and usable skill indices of its batch shape; return the skills (long).
+
+    One host synchronisation when the inputs are valid (the checks are reduced together).
+    """
+    key, dim, count = model.tensor_keys, model.observation_dim, model.max_skills
+    if not torch.is_floating_point(observation) or observation.ndim == 0:
+        raise ValueError(
+            f"{key.observation!r} must be a floating tensor of shape (..., {dim}), got "
+            f"{observation.dtype} of shape {tuple(observation.shape)}."
+        )
+    if observation.shape[-1] != dim:
+        raise ValueError(f"{key.observation!r} must have shape (..., {dim}), got {tuple(observation.shape)}.")
+    skill = check_skill(model, skill, observation.shape[:-1])
+    valid = torch.isfinite(observation).all()
+    if skill.numel():
+        usable = model._usable()
+        valid &= ((skill >= 0) & (skill < count)).all() & usable[skill.clamp(0, count - 1)].all()
+    if bool(valid):
+        return skill
+    check_finite_tensor(repr(key.observation), observation)
+    if int(skill.min()) < 0 or int(skill.max()) >= count:
+        raise ValueError(f"{key.skill!r} must be in [0, {count}), got {skill.unique().tolist()}.")
+    raise ValueError(
+        f"{key.skill!r} holds skills that are not usable: {skill[~usable[skill]].unique().tolist()}."
+    )
+
+
+def check_skill(model: RotationWorldModel, skill: torch.Tensor, batch_shape: torch.Size) -> torch.Tensor:
+    """Integer skill indices of ``batch_shape`` (a trailing singleton dimension squeezed), as long tensors."""
+    name = repr(model.tensor_keys.skill)
+    if not isinstance(skill, torch.Tensor) or skill.dtype.is_floating_point or skill.dtype == torch.bool:
+        got = skill.dtype if isinstance(skill, torch.Tensor) else type(skill).__name__
+        raise ValueError(f"{name} must hold integer skill indices, got {got}.")
+    if skill.shape == (*batch_shape, 1) and skill.shape != batch_shape:
+        skill = skill.squeeze(-1)
+    if skill.shape != batch_shape:
+        raise ValueError(
+            f"{name} must have the observation's batch shape {tuple(batch_shape)}, got {tuple(skill.shape)}."
+        )
+    return skill.to(device=model.rotations.device, dtype=torch.long)
+
+
+def check_primitives(model: RotationWorldModel, skill: torch.Tensor, name: str) -> None:
+    """Check that ``skill`` names slots in range that are primitives of the model's library (if any)."""
+    if skill.numel() and (int(skill.min()) < 0 or int(skill.max()) >= model.max_skills):
+        raise ValueError(f"{name} must be in [0, {model.max_skills}), got {skill.unique().tolist()}.")
+    lib = model.library
+    if lib is not None and skill.numel():
+        primitive = (lib.length == 1) & (lib.parent < 0) & (lib.active | lib.referenced())
+        bad = ~primitive.to(skill.device)[skill]
+        if bool(bad.any()):
+            raise ValueError(
+                f"{name} must name primitive skills of the library, got {skill[bad].unique().tolist()}."
+            )
+
+
+def check_transitions(
+    model: RotationWorldModel, tensordict: TensorDictBase, weights: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """The validated ``(skill, before, after, weights)`` of a batch of primitive transitions, flattened, in the
+    model's dtype."""
+    key, dim = model.tensor_keys, model.observation_dim
+    before, after = tensordict.get(key.observation), tensordict.get(key.next_observation)
+    for name, value in ((key.observation, before), (key.next_observation, after)):
+        check_finite_tensor(repr(name), value)
+        if value.ndim == 0 or value.shape[-1] != dim:
+            raise ValueError(f"{name!r} must have shape (..., {dim}), got {tuple(value.shape)}.")
+    if after.shape != before.shape:
+        raise ValueError(
+            f"{key.next_observation!r} must have the shape of {key.observation!r} {tuple(before.shape)}, "
+            f"got {tuple(after.shape)}."
+        )
+    skill = check_skill(model, tensordict.get(key.skill), before.shape[:-1]).reshape(-1)
+    check_primitives(model, skill, repr(key.skill))
+    reference = model.rotations
+    if weights is not None:
+        if weights.shape != before.shape[:-1]:
+            raise ValueError(
+                f"weights must have shape {tuple(before.shape[:-1])}, got {tuple(weights.shape)}."
+            )
+        check_finite_tensor("weights", weights)
+        if bool((weights < 0).any()):
+            raise ValueError("weights must be non-negative, got negative values.")
+        weights = weights.reshape(-1).to(reference)
+    flat = (before.reshape(-1, dim).to(reference.dtype), after.reshape(-1, dim).to(reference.dtype))
+    return skill, *flat, weights
