@@ -24,7 +24,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel, SkillLibrary
 from torchrl_sileo.geometry import random_rotation
-from torchrl_sileo.planners import _PrefixTree
+from torchrl_sileo.planners.prefix_tree import _PrefixTree
 
 
 def _rotation_world(num_skills: int, n: int, generator: torch.Generator, angle: float = 0.7):

@@ -19,6 +19,7 @@ from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.config import DMC_TASKS
 from torchrl_sileo.geometry import random_rotation
+from torchrl_sileo.planners.prefix_tree import _latent_head
 from torchrl_sileo.skills import PruningConfig, recent_transitions
 
 AGENTS = ["sileo", "sileo_boosted", "sileo_two_projections"]
@@ -285,7 +286,7 @@ def test_heads_take_latents_and_the_value_runs_only_the_drawn_pair(num_q):
     # the planner hands latents to the heads, imagines distinct prefixes once, and decides the same
     agent.policy.skills_enabled.fill_(True)
     planner = agent.skill_planner
-    assert planner._latent_heads() is reward
+    assert _latent_head(planner.reward_module, planner.value_module) is reward
     out = {}
     for dedup in (False, True):
         planner.deduplicate = dedup

@@ -1,0 +1,38 @@
+"""The uniform baseline of :class:`~torchrl_sileo.DiscreteMPPIPlanner`: a usable skill drawn at random."""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_sileo.imagination import SkillDynamics
+from torchrl_sileo.planners.inputs import _Inputs
+from torchrl_sileo.planners.mppi import DiscreteMPPIPlanner
+
+__all__ = ["UniformSkillPlanner"]
+
+
+class UniformSkillPlanner(DiscreteMPPIPlanner):
+    """Choose a skill uniformly at random among the usable (and unmasked) ones: the baseline a planner must beat.
+
+    Same keys and warm-start state as :class:`DiscreteMPPIPlanner` (the logits it writes are uniform), so it
+    replaces one wherever one is used; it imagines nothing.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sileo import RotationWorldModel
+        >>> model = RotationWorldModel(2, max_skills=3, normalization="none")
+        >>> model.set_rotation(1, torch.eye(3))
+        >>> UniformSkillPlanner(model)(TensorDict({"observation": torch.zeros(4, 2)}, [4]))["skill"]
+        tensor([1, 1, 1, 1])
+    """
+
+    def __init__(self, dynamics: SkillDynamics | TensorDictModuleBase, *, num_skills: int | None = None,
+                 horizon: int = 3) -> None:  # fmt: skip
+        super().__init__(dynamics, None, num_skills=num_skills, horizon=horizon, num_samples=1, num_elites=1)
+
+    def _plan(self, inputs: _Inputs, explore: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.multinomial(inputs.usable.to(inputs.observation.dtype), 1).squeeze(1), torch.zeros_like(
+            inputs.logits
+        )
