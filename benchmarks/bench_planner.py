@@ -1,4 +1,4 @@
-"""Planner benchmark (issue 4): planning latency per environment step, DiscreteMPPIPlanner over TdMpc2Planner.
+"""Planner benchmark: planning latency per environment step, DiscreteMPPIPlanner over TdMpc2Planner.
 
 Both planners search with the same horizon (3), samples (512), elites (64), effective iterations (6; torchrl's
 planner adds 2 when ``action_dim >= 20``, so it is given 4 on dog), temperature (0.5) and the same TD-MPC2 5M

@@ -1,4 +1,4 @@
-"""How prediction and planning cost grow with the observation size d and the number of skills K (issue: speed).
+"""How prediction and planning cost grow with the observation size d and the number of skills K.
 
 1. ``predict``: :meth:`RotationWorldModel.predict` of 512 samples (skills uniform at random) for d = 24, 67,
    223 and K = 16, 64, 256, by each product (``sparse`` CSR, ``padded``: one batched product over padded skill

@@ -1,4 +1,4 @@
-"""RotationWorldModel benchmarks (issue 4): each figure is a ratio against a baseline timed in the same run.
+"""RotationWorldModel benchmarks: each figure is a ratio against a baseline timed in the same run.
 
 1. ``predict``: one-step prediction throughput of :class:`~torchrl_sileo.RotationWorldModel` (TensorDict in,
    TensorDict out, input checks on) against the latent dynamics MLP of TD-MPC2's 5M configuration (latent 512,

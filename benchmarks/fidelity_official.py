@@ -32,7 +32,7 @@ The report goes to ``benchmarks/fidelity/official.md``.
 
 Usage::
 
-    PYTHONPATH=. python benchmarks/fidelity_official.py --tdmpc2 /work/tdmpc2-official
+    PYTHONPATH=. python benchmarks/fidelity_official.py --tdmpc2 path/to/tdmpc2
     PYTHONPATH=. python benchmarks/fidelity_official.py --tdmpc2 PATH --sizes 1M --repeats 3 --no-loop
 """
 
