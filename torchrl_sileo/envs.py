@@ -141,10 +141,7 @@ class ImaginedSkillEnv(ModelBasedEnvBase):
                 f"RotationWorldModel, or a TensorDict module wrapped in SkillModule; got {type(dynamics).__name__}."
             )
         observation_dim = observation_dim if observation_dim is not None else dynamics.observation_dim
-        if not isinstance(observation_dim, int) or observation_dim <= 0:
-            raise ValueError(
-                f"observation_dim must be a positive integer (or given by the dynamics), got {observation_dim!r}."
-            )
+        check_integer("observation_dim", observation_dim)
         if device is None:
             buffer = next(iter(dynamics.buffers()), None)
             device = buffer.device if buffer is not None else torch.device("cpu")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from types import SimpleNamespace
 
 import torch
@@ -13,6 +12,7 @@ from torchrl.modules import TdMpc2Planner, TdMpc2QEnsemble
 from torchrl.objectives import TdMpc2Loss
 from torchrl.trainers.algorithms.tdmpc2 import TdMpc2OptimizationStepper
 
+from torchrl_sileo._validation import check_integer, check_real
 from torchrl_sileo.agents.fast_mish import use_fast_mish
 from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
@@ -24,9 +24,7 @@ def tdmpc2_discount(episode_length: int, denom: float = 5, low: float = 0.95, hi
     >>> tdmpc2_discount(500)
     0.99
     """
-    if episode_length <= 0:
-        raise ValueError(f"episode_length must be positive, got {episode_length}.")
-    frac = episode_length / denom
+    frac = check_integer("episode_length", episode_length) / denom
     return min(max((frac - 1) / frac, low), high)
 
 
@@ -68,8 +66,7 @@ def make_tdmpc2_modules(
 
     for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim),
                         ("num_enc_layers", num_enc_layers), ("num_q", num_q)):  # fmt: skip
-        if value <= 0:
-            raise ValueError(f"{name} must be positive, got {value}.")
+        check_integer(name, value)
     world_model = instantiate(
         TdMpc2WorldModelConfig(
             observation_dim=observation_dim,
@@ -170,10 +167,8 @@ class TdMpc2Agent:
         optimized: bool = True,
         compile: bool = False,
     ) -> None:
-        if not (math.isfinite(lr) and lr > 0):
-            raise ValueError(f"lr must be positive, got {lr}.")
-        if not (math.isfinite(grad_clip_norm) and grad_clip_norm > 0):
-            raise ValueError(f"grad_clip_norm must be positive, got {grad_clip_norm}.")
+        check_real("lr", lr, minimum=0.0, open_minimum=True)
+        check_real("grad_clip_norm", grad_clip_norm, minimum=0.0, open_minimum=True)
         if compile and not optimized:
             raise ValueError(
                 "compile=True needs optimized=True (it compiles BatchedTdMpc2Planner's rollout)."
