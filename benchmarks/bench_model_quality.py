@@ -5,19 +5,24 @@ What it measures, per task (walker-walk d = 24, humanoid-walk d = 67, dog-run d 
 * ``random``: 8 fixed random primitives (uniform in [-1, 1]^A, seeded), one drawn uniformly at every step;
 * ``held``: the same primitives, each held for runs of 5 to 20 steps;
 * ``agent``: the skill-phase transitions (``"primitive" >= 0``) of a short SILEO run of ``recipes/train.py``
-  (its replay buffer, ``<run_dir>/checkpoint/buffer``), labelled by the executed primitive.
+  (its replay buffer, ``<run_dir>/checkpoint/buffer``), labelled by the executed primitive; the run evaluates
+  every 1000 agent steps, so its ``skills.csv`` holds the agent's own held-out 1- and 5-step errors
+  (``SileoAgent.metrics``: every 10th episode never observed by its rotations), reported next to ours.
 
 Training and held-out transitions are split by episodes (the last ones are held out). Models, each fitted on
 the training transitions only:
 
-* ``rotation, defaults``: ``RotationWorldModel(d, K)`` (float32, running normalisation), one ``observe`` of the
-  training set and ``solve``; a skill predicts only where its rotation is usable (``usable_mask``), the others
-  fall back to no change;
-* ``+ prior``: the same accumulator's ``B`` and ``count``, solved by ``solve_wahba`` on ``B + lam (count / n) I``
-  (proportional: a fraction ``lam`` of pseudo "no change" transitions) or ``B + (m / n) I`` (absolute: ``m``
-  pseudo transitions, ``m = c n``); ``n = d + 1``;
-* ``forgetting`` / ``pool``: ``RotationWorldModel(forgetting=1 - 1/(2d))`` fed in time order, and the paper's
-  pool of the ``2d`` most recent transitions of each skill (exact window);
+* ``rotation, defaults``: ``RotationWorldModel(d, K)`` with the library's defaults (float32, running
+  normalisation, ``identity_prior=2``: ``B + 2 I``, usable once a skill has ``min_transitions = 2 d``
+  transitions), one ``observe`` of the training set and ``solve``; a skill predicts only where its rotation is
+  usable (``usable_mask``), the others fall back to no change;
+* ``identity_prior=c`` / ``min_transitions=m``: the same model with other explicit settings of the library
+  (``identity_prior=0, min_transitions=0`` is the paper's plain Wahba fit, usable once its optimum is unique);
+* ``prop lam``: not in the library, the default accumulator's ``B`` solved by ``solve_wahba`` on
+  ``B + lam (count / n) I`` (a fraction ``lam`` of pseudo "no change" transitions), ``n = d + 1``;
+* ``forgetting`` / ``pool``: ``RotationWorldModel(forgetting=1 - 1/(2d))`` fed in time order (library defaults
+  otherwise, and without the prior), and the paper's pool of the ``2d`` most recent transitions of each skill
+  (exact window, no prior);
 * ``no change``, a per-primitive least-squares affine map (normalised space, ridge 1e-2 per sample) and one
   MLP of TD-MPC2's dynamics width (input ``[z, onehot(k)]``, 2 hidden layers of 512 with LayerNorm and Mish,
   output ``z' - z``; Adam).
@@ -29,8 +34,9 @@ their ratio to no change. Costs are microseconds per sample of a batch of 512 on
 The usability study refits each skill's rotation from ``f d`` consecutive training transitions of that skill
 (f = 1, 2, 4, 8, 16, up to three disjoint blocks per skill) and relates its held-out one-step error (ratio to
 no change on that skill's held-out steps) to ``f`` and to the conditioning of ``B`` (smallest / largest
-singular value), with and without the priors; and evaluates usability rules (``count >= c d`` and
-``s_min / s_max >= tau``, fallback to no change otherwise).
+singular value), with and without the priors (the ``identity_prior=c`` fits are the library's
+``RotationWorldModel.fit`` under the default model's embedding); and evaluates usability rules
+(``count >= c d`` and ``s_min / s_max >= tau``, fallback to no change otherwise).
 
 Collected transitions and SILEO runs are cached under ``benchmarks/.cache/`` (gitignored).
 
@@ -47,8 +53,6 @@ import argparse
 import datetime
 import math
 import os
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,11 +77,11 @@ REGIMES = ("random", "held", "agent")
 NUM_PRIMITIVES = 8
 RUN_LENGTHS = (5, 20)
 HORIZON = 5
-# Priors: ("prop", lam) adds lam * count / n * I, ("abs", c) adds c * I, i.e. m = c n pseudo transitions.
+# Priors: ("abs", c) is the library's identity_prior=c (B + c I, m = c n pseudo "no change" transitions);
+# ("prop", lam) adds lam * count / n * I (not in the library). The library's default is identity_prior=2.
 PRIORS = (("prop", 0.1), ("prop", 0.3), ("prop", 1.0), ("abs", 1.0), ("abs", 2.0), ("abs", 4.0))
-# The defaults recommended from the usability study (see model_quality.md): prior and usability rule.
-RECOMMENDED_PRIOR = ("abs", 2.0)
-RECOMMENDED_RULE = (2.0, 0.0)  # (count >= c d, s_min / s_max >= tau) on B without the prior
+NO_PRIOR = ("abs", 0.0)
+DEFAULT_PRIOR = ("abs", 2.0)  # RotationWorldModel's identity_prior default
 STUDY_FACTORS = (1, 2, 4, 8, 16)
 # Ridge of the affine baseline per sample (standardised inputs): of 1e-6, 1e-3, 1e-2, 1e-1, the one within 1 % of
 # the best on walker random, humanoid held and dog random (1e-6 overfits dog's 4.5d transitions per skill: 1.14).
@@ -87,26 +91,21 @@ RULE_COUNTS = (1.0, 2.0, 4.0, 8.0)
 RULE_TAUS = (0.0, 1e-4, 1e-3, 1e-2)
 # Episodes collected per task for the fixed-primitive regimes (train, held out) and the SILEO run's settings.
 EPISODES = {"walker-walk": (12, 4), "humanoid-walk": (11, 3), "dog-run": (16, 4)}
-AGENT_RUN = {"steps": 4000, "seed_steps": 1000, "pretrain_steps": 1000}
+AGENT_PRETRAIN_STEPS = (
+    1500  # agent.skills.pretrain_steps of the shared runs (bench_skill_planner.TRAIN_OVERRIDES)
+)
 AGENT_HELD_OUT = 1 / 3  # share of the skill-phase episodes held out
 
 
-def prior_name(prior: tuple[str, float] | None) -> str:
-    if prior is None:
-        return "no prior"
+def prior_name(prior: tuple[str, float]) -> str:
     kind, value = prior
-    return f"prop lam={value:g}" if kind == "prop" else f"abs m={value:g}n"
+    return f"prop lam={value:g}" if kind == "prop" else f"identity_prior={value:g}"
 
 
-def add_prior(b: torch.Tensor, count: torch.Tensor, prior: tuple[str, float] | None) -> torch.Tensor:
-    """``B + lam (count / n) I`` or ``B + c I`` (``m = c n`` pseudo "no change" transitions), batched."""
-    if prior is None:
-        return b
-    n = b.shape[-1]
-    eye = torch.eye(n, dtype=b.dtype, device=b.device)
-    kind, value = prior
-    weight = value * count / n if kind == "prop" else torch.full_like(count, value)
-    return b + weight[..., None, None] * eye
+def proportional_prior(b: torch.Tensor, count: torch.Tensor, lam: float) -> torch.Tensor:
+    """``B + lam (count / n) I``, batched: the one prior the library does not have."""
+    eye = torch.eye(b.shape[-1], dtype=b.dtype, device=b.device)
+    return b + (lam * count / b.shape[-1])[..., None, None] * eye
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -207,25 +206,11 @@ def fixed_dataset(task: str, regime: str, quick: bool, seed: int) -> Dataset:
 
 
 def agent_run(task: str, quick: bool, seed: int) -> Path:
-    """Run (once, cached) the train recipe with the SILEO agent at a small CPU budget; its run dir."""
-    cfg = dict(AGENT_RUN)
-    extra = []
-    if quick:
-        cfg = {"steps": 300, "seed_steps": 100, "pretrain_steps": 100}
-        extra = ["task.episode_length=50", "agent.batch_size=16"]
-    run_dir = CACHE / "sileo" / f"{task}_s{seed}_steps{cfg['steps']}_pre{cfg['pretrain_steps']}"
-    if (run_dir / "checkpoint" / "buffer").exists():
-        return run_dir
-    command = [
-        sys.executable, str(ROOT / "recipes" / "train.py"), f"task={task}", "agent=sileo", "model=1M",
-        "budget=demo", f"steps={cfg['steps']}", f"seed_steps={cfg['seed_steps']}",
-        f"agent.skills.pretrain_steps={cfg['pretrain_steps']}", "eval_every=0", "eval_at_start=false",
-        "eval_episodes=1", "checkpoint_every=0", "logger=none", "num_threads=1", f"seed={seed}",
-        f"run_dir={run_dir}", f"hydra.run.dir={run_dir}", *extra,
-    ]  # fmt: skip
-    print("running", " ".join(command[1:]), flush=True)
-    subprocess.run(command, check=True, cwd=ROOT)
-    return run_dir
+    """The SILEO run of the agent regime: the CPU-small run of ``bench_skill_planner.py`` (the walker budget of
+    ``configs/transfer.yaml``), trained once and shared by both benchmarks; its run dir."""
+    from bench_skill_planner import ensure_run
+
+    return ensure_run(seed, quick, task)
 
 
 def agent_dataset(task: str, quick: bool, seed: int) -> Dataset:
@@ -249,8 +234,15 @@ def agent_dataset(task: str, quick: bool, seed: int) -> Dataset:
     def split(mask: torch.Tensor) -> Split:
         return Split(obs[mask], nxt[mask], skill[mask], episode[mask])
 
+    skills_csv = run_dir / "skills.csv"
+    agent_metrics = []
+    if skills_csv.exists():
+        import csv
+
+        with skills_csv.open() as f:
+            agent_metrics = [{key: float(value) for key, value in row.items()} for row in csv.DictReader(f)]
     return Dataset(
-        task, "agent", split(~is_test), split(is_test), len(used),
+        task, "agent", split(~is_test), split(is_test), len(used), extra={"skills_csv": agent_metrics},
         note=(
             f"SILEO run {run_dir.name}: {len(episodes) - num_test} training / {num_test} held-out skill-phase "
             f"episodes, {len(used)} primitives executed (library slots {used.tolist()})"
@@ -300,16 +292,26 @@ def fit_rotation_model(train: Split, k: int, d: int, **kwargs) -> RotationWorldM
     return model
 
 
-def priored(model: RotationWorldModel, prior, rule=None, b=None, count=None) -> RotationPredictor:
-    """Solve the model's accumulators with a prior (float64); optionally gate by ``rule = (c, tau)``."""
-    acc = model.accumulator
-    b = acc.B.double() if b is None else b
-    count = acc.count.double() if count is None else count
-    rotation, unique = solve_wahba(add_prior(b, count, prior))
-    usable = unique & (count > 0)
-    if rule is not None:
-        usable &= rule_mask(b, count, rule, model.observation_dim)
-    return RotationPredictor(model, rotation, usable)
+def library_predictor(model: RotationWorldModel) -> RotationPredictor:
+    """The model's own rotations and usability rule (``usable_mask``)."""
+    return RotationPredictor(model, model.rotations, model.usable_mask)
+
+
+def proportional(model: RotationWorldModel, lam: float) -> RotationPredictor:
+    """The model's accumulators solved with the proportional prior (float64), usable where unique."""
+    b, count = model.accumulator.B.double(), model.accumulator.count.double()
+    rotation, unique = solve_wahba(proportional_prior(b, count, lam))
+    return RotationPredictor(model, rotation, unique & (count > 0))
+
+
+def library_fit(model: RotationWorldModel, x: torch.Tensor, x_next: torch.Tensor, prior: float):
+    """Rotation and uniqueness of one skill fitted by the library (``RotationWorldModel.fit``, float64) from
+    ``x -> x_next`` under ``model``'s embedding, with ``identity_prior=prior``."""
+    one = RotationWorldModel(model.observation_dim, 1, identity_prior=prior, min_transitions=0,
+                             dtype=torch.float64)  # fmt: skip
+    one.embedding.load_state_dict(model.embedding.state_dict())
+    one.fit(one.transitions_batch(x.double(), torch.zeros(len(x), dtype=torch.long), x_next.double()))
+    return one.rotations[0], bool(one.unique[0])
 
 
 def angle_from_identity(r: torch.Tensor) -> torch.Tensor:
@@ -321,11 +323,6 @@ def angle_from_identity(r: torch.Tensor) -> torch.Tensor:
 def conditioning(b: torch.Tensor) -> torch.Tensor:
     s = torch.linalg.svdvals(b)
     return s[..., -1] / s[..., 0].clamp_min(1e-300)
-
-
-def rule_mask(b: torch.Tensor, count: torch.Tensor, rule, d: int) -> torch.Tensor:
-    c, tau = rule
-    return (count >= c * d) & (conditioning(b) >= tau)
 
 
 def pool_predictor(model: RotationWorldModel, train: Split, size: int) -> RotationPredictor:
@@ -472,32 +469,42 @@ def evaluate(ds: Dataset, args) -> tuple[list[Row], dict]:
         rows.append(Row(name, u, u2, one, five, us if us is not None else math.nan, one_in, extra))
 
     add("no change", no_change, us=per_sample_us(no_change, d, k, norm, args.repeats))
-    default = fit_rotation_model(train, k, d)
+    default = fit_rotation_model(train, k, d)  # the library's defaults
     default.validate_inputs = False
     rot_us = per_sample_us(default.predict, d, k, norm, args.repeats)
-    base = RotationPredictor(default, default.rotations, default.usable_mask)
-    cond = conditioning(default.accumulator.B.double())
-    angle = angle_from_identity(default.rotations)
+    base = library_predictor(default)
+    plain = fit_rotation_model(train, k, d, identity_prior=0.0, min_transitions=0)
+    cond = conditioning(plain.accumulator.B.double())
+    angle = angle_from_identity(plain.rotations)
     diag = {"count_over_d": (counts / d).tolist(), "cond": cond.tolist(), "angle": angle.tolist(),
-            "unique": default.unique.tolist()}  # fmt: skip
-    add("rotation, defaults", base, base.usable, rot_us)
-    for prior in PRIORS:
-        p = priored(default, prior)
-        add(f"rotation + {prior_name(prior)}", p, p.usable, rot_us)
-    rec = priored(default, RECOMMENDED_PRIOR, RECOMMENDED_RULE)
-    rec_name = f"rotation, recommended ({prior_name(RECOMMENDED_PRIOR)}, count>={RECOMMENDED_RULE[0]:g}d)"
-    add(rec_name, rec, rec.usable, rot_us)
-    rec_angle = angle_from_identity(rec.rotations)
-    diag["angle_recommended"] = rec_angle.tolist()
+            "unique": plain.unique.tolist(), "angle_default": angle_from_identity(default.rotations).tolist()}  # fmt: skip
+    add(f"rotation, defaults (identity_prior={default.identity_prior:g}, min_transitions=2d={default.min_transitions})",
+        base, base.usable, rot_us)  # fmt: skip
+    add("rotation, identity_prior=0, min_transitions=0 (paper: plain Wahba)", library_predictor(plain),
+        plain.usable_mask, rot_us)  # fmt: skip
+    for name, kwargs in (
+        ("identity_prior=0 (min_transitions=2d)", {"identity_prior": 0.0}),
+        ("identity_prior=1", {"identity_prior": 1.0}),
+        ("identity_prior=4", {"identity_prior": 4.0}),
+        ("identity_prior=2, min_transitions=0", {"min_transitions": 0}),
+        ("identity_prior=2, min_transitions=4d", {"min_transitions": 4 * d}),
+    ):
+        m = fit_rotation_model(train, k, d, **kwargs)
+        add(f"rotation, {name}", library_predictor(m), m.usable_mask, rot_us)
+    for kind, lam in PRIORS:
+        if kind == "prop":
+            p = proportional(plain, lam)
+            add(f"rotation + {prior_name((kind, lam))} (not in the library)", p, p.usable, rot_us)
     lam = 1 - 1 / (2 * d)
+    # The count rule counts without forgetting, so a forgetting model's skills are usable after 2d transitions.
     forget = fit_rotation_model(train, k, d, forgetting=lam)
-    add(f"rotation, forgetting 1-1/(2d)={lam:.4f}", RotationPredictor(forget, forget.rotations, forget.usable_mask),
+    add(f"rotation, forgetting 1-1/(2d)={lam:.4f} (defaults otherwise)", library_predictor(forget),
         forget.usable_mask, rot_us)  # fmt: skip
-    # No count rule here: the decayed count tends to 1 / (1 - lam) = 2d from below and never reaches c d >= 2d.
-    fp = priored(forget, RECOMMENDED_PRIOR)
-    add(f"rotation, forgetting + {prior_name(RECOMMENDED_PRIOR)} (no count rule)", fp, fp.usable, rot_us)
+    forget0 = fit_rotation_model(train, k, d, forgetting=lam, identity_prior=0.0, min_transitions=0)
+    add("rotation, forgetting, identity_prior=0, min_transitions=0", library_predictor(forget0),
+        forget0.usable_mask, rot_us)  # fmt: skip
     pool = pool_predictor(default, train, 2 * d)
-    add("rotation, pool of 2d most recent", pool, pool.usable, rot_us)
+    add("rotation, pool of 2d most recent (no prior)", pool, pool.usable, rot_us)
     affine = AffinePredictor(norm, train, k)
     add("affine (least squares)", affine, us=per_sample_us(affine, d, k, norm, args.repeats))
     mlp = MLPPredictor(norm, d, k)
@@ -506,7 +513,7 @@ def evaluate(ds: Dataset, args) -> tuple[list[Row], dict]:
     add("MLP 2x512 (TD-MPC2 width)", mlp, us=per_sample_us(mlp, d, k, norm, args.repeats),
         extra=f"trained {args.mlp_steps} Adam steps of 256 in {seconds:.1f} s")  # fmt: skip
     study = usability_study(ds, default, norm)
-    return rows, {"diag": diag, "study": study, "windows": len(starts), "d": d, "k": k,
+    return rows, {"diag": diag, "study": study, "windows": len(starts), "d": d, "k": k, **ds.extra,
                   "in_range": len(in_range) / test.obs.shape[0]}  # fmt: skip
 
 
@@ -515,7 +522,7 @@ def usability_study(ds: Dataset, model: RotationWorldModel, norm: Normaliser) ->
     train, test = ds.train, ds.test
     d = model.observation_dim
     y, y_next = model.embed(train.obs).double(), model.embed(train.nxt).double()
-    variants = [None, *PRIORS]
+    variants = [NO_PRIOR, *PRIORS]
     fits = []
     for s in range(ds.num_skills):
         idx = (train.skill == s).nonzero().squeeze(-1)
@@ -536,7 +543,11 @@ def usability_study(ds: Dataset, model: RotationWorldModel, norm: Normaliser) ->
                 fit = {"skill": s, "f": f, "cond": float(conditioning(b)), "unique": unique, "base": base,
                        "n_test": int(test_mask.sum()), "mse": {}, "angle": {}}  # fmt: skip
                 for prior in variants:
-                    rotation, _ = solve_wahba(add_prior(b, count, prior))
+                    kind, value = prior
+                    if kind == "abs":
+                        rotation, _ = library_fit(model, train.obs[block], train.nxt[block], value)
+                    else:
+                        rotation, _ = solve_wahba(proportional_prior(b, count, value))
                     pred = RotationPredictor(model, rotation[None], torch.ones(1, dtype=torch.bool))
                     out = pred(tx, torch.zeros(len(tx), dtype=torch.long))
                     fit["mse"][prior_name(prior)] = float((norm(out) - norm(ty)).pow(2).mean())
@@ -584,7 +595,7 @@ COND_BINS = (-math.inf, -6.0, -4.0, -3.0, -2.0, -1.0, 0.0)
 
 
 def study_tables(fits: list[dict], d: int) -> list[str]:
-    names = [prior_name(p) for p in (None, *PRIORS)]
+    names = [prior_name(p) for p in (NO_PRIOR, *PRIORS)]
     lines = [
         "Held-out one-step RMSE / no change of a skill's rotation refitted from `f d` consecutive training "
         "transitions (pooled over fits; median per fit in parentheses):",
@@ -602,7 +613,7 @@ def study_tables(fits: list[dict], d: int) -> list[str]:
             p, med, _ = pooled(sel, name)
             cells.append(f"{fmt(p)} ({fmt(med)})")
         cond = float(torch.tensor([x["cond"] for x in sel]).median())
-        ang = float(torch.tensor([x["angle"]["no prior"] for x in sel]).median())
+        ang = float(torch.tensor([x["angle"][prior_name(NO_PRIOR)] for x in sel]).median())
         uniq = sum(x["unique"] for x in sel) / len(sel)
         lines.append(f"| {f}d = {f * d} | {len(sel)} | {100 * uniq:.0f} % | {cond:.1e} | {ang:.2f} | "
                      + " | ".join(cells) + " |")  # fmt: skip
@@ -615,15 +626,15 @@ def study_tables(fits: list[dict], d: int) -> list[str]:
         cells = [f"{fmt(pooled(sel, name)[0])} ({fmt(pooled(sel, name)[1])})" for name in names]
         lines.append(f"| ({lo:g}, {hi:g}] | {len(sel)} | " + " | ".join(cells) + " |")
     lines += ["", "Usability rules on these fits (unusable fits fall back to no change): share of fits usable, "
-              "pooled RMSE / no change, without prior | with the recommended prior:", "",
+              "pooled RMSE / no change, without prior | with the default identity_prior=2:", "",
               "| rule | " + " | ".join(f"tau={t:g}" for t in RULE_TAUS) + " |", "|---|" + "---|" * len(RULE_TAUS)]  # fmt: skip
-    rec = prior_name(RECOMMENDED_PRIOR)
+    rec = prior_name(DEFAULT_PRIOR)
     for c in RULE_COUNTS:
         cells = []
         for tau in RULE_TAUS:
             ok = [x for x in fits if x["f"] >= c and x["cond"] >= tau]
             share = len(ok) / max(len(fits), 1)
-            r0 = rule_ratio(fits, c, tau, "no prior")
+            r0 = rule_ratio(fits, c, tau, prior_name(NO_PRIOR))
             r1 = rule_ratio(fits, c, tau, rec)
             cells.append(f"{100 * share:.0f} %: {fmt(r0)} / {fmt(r1)}")
         lines.append(f"| count >= {c:g}d | " + " | ".join(cells) + " |")
@@ -664,8 +675,9 @@ def plot(results: dict, path: Path) -> None:
     keys = list(results)
     colours = plt.get_cmap("tab10").colors
     fig, axes = plt.subplots(2, 2, figsize=(15, 10.5))
-    rec = prior_name(RECOMMENDED_PRIOR)
-    show = [("rotation, defaults", "rotation, defaults"), (f"rotation + {rec}", f"rotation + prior {rec}"),
+    rec = prior_name(DEFAULT_PRIOR)
+    show = [("rotation, defaults", "rotation, defaults (identity_prior=2, >= 2d)"),
+            ("rotation, identity_prior=0, min_transitions=0", "rotation, plain Wahba (identity_prior=0)"),
             ("affine (least squares)", "affine (ridge least squares)"), ("MLP 2x512 (TD-MPC2 width)", "MLP 2x512")]  # fmt: skip
     top = 2.0
     for ax, attr, title in (
@@ -676,9 +688,10 @@ def plot(results: dict, path: Path) -> None:
         for i, (name, label) in enumerate(show):
             xs, vals = [], []
             for j, key in enumerate(keys):
-                rows = {r.name: r for r in results[key][0]}
+                rows = results[key][0]
+                row = next(r for r in rows if r.name.startswith(name))
                 xs.append(j + (i - (len(show) - 1) / 2) * width)
-                vals.append(getattr(rows[name], attr) / getattr(rows["no change"], attr))
+                vals.append(getattr(row, attr) / getattr(rows[0], attr))
             ax.bar(xs, [min(v, top) for v in vals], width, label=label, color=colours[i])
             for x, v in zip(xs, vals, strict=True):
                 if v > top:
@@ -694,11 +707,11 @@ def plot(results: dict, path: Path) -> None:
     for i, key in enumerate(keys):
         fits = results[key][1]["study"]
         fs = [f for f in STUDY_FACTORS if any(x["f"] == f for x in fits)]
-        for prior, ls in ((None, "-"), (RECOMMENDED_PRIOR, "--")):
+        for prior, ls in ((NO_PRIOR, "-"), (DEFAULT_PRIOR, "--")):
             vals = [pooled([x for x in fits if x["f"] == f], prior_name(prior))[0] for f in fs]
             ax.plot(fs, vals, ls, marker="o", color=colours[i % 10], ms=4)
         ax.plot([], [], color=colours[i % 10], label=f"{key[0]} {key[1]}")
-    ax.plot([], [], "k-", label="no prior")
+    ax.plot([], [], "k-", label="identity_prior=0")
     ax.plot([], [], "k--", label=f"prior {rec}")
     ax.axhline(1.0, color="k", lw=1)
     ax.set_xscale("log", base=2)
@@ -713,7 +726,7 @@ def plot(results: dict, path: Path) -> None:
     for i, key in enumerate(keys):
         fits = results[key][1]["study"]
         cond = [max(x["cond"], 1e-19) for x in fits]
-        ax.scatter(cond, [math.sqrt(x["mse"]["no prior"] / x["base"]) for x in fits], s=9, marker="o",
+        ax.scatter(cond, [math.sqrt(x["mse"][prior_name(NO_PRIOR)] / x["base"]) for x in fits], s=9, marker="o",
                    color=colours[i % 10], alpha=0.6)  # fmt: skip
         ax.scatter(cond, [math.sqrt(x["mse"][rec] / x["base"]) for x in fits], s=12, marker="x",
                    color=colours[i % 10], alpha=0.6, label=f"{key[0]} {key[1]}")  # fmt: skip
@@ -724,7 +737,7 @@ def plot(results: dict, path: Path) -> None:
         "conditioning of B: smallest / largest singular value (without the prior; 1e-18: rank-deficient)"
     )
     ax.set_ylabel("held-out RMSE / 'no change' (one refit)")
-    ax.set_title(f"Each refit's error vs the conditioning of its B: dots no prior, crosses prior {rec}",
+    ax.set_title(f"Each refit's error vs the conditioning of its B: dots identity_prior=0, crosses {rec}",
                  fontsize=10)  # fmt: skip
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -740,6 +753,8 @@ def main() -> None:
     parser.add_argument("--regimes", nargs="*", choices=REGIMES, default=list(REGIMES))
     parser.add_argument("--agent-tasks", nargs="*", choices=list(TASKS), default=["walker-walk"],
                         help="tasks for which the 'agent' regime runs the train recipe (CPU minutes each)")  # fmt: skip
+    parser.add_argument("--agent-seeds", nargs="*", type=int, default=[1, 2, 3],
+                        help="seeds of the agent regime's runs (those of bench_skill_planner.py)")  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="tiny sizes, a smoke run; writes no report")
     parser.add_argument("--mlp-steps", type=int, default=None, help="Adam steps of the MLP (default 2000)")
     parser.add_argument("--repeats", type=int, default=10)
@@ -747,6 +762,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=HERE / "model_quality")
     parser.add_argument(
         "--report-only", action="store_true", help="rewrite the .md and .png from the last run"
+    )
+    parser.add_argument(
+        "--update",
+        action="store_true",
+        help="merge these tasks and regimes into the last run's results (the others are kept) and rewrite the report",
     )
     args = parser.parse_args()
     dump = CACHE / "model_quality_results.pt"
@@ -763,35 +783,48 @@ def main() -> None:
     started = time.perf_counter()
     results: dict[tuple[str, str], tuple[list[Row], dict]] = {}
     notes = {}
+    jobs = []
     for task in args.tasks:
         for regime in args.regimes:
-            if regime == "agent" and task not in args.agent_tasks:
-                continue
-            tic = time.perf_counter()
-            ds = (agent_dataset(task, args.quick, args.seed + 1) if regime == "agent"
-                  else fixed_dataset(task, regime, args.quick, args.seed))  # fmt: skip
-            rows, info = evaluate(ds, args)
-            results[(task, regime)] = (rows, info)
-            notes[(task, regime)] = (
-                f"{ds.note}; d = {info['d']}, K = {info['k']}, {ds.train.obs.shape[0]} training / "
-                f"{ds.test.obs.shape[0]} held-out transitions, {info['windows']} {HORIZON}-step windows; "
-                f"{time.perf_counter() - tic:.0f} s"
-            )
-            print(
-                f"\n## {task}, {regime}\n{notes[(task, regime)]}\n"
-                + "\n".join(main_table(rows, info["in_range"])),
-                flush=True,
-            )
-            diag = info["diag"]
-            print("default fits: count/d " + " ".join(f"{c:.1f}" for c in diag["count_over_d"])
-                  + "\n  s_min/s_max " + " ".join(f"{c:.0e}" for c in diag["cond"])
-                  + "\n  angle (rad) " + " ".join(f"{c:.2f}" for c in diag["angle"])
-                  + "\n  angle, recommended " + " ".join(f"{c:.2f}" for c in diag["angle_recommended"]))  # fmt: skip
-            print("\n".join(study_tables(info["study"], info["d"])), flush=True)
+            if regime != "agent":
+                jobs.append((task, regime, None))
+            elif task in args.agent_tasks:
+                jobs += [(task, f"agent (seed {s})", s) for s in args.agent_seeds]
+    for task, regime, agent_seed in jobs:
+        tic = time.perf_counter()
+        ds = (agent_dataset(task, args.quick, agent_seed) if agent_seed is not None
+              else fixed_dataset(task, regime, args.quick, args.seed))  # fmt: skip
+        ds.regime = regime
+        rows, info = evaluate(ds, args)
+        results[(task, regime)] = (rows, info)
+        notes[(task, regime)] = (
+            f"{ds.note}; d = {info['d']}, K = {info['k']}, {ds.train.obs.shape[0]} training / "
+            f"{ds.test.obs.shape[0]} held-out transitions, {info['windows']} {HORIZON}-step windows; "
+            f"{time.perf_counter() - tic:.0f} s"
+        )
+        print(
+            f"\n## {task}, {regime}\n{notes[(task, regime)]}\n"
+            + "\n".join(main_table(rows, info["in_range"])),
+            flush=True,
+        )
+        diag = info["diag"]
+        print("default fits: count/d " + " ".join(f"{c:.1f}" for c in diag["count_over_d"])
+              + "\n  s_min/s_max " + " ".join(f"{c:.0e}" for c in diag["cond"])
+              + "\n  angle (rad) " + " ".join(f"{c:.2f}" for c in diag["angle"])
+              + "\n  angle, defaults " + " ".join(f"{c:.2f}" for c in diag["angle_default"]))  # fmt: skip
+        print("\n".join(study_tables(info["study"], info["d"])), flush=True)
     elapsed = time.perf_counter() - started
     print(f"\ntotal {elapsed:.0f} s")
     if args.quick or not results:
         return
+    if args.update and dump.exists():
+        saved = torch.load(dump, weights_only=False)
+        results, notes = {**saved["results"], **results}, {**saved["notes"], **notes}
+        elapsed += saved["elapsed"]
+        args.commands = [
+            *getattr(saved["args"], "commands", [command_line(saved["args"])]),
+            command_line(args),
+        ]
     torch.save(
         {"args": args, "results": results, "notes": notes, "elapsed": elapsed, "machine": machine()}, dump
     )
@@ -800,36 +833,105 @@ def main() -> None:
     print(f"wrote {args.out.with_suffix('.md')} and {args.out.with_suffix('.png')}")
 
 
+SUMMARY_COLUMNS = (
+    ("rotation, defaults", "defaults (identity_prior=2, >= 2d)"),
+    ("rotation, identity_prior=0, min_transitions=0", "identity_prior=0 (plain Wahba)"),
+    ("rotation, identity_prior=1", "identity_prior=1"),
+    ("rotation, identity_prior=4", "identity_prior=4"),
+    ("rotation + prop lam=0.3", "prop 0.3"),
+    ("rotation, forgetting 1-1/(2d)", "forgetting 1-1/(2d)"),
+    ("rotation, pool", "pool 2d"),
+    ("affine", "affine"),
+    ("MLP", "MLP"),
+)
+
+
 def summary_table(results: dict) -> list[str]:
     """One line per task and regime: one-step ratio to no change (5-step in parentheses) of the main rows."""
-    rec = prior_name(RECOMMENDED_PRIOR)
-    cols = [("rotation, defaults", "defaults"), ("rotation, recommended", f"recommended ({rec}, >= 2d)"),
-            ("rotation + abs m=1n", "prior abs m=1n"), ("rotation + prop lam=0.3", "prior prop 0.3"),
-            ("rotation, forgetting 1-1/(2d)", "forgetting 1-1/(2d)"), ("rotation, pool", "pool 2d"),
-            ("affine", "affine"), ("MLP", "MLP")]  # fmt: skip
     lines = [
         "## Summary: held-out RMSE / no change at one step (five steps), and usable share of held-out steps",
         "",
-        "| task, regime | " + " | ".join(label for _, label in cols) + " | usable: defaults / recommended |",
-        "|---|" + "---|" * (len(cols) + 1),
-    ]
+        "| task, regime | " + " | ".join(label for _, label in SUMMARY_COLUMNS)
+        + " | usable, defaults: all steps / skill >= 2d | usable, identity_prior=0 |",
+        "|---|" + "---|" * (len(SUMMARY_COLUMNS) + 2),
+    ]  # fmt: skip
     for (task, regime), (rows, _) in results.items():
         base = rows[0]
-        cells = []
-        by_prefix = {}
-        for prefix, _ in cols:
-            by_prefix[prefix] = next(r for r in rows if r.name.startswith(prefix))
-            r = by_prefix[prefix]
-            cells.append(f"{fmt(r.one / base.one)} ({fmt(r.five / base.five)})")
-        usable = f"{pct(by_prefix['rotation, defaults'].usable)} / {pct(by_prefix['rotation, recommended'].usable)}"
-        lines.append(f"| {task}, {regime} | " + " | ".join(cells) + f" | {usable} |")
+        by_prefix = {
+            prefix: next(r for r in rows if r.name.startswith(prefix)) for prefix, _ in SUMMARY_COLUMNS
+        }
+        cells = [f"{fmt(r.one / base.one)} ({fmt(r.five / base.five)})" for r in by_prefix.values()]
+        d, p = by_prefix["rotation, defaults"], by_prefix["rotation, identity_prior=0, min_transitions=0"]
+        lines.append(f"| {task}, {regime} | " + " | ".join(cells)
+                     + f" | {pct(d.usable)} / {pct(d.usable_2d)} | {pct(p.usable)} |")  # fmt: skip
     return lines
 
 
-def write_report(args, results, notes, elapsed: float, machine_line: str) -> None:
+def per_task_lines(results: dict) -> list[str]:
+    """Per task: rotation (defaults) vs affine vs MLP at one step (five steps), regime by regime."""
+    lines = [
+        "## Per task: rotation vs affine vs MLP (held-out RMSE / no change, one step (five steps))",
+        "",
+        "The paper assumes each skill acts as one rotation of the sphere-embedded state. The affine map and the MLP, "
+        "fitted to the same transitions, show how much of the predictable change the rotation captures; the last "
+        "column is the rotation's gain over no change as a share of the affine map's (negative: worse than no change).",
+        "",
+        "| task | regime | rotation, defaults | affine | MLP | rotation's share of the affine gain, 1 step |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (task, regime), (rows, _) in sorted(
+        results.items(), key=lambda kv: (list(TASKS).index(kv[0][0]), kv[0][1])
+    ):
+        base = rows[0]
+        r = {
+            prefix: next(x for x in rows if x.name.startswith(prefix))
+            for prefix in ("rotation, defaults", "affine", "MLP")
+        }
+        cells = [f"{fmt(x.one / base.one)} ({fmt(x.five / base.five)})" for x in r.values()]
+        gain_rot, gain_aff = 1 - r["rotation, defaults"].one / base.one, 1 - r["affine"].one / base.one
+        share = f"{100 * gain_rot / gain_aff:.0f} %" if gain_aff > 0 else "— (affine worse than no change)"
+        lines.append(f"| {task} | {regime} | " + " | ".join(cells) + f" | {share} |")
+    return lines
+
+
+def agent_metrics_lines(info: dict) -> list[str]:
+    """The run's own held-out errors (``skills.csv``, ``SileoAgent.metrics``), after its first pruning."""
+    rows = [r for r in info.get("skills_csv", []) if r["agent_step"] >= AGENT_PRETRAIN_STEPS]
+    if not rows:
+        return []
+    lines = [
+        "The run's own held-out errors (`skills.csv`: `SileoAgent.metrics`, the held-out episodes' skill-phase "
+        "steps, L2 in observation units, freshly solved rotations), after its first pruning:",
+        "",
+        "| agent step | primitives | composites | 1-step error | / no change | 5-step error | / no change |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['agent_step']:.0f} | {r['skills/primitives']:.0f} | {r['skills/composites']:.0f} "
+            f"| {fmt(r['skills/model_error_1_step'])} | **{fmt(r['skills/model_error_1_step_vs_no_change'])}** "
+            f"| {fmt(r['skills/model_error_5_step'])} | {fmt(r['skills/model_error_5_step_vs_no_change'])} |"
+        )
+    return [*lines, ""]
+
+
+def command_line(args) -> str:
     command = "PYTHONPATH=$PWD MUJOCO_GL=egl WANDB_MODE=offline python benchmarks/bench_model_quality.py"
     if set(args.tasks) != set(TASKS) or set(args.regimes) != set(REGIMES):
         command += f" --tasks {' '.join(args.tasks)} --regimes {' '.join(args.regimes)}"
+    if getattr(args, "agent_seeds", None) and list(args.agent_seeds) != [1, 2, 3] and "agent" in args.regimes:
+        command += f" --agent-seeds {' '.join(map(str, args.agent_seeds))}"
+    return command + (" --update" if getattr(args, "update", False) else "")
+
+
+def _train_command_template() -> list[str]:
+    from bench_skill_planner import train_command
+
+    return [part.replace("seed0", "seedN").replace("seed=0", "seed=N") for part in train_command(0)]
+
+
+def write_report(args, results, notes, elapsed: float, machine_line: str) -> None:
+    command = "`, then `".join(getattr(args, "commands", [command_line(args)]))
     lines = [
         "# Model quality: the rotation world model on DMControl transitions",
         "",
@@ -843,16 +945,17 @@ def write_report(args, results, notes, elapsed: float, machine_line: str) -> Non
         "Action repeat 2. See the module docstring of `benchmarks/bench_model_quality.py` for the details.",
         "",
         f"Command: `{command}` ({elapsed / 60:.1f} min, collection and SILEO runs cached in `benchmarks/.cache/`).",
-        f"SILEO run (agent regime): `recipes/train.py task=<task> agent=sileo model=1M budget=demo "
-        f"steps={AGENT_RUN['steps']} seed_steps={AGENT_RUN['seed_steps']} "
-        f"agent.skills.pretrain_steps={AGENT_RUN['pretrain_steps']} eval_every=0 eval_at_start=false "
-        f"eval_episodes=1 checkpoint_every=0 logger=none num_threads=1 seed={args.seed + 1}`.",
+        "SILEO runs (agent regime, shared with `benchmarks/bench_skill_planner.py`, the CPU-small walker budget of "
+        f"`configs/transfer.yaml`): `{' '.join(_train_command_template())}` "
+        "(the current agent: rotations fitted from the executed actions, the seed phase left out, the "
+        "normalisation refitted at each pruning, every 10th episode held out; the skill phase is agent steps "
+        f"{AGENT_PRETRAIN_STEPS}-3000, 6 episodes of 250 steps, the last third held out here).",
         f"Machine: {machine_line}. Date: {datetime.date.today().isoformat()}.",
-        f"Recommended defaults used in the 'recommended' rows: prior {prior_name(RECOMMENDED_PRIOR)}, usable when "
-        f"count >= {RECOMMENDED_RULE[0]:g}d (and s_min/s_max >= {RECOMMENDED_RULE[1]:g}).",
+        "'defaults' are `RotationWorldModel`'s: `identity_prior=2` (B + 2 I) and `min_transitions=2d` (a skill is "
+        "usable once it has 2d transitions); the other rotation rows set the library's options explicitly.",
         "",
     ]
-    lines += [*summary_table(results), ""]
+    lines += [*summary_table(results), "", *per_task_lines(results), ""]
     for (task, regime), (rows, info) in results.items():
         lines += [
             f"## {task}, {regime}",
@@ -861,13 +964,14 @@ def write_report(args, results, notes, elapsed: float, machine_line: str) -> Non
             "",
             *main_table(rows, info["in_range"]),
             "",
+            *agent_metrics_lines(info),
         ]
         diag = info["diag"]
         lines += [
-            "Default fits per skill: count / d " + ", ".join(f"{c:.1f}" for c in diag["count_over_d"])
+            "Fits per skill: count / d " + ", ".join(f"{c:.1f}" for c in diag["count_over_d"])
             + "; s_min/s_max " + ", ".join(f"{c:.0e}" for c in diag["cond"])
-            + "; angle from identity (rad) " + ", ".join(f"{c:.2f}" for c in diag["angle"])
-            + "; with the recommended prior " + ", ".join(f"{c:.2f}" for c in diag["angle_recommended"]) + ".",
+            + "; angle from identity (rad), identity_prior=0 " + ", ".join(f"{c:.2f}" for c in diag["angle"])
+            + "; with the defaults " + ", ".join(f"{c:.2f}" for c in diag["angle_default"]) + ".",
             "",
             f"### Usability study ({task}, {regime})",
             "",
