@@ -1,0 +1,570 @@
+"""Does SILEO's skill planner use its model? The planner against uniformly random usable skills on walker-walk.
+
+For each seed, a SILEO agent is trained at the CPU-small budget of ``configs/transfer.yaml``'s walker runs (3000
+agent steps, the first pruning at 1500, pruning every 500, at most 64 skills; the command is in
+:func:`train_command`), then evaluated on the same ``EPISODES`` episodes (the same env seeds, the trainer's
+evaluation seeds ``seed + 10_000``, deterministic exploration, ``torch.manual_seed(seed)`` before each policy) by:
+
+a. ``planner``: the agent's own policy (``DiscreteMPPIPlanner``, 64 samples x 2 iterations, 8 elites, horizon 3);
+b. ``planner 256x4``: a copy of that planner with 256 samples x 4 iterations (32 elites: the same share), on the
+   first ``--big-episodes`` of the same episodes (it costs about 8 planner calls per decision on a CPU);
+c. ``uniform skills``: ``agent.uniform_skill_policy()``, a usable skill drawn uniformly at each decision;
+d. ``random actions``: uniformly random continuous actions.
+
+Reported: mean return +- std per seed and pooled, the paired per-episode comparison (wins of the planner over
+uniform skills, mean difference, two-sided sign test) and, at every skill decision of a, b and c, whether the
+chosen skill follows the model: the fraction of decisions whose skill is the one with the best predicted
+immediate reward (``SkillReward`` at the real observation: TD-MPC2's reward head, a composite scored along its
+predicted steps), and the chosen skill's mean rank among the usable skills (1 = best; chance = (K+1)/2).
+
+Diagnostics (the agent's planner, policy a), to explain the comparison:
+
+* the immediate reward's spread across the usable skills at the decision states (std and max - min) against
+  the reward head's error on the real transitions of the same episodes (``|R(enc(x_t), a_t) - r_t|``);
+* the value term's share of the score: at every 5th planner call, 256 sequences of 3 usable skills drawn uniformly are
+  scored as the planner does, ``sum discount^c_h r_h`` (reward part) + ``discount^c_H V(x_H)`` (value part);
+  the std of each part across the sequences;
+* the rotation model's k-step error in the agent's own states (the evaluation episodes, never observed by the
+  rotations), ``imagination.prediction_error`` with the executed primitives, against no change, and what that
+  error does to the value the planner reads: ``|V(x_hat_{t+k}) - V(x_{t+k})|`` against the value part's spread.
+
+Runs live in ``benchmarks/.cache/planner_study/walker-walk-seed<N>`` (gitignored) and are reused when present; their
+``eval.csv`` and ``skills.csv`` are copied to ``benchmarks/planner_study/seed<N>/`` with the per-episode returns
+(``returns.csv``). Usage::
+
+    PYTHONPATH=$PWD MUJOCO_GL=egl WANDB_MODE=offline python benchmarks/bench_skill_planner.py
+    python benchmarks/bench_skill_planner.py --seeds 1 --episodes 2 --quick   # smoke test, writes nothing
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("WANDB_MODE", "offline")
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torchrl.envs.utils import RandomPolicy  # noqa: E402
+
+from torchrl_sileo.agents.skill_policy import SkillPolicy  # noqa: E402
+from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa: E402
+from torchrl_sileo.envs import make_batched_env  # noqa: E402
+from torchrl_sileo.imagination import imagine_step, prediction_error  # noqa: E402
+from torchrl_sileo.planners import DiscreteMPPIPlanner  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+CACHE = HERE / ".cache" / "planner_study"
+OUT = HERE / "planner_study"
+TASK = "walker-walk"
+SEEDS = (1, 2, 3)
+EPISODES = 10
+BIG_SEARCH = {"num_samples": 256, "iterations": 4, "num_elites": 32}
+DECOMPOSITION_SAMPLES = 256
+DECOMPOSE_EVERY = 5  # the decomposition runs at every 5th planner call (it costs about a planner call)
+# configs/transfer.yaml's train list (the CPU-small walker runs), with budget=demo under it as the brief's example
+TRAIN_OVERRIDES = [
+    "agent=sileo", "model=1M", "budget=demo", "logger=csv", "progress=false", "steps=3000", "seed_steps=500",
+    "eval_every=1500", "eval_at_start=false", "eval_episodes=2", "checkpoint_every=1000", "num_threads=1",
+    "task.episode_length=250", "agent.num_samples=64", "agent.num_elites=8", "agent.num_pi_trajs=4",
+    "agent.iterations=2", "agent.batch_size=32", "agent.skills.pretrain_steps=1500", "agent.skills.prune_every=500",
+    "agent.skills.prune_buffer_size=3000", "agent.skills.max_skills=64",
+]  # fmt: skip
+STEPS = 3000
+POLICIES = ("planner", "planner 256x4", "uniform skills", "random actions")
+
+
+QUICK_OVERRIDES = ["steps=300", "seed_steps=100", "agent.skills.pretrain_steps=150", "eval_every=150"]
+
+
+def run_dir(seed: int, quick: bool = False, task: str = TASK) -> Path:
+    return CACHE / f"{'quick-' if quick else ''}{task}-seed{seed}"
+
+
+def train_command(seed: int, quick: bool = False, task: str = TASK) -> list[str]:
+    """The train recipe's command line of a run (also the agent regime of ``bench_model_quality.py``)."""
+    d = run_dir(seed, quick, task)
+    return ["recipes/train.py", f"task={task}", *TRAIN_OVERRIDES, *(QUICK_OVERRIDES if quick else []),
+            f"seed={seed}", "resume=true", f"run_dir={d}", f"hydra.run.dir={d}"]  # fmt: skip
+
+
+def ensure_run(seed: int, quick: bool, task: str = TASK) -> Path:
+    """The trained run of ``seed``: reused when its checkpoint reached the budget, else trained (or resumed)."""
+    command = train_command(seed, quick, task)
+    d = Path(command[-2].split("=", 1)[1])
+    state = d / "checkpoint" / "state.pt"
+    steps = 300 if quick else STEPS
+    if state.exists() and torch.load(state, weights_only=False, mmap=True)["step"] >= steps:
+        return d
+    print("running python", " ".join(command), flush=True)
+    subprocess.run([sys.executable, *command], check=True, cwd=ROOT)
+    return d
+
+
+# ------------------------------------------------------------------------------------------- policies
+def big_search_policy(agent) -> SkillPolicy:
+    """The agent's policy with a copy of its skill planner that searches more (``BIG_SEARCH``)."""
+    p = agent.skill_planner
+    planner = DiscreteMPPIPlanner(
+        p.dynamics, p.reward_module, p.value_module, horizon=p.horizon, discount=p.discount,
+        temperature=p.temperature, uniform_weight=p.uniform_weight, **BIG_SEARCH,
+    )  # fmt: skip
+    policy = SkillPolicy(
+        agent.tdmpc2.planner, planner, agent.library, continuous_envs=agent.policy.continuous_envs
+    )
+    policy.load_own_state_dict(agent.policy.own_state_dict())
+    return policy
+
+
+class DecisionRecorder:
+    """A forward hook on a skill planner: at each decision, the chosen skill's rank by predicted immediate reward
+    among the usable skills; optionally the score's decomposition over uniformly drawn sequences."""
+
+    def __init__(self, agent, decompose: bool, seed: int) -> None:
+        self.agent = agent
+        self.decompose = decompose
+        self.generator = torch.Generator().manual_seed(
+            seed
+        )  # private: the policies' random streams are untouched
+        self.rows: dict[str, list[torch.Tensor]] = {}
+        self.calls = 0
+
+    def _add(self, **values: torch.Tensor) -> None:
+        for key, value in values.items():
+            self.rows.setdefault(key, []).append(value.detach().reshape(-1).double())
+
+    def result(self) -> dict[str, torch.Tensor]:
+        return {key: torch.cat(values) for key, values in self.rows.items()}
+
+    @torch.no_grad()
+    def __call__(self, module, args, output) -> None:
+        agent, td = self.agent, output
+        dynamics = agent.dynamics
+        observation, chosen = td.get("observation"), td.get("skill").reshape(-1)
+        batch, d = observation.shape
+        skills = dynamics.usable_mask.nonzero().squeeze(-1)
+        count = skills.numel()
+        with agent.skill_planner._imagination():
+            state = observation[:, None].expand(batch, count, d).reshape(-1, d)
+            _, reward, _ = imagine_step(dynamics, agent.skill_reward, state, skills.repeat(batch))
+            reward = reward.reshape(batch, count)
+            column = (skills[None] == chosen[:, None]).float().argmax(-1)
+            mine = reward.gather(1, column[:, None])
+            better = (reward > mine).sum(-1).double()
+            ties = (reward == mine).sum(-1).double() - 1
+            self._add(
+                rank=1 + better + ties / 2, best=(better == 0).double(), usable=torch.full((batch,), count),
+                spread_std=reward.std(-1) if count > 1 else torch.zeros(batch), spread_range=reward.amax(-1) - reward.amin(-1),
+                primitive=agent.library.length[chosen] == 1,
+            )  # fmt: skip
+            if self.decompose and self.calls % DECOMPOSE_EVERY == 0:
+                self._decompose(observation, skills)
+        self.calls += 1
+
+    def _decompose(self, observation: torch.Tensor, skills: torch.Tensor) -> None:
+        agent, planner = self.agent, self.agent.skill_planner
+        batch, d = observation.shape
+        n, horizon = DECOMPOSITION_SAMPLES, planner.horizon
+        pick = torch.randint(skills.numel(), (batch, n, horizon), generator=self.generator)
+        sequences = skills[pick]
+        durations = agent.dynamics.duration.to(observation.dtype)[sequences].reshape(batch * n, horizon)
+        state = observation[:, None].expand(batch, n, d).reshape(-1, d)
+        elapsed = observation.new_zeros(batch * n)
+        reward_part = observation.new_zeros(batch * n)
+        for h in range(horizon):
+            state, reward, _ = imagine_step(
+                agent.dynamics, agent.skill_reward, state, sequences[:, :, h].reshape(-1)
+            )
+            reward_part += planner.discount**elapsed * reward
+            elapsed += durations[:, h]
+        value = (
+            agent.skill_value(TensorDict({"observation": state}, [batch * n])).get("state_value").reshape(-1)
+        )
+        value_part = (planner.discount**elapsed * value).reshape(batch, n)
+        reward_part = reward_part.reshape(batch, n)
+        total = reward_part + value_part
+        self._add(reward_part_std=reward_part.std(-1), value_part_std=value_part.std(-1), score_std=total.std(-1),
+                  reward_part_mean=reward_part.mean(-1), value_part_mean=value_part.mean(-1))  # fmt: skip
+
+
+def value_of(agent, observation: torch.Tensor) -> torch.Tensor:
+    flat = observation.reshape(-1, observation.shape[-1])
+    out = agent.skill_value(TensorDict({"observation": flat}, [flat.shape[0]])).get("state_value")
+    return out.reshape(observation.shape[:-1])
+
+
+@torch.no_grad()
+def rollout_diagnostics(agent, rollout) -> dict[str, float]:
+    """Reward head error, the rotation model's k-step error and the value error it induces, on ``rollout``."""
+    wm = agent.tdmpc2.loss.world_model
+    out: dict[str, float] = {}
+    with agent.skill_planner._imagination():
+        obs, action = rollout.get("observation"), rollout.get("action")
+        real = rollout.get(("next", "reward")).squeeze(-1)
+        latent = wm.encoder(TensorDict({wm.encoder.in_keys[0]: obs}, obs.shape[:-1])).get(
+            wm.encoder.out_keys[0]
+        )
+        predicted = agent.skill_reward._reward(latent, action)
+        predicted = predicted.reshape(real.shape)
+        out["reward_head_mae"] = float((predicted - real).abs().mean())
+        out["reward_std"] = float(real.std())
+        primitive = rollout.get("primitive")
+        valid = (primitive >= 0) & ~rollout.get("continuous")
+        trajectory = rollout.select("observation", ("next", "observation"), ("next", "done"))
+        spare = agent.dynamics.usable_mask.nonzero()[0, 0]
+        usable = agent.dynamics.usable_mask[primitive.clamp_min(0)]
+        valid &= usable
+        trajectory.set("skill", torch.where(valid, primitive, spare))
+        for k in (1, 3):
+            err = float(prediction_error(agent.dynamics, trajectory, k, valid=valid))
+            base = float(prediction_error(agent.dynamics, trajectory, k, valid=valid, baseline=True))
+            out[f"model_error_{k}"] = err
+            out[f"model_error_{k}_vs_no_change"] = err / base
+        # value at the k-step predicted observation vs at the real one (open loop with the executed primitives)
+        nxt = rollout.get(("next", "observation"))
+        steps = obs.shape[1]
+        for k in (1, 3):
+            starts = steps - k + 1
+            ok = torch.ones(obs.shape[0], starts, dtype=torch.bool)
+            for j in range(k):
+                ok &= valid[:, j : j + starts]
+            x = obs[:, :starts]
+            for j in range(k):
+                x = agent.dynamics.predict(x, trajectory.get("skill")[:, j : j + starts])
+            target = nxt[:, k - 1 : k - 1 + starts]
+            gap = (value_of(agent, x) - value_of(agent, target)).abs()[ok]
+            change = (value_of(agent, obs[:, :starts]) - value_of(agent, target)).abs()[ok]
+            out[f"value_error_{k}"] = float(gap.mean())
+            out[f"value_change_{k}"] = float(change.mean())
+            out[f"value_mean_{k}"] = float(value_of(agent, target)[ok].mean())
+    return out
+
+
+def evaluate_seed(seed: int, episodes: int, big_episodes: int, quick: bool) -> dict:
+    d = ensure_run(seed, quick)
+    cached = CACHE / f"eval_{d.name}_e{episodes}_b{big_episodes}.pt"
+    step = torch.load(d / "checkpoint" / "state.pt", weights_only=False, mmap=True)["step"]
+    if not quick and cached.exists():
+        result = torch.load(cached, weights_only=False)
+        if result.get("step") == step:
+            print(f"seed {seed}: evaluation reused from {cached}", flush=True)
+            return result
+    trainer = OnlineTrainer.from_checkpoint(
+        d, progress=False, eval_episodes=episodes, logger={"backend": "none"}
+    )
+    agent, length = trainer.agent, trainer.cfg.task.episode_length
+    task = trainer.cfg.task
+    envs = {
+        n: make_batched_env(task.name, n, parallel=False, action_repeat=task.action_repeat,
+                            episode_length=length, device=trainer.cfg.device,
+                            primer=agent.policy.make_tensordict_primer())
+        for n in {episodes, big_episodes} - {0}
+    }  # fmt: skip
+    env = envs[episodes]
+    policies = {
+        "planner": agent.policy,
+        "planner 256x4": big_search_policy(agent) if big_episodes else None,
+        "uniform skills": agent.uniform_skill_policy(),
+        "random actions": RandomPolicy(env.action_spec),
+    }
+    result = {"returns": {}, "decisions": {}, "seconds": {}, "diagnostics": {}, "run_dir": str(d), "step": step,
+              "episodes": {}}  # fmt: skip
+    first_obs = None
+    for name, policy in policies.items():
+        if policy is None:  # --big-episodes 0: the 256x4 planner is not evaluated
+            continue
+        env = envs[big_episodes if name == "planner 256x4" else episodes]
+        hook = None
+        if isinstance(policy, SkillPolicy):
+            recorder = DecisionRecorder(agent, decompose=name == "planner", seed=seed)
+            hook = policy.skill_planner.register_forward_hook(recorder)
+        env.set_seed(seed + 10_000)
+        torch.manual_seed(seed)
+        tic = time.perf_counter()
+        returns, rollout = evaluate_returns(env, policy, length)
+        result["seconds"][name] = time.perf_counter() - tic
+        start = rollout["observation"][:, 0]
+        if first_obs is None:
+            first_obs = start
+        elif not torch.allclose(first_obs[: start.shape[0]], start):
+            raise RuntimeError(f"{name}: the episodes do not start from the same states")
+        result["returns"][name] = returns.double()
+        result["episodes"][name] = returns.numel()
+        if hook is not None:
+            hook.remove()
+            result["decisions"][name] = recorder.result()
+        if name == "planner":
+            result["diagnostics"] = rollout_diagnostics(agent, rollout)
+            result["composite_share"] = float(
+                agent.library.length[rollout["skill"].clamp_min(0)].gt(1).double().mean()
+            )
+        print(f"seed {seed} {name}: {returns.mean():.1f} +- {returns.std():.1f} ({result['seconds'][name]:.0f} s)",
+              flush=True)  # fmt: skip
+    lib = agent.library
+    result["library"] = {
+        "primitives": int(lib.is_primitive.sum()),
+        "composites": int(lib.is_composite.sum()),
+        "usable": int(agent.dynamics.usable_mask.sum()),
+        "transitions": agent.dynamics.transitions[lib.is_primitive].tolist(),
+        "d": agent.dynamics.observation_dim,
+    }
+    for e in envs.values():
+        e.close()
+    trainer.env.close()
+    trainer.eval_env.close()
+    if not quick:
+        dest = OUT / f"seed{seed}"
+        dest.mkdir(parents=True, exist_ok=True)
+        for name in ("eval.csv", "skills.csv"):
+            if (d / name).exists():
+                shutil.copy(d / name, dest / name)
+        with (dest / "returns.csv").open("w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["episode", *POLICIES])
+            for i in range(episodes):
+                returns = result["returns"]
+                writer.writerow(
+                    [
+                        i,
+                        *(
+                            f"{float(returns[p][i]):.2f}" if p in returns and i < returns[p].numel() else ""
+                            for p in POLICIES
+                        ),
+                    ]
+                )
+        torch.save(result, cached)
+    return result
+
+
+# --------------------------------------------------------------------------------------------- report
+def sign_test(wins: int, losses: int) -> float:
+    """Two-sided exact sign test (ties dropped)."""
+    n = wins + losses
+    if n == 0:
+        return math.nan
+    k = min(wins, losses)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
+
+
+def ms(x: torch.Tensor) -> str:
+    if x.numel() == 0:
+        return "—"
+    return f"{float(x.mean()):.1f} ± {float(x.std()):.1f}" if x.numel() > 1 else f"{float(x.mean()):.1f}"
+
+
+def machine() -> str:
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), "unknown CPU")  # fmt: skip
+    load = os.getloadavg()
+    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread, load average "
+            f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1/5/15 min) at the end")  # fmt: skip
+
+
+def report(results: dict[int, dict], args, elapsed: float, machine_line: str) -> str:
+    seeds = sorted(results)
+    lines = [
+        "# Skill planner vs uniformly random skills (walker-walk, CPU-small budget)",
+        "",
+        "What: does SILEO's discrete MPPI skill planner use its model (rotations + TD-MPC2's reward head and Q "
+        f"ensemble)? For {len(seeds)} seeds, a SILEO agent trained at `configs/transfer.yaml`'s walker budget is "
+        f"evaluated on the same {args.episodes} episodes (env seeds `seed + 10000`, deterministic exploration) by "
+        "its planner, a copy searching 256 samples x 4 iterations (32 elites; on the first "
+        f"{args.big_episodes} episodes of each seed: CPU time), uniformly random usable skills "
+        "(`agent.uniform_skill_policy()`) and random continuous actions. Episodes of 250 agent steps (action "
+        "repeat 2). See the docstring of `benchmarks/bench_skill_planner.py`.",
+        "",
+        "Commands:",
+        "",
+        f"* training, per seed N (reused when present): `PYTHONPATH=$PWD WANDB_MODE=offline MUJOCO_GL=egl python "
+        f"{' '.join(train_command(0)).replace(str(ROOT) + '/', '').replace('seed=0', 'seed=N').replace('seed0', 'seedN')}`",
+        "* evaluation and this report: `PYTHONPATH=$PWD WANDB_MODE=offline MUJOCO_GL=egl python "
+        "benchmarks/bench_skill_planner.py"
+        + (f" --big-episodes {args.big_episodes}" if args.big_episodes != EPISODES else "")
+        + "` (each seed's evaluation is cached in `benchmarks/.cache/planner_study/` and reused; its seconds below)",
+        "",
+        f"Machine: {machine_line}; busy (a long training run and other engineers' tests shared the 2 cores). "
+        f"Date: {datetime.date.today().isoformat()}.",
+        "",
+        "## Returns (mean ± std over the episodes)",
+        "",
+        "| seed | skills (primitives + composites, usable) | " + " | ".join(POLICIES)
+        + " | planner wins vs uniform (sign test p) | planner − uniform (mean ± std) | 256x4 wins vs uniform |",
+        "|---|---|" + "---|" * len(POLICIES) + "---|---|---|",
+    ]  # fmt: skip
+    pooled = {p: torch.cat([results[s]["returns"].get(p, torch.zeros(0)) for s in seeds]) for p in POLICIES}
+    none = torch.zeros(0)
+
+    def paired(a: torch.Tensor, b: torch.Tensor) -> tuple[str, str]:
+        n = min(a.numel(), b.numel())  # the 256x4 planner may play only the first episodes
+        if n == 0:
+            return "—", "—"
+        a, b = a[:n], b[:n]
+        w, l_ = int((a > b).sum()), int((a < b).sum())
+        diff = a - b
+        return f"{w} / {diff.numel()} (p = {sign_test(w, l_):.2f})", ms(diff)
+
+    for s in seeds:
+        r, lib = results[s]["returns"], results[s]["library"]
+        wins, diff = paired(r["planner"], r["uniform skills"])
+        big, _ = paired(r.get("planner 256x4", none), r["uniform skills"])
+        lines.append(f"| {s} | {lib['primitives']} + {lib['composites']} ({lib['usable']} usable) | "
+                     + " | ".join(ms(r.get(p, none)) for p in POLICIES) + f" | {wins} | {diff} | {big} |")  # fmt: skip
+    wins, diff = paired(pooled["planner"], pooled["uniform skills"])
+    big_n = {s: results[s]["returns"].get("planner 256x4", none).numel() for s in seeds}
+    pooled_uniform_big = torch.cat([results[s]["returns"]["uniform skills"][: big_n[s]] for s in seeds])
+    big, _ = paired(pooled["planner 256x4"], pooled_uniform_big)
+    lines.append(
+        "| pooled | — | " + " | ".join(ms(pooled[p]) for p in POLICIES) + f" | {wins} | {diff} | {big} |"
+    )
+    lines += [
+        "",
+        "## Does the chosen skill follow the model?",
+        "",
+        "At each skill decision: the share whose skill has the best predicted immediate reward (`SkillReward` at the "
+        "real observation) among the usable skills, and the chosen skill's mean rank by that reward (1 = best; "
+        "chance = (K+1)/2, K the usable skills).",
+        "",
+        "| seed | policy | decisions | best immediate reward | mean rank | chance rank | primitives chosen |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for s in seeds + ["pooled"]:
+        for p in POLICIES[:3]:
+            rows = [
+                results[x]["decisions"][p]
+                for x in (seeds if s == "pooled" else [s])
+                if p in results[x]["decisions"]
+            ]
+            if not rows:
+                continue
+            rank = torch.cat([r["rank"] for r in rows])
+            best = torch.cat([r["best"] for r in rows])
+            chance = (torch.cat([r["usable"] for r in rows]) + 1) / 2
+            prim = torch.cat([r["primitive"] for r in rows])
+            lines.append(f"| {s} | {p} | {rank.numel()} | {100 * float(best.mean()):.1f} % | {float(rank.mean()):.2f} "
+                         f"| {float(chance.mean()):.2f} | {100 * float(prim.mean()):.0f} % |")  # fmt: skip
+    lines += [
+        "",
+        "## Why: the model's signal against its error (the agent's planner, its own evaluation episodes)",
+        "",
+        "Immediate reward across the usable skills at the decision states (std, max − min) against the reward "
+        "head's error on the real transitions; the score's two parts over 256 uniformly drawn 3-skill sequences "
+        "per decision (std across the sequences, then averaged over decisions; means in parentheses); the rotation "
+        "model's k-step error / no change on these episodes (executed primitives, never observed by the rotations) "
+        "and the error it induces in the value the planner reads, `|V(x̂_t+k) − V(x_t+k)|`, against how much the "
+        "value changes over those k steps in reality, `|V(x_t) − V(x_t+k)|`.",
+        "",
+        "| seed | reward std / range across skills | reward head MAE (real r std) | reward part std (mean) "
+        "| value part std (mean) | model 1-step / no change | 3-step / no change | value error 1 / 3 steps "
+        "| real value change 1 / 3 steps |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for s in seeds:
+        dec, dg = results[s]["decisions"]["planner"], results[s]["diagnostics"]
+        lines.append(
+            f"| {s} | {float(dec['spread_std'].mean()):.3f} / {float(dec['spread_range'].mean()):.3f} "
+            f"| {dg['reward_head_mae']:.3f} ({dg['reward_std']:.3f}) "
+            f"| {float(dec['reward_part_std'].mean()):.3f} ({float(dec['reward_part_mean'].mean()):.2f}) "
+            f"| {float(dec['value_part_std'].mean()):.3f} ({float(dec['value_part_mean'].mean()):.2f}) "
+            f"| {dg['model_error_1_vs_no_change']:.3f} | {dg['model_error_3_vs_no_change']:.3f} "
+            f"| {dg['value_error_1']:.3f} / {dg['value_error_3']:.3f} | {dg['value_change_1']:.3f} / {dg['value_change_3']:.3f} |"
+        )
+    lines += ["", *reading(results, seeds)]
+    lines += ["", "Seconds per evaluation (the episodes as one batch of envs, this busy machine): " + "; ".join(
+        f"seed {s}: " + ", ".join(f"{p} {t:.0f}" for p, t in results[s]["seconds"].items()) for s in seeds) + "."]  # fmt: skip
+    lines += ["", "Agent's own held-out model error after the first pruning (`skills.csv`, agent step 3000): " + "; ".join(
+        f"seed {s}: 1-step {skills_row(results[s]['run_dir'])}" for s in seeds) + "."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def reading(results: dict[int, dict], seeds: list[int]) -> list[str]:
+    """The comparison's reading, computed from the numbers above (pooled over the seeds' decisions)."""
+    dec = {k: torch.cat([results[s]["decisions"]["planner"][k] for s in seeds]) for k in
+           ("spread_std", "spread_range", "reward_part_std", "value_part_std", "best", "rank", "usable")}  # fmt: skip
+    uni = {
+        k: torch.cat([results[s]["decisions"]["uniform skills"][k] for s in seeds]) for k in ("best", "rank")
+    }
+    dg = {
+        k: sum(results[s]["diagnostics"][k] for s in seeds) / len(seeds)
+        for k in results[seeds[0]]["diagnostics"]
+    }
+    r_std, v_std = float(dec["reward_part_std"].mean()), float(dec["value_part_std"].mean())
+    pl, un = (torch.cat([results[s]["returns"][p] for s in seeds]) for p in ("planner", "uniform skills"))
+    return [
+        "Reading (computed from the tables; seeds pooled):",
+        "",
+        f"* Returns: the planner scores {float(pl.mean()):.1f} against {float(un.mean()):.1f} for uniform skills "
+        f"(paired difference {float((pl - un).mean()):+.1f} ± {float((pl - un).std()):.1f} over {pl.numel()} episodes).",
+        f"* The choice follows the reward head only loosely: the planner's skill is the best by predicted immediate "
+        f"reward in {100 * float(dec['best'].mean()):.0f} % of decisions (uniform skills: {100 * float(uni['best'].mean()):.0f} %, "
+        f"chance {100 * float((1 / dec['usable']).mean()):.0f} %), mean rank {float(dec['rank'].mean()):.2f} against "
+        f"{float(uni['rank'].mean()):.2f} for uniform skills and chance {float(((dec['usable'] + 1) / 2).mean()):.2f}.",
+        f"* The reward signal is {'below' if float(dec['spread_std'].mean()) < dg['reward_head_mae'] else 'above'} the "
+        f"reward head's error: across the usable skills the predicted immediate reward varies by "
+        f"{float(dec['spread_std'].mean()):.3f} (std; range {float(dec['spread_range'].mean()):.3f}) at a decision state, "
+        f"while the reward head's error on the real transitions is {dg['reward_head_mae']:.3f} (MAE; the real "
+        f"per-step reward's std is {dg['reward_std']:.3f}).",
+        f"* The value term {'dominates' if v_std > r_std else 'does not dominate'} the score: over uniformly drawn 3-skill sequences its std is {v_std:.3f} against "
+        f"{r_std:.3f} for the discounted rewards ({100 * v_std**2 / (v_std**2 + r_std**2):.0f} % of the variance if "
+        "independent), and it is read at the rotation model's predicted observation.",
+        f"* That prediction is barely better than no change in the agent's own states ({dg['model_error_1_vs_no_change']:.3f} "
+        f"of no change at one step, {dg['model_error_3_vs_no_change']:.3f} at three), and the value error it induces "
+        f"({dg['value_error_1']:.3f} at one step, {dg['value_error_3']:.3f} at three) is "
+        f"{'as large as or larger than' if dg['value_error_3'] >= 0.8 * dg['value_change_3'] else 'smaller than'} the "
+        f"real change of the value over those steps ({dg['value_change_1']:.3f}, {dg['value_change_3']:.3f}).",
+    ]  # fmt: skip
+
+
+def skills_row(path: str) -> str:
+    f = Path(path) / "skills.csv"
+    if not f.exists():
+        return "—"
+    with f.open() as fh:
+        rows = list(csv.DictReader(fh))
+    r = rows[-1]
+    return (f"{float(r['skills/model_error_1_step_vs_no_change']):.3f} of no change, 5-step "
+            f"{float(r['skills/model_error_5_step_vs_no_change']):.3f}")  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--seeds", nargs="*", type=int, default=list(SEEDS))
+    parser.add_argument("--episodes", type=int, default=EPISODES)
+    parser.add_argument("--big-episodes", type=int, default=EPISODES,
+                        help="episodes (the first of the same ones) of the 256x4 planner, the costliest policy")  # fmt: skip
+    parser.add_argument("--quick", action="store_true", help="tiny runs, a smoke test; writes no report")
+    parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    dump = CACHE / "results.pt"
+    if args.report_only:
+        saved = torch.load(dump, weights_only=False)
+        (HERE / "skill_planner.md").write_text(
+            report(saved["results"], saved["args"], saved["elapsed"], saved["machine"])
+        )
+        return
+    started = time.perf_counter()
+    results = {seed: evaluate_seed(seed, args.episodes, args.big_episodes, args.quick) for seed in args.seeds}
+    elapsed = time.perf_counter() - started
+    text = report(results, args, elapsed, machine())
+    print(text)
+    if args.quick:
+        return
+    CACHE.mkdir(parents=True, exist_ok=True)
+    torch.save({"results": results, "args": args, "elapsed": elapsed, "machine": machine()}, dump)
+    (HERE / "skill_planner.md").write_text(text)
+
+
+if __name__ == "__main__":
+    main()
