@@ -379,7 +379,8 @@ def report(results: dict[int, dict], args, elapsed: float, machine_line: str) ->
         f"ensemble)? For {len(seeds)} seeds, a SILEO agent trained at `configs/transfer.yaml`'s walker budget is "
         f"evaluated on the same {args.episodes} episodes (env seeds `seed + 10000`, deterministic exploration) by "
         "its planner, a copy searching 256 samples x 4 iterations (32 elites; on the first "
-        f"{args.big_episodes} episodes of each seed: CPU time), uniformly random usable skills "
+        f"{args.big_episodes} episodes of seeds {', '.join(map(str, getattr(args, 'big_seeds', None) or seeds))}: "
+        "CPU time), uniformly random usable skills "
         "(`agent.uniform_skill_policy()`) and random continuous actions. Episodes of 250 agent steps (action "
         "repeat 2). See the docstring of `benchmarks/bench_skill_planner.py`.",
         "",
@@ -390,6 +391,7 @@ def report(results: dict[int, dict], args, elapsed: float, machine_line: str) ->
         "* evaluation and this report: `PYTHONPATH=$PWD WANDB_MODE=offline MUJOCO_GL=egl python "
         "benchmarks/bench_skill_planner.py"
         + (f" --big-episodes {args.big_episodes}" if args.big_episodes != EPISODES else "")
+        + (f" --big-seeds {' '.join(map(str, args.big_seeds))}" if getattr(args, "big_seeds", None) else "")
         + "` (each seed's evaluation is cached in `benchmarks/.cache/planner_study/` and reused; its seconds below)",
         "",
         f"Machine: {machine_line}; busy (a long training run and other engineers' tests shared the 2 cores). "
@@ -543,6 +545,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=EPISODES)
     parser.add_argument("--big-episodes", type=int, default=EPISODES,
                         help="episodes (the first of the same ones) of the 256x4 planner, the costliest policy")  # fmt: skip
+    parser.add_argument("--big-seeds", nargs="*", type=int, default=None,
+                        help="seeds on which the 256x4 planner is evaluated (default: all)")  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="tiny runs, a smoke test; writes no report")
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
     args = parser.parse_args()
@@ -555,7 +559,11 @@ def main() -> None:
         )
         return
     started = time.perf_counter()
-    results = {seed: evaluate_seed(seed, args.episodes, args.big_episodes, args.quick) for seed in args.seeds}
+    big_seeds = args.seeds if args.big_seeds is None else args.big_seeds
+    results = {
+        seed: evaluate_seed(seed, args.episodes, args.big_episodes if seed in big_seeds else 0, args.quick)
+        for seed in args.seeds
+    }
     elapsed = time.perf_counter() - started
     text = report(results, args, elapsed, machine())
     print(text)
