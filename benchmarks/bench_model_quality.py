@@ -927,7 +927,8 @@ def command_line(args) -> str:
 def _train_command_template() -> list[str]:
     from bench_skill_planner import train_command
 
-    return [part.replace("seed0", "seedN").replace("seed=0", "seed=N") for part in train_command(0)]
+    parts = (part.replace(f"{ROOT}/", "") for part in train_command(0))  # paths relative to the repository
+    return [part.replace("seed0", "seedN").replace("seed=0", "seed=N") for part in parts]
 
 
 def write_report(args, results, notes, elapsed: float, machine_line: str) -> None:

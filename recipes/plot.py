@@ -1,4 +1,4 @@
-"""The paper's figures and a sweep's table from the CSV logs of runs (torchrl_sileo/plotting.py).
+"""The paper's figures and a sweep's table from the CSV logs of runs (torchrl_sileo/plotting/).
 
 Each ``LABEL=GLOB`` names a set of run folders (one per seed); curves show the mean over seeds and the min-max
 spread. Subcommands::

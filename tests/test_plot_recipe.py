@@ -1,4 +1,4 @@
-"""recipes/plot.py and torchrl_sileo/plotting.py: the drawn data and the sweep table against known answers."""
+"""recipes/plot.py and torchrl_sileo/plotting/: the drawn data and the sweep table against known answers."""
 
 from __future__ import annotations
 
