@@ -166,10 +166,10 @@ ARGS = [*FAST, "eval_every=0", "checkpoint_every=20"]
 
 
 def test_a_kill_while_a_checkpoint_is_written_keeps_the_previous_one(tmp_path, monkeypatch):
-    import torchrl_sileo.agents.trainer as trainer_module
+    import torchrl_sileo.agents.checkpoints as checkpoints
 
     trainer = OnlineTrainer(_compose(*ARGS, "steps=50", f"run_dir={tmp_path}"))
-    write = trainer_module._write_manifest
+    write = checkpoints._write_manifest
     calls = []
 
     def dies_on_the_second(folder):  # the kill comes after the files of checkpoint.tmp, before its manifest
@@ -178,7 +178,7 @@ def test_a_kill_while_a_checkpoint_is_written_keeps_the_previous_one(tmp_path, m
             raise KeyboardInterrupt
         write(folder)
 
-    monkeypatch.setattr(trainer_module, "_write_manifest", dies_on_the_second)
+    monkeypatch.setattr(checkpoints, "_write_manifest", dies_on_the_second)
     with pytest.raises(KeyboardInterrupt):
         trainer.train()
     trainer.close()

@@ -1,8 +1,10 @@
 """Environments: DMControl tasks as TD-MPC2 sees them, and the imagined env of a skill dynamics model.
 
 :func:`make_dmc_env` gives a task with its state vector under ``"observation"``, the action repeat and a fixed
-episode length; :class:`ImaginedSkillEnv` is a torchrl model-based env whose action is a skill index and whose
-step is :func:`~torchrl_sileo.imagination.imagine_step`, the one the planner uses.
+episode length; :func:`evaluate_returns` runs one deterministic episode in each env of a batch;
+:class:`TaskRandomState` keeps a task's random state for checkpoints. :class:`ImaginedSkillEnv` is a torchrl
+model-based env whose action is a skill index and whose step is :func:`~torchrl_sileo.imagination.imagine_step`,
+the one the planner uses.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import copy
 from collections.abc import Sequence
 from functools import partial
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -29,12 +32,21 @@ from torchrl.envs import (
 )
 from torchrl.envs.libs.dm_control import DMControlEnv
 from torchrl.envs.model_based import ModelBasedEnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_sileo._validation import check_integer
 from torchrl_sileo.config import DMC_TASKS
 from torchrl_sileo.imagination import SkillDynamics, imagine_step
 
-__all__ = ["ImaginedSkillEnv", "make_batched_env", "make_dmc_env"]
+__all__ = [
+    "ImaginedSkillEnv",
+    "TaskRandomState",
+    "evaluate_returns",
+    "make_batched_env",
+    "make_dmc_env",
+    "make_training_envs",
+    "task_dims",
+]
 
 
 def make_dmc_env(
@@ -80,6 +92,95 @@ def make_batched_env(task: str, num_envs: int, *, parallel: bool, **kwargs) -> E
     check_integer("num_envs", num_envs)
     cls = ParallelEnv if parallel else SerialEnv
     return cls(num_envs, partial(make_dmc_env, task, **kwargs))
+
+
+def task_dims(task: str, **kwargs) -> tuple[int, int]:
+    """The observation and action sizes of a task, read from a probe :func:`make_dmc_env` (``kwargs``).
+
+    >>> task_dims("walker-walk")
+    (24, 6)
+    """
+    probe = make_dmc_env(task, **kwargs)
+    dims = probe.observation_spec["observation"].shape[-1], probe.action_spec.shape[-1]
+    probe.close()
+    return dims
+
+
+def make_training_envs(
+    task: str,
+    num_envs: int,
+    eval_episodes: int,
+    *,
+    seed: int,
+    eval_seed: int,
+    primer: Transform,
+    eval_video: bool = False,
+    **kwargs,
+) -> tuple[EnvBase, EnvBase]:
+    """The envs of an online training run, each seeded: the training envs (one env, or a ``ParallelEnv`` of
+    ``num_envs`` worker processes) and the evaluation envs (a ``SerialEnv`` of ``eval_episodes``, with pixels
+    when ``eval_video``); ``kwargs`` go to :func:`make_dmc_env`.
+
+    ``primer`` (the policy's) goes inside each env and each worker, so the planners' warm-start keys are part of
+    the workers' shared data; so does a :class:`TaskRandomState`, the keeper of the env's dm_control random
+    state for checkpoints.
+    """
+    train_kwargs = {**kwargs, "primer": Compose(primer, TaskRandomState(replay_last_reset=True))}
+    env = (
+        make_dmc_env(task, **train_kwargs)
+        if num_envs == 1
+        else make_batched_env(task, num_envs, parallel=True, **train_kwargs)
+    )
+    env.set_seed(seed)
+    eval_kwargs = {**kwargs, "primer": Compose(primer, TaskRandomState(replay_last_reset=False))}
+    eval_env = make_batched_env(task, eval_episodes, parallel=False, from_pixels=eval_video, **eval_kwargs)
+    eval_env.set_seed(eval_seed)
+    return env, eval_env
+
+
+def evaluate_returns(env: EnvBase, policy, episode_length: int) -> tuple[torch.Tensor, TensorDictBase]:
+    """One episode in each env of the batched ``env`` with the deterministic ``policy``.
+
+    Returns:
+        The ``(num_envs,)`` episode returns and the rollout (batch ``(num_envs, episode_length)``).
+    """
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(episode_length, policy, break_when_any_done=False, auto_reset=True)
+    return rollout["next", "reward"].sum(dim=(1, 2)), rollout
+
+
+class TaskRandomState(Transform):
+    """Keeps the random state of a DMControl env's task (its episode initialisations) for checkpoints.
+
+    The state is the env's ``state_dict`` (its ``_extra_state``), so that a :class:`~torchrl.envs.ParallelEnv`
+    fetches it from, and restores it into, its worker processes. With ``replay_last_reset`` (training envs, whose
+    collector resets an env in the step that ends its episode) the state kept is the one before the env's last
+    reset: restored into a new env, the first reset there initialises the episode that the last reset began.
+    Otherwise (evaluation envs, reset at the start of each evaluation) it is the current state.
+    """
+
+    def __init__(self, replay_last_reset: bool) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.replay_last_reset = replay_last_reset
+        self._before_reset = None
+
+    def _random(self) -> np.random.RandomState:
+        return self.parent.base_env._env.task.random  # dm_control's task; a pixels wrapper forwards .task
+
+    def _reset_env_preprocess(self, tensordict):
+        self._before_reset = self._random().get_state()
+        return super()._reset_env_preprocess(tensordict)
+
+    def get_extra_state(self) -> tuple:
+        """The random state to restore (see the class doc)."""
+        if self.replay_last_reset and self._before_reset is not None:
+            return self._before_reset
+        return self._random().get_state()
+
+    def set_extra_state(self, state: tuple) -> None:
+        """Set the task's random state to ``state``."""
+        self._random().set_state(state)
+        self._before_reset = state
 
 
 class ImaginedSkillEnv(ModelBasedEnvBase):

@@ -1,42 +1,44 @@
-"""The online training loop of the train recipe: collect, store, update, evaluate, checkpoint, resume."""
+"""The online training loop of the train recipe: collect, store, update, evaluate, checkpoint, resume.
+
+The checkpoint files are :mod:`torchrl_sileo.agents.checkpoints`'s, the other outputs
+:mod:`torchrl_sileo.agents.outputs`'s; both modules' public names are importable from here too.
+"""
 
 from __future__ import annotations
 
-import csv
-import hashlib
-import json
 import logging
 import math
-import os
-import random
-import shutil
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
-from torchrl.envs import Compose, Transform
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 from tqdm import tqdm
 
+from torchrl_sileo.agents import checkpoints, outputs
+from torchrl_sileo.agents.checkpoints import MANIFEST, CheckpointError, find_checkpoint, has_checkpoint
+from torchrl_sileo.agents.outputs import EVAL_COLUMNS
 from torchrl_sileo.agents.registry import make_agent
+from torchrl_sileo.agents.replay import make_replay_buffer
 from torchrl_sileo.agents.tdmpc2 import tdmpc2_discount
 from torchrl_sileo.config import TrainConfig, seed_steps, validate
-from torchrl_sileo.envs import make_batched_env, make_dmc_env
-from torchrl_sileo.plotting import plot_skill_graph
+from torchrl_sileo.envs import TaskRandomState, evaluate_returns, make_training_envs, task_dims
+
+__all__ = [
+    "EVAL_COLUMNS",
+    "MANIFEST",
+    "CheckpointError",
+    "OnlineTrainer",
+    "TaskRandomState",
+    "evaluate_returns",
+    "find_checkpoint",
+    "has_checkpoint",
+]
 
 log = logging.getLogger(__name__)
-
-EVAL_COLUMNS = ["step", "reward", "seed", "agent_step", "reward_std", "wall_time"]
-MANIFEST = "manifest.json"  # written last into a checkpoint: the size and sha1 of every other file
-
-
-class CheckpointError(ValueError):
-    """A run directory's checkpoint is missing, incomplete, corrupt or does not fit the config."""
 
 
 class OnlineTrainer:
@@ -48,19 +50,16 @@ class OnlineTrainer:
     planner and appends a row to ``eval.csv``; ``step`` there counts environment steps (agent steps times the
     action repeat), like the published curves.
 
-    **Checkpoints.** ``checkpoint/`` holds the networks, optimisers, replay buffer, counters, the random states
-    (torch, numpy, python, and the dm_control task of every training and evaluation env) and the byte size of
-    every csv output, plus ``manifest.json`` (size and sha1 of each of those files, written last). A checkpoint
-    that is due (every ``checkpoint_every`` agent steps) is written at the first step where every training
-    env's episode has just ended (DMControl episodes have a fixed length), so nothing of an unfinished episode
-    needs restoring: a kill loses at most ``checkpoint_every`` agent steps plus one episode. The last checkpoint
-    of a run is written at its last step, mid-episode or not. It is written as ``checkpoint.tmp``, then renamed
-    into place, so a kill at any moment leaves a complete checkpoint (``checkpoint``, or after a kill between
-    the two renames ``checkpoint.tmp``/``checkpoint.old``).
+    **Checkpoints** (the files: :mod:`~torchrl_sileo.agents.checkpoints`) hold the networks, optimisers, replay
+    buffer, counters, random states (torch, numpy, python, and the dm_control task of every training and
+    evaluation env) and the byte size of every csv output. One that is due (every ``checkpoint_every`` agent
+    steps) is written at the first step where every training env's episode has just ended (DMControl episodes
+    have a fixed length), so nothing of an unfinished episode needs restoring: a kill loses at most
+    ``checkpoint_every`` agent steps plus one episode. The last one is written at the run's last step.
 
     **Resume.** ``resume=True`` requires a checkpoint (:class:`CheckpointError` otherwise, naming the directory),
-    verifies every file against the manifest, truncates ``eval.csv``, ``skills.csv`` and the csv logger's files
-    to their size at the checkpoint (rows written after it are produced again), and restores everything. The
+    verifies every file against its manifest, cuts ``eval.csv``, ``skills.csv`` and the csv logger's files back to
+    their size at the checkpoint (rows written after it are produced again), and restores everything. The
     continued run then equals an uninterrupted one (same rows, same agent), a finished run resumed does nothing.
     ``resume=False`` refuses a ``run_dir`` that already holds a run's outputs.
 
@@ -79,53 +78,30 @@ class OnlineTrainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.ckpt_dir = self.run_dir / "checkpoint"
         if cfg.resume:
-            state = self._read_checkpoint()
+            state = checkpoints.read_checkpoint(self.run_dir, cfg.num_envs)
         else:
-            _refuse_prior_outputs(self.run_dir)
+            checkpoints.refuse_prior_outputs(self.run_dir)
             state = None
-        _seed_everything(cfg.seed)
-        task = cfg.task
-        env_kwargs = {
-            "action_repeat": task.action_repeat,
-            "episode_length": task.episode_length,
-            "device": cfg.device,
-        }
-        probe = make_dmc_env(task.name, **env_kwargs)
-        observation_dim = probe.observation_spec["observation"].shape[-1]
-        action_dim = probe.action_spec.shape[-1]
-        probe.close()
+        checkpoints.seed_everything(cfg.seed)
         a = cfg.agent
         self.discount = (
             a.discount
             if a.discount is not None
-            else tdmpc2_discount(task.episode_length, a.discount_denom, a.discount_min, a.discount_max)
+            else tdmpc2_discount(cfg.task.episode_length, a.discount_denom, a.discount_min, a.discount_max)
         )
-        self.agent = make_agent(cfg, observation_dim, action_dim, self.discount)
-        # The primer goes inside each env (and each ParallelEnv worker), so the planners' warm-start keys are
-        # part of the workers' shared data; so does the keeper of the env's dm_control random state.
-        primer = self.agent.policy.make_tensordict_primer()
-        train_kwargs = {**env_kwargs, "primer": Compose(primer, TaskRandomState(replay_last_reset=True))}
-        self.env = (
-            make_dmc_env(task.name, **train_kwargs)
-            if cfg.num_envs == 1
-            else make_batched_env(task.name, cfg.num_envs, parallel=True, **train_kwargs)
-        )
-        self.env.set_seed(cfg.seed)
-        eval_kwargs = {**env_kwargs, "primer": Compose(primer, TaskRandomState(replay_last_reset=False))}
-        self.eval_env = make_batched_env(
-            task.name, cfg.eval_episodes, parallel=False, from_pixels=cfg.eval_video, **eval_kwargs
-        )
-        self.eval_env.set_seed(cfg.seed + 10_000)
+        env_kwargs = {"action_repeat": cfg.task.action_repeat, "episode_length": cfg.task.episode_length,
+                      "device": cfg.device}  # fmt: skip
+        self.agent = make_agent(cfg, *task_dims(cfg.task.name, **env_kwargs), self.discount)
+        self.env, self.eval_env = make_training_envs(
+            cfg.task.name, cfg.num_envs, cfg.eval_episodes, seed=cfg.seed, eval_seed=cfg.seed + 10_000,
+            primer=self.agent.policy.make_tensordict_primer(), eval_video=cfg.eval_video, **env_kwargs,
+        )  # fmt: skip
         self._set_threads()
         self.seed_steps = seed_steps(cfg)
         # The buffer keeps the capacity it was created with (a resumed run may ask for more steps).
         capacity = state["capacity"] if state else min(a.buffer_size, cfg.steps + cfg.num_envs)
-        self.buffer = ReplayBuffer(
-            storage=LazyTensorStorage(capacity, ndim=1 if cfg.num_envs == 1 else 2, device=cfg.device),
-            sampler=SliceSampler(
-                slice_len=a.horizon, traj_key="episode", strict_length=True, output_layout="batch_time"
-            ),
-            batch_size=a.batch_size * a.horizon,
+        self.buffer = make_replay_buffer(
+            capacity, num_envs=cfg.num_envs, horizon=a.horizon, batch_size=a.batch_size, device=cfg.device
         )
         self.step = 0  # agent steps, summed over envs
         self.updates = 0
@@ -140,7 +116,7 @@ class OnlineTrainer:
         self._saved = None  # (step, updates, eval_step) of the last checkpoint written or loaded
         if state:
             self._load(state)
-        self.logger = _make_logger(cfg, self.run_dir)
+        self.logger = outputs.make_logger(cfg, self.run_dir)
 
     @classmethod
     def from_checkpoint(cls, run_dir: str | Path, **overrides) -> OnlineTrainer:
@@ -151,17 +127,7 @@ class OnlineTrainer:
         Raises:
             CheckpointError: if ``run_dir`` holds no checkpoint, or a corrupt one.
         """
-        path = find_checkpoint(run_dir)
-        if path is None:
-            raise CheckpointError(
-                f"run_dir must hold a checkpoint of the train recipe, found none in {run_dir}"
-            )
-        # the weights are read once, in __init__
-        saved = torch.load(path / "state.pt", weights_only=False, mmap=True)["config"]
-        cfg = OmegaConf.merge(
-            OmegaConf.structured(TrainConfig), saved, {**overrides, "run_dir": str(run_dir), "resume": True}
-        )
-        return cls(OmegaConf.to_object(cfg))
+        return cls(checkpoints.resume_config(run_dir, **overrides))
 
     # --- loop -----------------------------------------------------------------------------------------------
     def train(self) -> None:
@@ -198,8 +164,7 @@ class OnlineTrainer:
             log.info("the run in %s is complete at agent step %d (steps=%d): nothing to do; last eval return "
                      "%.2f", self.run_dir, self.step, cfg.steps, self.last_eval)  # fmt: skip
         self.env.close(raise_if_closed=False)
-        if self.logger is not None and hasattr(self.logger, "experiment") and cfg.logger.backend == "wandb":
-            self.logger.experiment.finish()
+        outputs.finish_logger(self.logger)
 
     def _make_collector(self) -> Collector:
         """The collector of the training envs, from the current step on (random actions until ``seed_steps``).
@@ -288,19 +253,8 @@ class OnlineTrainer:
         pruned = hook(data, self.step, self.buffer)
         if pruned:
             self._log(pruned)
-            self._save_skill_graph()
+            outputs.save_skill_graph(self.agent.library, self.run_dir, self.step)  # the graph after a pruning
         return pruned
-
-    def _save_skill_graph(self) -> None:
-        """The skill graph after a pruning, as ``skills/graph_<agent step>.json`` and its PNG drawing."""
-        library = self.agent.library
-        if not library.num_active:
-            return
-        graph_dir = self.run_dir / "skills"
-        graph_dir.mkdir(parents=True, exist_ok=True)
-        path = graph_dir / f"graph_{self.step:08d}"
-        library.to_json(path.with_suffix(".json"))
-        plot_skill_graph(library, path.with_suffix(".png"), title=f"skills at agent step {self.step}")
 
     def _update(self) -> dict[str, float]:
         pretrain = self.updates < self.seed_steps
@@ -314,12 +268,8 @@ class OnlineTrainer:
                 log.info("pre-training: %d / %d updates", i + 1, n)
             # The burst is long on a CPU: a kill in it loses at most checkpoint_every updates, when it begins at
             # an episode boundary (the default seed_steps, 5 episodes, does); else it is not checkpointed.
-            if (
-                pretrain
-                and self.at_boundary
-                and self.cfg.checkpoint_every
-                and self.updates % self.cfg.checkpoint_every == 0
-            ):
+            every = self.cfg.checkpoint_every
+            if pretrain and self.at_boundary and every and self.updates % every == 0:
                 self.save()
         return {k: float(v) for k, v in out.items()}
 
@@ -329,40 +279,28 @@ class OnlineTrainer:
         """Run ``eval_episodes`` episodes with the deterministic planner; append the mean return to eval.csv."""
         cfg = self.cfg
         env_step = self.step * cfg.task.action_repeat
-        path = self.run_dir / "eval.csv"
         returns, rollout = evaluate_returns(self.eval_env, self.agent.policy, cfg.task.episode_length)
         returns = returns.cpu().numpy()
-        if cfg.eval_video:  # the first eval episode, uint8 [T, C, H, W]
-            video = rollout["pixels"][0].permute(0, 3, 1, 2).contiguous()
-            (self.run_dir / "videos").mkdir(exist_ok=True)
-            torch.save(video, self.run_dir / "videos" / f"eval_{env_step}.pt")
-            if self.logger is not None:
-                self.logger.log_video("eval/video", video.unsqueeze(0), step=env_step)
+        if cfg.eval_video:
+            outputs.save_eval_video(rollout, self.run_dir, env_step, self.logger)
         self.last_eval, self.eval_step = float(returns.mean()), self.step
-        new = not path.exists()
-        with path.open("a", newline="") as f:
-            writer = csv.writer(f)
-            if new:
-                writer.writerow(EVAL_COLUMNS)
-            writer.writerow([env_step, f"{self.last_eval:.2f}", cfg.seed, self.step,
-                             f"{returns.std():.2f}", f"{self.wall_time:.1f}"])  # fmt: skip
+        row = [env_step, f"{self.last_eval:.2f}", cfg.seed, self.step, f"{returns.std():.2f}",
+               f"{self.wall_time:.1f}"]  # fmt: skip
+        outputs.append_csv(self.run_dir / "eval.csv", dict(zip(EVAL_COLUMNS, row, strict=True)))
         log.info("eval at %d env steps: return %.1f +- %.1f", env_step, self.last_eval, returns.std())
         self._log({"eval/episode_reward": self.last_eval, "eval/episode_reward_std": float(returns.std())})
         agent_metrics = getattr(self.agent, "metrics", None)
         if agent_metrics is not None:
             metrics = agent_metrics(self.buffer)
             self._log(metrics)
-            _append_csv(self.run_dir / "skills.csv", {"step": env_step, "agent_step": self.step, **metrics})
+            outputs.append_csv(
+                self.run_dir / "skills.csv", {"step": env_step, "agent_step": self.step, **metrics}
+            )
         return self.last_eval
 
     # --- checkpoints ----------------------------------------------------------------------------------------
     def save(self) -> None:
-        """Write ``checkpoint/``: a new folder, ``checkpoint.tmp``, completed by its manifest, replaces the old."""
-        tmp = self.run_dir / "checkpoint.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
-        if len(self.buffer):  # torchrl cannot dump a buffer that holds nothing yet (steps=0)
-            self.buffer.dumps(tmp / "buffer")
+        """Write ``checkpoint/`` (:func:`~torchrl_sileo.agents.checkpoints.write_checkpoint`)."""
         state = {
             "agent": self.agent.state_dict(),
             "step": self.step,
@@ -376,39 +314,16 @@ class OnlineTrainer:
             "at_boundary": self.at_boundary,
             # a checkpoint at an episode boundary is the one that was due; the last one, mid-episode, is not
             "checkpoint_due": self.checkpoint_due and not self.at_boundary,
-            "rng": _rng_state(),
+            "rng": checkpoints.rng_state(),
             "env": self.env.state_dict(),
             "eval_env": self.eval_env.state_dict(),
             "eval_episodes": self.cfg.eval_episodes,
-            "outputs": {name: (self.run_dir / name).stat().st_size for name in _csv_outputs(self.run_dir)},
+            "outputs": checkpoints.csv_sizes(self.run_dir),
             "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
         }
-        torch.save(state, tmp / "state.pt")
-        _write_manifest(tmp)
-        old = self.run_dir / "checkpoint.old"
-        if self.ckpt_dir.exists():
-            shutil.rmtree(old, ignore_errors=True)  # left by a kill before the last clean-up
-            self.ckpt_dir.rename(old)
-        tmp.rename(self.ckpt_dir)
-        shutil.rmtree(old, ignore_errors=True)
+        checkpoints.write_checkpoint(self.run_dir, state, self.buffer)
         self.checkpoint_due = state["checkpoint_due"]
         self._saved = (self.step, self.updates, self.eval_step)
-
-    def _read_checkpoint(self) -> dict:
-        """The verified state of the run's checkpoint; raises :class:`CheckpointError` if there is none."""
-        path = find_checkpoint(self.run_dir)
-        if path is None:
-            raise CheckpointError(
-                f"resume=true, but run_dir {self.run_dir} holds no checkpoint (no checkpoint/ folder): check the "
-                "path, or pass resume=false to start a new run there."
-            )
-        state = torch.load(path / "state.pt", weights_only=False)
-        saved = state["config"]["num_envs"]
-        if saved != self.cfg.num_envs:
-            raise CheckpointError(
-                f"num_envs must be the checkpoint's ({saved}) to resume, got {self.cfg.num_envs}"
-            )
-        return state
 
     def _load(self, state: dict) -> None:
         self.agent.load_state_dict(state["agent"])
@@ -422,7 +337,7 @@ class OnlineTrainer:
         self.max_episode = self.episode_offset - 1
         self.at_boundary, self.checkpoint_due = state["at_boundary"], state["checkpoint_due"]
         self._saved = (self.step, self.updates, self.eval_step)
-        _set_rng_state(state["rng"])
+        checkpoints.set_rng_state(state["rng"])
         self.env.load_state_dict(state["env"])
         if state["eval_episodes"] == self.cfg.eval_episodes:
             self.eval_env.load_state_dict(state["eval_env"])
@@ -435,7 +350,7 @@ class OnlineTrainer:
                 "continued run starts new episodes there, unlike one run of steps=%d",
                 self.step, state["config"]["steps"], self.cfg.steps,
             )  # fmt: skip
-        _trim_outputs(self.run_dir, state["outputs"])
+        checkpoints.trim_outputs(self.run_dir, state["outputs"])
         log.info("resumed from %s at agent step %d (%d updates)", self.ckpt_dir, self.step, self.updates)
 
     def _log(self, metrics: dict[str, float]) -> None:
@@ -443,222 +358,3 @@ class OnlineTrainer:
             return
         for name, value in metrics.items():
             self.logger.log_scalar(name, value, step=self.step * self.cfg.task.action_repeat)
-
-
-class TaskRandomState(Transform):
-    """Keeps the random state of a DMControl env's task (its episode initialisations) for checkpoints.
-
-    The state is the env's ``state_dict`` (its ``_extra_state``), so that a :class:`~torchrl.envs.ParallelEnv`
-    fetches it from, and restores it into, its worker processes. With ``replay_last_reset`` (training envs, whose
-    collector resets an env in the step that ends its episode) the state kept is the one before the env's last
-    reset: restored into a new env, the first reset there initialises the episode that the last reset began.
-    Otherwise (evaluation envs, reset at the start of each evaluation) it is the current state.
-    """
-
-    def __init__(self, replay_last_reset: bool) -> None:
-        super().__init__(in_keys=[], out_keys=[])
-        self.replay_last_reset = replay_last_reset
-        self._before_reset = None
-
-    def _random(self) -> np.random.RandomState:
-        return self.parent.base_env._env.task.random  # dm_control's task; a pixels wrapper forwards .task
-
-    def _reset_env_preprocess(self, tensordict):
-        self._before_reset = self._random().get_state()
-        return super()._reset_env_preprocess(tensordict)
-
-    def get_extra_state(self) -> tuple:
-        """The random state to restore (see the class doc)."""
-        if self.replay_last_reset and self._before_reset is not None:
-            return self._before_reset
-        return self._random().get_state()
-
-    def set_extra_state(self, state: tuple) -> None:
-        """Set the task's random state to ``state``."""
-        self._random().set_state(state)
-        self._before_reset = state
-
-
-def has_checkpoint(run_dir: str | Path) -> bool:
-    """Whether ``run_dir`` holds a checkpoint of the train recipe, complete or not (then ``resume=true``)."""
-    return any((Path(run_dir) / name).is_dir() for name in ("checkpoint", "checkpoint.tmp", "checkpoint.old"))
-
-
-def find_checkpoint(run_dir: str | Path) -> Path | None:
-    """The run's checkpoint folder, verified against its manifest; ``None`` if ``run_dir`` holds none.
-
-    ``checkpoint/`` is used when it exists (a ``checkpoint.tmp`` beside it is an interrupted write). Without it,
-    a kill came between the two renames of :meth:`OnlineTrainer.save`: the complete ``checkpoint.tmp`` (the
-    newer), else ``checkpoint.old``, is verified and renamed ``checkpoint/``.
-
-    Raises:
-        CheckpointError: if the checkpoint used is incomplete or corrupt (naming the file).
-    """
-    run_dir = Path(run_dir)
-    current, tmp, old = (run_dir / name for name in ("checkpoint", "checkpoint.tmp", "checkpoint.old"))
-    if current.is_dir():
-        _verify(current)
-        return current
-    for candidate in (tmp, old):
-        if candidate.is_dir() and (candidate / MANIFEST).exists():
-            _verify(candidate)
-            log.warning(
-                "%s is missing (a kill interrupted a checkpoint's renames): using %s", current, candidate
-            )
-            candidate.rename(current)
-            return current
-    if old.is_dir() or tmp.is_dir():
-        raise CheckpointError(
-            f"{run_dir} holds only incomplete checkpoints (no {MANIFEST} in {tmp} or {old})."
-        )
-    return None
-
-
-def _write_manifest(folder: Path) -> None:
-    files = {
-        path.relative_to(folder).as_posix(): {"bytes": path.stat().st_size, "sha1": _sha1(path)}
-        for path in sorted(folder.rglob("*"))
-        if path.is_file()
-    }
-    tmp = folder / f"{MANIFEST}.part"
-    tmp.write_text(json.dumps({"files": files}, indent=1))
-    os.replace(tmp, folder / MANIFEST)
-
-
-def _verify(folder: Path) -> None:
-    """Check every file of a checkpoint against its manifest (size, then sha1); raise naming the first bad one."""
-    manifest = folder / MANIFEST
-    if not manifest.exists():
-        raise CheckpointError(
-            f"{folder} has no {MANIFEST}: it was not completely written (or comes from an older version of the "
-            "trainer), so it cannot be verified."
-        )
-    try:
-        files = json.loads(manifest.read_text())["files"]
-    except (json.JSONDecodeError, KeyError) as err:
-        raise CheckpointError(f"{manifest} is corrupt: {err}.") from err
-    present = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()} - {MANIFEST}
-    extra = sorted(present - set(files))
-    if extra:
-        raise CheckpointError(
-            f"{folder / extra[0]} is not listed in {manifest}: the checkpoint was modified."
-        )
-    for name, expected in files.items():
-        path = folder / name
-        if not path.is_file():
-            raise CheckpointError(f"checkpoint file {path} is missing.")
-        size = path.stat().st_size
-        if size != expected["bytes"]:
-            raise CheckpointError(
-                f"checkpoint file {path} has {size} bytes, its manifest says {expected['bytes']}: it is truncated "
-                "or was modified."
-            )
-        if _sha1(path) != expected["sha1"]:
-            raise CheckpointError(f"checkpoint file {path} fails its sha1 check: it is corrupt.")
-
-
-def _sha1(path: Path) -> str:
-    digest = hashlib.sha1()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def _csv_outputs(run_dir: Path) -> list[str]:
-    """The csv files the trainer writes under ``run_dir`` (relative paths): eval, skills and csv-logger files."""
-    names = [name for name in ("eval.csv", "skills.csv") if (run_dir / name).is_file()]
-    return names + sorted(p.relative_to(run_dir).as_posix() for p in (run_dir / "logs").rglob("*.csv"))
-
-
-def _trim_outputs(run_dir: Path, sizes: dict[str, int]) -> None:
-    """Cut each csv output back to its size at the checkpoint; remove those created after it."""
-    for name in _csv_outputs(run_dir):
-        path, size = run_dir / name, sizes.get(name)
-        if size is None:
-            path.unlink()
-            log.info("removed %s: written after the checkpoint", path)
-        elif path.stat().st_size > size:
-            os.truncate(path, size)
-            log.info("cut %s to its %d bytes at the checkpoint", path, size)
-        elif path.stat().st_size < size:
-            log.warning("%s is shorter than at the checkpoint (%d bytes): rows are missing", path, size)
-    for name in sorted(set(sizes) - set(_csv_outputs(run_dir))):
-        log.warning("%s is missing (%d bytes at the checkpoint): new rows start a new file", run_dir / name,
-                    sizes[name])  # fmt: skip
-
-
-def _refuse_prior_outputs(run_dir: Path) -> None:
-    """Raise :class:`CheckpointError` if ``run_dir`` already holds a run's checkpoint or csv outputs."""
-    names = [n for n in ("checkpoint", "checkpoint.tmp", "checkpoint.old") if (run_dir / n).exists()]
-    names += _csv_outputs(run_dir)
-    if names:
-        raise CheckpointError(
-            f"run_dir {run_dir} already holds the outputs of a run ({', '.join(names[:4])}): pass resume=true to "
-            "continue it, or choose an empty run_dir."
-        )
-
-
-def evaluate_returns(env, policy, episode_length: int) -> tuple[torch.Tensor, TensorDictBase]:
-    """One episode in each env of the batched ``env`` with the deterministic ``policy``.
-
-    Returns:
-        The ``(num_envs,)`` episode returns and the rollout (batch ``(num_envs, episode_length)``).
-    """
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(episode_length, policy, break_when_any_done=False, auto_reset=True)
-    return rollout["next", "reward"].sum(dim=(1, 2)), rollout
-
-
-def _append_csv(path: Path, row: dict[str, float]) -> None:
-    """Append ``row`` to a CSV file, writing the header first when the file is new."""
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-
-
-def _make_logger(cfg: TrainConfig, run_dir: Path):
-    backend = cfg.logger.backend
-    name = f"{cfg.task.name}-{cfg.agent.name}-{cfg.model.size}-seed{cfg.seed}"
-    if backend == "none":
-        return None
-    if backend == "csv":
-        from torchrl.record.loggers import CSVLogger
-
-        logger = CSVLogger(name, log_dir=str(run_dir / "logs"))
-    else:
-        from torchrl.record.loggers import WandbLogger
-
-        logger = WandbLogger(
-            name, offline=cfg.logger.project is None, save_dir=str(run_dir), project=cfg.logger.project,
-            entity=cfg.logger.entity, group=cfg.logger.group,
-        )  # fmt: skip
-    logger.log_hparams(OmegaConf.to_container(OmegaConf.structured(cfg)))
-    return logger
-
-
-def _seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def _rng_state() -> dict:
-    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": cuda,
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
-    }
-
-
-def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] is not None:
-        torch.cuda.set_rng_state_all(state["cuda"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])

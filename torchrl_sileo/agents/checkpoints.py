@@ -1,0 +1,273 @@
+"""The train recipe's checkpoint files: writing, finding and verifying ``<run_dir>/checkpoint``, the csv outputs
+a resume cuts back, and the process's random states.
+
+A checkpoint is a folder: ``state.pt`` (what :class:`~torchrl_sileo.agents.trainer.OnlineTrainer` saves),
+``buffer/`` (the replay buffer's ``dumps``, absent while it holds nothing) and ``manifest.json`` (size and sha1
+of every other file, written last). It is written as ``checkpoint.tmp``, then renamed into place, so a kill at
+any moment leaves a complete checkpoint (``checkpoint``, or after a kill between the two renames
+``checkpoint.tmp``/``checkpoint.old``); it is read only after every file passed its manifest.
+
+Examples:
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from tensordict import TensorDict
+    >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+    >>> run_dir = Path(tempfile.mkdtemp())
+    >>> buffer = ReplayBuffer(storage=LazyTensorStorage(10))
+    >>> _ = buffer.extend(TensorDict({"x": torch.arange(3)}, [3]))
+    >>> path = write_checkpoint(run_dir, {"step": 3, "config": {"num_envs": 1}}, buffer)
+    >>> sorted(p.name for p in path.iterdir()), has_checkpoint(run_dir)
+    (['buffer', 'manifest.json', 'state.pt'], True)
+    >>> read_checkpoint(run_dir, num_envs=1)["step"]
+    3
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import random
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from torchrl.data import ReplayBuffer
+
+from torchrl_sileo.config import TrainConfig
+
+__all__ = [
+    "MANIFEST",
+    "CheckpointError",
+    "csv_sizes",
+    "find_checkpoint",
+    "has_checkpoint",
+    "read_checkpoint",
+    "refuse_prior_outputs",
+    "rng_state",
+    "resume_config",
+    "seed_everything",
+    "set_rng_state",
+    "trim_outputs",
+    "write_checkpoint",
+]
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"  # written last into a checkpoint: the size and sha1 of every other file
+
+
+class CheckpointError(ValueError):
+    """A run directory's checkpoint is missing, incomplete, corrupt or does not fit the config."""
+
+
+def has_checkpoint(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a checkpoint of the train recipe, complete or not (then ``resume=true``)."""
+    return any((Path(run_dir) / name).is_dir() for name in ("checkpoint", "checkpoint.tmp", "checkpoint.old"))
+
+
+def find_checkpoint(run_dir: str | Path) -> Path | None:
+    """The run's checkpoint folder, verified against its manifest; ``None`` if ``run_dir`` holds none.
+
+    ``checkpoint/`` is used when it exists (a ``checkpoint.tmp`` beside it is an interrupted write). Without it,
+    a kill came between the two renames of :func:`write_checkpoint`: the complete ``checkpoint.tmp`` (the
+    newer), else ``checkpoint.old``, is verified and renamed ``checkpoint/``.
+
+    Raises:
+        CheckpointError: if the checkpoint used is incomplete or corrupt (naming the file).
+    """
+    run_dir = Path(run_dir)
+    current, tmp, old = (run_dir / name for name in ("checkpoint", "checkpoint.tmp", "checkpoint.old"))
+    if current.is_dir():
+        _verify(current)
+        return current
+    for candidate in (tmp, old):
+        if candidate.is_dir() and (candidate / MANIFEST).exists():
+            _verify(candidate)
+            log.warning(
+                "%s is missing (a kill interrupted a checkpoint's renames): using %s", current, candidate
+            )
+            candidate.rename(current)
+            return current
+    if old.is_dir() or tmp.is_dir():
+        raise CheckpointError(
+            f"{run_dir} holds only incomplete checkpoints (no {MANIFEST} in {tmp} or {old})."
+        )
+    return None
+
+
+def write_checkpoint(run_dir: Path, state: dict, buffer: ReplayBuffer) -> Path:
+    """Write ``state`` (``state.pt``) and ``buffer`` as ``<run_dir>/checkpoint``; returns that folder.
+
+    A new folder, ``checkpoint.tmp``, completed by its manifest, replaces the old checkpoint.
+    """
+    tmp = run_dir / "checkpoint.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    if len(buffer):  # torchrl cannot dump a buffer that holds nothing yet (steps=0)
+        buffer.dumps(tmp / "buffer")
+    torch.save(state, tmp / "state.pt")
+    _write_manifest(tmp)
+    current, old = run_dir / "checkpoint", run_dir / "checkpoint.old"
+    if current.exists():
+        shutil.rmtree(old, ignore_errors=True)  # left by a kill before the last clean-up
+        current.rename(old)
+    tmp.rename(current)
+    shutil.rmtree(old, ignore_errors=True)
+    return current
+
+
+def read_checkpoint(run_dir: Path, num_envs: int) -> dict:
+    """The verified ``state.pt`` of the run's checkpoint, written with ``num_envs`` training envs.
+
+    Raises:
+        CheckpointError: if ``run_dir`` holds none, a corrupt one, or one of another ``num_envs``.
+    """
+    path = find_checkpoint(run_dir)
+    if path is None:
+        raise CheckpointError(
+            f"resume=true, but run_dir {run_dir} holds no checkpoint (no checkpoint/ folder): check the "
+            "path, or pass resume=false to start a new run there."
+        )
+    state = torch.load(path / "state.pt", weights_only=False)
+    saved = state["config"]["num_envs"]
+    if saved != num_envs:
+        raise CheckpointError(f"num_envs must be the checkpoint's ({saved}) to resume, got {num_envs}")
+    return state
+
+
+def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
+    """The config saved in the run's checkpoint with ``overrides`` (top-level fields), ``run_dir`` and
+    ``resume=True``: the config that resumes the run. The weights are not read.
+
+    Raises:
+        CheckpointError: if ``run_dir`` holds no checkpoint, or a corrupt one.
+    """
+    path = find_checkpoint(run_dir)
+    if path is None:
+        raise CheckpointError(f"run_dir must hold a checkpoint of the train recipe, found none in {run_dir}")
+    saved = torch.load(path / "state.pt", weights_only=False, mmap=True)["config"]
+    resume = {**overrides, "run_dir": str(run_dir), "resume": True}
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TrainConfig), saved, resume))
+
+
+def _write_manifest(folder: Path) -> None:
+    files = {
+        path.relative_to(folder).as_posix(): {"bytes": path.stat().st_size, "sha1": _sha1(path)}
+        for path in sorted(folder.rglob("*"))
+        if path.is_file()
+    }
+    tmp = folder / f"{MANIFEST}.part"
+    tmp.write_text(json.dumps({"files": files}, indent=1))
+    os.replace(tmp, folder / MANIFEST)
+
+
+def _verify(folder: Path) -> None:
+    """Check every file of a checkpoint against its manifest (size, then sha1); raise naming the first bad one."""
+    manifest = folder / MANIFEST
+    if not manifest.exists():
+        raise CheckpointError(
+            f"{folder} has no {MANIFEST}: it was not completely written (or comes from an older version of the "
+            "trainer), so it cannot be verified."
+        )
+    try:
+        files = json.loads(manifest.read_text())["files"]
+    except (json.JSONDecodeError, KeyError) as err:
+        raise CheckpointError(f"{manifest} is corrupt: {err}.") from err
+    present = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()} - {MANIFEST}
+    extra = sorted(present - set(files))
+    if extra:
+        raise CheckpointError(
+            f"{folder / extra[0]} is not listed in {manifest}: the checkpoint was modified."
+        )
+    for name, expected in files.items():
+        path = folder / name
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint file {path} is missing.")
+        size = path.stat().st_size
+        if size != expected["bytes"]:
+            raise CheckpointError(
+                f"checkpoint file {path} has {size} bytes, its manifest says {expected['bytes']}: it is truncated "
+                "or was modified."
+            )
+        if _sha1(path) != expected["sha1"]:
+            raise CheckpointError(f"checkpoint file {path} fails its sha1 check: it is corrupt.")
+
+
+def _sha1(path: Path) -> str:
+    digest = hashlib.sha1()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+# --- the csv outputs ----------------------------------------------------------------------------------------
+def _csv_outputs(run_dir: Path) -> list[str]:
+    """The csv files the trainer writes under ``run_dir`` (relative paths): eval, skills and csv-logger files."""
+    names = [name for name in ("eval.csv", "skills.csv") if (run_dir / name).is_file()]
+    return names + sorted(p.relative_to(run_dir).as_posix() for p in (run_dir / "logs").rglob("*.csv"))
+
+
+def csv_sizes(run_dir: Path) -> dict[str, int]:
+    """The byte size of each csv output under ``run_dir``, by relative path (what a checkpoint records)."""
+    return {name: (run_dir / name).stat().st_size for name in _csv_outputs(run_dir)}
+
+
+def trim_outputs(run_dir: Path, sizes: dict[str, int]) -> None:
+    """Cut each csv output back to its size at the checkpoint; remove those created after it."""
+    for name in _csv_outputs(run_dir):
+        path, size = run_dir / name, sizes.get(name)
+        if size is None:
+            path.unlink()
+            log.info("removed %s: written after the checkpoint", path)
+        elif path.stat().st_size > size:
+            os.truncate(path, size)
+            log.info("cut %s to its %d bytes at the checkpoint", path, size)
+        elif path.stat().st_size < size:
+            log.warning("%s is shorter than at the checkpoint (%d bytes): rows are missing", path, size)
+    for name in sorted(set(sizes) - set(_csv_outputs(run_dir))):
+        log.warning("%s is missing (%d bytes at the checkpoint): new rows start a new file", run_dir / name,
+                    sizes[name])  # fmt: skip
+
+
+def refuse_prior_outputs(run_dir: Path) -> None:
+    """Raise :class:`CheckpointError` if ``run_dir`` already holds a run's checkpoint or csv outputs."""
+    names = [n for n in ("checkpoint", "checkpoint.tmp", "checkpoint.old") if (run_dir / n).exists()]
+    names += _csv_outputs(run_dir)
+    if names:
+        raise CheckpointError(
+            f"run_dir {run_dir} already holds the outputs of a run ({', '.join(names[:4])}): pass resume=true to "
+            "continue it, or choose an empty run_dir."
+        )
+
+
+# --- random states ------------------------------------------------------------------------------------------
+def seed_everything(seed: int) -> None:
+    """Seed python's, numpy's and torch's global generators."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict:
+    """The global random states (torch, CUDA when initialised, numpy, python), for :func:`set_rng_state`."""
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": cuda,
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    """Restore the global random states saved by :func:`rng_state`."""
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] is not None:
+        torch.cuda.set_rng_state_all(state["cuda"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
