@@ -187,10 +187,12 @@ def _our_trainer(task: str, size: str, seed_steps: int, steps: int, envs: int, r
     from torchrl_sileo.agents.trainer import OnlineTrainer
     from torchrl_sileo.config import AgentConfig, LoggerConfig, ModelConfig, TaskConfig, TrainConfig
 
+    # buffer_store="step", as torchrl's trainer: a run this short ends no 500-step episode, so a buffer that
+    # receives whole episodes would stay empty and the loop would make no update
     cfg = TrainConfig(
         task=TaskConfig(name=task), agent=AgentConfig(), model=ModelConfig(size=size, **SIZES[size]),
         logger=LoggerConfig(backend="none"), steps=seed_steps + steps, seed_steps=seed_steps, num_envs=envs,
-        eval_every=0, checkpoint_every=0, run_dir=run_dir, progress=False, seed=0,
+        buffer_store="step", eval_every=0, checkpoint_every=0, run_dir=run_dir, progress=False, seed=0,
     )  # fmt: skip
     return OnlineTrainer(cfg)
 

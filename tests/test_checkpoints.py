@@ -88,17 +88,21 @@ def _saved_step(run_dir: Path) -> int:
 
 
 # Two envs (a ParallelEnv: the random states come from the worker processes; episodes end every 20 agent
-# steps), and SILEO killed after the checkpoint that follows its first pruning (step 40), before its second (60).
-KILLED = {  # overrides, steps, the step of the kill
-    "tdmpc2-two-envs": (["agent=tdmpc2", "num_envs=2", "task.episode_length=10", "seed_steps=10"], 40, 30),
+# steps, so the updates start there, when the buffer receives its first episodes: 10 + 20 updates), and SILEO
+# killed after the checkpoint that follows its first pruning, before its second. That pruning is due at 40, but
+# the buffer then holds only the first episode, all in the seed phase (30 steps): it comes at 50, when the second
+# episode ends; the next at 70.
+KILLED = {  # overrides, steps, the step of the kill, updates, the first and the last pruning
+    "tdmpc2-two-envs": (["agent=tdmpc2", "num_envs=2", "task.episode_length=10", "seed_steps=10"], 40, 30, 30,
+                        None),
     "sileo-between-prunings": (["agent=sileo", "agent.skills.pretrain_steps=40", "agent.skills.prune_every=20",
-                                "agent.skills.num_primitives=3"], 60, 55),
+                                "agent.skills.num_primitives=3"], 80, 65, 80, (50, 70)),
 }  # fmt: skip
 
 
 @pytest.mark.parametrize("name", sorted(KILLED))
 def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(name, tmp_path, monkeypatch):
-    overrides, steps, kill = KILLED[name]
+    overrides, steps, kill, updates, prunings = KILLED[name]
     args = [*FAST, f"steps={steps}", "eval_every=10", "checkpoint_every=20", "logger=csv", "logger.log_every=1",
             *overrides]  # fmt: skip
     whole = OnlineTrainer(_compose(*args, f"run_dir={tmp_path / 'whole'}"))
@@ -115,14 +119,16 @@ def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(name, tmp_path, mo
     assert saved < kill and after, "the kill must lose steps and leave rows written after the checkpoint"
 
     resumed = OnlineTrainer(_compose(*args, f"run_dir={tmp_path / 'killed'}", "resume=true"))
-    assert resumed.step == saved
-    if name.startswith("sileo"):
-        assert resumed.agent.last_prune == 40
+    assert (
+        resumed.step == saved and resumed.replay.pending is None
+    )  # at an episode boundary: nothing held back
+    if prunings:
+        assert resumed.agent.last_prune == prunings[0]
     resumed.train()
     resumed.close()
-    assert (resumed.step, resumed.updates) == (whole.step, whole.updates) == (steps, steps)
-    if name.startswith("sileo"):
-        assert whole.agent.last_prune == resumed.agent.last_prune == 60
+    assert (resumed.step, resumed.updates) == (whole.step, whole.updates) == (steps, updates)
+    if prunings:
+        assert whole.agent.last_prune == resumed.agent.last_prune == prunings[1]
     assert _outputs(tmp_path / "killed") == _outputs(tmp_path / "whole")
     assert [int(r["agent_step"]) for r in _rows(tmp_path / "killed" / "eval.csv")] == list(
         range(0, steps + 1, 10)
@@ -314,10 +320,40 @@ def test_the_checkpoint_records_the_csv_sizes_and_is_at_an_episode_boundary(tmp_
     trainer = OnlineTrainer(cfg)
     saves = []
     save = trainer.save
-    trainer.save = lambda: (saves.append((trainer.step, trainer.at_boundary)), save())
+    trainer.save = lambda: (saves.append((trainer.step, trainer.at_boundary, trainer.replay.pending)), save())
     trainer.train()
-    assert saves == [(25, True), (40, False)]  # due at 20, written at the end of the first episode; the end
+    assert [s[:2] for s in saves] == [
+        (25, True),
+        (40, False),
+    ]  # due at 20, written at the first episode's end
+    assert saves[0][2] is None  # at an episode boundary nothing is held back
     state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
     assert state["outputs"]["eval.csv"] == (tmp_path / "eval.csv").stat().st_size
     logged = {p.relative_to(tmp_path).as_posix() for p in (tmp_path / "logs").rglob("*.csv")}
     assert logged and logged <= set(state["outputs"])
+
+
+def test_the_last_checkpoint_mid_episode_holds_the_running_episode_and_a_continued_run_stores_it(tmp_path):
+    """Checkpoints come at episode boundaries but for the last of a run: there the running episode's steps
+    (held back from the buffer, which receives whole episodes) are part of the checkpoint. Resumed to finish,
+    they stay held back; continued, the collector starts new episodes, so the cut one ends there and is stored."""
+    args = [*ARGS, f"run_dir={tmp_path}"]
+    trainer = OnlineTrainer(_compose(*args, "steps=40"))
+    trainer.train()
+    trainer.close()
+    stored, held = trainer.buffer[:], trainer.replay.pending
+    assert (len(stored), held.shape) == (25, (15,))  # the first episode; 15 steps of the second
+    state = torch.load(tmp_path / "checkpoint" / "state.pt", weights_only=False)
+    assert (state["transitions"], state["episode_offset"]) == (25, 2)
+    _assert_same_buffer(state["pending"], held)
+    finished = OnlineTrainer(_compose(*args, "steps=40", "resume=true"))
+    assert len(finished.buffer) == 25
+    _assert_same_buffer(finished.replay.pending, held)
+    finished.close()
+    continued = OnlineTrainer(_compose(*args, "steps=60", "resume=true"))
+    assert continued.replay.pending is None
+    _assert_same_buffer(continued.buffer, torch.cat([stored, held]))
+    continued.train()
+    continued.close()
+    assert (continued.step, len(continued.buffer), continued.replay.pending.shape) == (60, 40, (20,))
+    assert continued.replay.pending["episode"].unique().tolist() == [2]  # a new episode, steps 41 to 60

@@ -154,7 +154,9 @@ RUNS = [(agent, "walker-walk") for agent in AGENTS] + [("sileo", task) for task 
 
 @pytest.mark.parametrize(("agent", "task"), RUNS)
 def test_sileo_configs_prune_and_plan(agent, task, tmp_path):
-    trainer = OnlineTrainer(_sileo_run(tmp_path, agent, task))
+    # the boosted agent's 4 envs: their episodes end before the first pruning, which reads whole stored episodes
+    extra = ["task.episode_length=4"] if agent == "sileo_boosted" else []
+    trainer = OnlineTrainer(_sileo_run(tmp_path, agent, task, *extra))
     trainer.train()
     sk = trainer.agent
     assert bool(sk.policy.skills_enabled) and sk.library.num_active >= 1

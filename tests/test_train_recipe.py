@@ -65,7 +65,7 @@ def test_each_task_trains_and_evaluates(task, tmp_path):
     trainer = OnlineTrainer(cfg)
     trainer.train()
     assert trainer.updates == 6 + 2  # the pre-training burst, then one update per agent step
-    assert len(trainer.buffer) == 8
+    assert len(trainer.buffer) == 5  # the whole first episode; the second's 3 steps are held back
     (row,) = _rows(tmp_path / "eval.csv")
     assert list(row) == EVAL_COLUMNS and list(row)[:2] == ["step", "reward"]  # published columns first
     assert int(row["step"]) == 8 * 2 and int(row["agent_step"]) == 8  # env steps include the action repeat
@@ -74,11 +74,11 @@ def test_each_task_trains_and_evaluates(task, tmp_path):
 
 
 def test_several_envs_are_planned_as_one_batch(tmp_path):
-    cfg = _compose(*FAST, "num_envs=2", "steps=12", "seed_steps=6", "task.episode_length=4", "checkpoint_every=0",
+    cfg = _compose(*FAST, "num_envs=2", "steps=12", "seed_steps=8", "task.episode_length=4", "checkpoint_every=0",
                    "eval_every=0", f"run_dir={tmp_path}")  # fmt: skip
     trainer = OnlineTrainer(cfg)
     trainer.train()
-    assert (trainer.step, trainer.updates, len(trainer.buffer)) == (12, 12, 12)
+    assert (trainer.step, trainer.updates, len(trainer.buffer)) == (12, 12, 8)  # 2 x 2 steps held back
     sample = trainer.buffer.sample()
     assert sample.shape == (cfg.agent.batch_size, cfg.agent.horizon)
     episode, step = sample["episode"], sample["step_count"].squeeze(-1)
@@ -102,6 +102,7 @@ def test_several_envs_are_planned_as_one_batch(tmp_path):
         ("num_threads=0", "num_threads must be null .* or a positive integer, got 0"),
         ("device=cuda:99", "device must be a CUDA device that torch finds"),
         ("device=banana", "device must be a torch device"),
+        ("buffer_store=steps", r"buffer_store must be one of \('episode', 'step'\), got 'steps'"),
     ],
 )
 def test_bad_values_fail_at_start(override, match, tmp_path):

@@ -27,6 +27,7 @@ DMC_TASKS = {
     "humanoid-run": ("humanoid", "run"),
     "humanoid-walk": ("humanoid", "walk"),
 }
+BUFFER_STORES = ("episode", "step")  # TrainConfig.buffer_store: when a collected transition enters the buffer
 
 
 @dataclass
@@ -149,6 +150,9 @@ class TrainConfig:
     steps: int = 10_000_000  # steps: agent steps (x action repeat = env steps)
     seed_steps: int | None = None  # None: max(1000, 5 * episode_length) as tdmpc2/envs/__init__.py
     num_envs: int = 1  # ours: training envs stepped together and planned as one batch
+    # episode: an episode enters the replay buffer when it ends (online_trainer.py buffer.add(torch.cat(...)));
+    # step (ours): every transition at once, the running episode then sampled as often as a whole stored one
+    buffer_store: str = "episode"
     eval_every: int = 50_000  # eval_freq, agent steps
     eval_at_start: bool = True  # the official trainer also evaluates at step 0
     eval_episodes: int = 10  # eval_episodes (run as one batch of envs)
@@ -196,6 +200,7 @@ def validate(cfg: TrainConfig) -> None:
     check("model.num_q", cfg.model.num_q, cfg.model.num_q >= 2, ">= 2")
     check("logger.backend", cfg.logger.backend, cfg.logger.backend in ("wandb", "csv", "none"),
           "one of 'wandb', 'csv', 'none'")  # fmt: skip
+    check("buffer_store", cfg.buffer_store, cfg.buffer_store in BUFFER_STORES, f"one of {BUFFER_STORES}")
     group = cfg.logger.group
     check("logger.group", group, group is None or (isinstance(group, str) and 0 < len(group) <= 128),
           "null or a string of 1 to 128 characters (wandb's limit)")  # fmt: skip

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from torchrl_sileo.agents.fast_mish import FastMish
+from torchrl_sileo.agents.replay import ReplayStore
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
@@ -13,6 +14,7 @@ from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
 __all__ = [
     "BatchedTdMpc2Planner",
     "FastMish",
+    "ReplayStore",
     "SampledPairTdMpc2Loss",
     "SileoAgent",
     "SkillPolicy",

@@ -206,9 +206,13 @@ class SileoAgent:
 
     def after_collect(self, data: TensorDictBase, step: int, buffer) -> dict | None:
         """Called by the trainer after each collected batch (as stored, with its ``"episode"`` ids): online
-        rotation updates and pruning. Returns the pruning's scalars when a pruning ran, else ``None``."""
+        rotation updates and pruning. Returns the pruning's scalars when a pruning ran, else ``None``.
+
+        The first pruning comes at ``pretrain_steps``, or later while ``buffer`` holds nothing past the seed
+        phase to fit (a buffer that receives whole episodes: until an episode that ends after it)."""
         if not bool(self.policy.skills_enabled):
-            if step < self.pretrain_steps:
+            fitted_from = 0 if self.fit_seed_phase else self.seed_steps
+            if step < self.pretrain_steps or _written(buffer) <= fitted_from:
                 return None
             return self.prune(buffer, step, first=True)
         flat = data.reshape(-1)
@@ -241,13 +245,15 @@ class SileoAgent:
     def prune(self, buffer, step: int, *, first: bool = False, protected=None) -> dict:
         """Run Algorithm 1 on the last ``prune_buffer_size`` transitions of ``buffer`` and fit its decision.
 
-        Returns the pruning's scalars for a logger (``pruning/...``).
+        The ``first`` pruning leaves out the first ``seed_steps`` transitions written to ``buffer`` (the seed
+        phase's random actions) unless ``fit_seed_phase``. Returns the pruning's scalars for a logger (``pruning/...``).
         """
         data = recent_transitions(buffer, self.prune_buffer_size)  # (T,) or (envs, T): time last
         if first and not self.fit_seed_phase:
-            # leave out the seed phase's uniformly random actions: a column of data holds one agent step per env
+            # leave out the seed phase's uniformly random actions, the buffer's first seed_steps transitions: a
+            # column of data (and a write of the buffer) holds one agent step per env
             envs = data.batch_size[:-1].numel()
-            seed_columns = max(0, (self.seed_steps - (step - data.shape[-1] * envs)) // envs)
+            seed_columns = max(0, (self.seed_steps - (buffer.write_count - data.shape[-1]) * envs) // envs)
             data = data[..., seed_columns:]
         observations = data.get("observation").reshape(-1, self.dynamics.observation_dim)
         shift = float("nan")
@@ -368,6 +374,11 @@ class SileoAgent:
         self.dynamics.load_state_dict(state["dynamics"])
         self.policy.load_own_state_dict(state["policy"])
         self.last_prune = state["last_prune"]
+
+
+def _written(buffer) -> int:
+    """The transitions ever written to a torchrl ``ReplayBuffer`` (each write of a 2-D storage is a row of envs)."""
+    return buffer.write_count * buffer.storage.shape[1:].numel() if buffer.write_count else 0
 
 
 def _labelled(transitions: TensorDictBase, skills: torch.Tensor) -> TensorDictBase:

@@ -22,7 +22,7 @@ from torchrl_sileo.agents import checkpoints, outputs
 from torchrl_sileo.agents.checkpoints import MANIFEST, CheckpointError, find_checkpoint, has_checkpoint
 from torchrl_sileo.agents.outputs import EVAL_COLUMNS
 from torchrl_sileo.agents.registry import make_agent
-from torchrl_sileo.agents.replay import make_replay_buffer
+from torchrl_sileo.agents.replay import ReplayStore, make_replay_buffer
 from torchrl_sileo.agents.tdmpc2 import tdmpc2_discount
 from torchrl_sileo.config import TrainConfig, seed_steps, validate
 from torchrl_sileo.envs import TaskRandomState, evaluate_returns, make_training_envs, task_dims
@@ -44,11 +44,13 @@ log = logging.getLogger(__name__)
 class OnlineTrainer:
     """TD-MPC2's online loop on torchrl's ``Collector`` and ``ReplayBuffer``.
 
-    Each collector batch holds one agent step of every training env; the agent then makes one update per agent
-    step, after a pre-training burst of ``seed_steps`` updates at the end of the random seed phase (as the
-    official trainer). Evaluation runs ``eval_episodes`` episodes as one batch of envs with the deterministic
-    planner and appends a row to ``eval.csv``; ``step`` there counts environment steps (agent steps times the
-    action repeat), like the published curves.
+    Each collector batch holds one agent step of every training env; the replay buffer receives each episode
+    when it ends (``buffer_store="episode"``, as the official trainer) or every batch at once (``"step"``), see
+    :class:`~torchrl_sileo.agents.replay.ReplayStore`. The agent makes one update per agent step, after a
+    pre-training burst of ``seed_steps`` updates at the end of the random seed phase (as the official trainer;
+    later if the buffer is still empty then). Evaluation runs ``eval_episodes`` episodes as one batch of envs
+    with the deterministic planner and appends a row to ``eval.csv``; ``step`` there counts environment steps
+    (agent steps times the action repeat), like the published curves.
 
     **Checkpoints** (the files: :mod:`~torchrl_sileo.agents.checkpoints`) hold the networks, optimisers, replay
     buffer, counters, random states (torch, numpy, python, and the dm_control task of every training and
@@ -84,11 +86,8 @@ class OnlineTrainer:
             state = None
         checkpoints.seed_everything(cfg.seed)
         a = cfg.agent
-        self.discount = (
-            a.discount
-            if a.discount is not None
-            else tdmpc2_discount(cfg.task.episode_length, a.discount_denom, a.discount_min, a.discount_max)
-        )
+        self.discount = a.discount if a.discount is not None else tdmpc2_discount(
+            cfg.task.episode_length, a.discount_denom, a.discount_min, a.discount_max)  # fmt: skip
         env_kwargs = {"action_repeat": cfg.task.action_repeat, "episode_length": cfg.task.episode_length,
                       "device": cfg.device}  # fmt: skip
         self.agent = make_agent(cfg, *task_dims(cfg.task.name, **env_kwargs), self.discount)
@@ -103,10 +102,9 @@ class OnlineTrainer:
         self.buffer = make_replay_buffer(
             capacity, num_envs=cfg.num_envs, horizon=a.horizon, batch_size=a.batch_size, device=cfg.device
         )
+        self.replay = ReplayStore(self.buffer, cfg.buffer_store)
         self.step = 0  # agent steps, summed over envs
         self.updates = 0
-        self.episode_offset = 0  # makes episode ids unique across resumed collectors
-        self.max_episode = -1  # largest episode id stored
         self.last_eval = math.nan
         self.eval_step = -1  # agent step of the last evaluation
         self.wall_time = 0.0
@@ -141,13 +139,12 @@ class OnlineTrainer:
         self._wall_before = self.wall_time
         self._timings = {"collect": 0.0, "update": 0.0}
         self._set_threads()
-        self._bar = tqdm(
-            total=cfg.steps, initial=self.step, unit="step", disable=not cfg.progress, dynamic_ncols=True
-        )
+        self._bar = tqdm(total=cfg.steps, initial=self.step, unit="step", disable=not cfg.progress,
+                         dynamic_ncols=True)  # fmt: skip
         # Built first: building it draws random numbers (see _make_collector), before the first evaluation.
         collector = self._make_collector() if self.step < cfg.steps else None
         try:
-            if self.seed_steps <= self.step and self.updates < self.seed_steps:
+            if self._learns() and self.updates < self.seed_steps:
                 # a pre-training burst that a kill interrupted, then the rest of its step
                 self._end_step(self._update())
             elif self._eval_due() and self.eval_step != self.step and (self.step > 0 or cfg.eval_at_start):
@@ -177,26 +174,21 @@ class OnlineTrainer:
         cuda = [device.index or 0] if device.type == "cuda" else []
         with torch.random.fork_rng(devices=cuda, enabled=self.step > 0):
             return Collector(
-                self.env,
-                self.agent.policy,
-                frames_per_batch=cfg.num_envs,
-                total_frames=-1,
-                init_random_frames=max(0, self.seed_steps - self.step),
-                exploration_type=ExplorationType.RANDOM,
-                trust_policy=True,
-            )
+                self.env, self.agent.policy, frames_per_batch=cfg.num_envs, total_frames=-1, trust_policy=True,
+                init_random_frames=max(0, self.seed_steps - self.step), exploration_type=ExplorationType.RANDOM,
+            )  # fmt: skip
 
     def _collect_and_learn(self, collector: Collector) -> None:
         cfg = self.cfg
         tic = time.perf_counter()
         for data in collector:
-            data = self._store(data)
+            data = self.replay.add(data)  # as stored, with its episode ids
             self.step += cfg.num_envs
             self.at_boundary = bool(data.get(("next", "done")).all())
             self._after_collect(data)
             self._timings["collect"] += time.perf_counter() - tic
             tic = time.perf_counter()
-            metrics = self._update() if self.step >= self.seed_steps else None
+            metrics = self._update() if self._learns() else None
             self._timings["update"] += time.perf_counter() - tic
             self._end_step(metrics)
             if self.step >= cfg.steps:
@@ -236,14 +228,9 @@ class OnlineTrainer:
     def _eval_due(self) -> bool:
         return bool(self.cfg.eval_every) and self.step % self.cfg.eval_every < self.cfg.num_envs
 
-    def _store(self, data: TensorDictBase) -> TensorDictBase:
-        """Add a collected batch to the replay buffer, with its episode ids; returns it as stored."""
-        episode = self.episode_offset + data.get(("collector", "traj_ids"))
-        data = data.exclude("collector", ("next", "collector"))
-        data.set("episode", episode)
-        self.buffer.extend(data)
-        self.max_episode = data["episode"].max()  # a tensor: no device sync per step
-        return data
+    def _learns(self) -> bool:
+        """Whether the agent updates: from ``seed_steps`` on, once the buffer holds something to sample."""
+        return self.step >= self.seed_steps and len(self.buffer) > 0
 
     def _after_collect(self, data: TensorDictBase) -> dict[str, float] | None:
         """The agent's own per-batch work, if it has any (SILEO: rotation updates and pruning)."""
@@ -260,7 +247,8 @@ class OnlineTrainer:
         pretrain = self.updates < self.seed_steps
         n = self.seed_steps - self.updates if pretrain else self.cfg.num_envs
         if pretrain:
-            log.info("pre-training on seed data: %d updates", n)
+            log.info("pre-training on seed data at agent step %d (%d transitions stored): %d updates", self.step,
+                     len(self.buffer), n)  # fmt: skip
         for i in range(n):
             out = self.agent.update(self.buffer.sample().to(self.cfg.device))
             self.updates += 1
@@ -293,9 +281,8 @@ class OnlineTrainer:
         if agent_metrics is not None:
             metrics = agent_metrics(self.buffer)
             self._log(metrics)
-            outputs.append_csv(
-                self.run_dir / "skills.csv", {"step": env_step, "agent_step": self.step, **metrics}
-            )
+            row = {"step": env_step, "agent_step": self.step, **metrics}
+            outputs.append_csv(self.run_dir / "skills.csv", row)
         return self.last_eval
 
     # --- checkpoints ----------------------------------------------------------------------------------------
@@ -307,7 +294,8 @@ class OnlineTrainer:
             "capacity": self.capacity,
             "transitions": len(self.buffer),
             "updates": self.updates,
-            "episode_offset": int(self.max_episode) + 1,
+            "episode_offset": self.replay.next_episode,
+            "pending": self.replay.pending,  # the running episodes' transitions, held back (None at a boundary)
             "last_eval": self.last_eval,
             "eval_step": self.eval_step,
             "wall_time": self.wall_time,
@@ -329,12 +317,10 @@ class OnlineTrainer:
         self.agent.load_state_dict(state["agent"])
         if state["transitions"]:
             self.buffer.loads(self.ckpt_dir / "buffer")
+        self.replay.restore(state["episode_offset"], state.get("pending"))  # no "pending" before buffer_store
         self.step, self.updates = state["step"], state["updates"]
-        self.episode_offset, self.last_eval, self.wall_time = (
-            state["episode_offset"], state["last_eval"], state["wall_time"],
-        )  # fmt: skip
+        self.last_eval, self.wall_time = state["last_eval"], state["wall_time"]
         self.eval_step = state["eval_step"]
-        self.max_episode = self.episode_offset - 1
         self.at_boundary, self.checkpoint_due = state["at_boundary"], state["checkpoint_due"]
         self._saved = (self.step, self.updates, self.eval_step)
         checkpoints.set_rng_state(state["rng"])
@@ -350,6 +336,7 @@ class OnlineTrainer:
                 "continued run starts new episodes there, unlike one run of steps=%d",
                 self.step, state["config"]["steps"], self.cfg.steps,
             )  # fmt: skip
+            self.replay.flush()  # the episodes cut there end there: what was held back of them is stored
         checkpoints.trim_outputs(self.run_dir, state["outputs"])
         log.info("resumed from %s at agent step %d (%d updates)", self.ckpt_dir, self.step, self.updates)
 
