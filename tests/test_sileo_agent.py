@@ -155,7 +155,9 @@ RUNS = [(agent, "walker-walk") for agent in AGENTS] + [("sileo", task) for task 
 
 @pytest.mark.parametrize(("agent", "task"), RUNS)
 def test_sileo_configs_prune_and_plan(agent, task, tmp_path):
-    trainer = OnlineTrainer(_sileo_run(tmp_path, agent, task))
+    # the boosted agent's 4 envs: their episodes end before the first pruning, which reads whole stored episodes
+    extra = ["task.episode_length=4"] if agent == "sileo_boosted" else []
+    trainer = OnlineTrainer(_sileo_run(tmp_path, agent, task, *extra))
     trainer.train()
     sk = trainer.agent
     assert bool(sk.policy.skills_enabled) and sk.library.num_active >= 1
@@ -199,7 +201,9 @@ def test_resume_through_a_pruning_continues(tmp_path):
         assert torch.equal(second.agent.library.state_dict()[key], value), key
     second.agent.dynamics.verify()  # the library and the rotations agree after the resume
     second.train()
-    assert second.step == 48 and len(second.buffer) == second.capacity  # the first run's capacity is kept
+    # the first run's capacity is kept (steps=48 alone would give 49); episodes are stored whole when they end
+    assert second.step == 48 and second.capacity == first.capacity == 41
+    assert len(second.buffer) + second.replay.pending.numel() == 48
     second.agent.dynamics.verify()
 
 
