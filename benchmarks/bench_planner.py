@@ -46,6 +46,20 @@ from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel, SkillLibrary,
 TASKS = {"walker": (24, 6), "dog": (223, 38)}
 
 
+def random_skills(dim: int, action_dim: int, num_skills: int, g: torch.Generator):
+    """``num_skills`` primitives with random actions and random rotations 0.05 of a skew step from the identity
+    (normalisation fitted to standard-normal observations): a ``RotationWorldModel`` and its ``SkillLibrary``."""
+    rotations = RotationWorldModel(dim, max_skills=num_skills)
+    rotations.fit_normalization(torch.randn(1024, dim, generator=g))
+    for index in range(num_skills):
+        skew = torch.randn(dim + 1, dim + 1, generator=g)
+        rotations.set_rotation(index, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
+    library = SkillLibrary(action_dim, max_skills=num_skills)
+    for action in torch.rand(num_skills, action_dim, generator=g) * 2 - 1:
+        library.add_primitive(action, step=0)
+    return rotations, library
+
+
 def _informative(*modules: torch.nn.Module, std: float = 0.02, generator=None) -> None:
     """Re-draw the all-zero parameters (TD-MPC2's zero-initialised last layers) from N(0, std^2)."""
     for module in modules:
@@ -76,14 +90,7 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int, heads:
         temperature=0.5,
         action_dim=action_dim,
     )
-    rotations = RotationWorldModel(dim, max_skills=num_skills)
-    rotations.fit_normalization(torch.randn(1024, dim, generator=g))
-    for index in range(num_skills):
-        skew = torch.randn(dim + 1, dim + 1, generator=g)
-        rotations.set_rotation(index, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
-    library = SkillLibrary(action_dim, max_skills=num_skills)
-    for action in torch.rand(num_skills, action_dim, generator=g) * 2 - 1:
-        library.add_primitive(action, step=0)
+    rotations, library = random_skills(dim, action_dim, num_skills, g)
     ours = DiscreteMPPIPlanner(
         rotations,
         SkillReward(world_model, library, q_ensemble),

@@ -28,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from bench_planner import random_skills
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import TdMpc2Planner
@@ -37,7 +38,7 @@ from torchrl.trainers.algorithms.configs.modules import (
     _make_tdmpc2_world_model,
 )
 
-from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel, SkillLibrary, SkillReward, SkillValue
+from torchrl_sileo import DiscreteMPPIPlanner, RotationWorldModel, SkillReward, SkillValue
 from torchrl_sileo.geometry import random_rotation
 
 DIMS = {24: 6, 67: 21, 223: 38}  # observation size: action size (walker, humanoid, dog)
@@ -125,14 +126,7 @@ def _planners(dim: int, action_dim: int, num_skills: int, g: torch.Generator):
     tdmpc2 = TdMpc2Planner(world_model, prior, q_ensemble, horizon=3, num_samples=512, num_elites=64,
                            num_pi_trajs=0, iterations=6 - 2 * int(action_dim >= 20), temperature=0.5,
                            action_dim=action_dim)  # fmt: skip
-    rotations = RotationWorldModel(dim, max_skills=num_skills)
-    rotations.fit_normalization(torch.randn(1024, dim, generator=g))
-    for index in range(num_skills):
-        skew = torch.randn(dim + 1, dim + 1, generator=g)
-        rotations.set_rotation(index, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
-    library = SkillLibrary(action_dim, max_skills=num_skills)
-    for action in torch.rand(num_skills, action_dim, generator=g) * 2 - 1:
-        library.add_primitive(action, step=0)
+    rotations, library = random_skills(dim, action_dim, num_skills, g)
     ours = DiscreteMPPIPlanner(rotations, SkillReward(world_model, library, q_ensemble),
                                SkillValue(world_model, prior, q_ensemble), horizon=3, num_samples=512,
                                num_elites=64, iterations=6, temperature=0.5)  # fmt: skip

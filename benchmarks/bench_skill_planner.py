@@ -400,7 +400,7 @@ def report(results: dict[int, dict], args, elapsed: float, machine_line: str) ->
         + (f" --big-seeds {' '.join(map(str, args.big_seeds))}" if getattr(args, "big_seeds", None) else "")
         + "` (each seed's evaluation is cached in `benchmarks/.cache/planner_study/` and reused; its seconds below)",
         "",
-        f"Machine: {machine_line}; busy (a long training run and other engineers' tests shared the 2 cores). "
+        f"Machine: {machine_line} (the load average says how busy the cores were). "
         f"Date: {datetime.date.today().isoformat()}.",
         "",
         "## Returns (mean ± std over the episodes)",

@@ -892,6 +892,12 @@ def trace_our_loop(episode_length: int, extra: int) -> dict:
             "probes": rec.probes}  # fmt: skip
 
 
+def _whole(trace: dict) -> bool:
+    """Whether the newest stored episode held its share of the slice starts at every probe (whole episodes:
+    about 1 / episodes stored) rather than the few starts of a running one."""
+    return all(start > 0.05 for _, start in trace["shares"].values())
+
+
 def loop_rows(official: dict, ours: dict) -> list[tuple[str, str, str, str]]:
     def burst(trace):  # updates: (transitions collected, transitions stored) at each update
         first = trace["updates"][0][0]
@@ -917,14 +923,18 @@ def loop_rows(official: dict, ours: dict) -> list[tuple[str, str, str, str]]:
          " / ".join(f"{100 * official['shares'][k][0]:.1f} %" for k in PROBES) + " ("
          + " / ".join(f"{100 * official['shares'][k][1]:.1f} %" for k in PROBES) + ": a whole episode)",
          " / ".join(f"{100 * ours['shares'][k][0]:.1f} %" for k in PROBES) + " ("
-         + " / ".join(f"{100 * ours['shares'][k][1]:.1f} %" for k in PROBES) + ": the running episode)",
-         "DIFFERENCE: SliceSampler draws trajectories uniformly, so ours oversamples the running episode"),
+         + " / ".join(f"{100 * ours['shares'][k][1]:.1f} %" for k in PROBES)
+         + (": a whole episode)" if _whole(ours) else ": the running episode)"),
+         "same (whole episodes: slices uniform over the stored transitions)" if _whole(ours) and _whole(official)
+         else "DIFFERENCE: SliceSampler draws trajectories uniformly, so ours oversamples the running episode"),
         ("updates per agent step after the burst", ", ".join(map(str, o[3])), ", ".join(map(str, w[3])),
          "same" if o[3] == w[3] else "DIFFERENT"),
         ("transitions collected but not yet in the buffer, after the burst (min / mean / max)",
          f"{min(o[4])} / {statistics.mean(o[4]):.1f} / {max(o[4])}",
          f"{min(w[4])} / {statistics.mean(w[4]):.1f} / {max(w[4])}",
-         "known difference (README): the official buffer receives an episode when it ends"),
+         "same up to the official's extra random step (both store an episode when it ends)"
+         if abs(statistics.mean(o[4]) - statistics.mean(w[4])) <= 1 and abs(max(o[4]) - max(w[4])) <= 1
+         else "DIFFERENCE: ours stores transitions at other times than the official buffer"),
         ("batch layout: action[t], reward[t] go with obs[t] -> obs[t+1]",
          "obs [H+1, B], action/reward [H, B] (action[1:] of the episode)" + (" - checked" if official["layout"] else
                                                                                 " - MISMATCH"),
@@ -1099,20 +1109,17 @@ def main() -> None:
     if not args.no_loop:
         share = {k: ours["shares"][k] for k in PROBES}
         k0 = PROBES[0]
+        lines += ["", "## Differences found", ""]
+        if not _whole(ours):
+            lines += [
+                "- Replay buffer: ours received transitions at every step (`buffer_store=step`). torchrl's "
+                "`SliceSampler` draws a trajectory uniformly, then a start in it, so the running episode gets as "
+                f"many slices as a whole stored one: {k0} transitions into an episode it got "
+                f"{100 * share[k0][0]:.1f} % of the slices for {100 * share[k0][1]:.1f} % of the slice starts "
+                f"({share[k0][0] / share[k0][1]:.0f}x). The official buffer holds whole episodes only "
+                "(`buffer_store=episode`, the default).",
+            ]
         lines += [
-            "",
-            "## Differences found",
-            "",
-            "- Replay buffer (README: transitions enter at every step). Confirmed, and it has a second effect: "
-            "torchrl's `SliceSampler` draws a trajectory uniformly, then a start in it, so the running episode "
-            f"gets as many slices as a whole stored one. {k0} transitions into an episode it got "
-            f"{100 * share[k0][0]:.1f} % of the slices for {100 * share[k0][1]:.1f} % of the slice starts "
-            f"({share[k0][0] / share[k0][1]:.0f}x). In a walker-walk run (5 episodes after the 2500 seed steps), "
-            "1/6 of every batch right after the burst comes from the newest few transitions, later 1/(N + 1) "
-            "with N stored episodes, whatever the running one's length. The official buffer holds whole episodes only (uniform over "
-            "transitions). Fix (ours, `OnlineTrainer._store`): keep the running episode's transitions aside "
-            "and extend the buffer when it ends (the official behaviour, lag included); or a `SliceSampler` "
-            "subclass drawing trajectories in proportion to their slice starts.",
             "- Seeding: the official agent acts randomly for steps 0..seed_steps (`_step > seed_steps` plans), "
             "one step more than ours, and bursts after seed_steps + 1 steps (the last one not yet stored). "
             "Same number of updates and the same stored data at the burst; fix if wanted: "

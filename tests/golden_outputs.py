@@ -8,6 +8,9 @@
 - ``planner``: one ``DiscreteMPPIPlanner`` decision on a fixed input (skill and warm-start logits);
 - ``pruning``: one ``prune_skills`` call on a fixed buffer (the skill graph and the new rotations).
 
+``python tests/golden_outputs.py record OUT.pt OVERRIDE...`` adds train-recipe overrides to both runs (for
+example ``buffer_store=step``, to compare with a recording made before whole-episode replay storage).
+
 ``python tests/golden_outputs.py compare A.pt B.pt`` prints, entry by entry, whether two recordings agree.
 Not part of the test suite: a deliberate change of behaviour changes the recording.
 """
@@ -60,7 +63,7 @@ def _skill_rotations(model) -> torch.Tensor:
     return model.skill_rotations() if hasattr(model, "skill_rotations") else model.rotations
 
 
-def record() -> dict:
+def record(overrides: list[str]) -> dict:
     from tensordict import TensorDict
     from tensordict.nn import TensorDictModule
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -75,7 +78,7 @@ def record() -> dict:
     from torchrl_sileo.geometry import random_rotation
 
     out: dict = {}
-    common = ["task=walker-walk", "budget=tiny", "progress=false", "seed=3"]
+    common = ["task=walker-walk", "budget=tiny", "progress=false", "seed=3", *overrides]
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "tdmpc2"
         trainer = _train([*common, "agent=tdmpc2"], run)
@@ -182,6 +185,6 @@ if __name__ == "__main__":
     os.environ.setdefault("MUJOCO_GL", "egl")
     torch.set_num_threads(1)
     if sys.argv[1] == "record":
-        torch.save(record(), sys.argv[2])
+        torch.save(record(sys.argv[3:]), sys.argv[2])
     else:
         sys.exit(0 if compare(torch.load(sys.argv[2]), torch.load(sys.argv[3])) else 1)
