@@ -105,8 +105,8 @@ def plot_learning_curves(
     top = max([1.0, *drawn, float(high.max())])
     ax.set_ylim(0, 1.1 * top)
     if len(steps) <= 1:
-        ax.text(0.5, 0.97, f"published points are every {100_000 // scale:,}: none after 0 in this range",
-                transform=ax.transAxes, ha="center", va="top", fontsize=7)  # fmt: skip
+        ax.text(0.98, 0.02, f"published points are every {100_000 // scale:,}: none after 0 in this range",
+                transform=ax.transAxes, ha="right", va="bottom", fontsize=7)  # fmt: skip
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, out)
