@@ -892,6 +892,22 @@ def trace_our_loop(episode_length: int, extra: int) -> dict:
             "probes": rec.probes}  # fmt: skip
 
 
+def _portable(argv: list[str]) -> list[str]:
+    """The command-line arguments as a user would type them: the checkout as ``path/to/tdmpc2``, no ``--out``."""
+    out, skip = [], False
+    for i, arg in enumerate(argv):
+        if skip:
+            skip = False
+        elif arg in ("--tdmpc2", "--out"):
+            out += ["--tdmpc2", "path/to/tdmpc2"] if arg == "--tdmpc2" else []
+            skip = i + 1 < len(argv)
+        elif arg.startswith(("--tdmpc2=", "--out=")):
+            out += ["--tdmpc2", "path/to/tdmpc2"] if arg.startswith("--tdmpc2=") else []
+        else:
+            out.append(arg)
+    return out
+
+
 def _whole(trace: dict) -> bool:
     """Whether the newest stored episode held its share of the slice starts at every probe (whole episodes:
     about 1 / episodes stored) rather than the few starts of a running one."""
@@ -1030,10 +1046,10 @@ def main() -> None:
         rules += loop_rows(official, ours)
     rules.append((
         "torch.compile / CUDA graphs", "config.yaml compile: true (GPU: _update and _plan compiled)",
-        "none (eager)", "explained: speed only; compile=false here (the official CPU path)",
+        "eager (the plan's rollout compiles with the opt-in `TdMpc2Agent(compile=True)`)", "explained: speed only; compile=false here (the official CPU path)",
     ))  # fmt: skip
 
-    command = "PYTHONPATH=. python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]])
+    command = "PYTHONPATH=. python " + " ".join(["benchmarks/fidelity_official.py", *_portable(sys.argv[1:])])
     lines = [
         "# Fidelity: torchrl-sileo's TD-MPC2 against the official implementation",
         "",
@@ -1103,7 +1119,7 @@ def main() -> None:
         )
     lines += [
         "",
-        "The issue's measurement (same kind of machine, other load): official 0.41 s (1M) and 0.89 s (5M), ours "
+        "An earlier measurement (the same kind of machine, another load): official 0.41 s (1M) and 0.89 s (5M), ours "
         "0.27 s and 0.62 s (1.52x, 1.44x).",
     ]
     if not args.no_loop:
