@@ -82,7 +82,7 @@ def bench_predict(repeats: int) -> list[dict]:
             x = torch.randn(BATCH, dim, generator=g) * 5
             skill = torch.randint(num_skills, (BATCH,), generator=g)
             n = dim + 1
-            transposed = model._transposed(model.skill_rotations(), "skill")
+            transposed = model._composites.transposed(model.skill_rotations(), "skill")
             y = torch.randn(BATCH, n, generator=g)
 
             def path_fn(path: str) -> Callable[[], object]:

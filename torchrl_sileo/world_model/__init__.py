@@ -5,7 +5,10 @@
   :class:`~torchrl_sileo.skills.SkillLibrary` it reads) and maps them back.
 - :class:`PrimitiveRotations` (``primitives.py``) learns: one rotation per primitive slot, solved from its Wahba
   statistics under an identity prior, and the rule that makes it usable.
+- ``composites.py`` derives every skill's primitive sequence, duration, usability and rotation from the library
+  and the primitives (a composite's rotation is the product of its primitives').
 - ``inputs.py`` validates what the model is given, so that a bad batch raises before anything changes.
+- ``compat.py`` keeps old checkpoints loading and the attributes that moved to ``primitives`` as deprecated aliases.
 """
 
 from __future__ import annotations

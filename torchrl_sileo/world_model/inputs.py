@@ -3,12 +3,13 @@ key and the offending value before any state changes."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_sileo._validation import check_finite_tensor
+from torchrl_sileo._validation import check_finite_tensor, check_one_of
 
 if TYPE_CHECKING:
     from torchrl_sileo.world_model.model import RotationWorldModel
@@ -32,7 +33,7 @@ def check_prediction(
     skill = check_skill(model, skill, observation.shape[:-1])
     valid = torch.isfinite(observation).all()
     if skill.numel():
-        usable = model._usable()
+        usable = model._composites.cached_usable()
         valid &= ((skill >= 0) & (skill < count)).all() & usable[skill.clamp(0, count - 1)].all()
     if bool(valid):
         return skill
@@ -103,3 +104,23 @@ def check_transitions(
         weights = weights.reshape(-1).to(reference)
     flat = (before.reshape(-1, dim).to(reference.dtype), after.reshape(-1, dim).to(reference.dtype))
     return skill, *flat, weights
+
+
+def check_fit(
+    model: RotationWorldModel,
+    tensordict: TensorDictBase,
+    skills: torch.Tensor | Sequence[int] | None,
+    sphere_map: str | None,
+    weights: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """The validated ``(skill, before, after, weights)`` of :meth:`~torchrl_sileo.RotationWorldModel.fit`'s
+    transitions (:func:`check_transitions`) and the primitive slots ``skills`` it restarts (default: those the
+    transitions are labelled with), which must hold every transition's skill."""
+    skill, before, after, weights = check_transitions(model, tensordict, weights)
+    if sphere_map is not None:
+        check_one_of("sphere_map", sphere_map, ("stereographic", "geodesic"))
+    skills = skill.unique() if skills is None else model.primitives.indices(skills, "skills")
+    check_primitives(model, skills, "skills")
+    if not bool(torch.isin(skill, skills).all()):
+        raise ValueError(f"the transitions' skills must be among skills {skills.tolist()}.")
+    return skill, before, after, weights, skills

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from collections.abc import Sequence
 
 import torch
@@ -15,46 +14,28 @@ from torchrl_sileo._validation import check_integer, check_one_of
 from torchrl_sileo.embedding import SphereEmbedding
 from torchrl_sileo.geometry.products import PRODUCT_PATHS, product_path, rotate_points
 from torchrl_sileo.skills.library import SkillLibrary
-from torchrl_sileo.world_model import inputs
+from torchrl_sileo.world_model import compat, inputs
+from torchrl_sileo.world_model.composites import CompositeSkills, skill_slots
 from torchrl_sileo.world_model.primitives import PrimitiveRotations
 
 __all__ = ["RotationWorldModel"]
-
-# Buffers that lived on the model before they moved to its ``primitives`` (old checkpoints still load).
-_MOVED_STATE = ("rotations", "fitted", "planted", "unique", "transitions", "pending", "accumulator.B",
-                "accumulator.count")  # fmt: skip
-# Attributes that moved to ``primitives``: deprecated aliases on the model for one release.
-_MOVED_ATTRIBUTES = frozenset({"fitted", "planted", "unique", "transitions", "pending", "accumulator",
-                               "identity_prior", "min_transitions", "allow_non_unique", "forgetting",
-                               "resolve_every"})  # fmt: skip
 
 
 class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
     """Predict the next observation of a skill as a rotation of the sphere-embedded observation.
 
-    An observation ``x`` in R^d is embedded on the unit sphere S^d by a :class:`~torchrl_sileo.SphereEmbedding`
-    ``p`` (standardisation, then the stereographic map of the paper's A.1.1 or the geodesic map of A.1.2),
-    rotated and mapped back: ``x' = p^-1(R_k p(x))``. A prediction costs one mat-vec per sample, O(d^2) (A.4), computed
-    by the product that is fastest for the shape (:meth:`rotation_path`).
+    An observation ``x`` in R^d is embedded on the sphere S^d by a :class:`~torchrl_sileo.SphereEmbedding` ``p``
+    (the stereographic map of A.1.1 or the geodesic map of A.1.2), rotated and mapped back, ``x' = p^-1(R_k
+    p(x))``: one mat-vec per sample, O(d^2) (A.4), by the product fastest for the shape (:meth:`rotation_path`).
+    **Primitive skills** own a rotation in SO(d+1), learned by :attr:`primitives` (a
+    :class:`~torchrl_sileo.world_model.PrimitiveRotations`) from Wahba statistics (A.3) under an identity prior,
+    the defaults chosen on held-out DMControl transitions (``benchmarks/bench_model_quality.py``). **Composite
+    skills** come from ``library`` (slot ``k`` is its skill ``k``): a composite's rotation is the product of its
+    primitives' (:meth:`skill_rotations`), its duration the library's length; without a library every slot is a
+    primitive of duration 1.
 
-    **Primitive skills** own a rotation in SO(d+1), kept with its statistics by :attr:`primitives` (a
-    :class:`~torchrl_sileo.world_model.PrimitiveRotations`). :meth:`observe` streams (observation, skill, next
-    observation) triples into per-skill Wahba accumulators (A.3), ``B_k = sum w p(x') p(x)^T``, decayed by
-    ``forgetting``; a skill is re-solved (one batched SVD) once it has ``resolve_every`` new transitions, or on
-    :meth:`solve`. :meth:`fit` restarts skills from a labelled batch of transitions (a pruning's new
-    primitives); :meth:`set_rotation` plants a known rotation.
-
-    A rotation is solved under an identity prior and is usable once it has enough transitions
-    (:class:`~torchrl_sileo.world_model.PrimitiveRotations` says why); the defaults (prior 2, 2d transitions) are
-    chosen on held-out DMControl transitions, ``benchmarks/bench_model_quality.py``.
-
-    **Composite skills** come from ``library``: slot ``k`` here is skill ``k`` there, and a composite's rotation is
-    the product of its primitives' rotations (``skill_rotations``), its duration the library's length. Without a
-    library every slot is a primitive of duration 1.
-
-    The keys are ``"observation"``, ``"skill"`` and ``("next", "observation")`` (rename them with
-    :meth:`set_keys`); ``trajectory`` (default ``None``: not written) receives the observations after each
-    primitive step of the skill, ``(..., max duration, d)``, for rewards scored step by step.
+    Keys (:meth:`set_keys`): ``"observation"``, ``"skill"``, ``("next", "observation")`` and ``trajectory``
+    (default ``None``: not written), the observations after each primitive step, ``(..., max duration, d)``.
 
     Reference: SILEO paper, sections 3.1 and 3.2 and appendices A.1, A.3 and A.4.
 
@@ -148,20 +129,7 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
     ) -> None:
         super().__init__()
         self.observation_dim = check_integer("observation_dim", observation_dim)
-        if library is not None:
-            if not isinstance(library, SkillLibrary):
-                raise ValueError(f"library must be a SkillLibrary, got {type(library).__name__}.")
-            if max_skills is not None and max_skills != library.max_skills:
-                raise ValueError(
-                    f"max_skills must be the library's ({library.max_skills}) or None, got {max_skills!r}."
-                )
-            max_skills = library.max_skills
-        elif max_skills is None:
-            raise ValueError("max_skills must be given when there is no library, got None.")
-        self.max_skills = check_integer("max_skills", max_skills)
-        self.__dict__["_library"] = (
-            library  # read, not owned: not a submodule, not in this model's state_dict
-        )
+        self.max_skills = skill_slots(library, max_skills)
         self.validate_inputs = validate_inputs
         self.prediction_path = check_one_of("prediction_path", prediction_path, PRODUCT_PATHS)
         check_one_of("dtype", dtype, (torch.float32, torch.float64))
@@ -175,9 +143,10 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
             min_transitions=2 * self.observation_dim if min_transitions is None else min_transitions,
             allow_non_unique=allow_non_unique, resolve_every=resolve_every, dtype=dtype, device=device,
         )  # fmt: skip
-        self._cache: dict[str, object] = {}
-        self.register_load_state_dict_pre_hook(_move_old_state)
-        self.register_load_state_dict_post_hook(lambda module, _: module._cache.clear())
+        # the library is read, not owned: not a submodule, not in this model's state_dict
+        self._composites = CompositeSkills(library, self.primitives, self.max_skills)
+        self.register_load_state_dict_pre_hook(compat.move_old_state)
+        self.register_load_state_dict_post_hook(lambda module, _: module._composites.clear())
         self._init_keys()
 
     def _keys_changed(self) -> None:
@@ -189,20 +158,15 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         return f"observation_dim={self.observation_dim}, max_skills={self.max_skills}"
 
     def __getattr__(self, name: str):
-        if name in _MOVED_ATTRIBUTES:
-            warnings.warn(
-                f"RotationWorldModel.{name} is deprecated: use model.primitives.{name}.",
-                FutureWarning,
-                stacklevel=2,
-            )
-            return getattr(self.primitives, name)
+        if name in compat.MOVED_ATTRIBUTES:
+            return compat.moved_attribute(self, name)
         return super().__getattr__(name)
 
     # ------------------------------------------------------------------ skill state
     @property
     def library(self) -> SkillLibrary | None:
         """The :class:`~torchrl_sileo.skills.SkillLibrary` whose skills this model predicts (read, not owned)."""
-        return self.__dict__["_library"]
+        return self._composites.library
 
     @property
     def num_skills(self) -> int:
@@ -220,42 +184,20 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         """``(max_skills,)`` bool: primitive slots whose rotation may be predicted with."""
         return self.primitives.usable
 
-    def _sequences(self) -> torch.Tensor:
-        """``(max_skills, L)`` primitive slots each skill executes (``-1`` padded), ``L`` the longest duration."""
-        lib = self.library
-        if lib is None:
-            return torch.arange(self.max_skills, device=self.rotations.device)[:, None]
-        key = ("sequences", id(lib), lib.sequence._version, lib.length._version, lib.active._version)
-        if self._cache.get("sequences_key") != key:
-            longest = max(int(lib.length.max()), 1)
-            seq = lib.sequence[:, :longest].to(self.rotations.device).clone()
-            slots = torch.arange(self.max_skills, device=seq.device)
-            seq[:, 0] = torch.where(
-                lib.length.to(seq.device) > 0, seq[:, 0], slots
-            )  # unused slots: themselves
-            self._cache.update(sequences_key=key, sequences=seq)
-        return self._cache["sequences"]
-
     @property
     def duration(self) -> torch.Tensor:
         """``(max_skills,)`` long: primitive steps per skill (the library's length; 1 without a library)."""
-        return (self._sequences() >= 0).sum(-1)
-
-    def _all_steps(self, flags: torch.Tensor) -> torch.Tensor:
-        seq = self._sequences()
-        return (flags[seq.clamp_min(0)] | (seq < 0)).all(-1)
+        return self._composites.duration()
 
     @property
     def defined(self) -> torch.Tensor:
         """``(max_skills,)`` bool: skills whose every primitive has a rotation (active ones, with a library)."""
-        defined = self._all_steps(self.primitives.fitted)
-        return defined if self.library is None else defined & self.library.active.to(defined.device)
+        return self._composites.defined()
 
     @property
     def usable_mask(self) -> torch.Tensor:
         """``(max_skills,)`` bool: skills that may be predicted: defined, and unique unless allowed."""
-        usable = self._all_steps(self.primitive_usable)
-        return usable if self.library is None else usable & self.library.active.to(usable.device)
+        return self._composites.usable()
 
     def verify(self) -> None:
         """Check the invariant between the library and the model: every active skill's primitives have a
@@ -264,50 +206,13 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         Raises:
             ValueError: naming the active skills that execute a primitive without a rotation.
         """
-        if self.library is None:
-            return
-        broken = self.library.active.to(self.rotations.device) & ~self.defined
-        if bool(broken.any()):
-            ids = broken.nonzero().flatten().tolist()
-            raise ValueError(
-                f"skills {ids} are active in the library but execute primitives without a rotation "
-                f"(primitives {sorted(set(self._sequences()[ids].flatten().tolist()) - {-1})} are not all fitted)."
-            )
+        self._composites.verify()
 
     # ------------------------------------------------------------------ rotations
     def skill_rotations(self) -> torch.Tensor:
         """``(max_skills, n, n)``: the rotation of every skill, composites as products of their primitives'
         (``R_L ... R_1`` for a sequence executed first to last); cached until a rotation or the library changes."""
-        seq = self._sequences()
-        key = (self.rotations._version, id(self.rotations), self._cache.get("sequences_key"))
-        if self._cache.get("rotations_key") != key:
-            steps = seq.shape[1]
-            if steps == 1:
-                rotations = self.rotations
-            else:
-                eye = torch.eye(self.sphere_dim, dtype=self.rotations.dtype, device=self.rotations.device)
-                rotations = self.rotations[seq[:, 0].clamp_min(0)]
-                composite = (seq[:, 1] >= 0).nonzero().squeeze(-1)
-                product = rotations[composite]
-                for step in range(1, steps):
-                    index = seq[composite, step]
-                    step_rotation = torch.where(
-                        (index >= 0)[:, None, None], self.rotations[index.clamp_min(0)], eye
-                    )
-                    product = step_rotation @ product
-                rotations = rotations.index_copy(0, composite, product)
-            self._cache.update(rotations_key=key, rotations=rotations)
-        return self._cache["rotations"]
-
-    def _transposed(self, rotations: torch.Tensor, name: str) -> torch.Tensor:
-        """``(K, n, n)`` contiguous ``R_k^T`` of ``rotations`` (the skills' or the primitives'), cached until they
-        change: the products of :meth:`_rotate` read them as right-hand operands."""
-        key = (id(rotations), rotations._version)
-        if self._cache.get(f"{name}_transposed_key") != key:
-            self._cache.update(
-                {f"{name}_transposed_key": key, f"{name}_transposed": rotations.mT.contiguous()}
-            )
-        return self._cache[f"{name}_transposed"]
+        return self._composites.rotations()
 
     def _rotate(self, y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
         """``R_skill y`` for ``y (N, n)`` and ``transposed`` ``(K, n, n)`` holding ``R_k^T``, by :meth:`rotation_path`."""
@@ -344,7 +249,7 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         """The predicted observation after ``skill`` (a composite runs to its end); no input checks."""
         batch = observation.shape[:-1]
         y = self.embedding.embed(observation.reshape(-1, self.observation_dim))
-        transposed = self._transposed(self.skill_rotations(), "skill")
+        transposed = self._composites.transposed(self.skill_rotations(), "skill")
         y = self._rotate(y, skill.reshape(-1).to(y.device, torch.long), transposed)
         return self.embedding.unembed(y).reshape(*batch, self.observation_dim).to(observation.dtype)
 
@@ -352,20 +257,13 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         """The observations after each primitive step of ``skill``: ``(..., L, d)`` with ``L`` the longest
         duration in the library; entries past a skill's duration repeat its last observation. No input checks."""
         batch = observation.shape[:-1]
-        seq = self._sequences()[skill.reshape(-1).to(self.rotations.device, torch.long)]
+        skill = skill.reshape(-1).to(self.rotations.device, torch.long)
         y = self.embedding.embed(observation.reshape(-1, self.observation_dim))
-        transposed = self._transposed(self.rotations, "primitive")
-        if seq.shape[1] == 1:
-            points = self._rotate(y, seq[:, 0], transposed).unsqueeze(1)
-        else:
-            points = y.new_empty(y.shape[0], seq.shape[1], y.shape[1])
-            for step in range(seq.shape[1]):
-                index = seq[:, step]
-                y = torch.where((index >= 0)[:, None], self._rotate(y, index.clamp_min(0), transposed), y)
-                points[:, step] = y
+        transposed = self._composites.transposed(self.rotations, "primitive")
+        points = self._composites.trajectory(y, skill, lambda y, slots: self._rotate(y, slots, transposed))
         return (
             self.embedding.unembed(points)
-            .reshape(*batch, seq.shape[1], self.observation_dim)
+            .reshape(*batch, points.shape[1], self.observation_dim)
             .to(observation.dtype)
         )
 
@@ -379,20 +277,6 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
                 not usable (naming the skills).
         """
         return inputs.check_prediction(self, observation, skill)
-
-    def _usable(self) -> torch.Tensor:
-        """:attr:`usable_mask`, cached until a rotation's state, the usability rule or the library changes
-        (for :meth:`check_inputs`; the public property returns a fresh tensor)."""
-        lib, prims = self.library, self.primitives
-        self._sequences()  # refreshes the sequences' cache key
-        key = (
-            tuple((id(t), t._version) for t in (prims.fitted, prims.planted, prims.transitions, prims.unique)),
-            prims.min_transitions, prims.allow_non_unique, self._cache.get("sequences_key"),
-            None if lib is None else (id(lib.active), lib.active._version),
-        )  # fmt: skip
-        if self._cache.get("usable_key") != key:
-            self._cache.update(usable_key=key, usable=self.usable_mask)
-        return self._cache["usable"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the prediction (and the trajectory, when its key is set) for the observation and skill."""
@@ -445,13 +329,7 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         projections" ablation: rotations built under one map, updated online under the other). The running
         normalisation is not updated. ``weights`` are optional non-negative weights of the transitions.
         """
-        skill, x, x_next, weights = inputs.check_transitions(self, tensordict, weights)
-        if sphere_map is not None:
-            check_one_of("sphere_map", sphere_map, ("stereographic", "geodesic"))
-        skills = skill.unique() if skills is None else self.primitives.indices(skills, "skills")
-        inputs.check_primitives(self, skills, "skills")
-        if not bool(torch.isin(skill, skills).all()):
-            raise ValueError(f"the transitions' skills must be among skills {skills.tolist()}.")
+        skill, x, x_next, weights, skills = inputs.check_fit(self, tensordict, skills, sphere_map, weights)
         self.primitives.reset(skills)
         embed = self.embedding.embed
         self.primitives.add(
@@ -485,10 +363,3 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
             {key.observation: observation, key.skill: skill, key.next_observation: next_observation},
             batch_size=skill.shape,
         )
-
-
-def _move_old_state(module: torch.nn.Module, state_dict: dict, prefix: str, *args) -> None:
-    """Rename the primitives' buffers of a checkpoint written before they moved to ``primitives``."""
-    for name in _MOVED_STATE:
-        if prefix + name in state_dict and prefix + "primitives." + name not in state_dict:
-            state_dict[prefix + "primitives." + name] = state_dict.pop(prefix + name)
