@@ -251,9 +251,9 @@ class SileoAgent:
         data = recent_transitions(buffer, self.prune_buffer_size)  # (T,) or (envs, T): time last
         if first and not self.fit_seed_phase:
             # leave out the seed phase's uniformly random actions, the buffer's first seed_steps transitions: a
-            # column of data (and a write of the buffer) holds one agent step per env
+            # column of data holds one agent step per env
             envs = data.batch_size[:-1].numel()
-            seed_columns = max(0, (self.seed_steps - (buffer.write_count - data.shape[-1]) * envs) // envs)
+            seed_columns = max(0, (self.seed_steps - (_written(buffer) - data.numel())) // envs)
             data = data[..., seed_columns:]
         observations = data.get("observation").reshape(-1, self.dynamics.observation_dim)
         shift = float("nan")
