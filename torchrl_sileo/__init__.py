@@ -32,6 +32,12 @@ from torchrl_sileo.geometry import (
     wahba,
 )
 from torchrl_sileo.imagination import SkillDynamics, SkillModule, imagine_step, prediction_error, rollout
+from torchrl_sileo.latent import (
+    GeneratorRotations,
+    LatentModelTrainer,
+    LatentRotationLoss,
+    LearnedSphereEmbedding,
+)
 from torchrl_sileo.objectives import GeodesicLoss
 from torchrl_sileo.planners import DiscreteMPPIPlanner
 from torchrl_sileo.skills import (
@@ -61,9 +67,13 @@ __all__ = [
     "BatchedTdMpc2Planner",
     "DiscreteMPPIPlanner",
     "FactoringResult",
+    "GeneratorRotations",
     "GeodesicLoss",
     "ImaginedSkillEnv",
     "KMedoidsResult",
+    "LatentModelTrainer",
+    "LatentRotationLoss",
+    "LearnedSphereEmbedding",
     "PruningConfig",
     "PruningSummary",
     "RotationAccumulator",

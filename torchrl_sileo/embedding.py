@@ -85,6 +85,11 @@ class SphereEmbedding(nn.Module):
         self._cache: dict[str, object] = {}
         self.register_load_state_dict_post_hook(lambda module, _: module._cache.clear())
 
+    @property
+    def sphere_dim(self) -> int:
+        """n = d + 1, the size of the points."""
+        return self.observation_dim + 1
+
     def extra_repr(self) -> str:
         return (
             f"observation_dim={self.observation_dim}, sphere_map={self.sphere_map_name!r}, "

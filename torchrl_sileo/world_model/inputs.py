@@ -124,3 +124,40 @@ def check_fit(
     if not bool(torch.isin(skill, skills).all()):
         raise ValueError(f"the transitions' skills must be among skills {skills.tolist()}.")
     return skill, before, after, weights, skills
+
+
+def check_embedding(embedding, observation_dim: int, **sphere_options) -> None:
+    """Validate an embedding given to the model: one of the two kinds, of the model's observation size, and no
+    sphere option beside it (the embedding owns its map)."""
+    from torchrl_sileo.embedding import SphereEmbedding
+    from torchrl_sileo.latent.embedding import LearnedSphereEmbedding
+
+    if not isinstance(embedding, SphereEmbedding | LearnedSphereEmbedding):
+        raise ValueError(
+            f"embedding must be a SphereEmbedding or a LearnedSphereEmbedding, got {type(embedding).__name__}."
+        )
+    if embedding.observation_dim != observation_dim:
+        raise ValueError(
+            f"embedding must embed observations of size observation_dim={observation_dim}, got an embedding of "
+            f"observation_dim={embedding.observation_dim}."
+        )
+    defaults = {"sphere_map": "stereographic", "sphere_scale": None, "normalization": "running"}
+    given = sorted(name for name, value in sphere_options.items() if value != defaults[name])
+    if given:
+        raise ValueError(f"{', '.join(given)} cannot be set beside embedding: the embedding owns its map.")
+
+
+def check_primitive_learner(primitives, max_skills: int, sphere_dim: int) -> None:
+    """Validate a learner of the primitive rotations given to the model: its slots and its points' size."""
+    from torchrl_sileo.world_model.primitives import PrimitiveRotations
+
+    if not isinstance(primitives, PrimitiveRotations):
+        raise ValueError(
+            "primitives must be a PrimitiveRotations or a GeneratorRotations, got "
+            f"{type(primitives).__name__}."
+        )
+    if (primitives.num_slots, primitives.sphere_dim) != (max_skills, sphere_dim):
+        raise ValueError(
+            f"primitives must have {max_skills} slots of sphere_dim {sphere_dim} (the model's skills and its "
+            f"embedding's points), got {primitives.num_slots} slots of sphere_dim {primitives.sphere_dim}."
+        )

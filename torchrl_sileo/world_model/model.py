@@ -13,6 +13,7 @@ from torchrl_sileo._keys import AcceptsKeys
 from torchrl_sileo._validation import check_integer, check_one_of
 from torchrl_sileo.embedding import SphereEmbedding
 from torchrl_sileo.geometry.products import PRODUCT_PATHS, product_path, rotate_points
+from torchrl_sileo.latent.embedding import LearnedSphereEmbedding
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.world_model import compat, inputs
 from torchrl_sileo.world_model.composites import CompositeSkills, skill_slots
@@ -45,6 +46,13 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
 
     Keyword Args:
         library: the :class:`~torchrl_sileo.skills.SkillLibrary` whose composites this model predicts.
+        embedding: the map onto the sphere: ``None`` (default) builds a :class:`~torchrl_sileo.SphereEmbedding`
+            from the four options below; a :class:`~torchrl_sileo.latent.LearnedSphereEmbedding` (with those
+            options left at their defaults) makes the rotations act on a learned latent, of its ``sphere_dim``.
+        primitives: the learner of the primitive rotations: ``None`` (default) builds the closed-form
+            :class:`~torchrl_sileo.world_model.PrimitiveRotations` from the options below; a
+            :class:`~torchrl_sileo.latent.GeneratorRotations` (``max_skills`` slots of the embedding's
+            ``sphere_dim``) learns them by gradient.
         sphere_map, sphere_scale, normalization, min_scale: the :class:`~torchrl_sileo.SphereEmbedding`
             (defaults ``"stereographic"``, ``sqrt(d)``, ``"running"``, 1e-4).
         resolve_every: re-solve a skill after this many new transitions; ``None`` (default) to solve only on
@@ -52,7 +60,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         forgetting: decay factor of the accumulators per transition of a skill, in ``(0, 1]``. Defaults to 1.
         identity_prior: strength of the identity prior, in pseudo "no change" transitions per dimension of the
             sphere (``B + identity_prior * I``). Defaults to 2.
-        min_transitions: transitions a fitted skill needs to be usable; ``None`` (default): ``2 d``.
+        min_transitions: transitions a fitted skill needs to be usable; ``None`` (default): ``2 (n - 1)`` for points
+            of size n, ``2 d`` on the observation sphere.
         allow_non_unique: whether skills with a non-unique rotation are usable. Defaults to ``False``.
         validate_inputs: whether :meth:`forward` checks its inputs (one host synchronisation per call). The
             planner validates once per plan and turns it off inside its search. Defaults to ``True``.
@@ -113,6 +122,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         max_skills: int | None = None,
         *,
         library: SkillLibrary | None = None,
+        embedding: SphereEmbedding | LearnedSphereEmbedding | None = None,
+        primitives: PrimitiveRotations | None = None,
         sphere_map: str = "stereographic",
         sphere_scale: float | None = None,
         normalization: str = "running",
@@ -133,16 +144,25 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         self.validate_inputs = validate_inputs
         self.prediction_path = check_one_of("prediction_path", prediction_path, PRODUCT_PATHS)
         check_one_of("dtype", dtype, (torch.float32, torch.float64))
-        self.embedding = SphereEmbedding(
-            observation_dim, sphere_map=sphere_map, sphere_scale=sphere_scale, normalization=normalization,
-            min_scale=min_scale, dtype=dtype, device=device,
-        )  # fmt: skip
-        self.sphere_dim = observation_dim + 1
-        self.primitives = PrimitiveRotations(
-            self.max_skills, self.sphere_dim, forgetting=forgetting, identity_prior=identity_prior,
-            min_transitions=2 * self.observation_dim if min_transitions is None else min_transitions,
-            allow_non_unique=allow_non_unique, resolve_every=resolve_every, dtype=dtype, device=device,
-        )  # fmt: skip
+        if embedding is None:
+            embedding = SphereEmbedding(
+                observation_dim, sphere_map=sphere_map, sphere_scale=sphere_scale, normalization=normalization,
+                min_scale=min_scale, dtype=dtype, device=device,
+            )  # fmt: skip
+        else:
+            inputs.check_embedding(embedding, observation_dim, sphere_map=sphere_map, sphere_scale=sphere_scale,
+                                   normalization=normalization)  # fmt: skip
+        self.embedding = embedding
+        self.sphere_dim = embedding.sphere_dim
+        if primitives is None:
+            primitives = PrimitiveRotations(
+                self.max_skills, self.sphere_dim, forgetting=forgetting, identity_prior=identity_prior,
+                min_transitions=2 * self.sphere_dim - 2 if min_transitions is None else min_transitions,
+                allow_non_unique=allow_non_unique, resolve_every=resolve_every, dtype=dtype, device=device,
+            )  # fmt: skip
+        else:
+            inputs.check_primitive_learner(primitives, self.max_skills, self.sphere_dim)
+        self.primitives = primitives
         # the library is read, not owned: not a submodule, not in this model's state_dict
         self._composites = CompositeSkills(library, self.primitives, self.max_skills)
         self.register_load_state_dict_pre_hook(compat.move_old_state)
@@ -311,7 +331,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         if skill.numel() == 0:
             return
         self.embedding.update(torch.cat([x, x_next]))
-        self.primitives.add(skill, self.embed(x), self.embed(x_next), weights)
+        with torch.no_grad():
+            self.primitives.add(skill, self.embed(x), self.embed(x_next), weights)
         self.primitives.solve_due()
 
     def fit(
@@ -331,10 +352,13 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         """
         skill, x, x_next, weights, skills = inputs.check_fit(self, tensordict, skills, sphere_map, weights)
         self.primitives.reset(skills)
-        embed = self.embedding.embed
-        self.primitives.add(
-            skill, embed(x, sphere_map=sphere_map), embed(x_next, sphere_map=sphere_map), weights
+        embed = (
+            self.embedding.embed
+            if sphere_map is None
+            else lambda v: self.embedding.embed(v, sphere_map=sphere_map)
         )
+        with torch.no_grad():
+            self.primitives.add(skill, embed(x), embed(x_next), weights)
         self.primitives.solve(skills)
 
     def solve(self, skills: torch.Tensor | Sequence[int] | None = None) -> None:

@@ -93,9 +93,7 @@ class PrimitiveRotations(nn.Module):
         self.accumulator = RotationAccumulator(
             num_slots, n, forgetting=forgetting, dtype=dtype, device=device
         )
-        self.register_buffer(
-            "rotations", torch.eye(n, dtype=dtype, device=device).expand(num_slots, n, n).clone()
-        )
+        self._init_rotations(torch.eye(n, dtype=dtype, device=device).expand(num_slots, n, n).clone())
         # fitted: solved from transitions or planted; unique: that optimum is unique (A.3); transitions: observed
         # since the slot's last reset, without forgetting; pending: observed since its last solve
         for name, dtype_ in (("fitted", torch.bool), ("planted", torch.bool), ("unique", torch.bool),
@@ -107,6 +105,16 @@ class PrimitiveRotations(nn.Module):
             f"num_slots={self.num_slots}, sphere_dim={self.sphere_dim}, identity_prior={self.identity_prior:g}, "
             f"min_transitions={self.min_transitions}"
         )
+
+    # The one place the rotations are stored and written: a learner with another parameterisation of the
+    # rotations (:class:`~torchrl_sileo.latent.GeneratorRotations`) overrides these two.
+    def _init_rotations(self, identity: torch.Tensor) -> None:
+        """Create the storage of the rotations, ``(K, n, n)`` identities."""
+        self.register_buffer("rotations", identity)
+
+    def _write_rotations(self, slots: torch.Tensor, rotations: torch.Tensor) -> None:
+        """Set the rotations of ``slots`` ``(S,)`` to ``rotations`` ``(S, n, n)``."""
+        self.rotations[slots] = rotations
 
     @property
     def forgetting(self) -> float:
@@ -163,7 +171,7 @@ class PrimitiveRotations(nn.Module):
         eye = torch.eye(self.sphere_dim, dtype=self.rotations.dtype, device=self.rotations.device)
         rotation, unique = solve_wahba(acc.B[slots] + self.identity_prior * eye)
         has_data = acc.count[slots] > 0
-        self.rotations[slots] = torch.where(has_data[:, None, None], rotation, self.rotations[slots])
+        self._write_rotations(slots, torch.where(has_data[:, None, None], rotation, self.rotations[slots]))
         self.unique[slots] = torch.where(has_data, unique, self.unique[slots])
         self.fitted[slots] |= has_data
         self.planted[slots] &= ~has_data
@@ -184,7 +192,7 @@ class PrimitiveRotations(nn.Module):
             raise ValueError(f"rotation must be a ({n}, {n}) tensor, got {got}.")
         check_rotation(rotation.to(self.rotations.dtype), "rotation")
         self.reset(index)
-        self.rotations[index] = rotation.to(self.rotations)
+        self._write_rotations(index, rotation.to(self.rotations).expand(index.numel(), n, n))
         self.fitted[index] = True
         self.planted[index] = True
         self.unique[index] = True
@@ -193,9 +201,8 @@ class PrimitiveRotations(nn.Module):
         """Forget the statistics and rotations of ``slots`` (back to the identity, unfitted)."""
         slots = self.indices(slots, "skills")
         self.accumulator.reset(slots)
-        self.rotations[slots] = torch.eye(
-            self.sphere_dim, dtype=self.rotations.dtype, device=self.rotations.device
-        )
+        eye = torch.eye(self.sphere_dim, dtype=self.rotations.dtype, device=self.rotations.device)
+        self._write_rotations(slots, eye.expand(slots.numel(), -1, -1))
         for flag in (self.fitted, self.planted, self.unique):
             flag[slots] = False
         self.pending[slots] = 0

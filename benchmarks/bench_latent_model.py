@@ -1,0 +1,433 @@
+"""Rotations over a learned latent against no change, the observation rotation, an affine map and an MLP.
+
+The data, per task and seed: 8 fixed random primitives (uniform in [-1, 1]^A), 12 episodes of 250 agent steps
+at action repeat 2, the first 10 for training and the last 2 held out. Two regimes: ``spread`` draws a fresh
+primitive every step, ``confined`` holds each primitive for 25 steps.
+
+Models, each fitted on the training episodes only:
+
+* ``no change``;
+* ``rotation, observation sphere``: ``RotationWorldModel(d, 8)`` with the library's defaults (a skill that is
+  not usable predicts no change);
+* ``affine``: per-primitive ridge least squares (``bench_model_quality.AffinePredictor``);
+* ``MLP``: one shared MLP of TD-MPC2's width, ``[z, onehot(k)] -> z' - z`` (``bench_model_quality.MLPPredictor``),
+  trained for the same number of Adam steps of the same batch size as the latent models;
+* ``latent, generators``: ``LearnedSphereEmbedding(d, n)`` with ``GeneratorRotations`` trained together by
+  ``LatentRotationLoss`` (horizon 3, rho 0.5) through ``LatentModelTrainer``;
+* ``latent, Wahba``: the same embedding with the closed-form ``PrimitiveRotations``, refitted by Wahba under the
+  current encoder every 100 steps, the last 20 % of the steps aligning encoder and decoder to the final fit.
+
+The metric is the open-loop MSE k = 1..5 steps ahead on held-out windows of 5 steps inside one episode, in units
+of the training observations' std, divided by the same error of no change (the issue's metric; below 1 is
+better than no change). Latent models roll out in their latent and decode once at the end (decoded errors: a
+collapsing latent cannot game them); their latent error relative to no change under the same frozen encoder,
+and their decoded error on the training episodes (the overfit), are reported beside.
+
+Usage::
+
+    python benchmarks/bench_latent_model.py                            # writes latent_model.{md,png,json}
+    python benchmarks/bench_latent_model.py --quick                    # smoke run, tiny sizes, writes nothing
+    python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 --steps 500
+
+Transitions are cached under ``benchmarks/.cache/latent/`` (gitignored; ``--quick`` uses a temporary folder),
+and each finished (task, regime, seed) is kept in ``latent_model.json`` so that a rerun continues.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch
+from bench_model_quality import AffinePredictor, MLPPredictor, Normaliser, Split, machine, no_change
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from torchrl_sileo import RotationWorldModel
+from torchrl_sileo.latent import (
+    GeneratorRotations,
+    LatentModelTrainer,
+    LatentRotationLoss,
+    LearnedSphereEmbedding,
+)
+
+HERE = Path(__file__).resolve().parent
+TASKS = ("walker-walk", "humanoid-walk", "dog-run")
+REGIMES = {"spread": 1, "confined": 25}  # agent steps each primitive is held
+NUM_PRIMITIVES, EPISODES, TRAIN_EPISODES, STEPS = 8, 12, 10, 250
+K_MAX, SLICE, BATCH = 5, 3, 256
+
+
+# ------------------------------------------------------------------------------------------------ data
+def collect(task: str, regime: str, seed: int, cache: Path, episodes: int, steps: int) -> dict:
+    """Roll out the fixed random primitives (cached): obs, next obs ``(E, T, d)``, skills ``(E, T)``."""
+    path = cache / f"{task}_{regime}_e{episodes}_t{steps}_s{seed}_r.pt"
+    if path.exists():
+        return torch.load(path)
+    from torchrl_sileo.envs import make_dmc_env
+
+    env = make_dmc_env(task, episode_length=steps)
+    env.set_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    primitives = torch.rand(NUM_PRIMITIVES, env.action_spec.shape[-1], generator=g) * 2 - 1
+    hold = REGIMES[regime]
+    draws = torch.randint(NUM_PRIMITIVES, (episodes, -(-steps // hold)), generator=g)
+    skills = draws.repeat_interleave(hold, 1)[:, :steps]
+    d = env.observation_spec["observation"].shape[-1]
+    obs, nxt = torch.zeros(episodes, steps, d), torch.zeros(episodes, steps, d)
+    reward = torch.zeros(episodes, steps)
+    for e in tqdm(range(episodes), desc=f"collect {task} {regime} seed {seed}", leave=False):
+        td = env.reset()
+        for t in range(steps):
+            td["action"] = primitives[skills[e, t]].to(env.action_spec.dtype)
+            obs[e, t] = td["observation"]
+            td = env.step(td)
+            nxt[e, t] = td["next", "observation"]
+            reward[e, t] = td["next", "reward"].reshape(())
+            td = env.step_mdp(td)
+    env.close()
+    data = {"obs": obs, "nxt": nxt, "skill": skills, "reward": reward}
+    cache.mkdir(parents=True, exist_ok=True)
+    torch.save(data, path)
+    return data
+
+
+def splits(data: dict, train_episodes: int) -> tuple[Split, Split, torch.Tensor, torch.Tensor]:
+    """Training and held-out transitions, and the rewards of each (flat, in the same order)."""
+    episodes, steps = data["skill"].shape
+    episode = torch.arange(episodes)[:, None].expand(-1, steps)
+
+    def split(sl: slice) -> Split:
+        return Split(
+            *(t[sl].reshape(-1, *t.shape[2:]) for t in (data["obs"], data["nxt"], data["skill"], episode))
+        )
+
+    train, test = slice(0, train_episodes), slice(train_episodes, None)
+    return split(train), split(test), data["reward"][train].reshape(-1), data["reward"][test].reshape(-1)
+
+
+class RewardRegressor(torch.nn.Module):
+    """A reward head ``r(x')`` fitted on the training transitions, shared by every model: the reward error of a
+    prediction is that of the reward this head reads off the predicted observation."""
+
+    def __init__(self, norm: Normaliser, d: int, hidden: int = 256) -> None:
+        super().__init__()
+        self.norm = norm
+        self.net = torch.nn.Sequential(
+            torch.nn.Linear(d, hidden),
+            torch.nn.LayerNorm(hidden),
+            torch.nn.Mish(),
+            torch.nn.Linear(hidden, 1),
+        )
+
+    def fit(self, x: torch.Tensor, reward: torch.Tensor, steps: int, seed: int) -> None:
+        g = torch.Generator().manual_seed(seed)
+        opt = torch.optim.Adam(self.parameters(), lr=1e-3)
+        z = self.norm(x)
+        for _ in range(steps):
+            idx = torch.randint(len(z), (BATCH,), generator=g)
+            loss = (self.net(z[idx]).squeeze(-1) - reward[idx]).pow(2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+    @torch.no_grad()
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(self.norm(x)).squeeze(-1)
+
+
+def slices(split: Split, horizon: int) -> TensorDict:
+    """Every window of ``horizon`` chained transitions of one episode, as ``[N, horizon]`` slices."""
+    starts = split.windows(horizon)
+    index = starts[:, None] + torch.arange(horizon)
+    return TensorDict(
+        {
+            "observation": split.obs[index],
+            "skill": split.skill[index],
+            ("next", "observation"): split.nxt[index],
+        },
+        batch_size=index.shape,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- models
+def latent_model(d: int, args, learner: str) -> RotationWorldModel:
+    embedding = LearnedSphereEmbedding(d, args.sphere_dim, hidden=args.hidden)
+    primitives = GeneratorRotations(NUM_PRIMITIVES, args.sphere_dim) if learner == "generators" else None
+    return RotationWorldModel(
+        d, NUM_PRIMITIVES, embedding=embedding, primitives=primitives, min_transitions=0
+    )
+
+
+def train_latent(model: RotationWorldModel, train: Split, args, seed: int) -> float:
+    """Train on slices of the training episodes; returns the seconds it took."""
+    torch.manual_seed(seed)
+    model.embedding.fit(torch.cat([train.obs, train.nxt]))
+    data = slices(train, SLICE)
+    flat = model.transitions_batch(train.obs, train.skill, train.nxt)
+    g = torch.Generator().manual_seed(seed)
+    trainer = LatentModelTrainer(LatentRotationLoss(model), lr=args.lr)
+    closed_form = not trainer.learns_generators
+    start = time.perf_counter()
+    trainer.train(
+        lambda: data[torch.randint(len(data), (BATCH,), generator=g)], args.steps,
+        refit=flat if closed_form else None, refit_every=100, align_steps=args.steps // 5 if closed_form else 0,
+    )  # fmt: skip
+    return time.perf_counter() - start
+
+
+def latent_errors(model: RotationWorldModel, split: Split, norm: Normaliser, starts: torch.Tensor):
+    """Decoded MSE (std units), the decoded predictions, latent MSE at k = 1..K_MAX and no change's latent MSE."""
+    emb = model.embedding
+    with torch.no_grad():
+        z = emb.embed(split.obs[starts])
+        z0 = z
+        rotations = model.rotations
+        decoded, predictions, latent, latent_still = [], [], [], []
+        for j in range(K_MAX):
+            z = (rotations[split.skill[starts + j]] @ z.unsqueeze(-1)).squeeze(-1)
+            target = split.nxt[starts + j]
+            predictions.append(emb.unembed(z))
+            decoded.append(float((norm(predictions[-1]) - norm(target)).pow(2).mean()))
+            target_z = emb.embed(target)
+            latent.append(float((z - target_z).pow(2).sum(-1).mean()))
+            latent_still.append(float((z0 - target_z).pow(2).sum(-1).mean()))
+    return decoded, predictions, latent, latent_still
+
+
+def step_errors(predict, split: Split, norm: Normaliser, starts: torch.Tensor):
+    """Open-loop MSE (std units) of an observation-space predictor at k = 1..K_MAX, and its predictions."""
+    out, predictions, x = [], [], split.obs[starts]
+    with torch.no_grad():
+        for j in range(K_MAX):
+            x = predict(x, split.skill[starts + j])
+            predictions.append(x)
+            out.append(float((norm(x) - norm(split.nxt[starts + j])).pow(2).mean()))
+    return out, predictions
+
+
+def reward_errors(reward_head: RewardRegressor, predictions, rewards: torch.Tensor, starts) -> list[float]:
+    """MSE of the reward read off each k-step prediction against the reward the env gave at that step."""
+    return [float((reward_head(x) - rewards[starts + j]).pow(2).mean()) for j, x in enumerate(predictions)]
+
+
+def observation_rotation(train: Split, d: int):
+    model = RotationWorldModel(d, NUM_PRIMITIVES)
+    model.observe(model.transitions_batch(train.obs, train.skill, train.nxt))
+    model.solve()
+    usable = model.usable_mask
+
+    def predict(x: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
+        return torch.where(usable[skill][:, None], model.predict(x, skill), x)
+
+    return predict
+
+
+def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
+    data = collect(task, regime, seed, cache, args.episodes, args.episode_steps)
+    train, test, train_reward, test_reward = splits(data, args.episodes - (EPISODES - TRAIN_EPISODES))
+    d = train.obs.shape[-1]
+    norm = Normaliser(train.obs)
+    starts, train_starts = test.windows(K_MAX), train.windows(K_MAX)
+    reward_head = RewardRegressor(norm, d)
+    reward_head.fit(train.nxt, train_reward, args.steps, seed)
+    still, still_predictions = step_errors(no_change, test, norm, starts)
+    still_reward = reward_errors(reward_head, still_predictions, test_reward, starts)
+    still_train, _ = step_errors(no_change, train, norm, train_starts)
+    rows: dict[str, dict] = {}
+
+    def ratio(errors: list[float], base: list[float]) -> list[float]:
+        return [e / b for e, b in zip(errors, base, strict=True)]
+
+    def observation_row(predict, **extra) -> dict:
+        held, predictions = step_errors(predict, test, norm, starts)
+        reward = reward_errors(reward_head, predictions, test_reward, starts)
+        return {"held_out": ratio(held, still), "reward": ratio(reward, still_reward), **extra}
+
+    rows["rotation, observation sphere (defaults)"] = observation_row(observation_rotation(train, d))
+    rows["affine (least squares)"] = observation_row(AffinePredictor(norm, train, NUM_PRIMITIVES))
+    mlp = MLPPredictor(norm, d, NUM_PRIMITIVES)
+    seconds = mlp.fit(train, args.steps, BATCH, seed)
+    fit = ratio(step_errors(mlp, train, norm, train_starts)[0], still_train)
+    rows["MLP 2x512, one-hot skill"] = observation_row(mlp, train=fit, seconds=seconds)
+    for learner in ("generators", "Wahba"):
+        model = latent_model(d, args, learner.lower())
+        seconds = train_latent(model, train, args, seed)
+        held, predictions, latent, latent_still = latent_errors(model, test, norm, starts)
+        fit = latent_errors(model, train, norm, train_starts)[0]
+        rows[f"latent, {learner}"] = {
+            "held_out": ratio(held, still), "train": ratio(fit, still_train), "latent": ratio(latent, latent_still),
+            "reward": ratio(reward_errors(reward_head, predictions, test_reward, starts), still_reward),
+            "seconds": seconds,
+        }  # fmt: skip
+    return {"task": task, "regime": regime, "seed": seed, "d": d, "windows": len(starts), "rows": rows}
+
+
+# ---------------------------------------------------------------------------------------------- report
+def mean_std(values: list[float]) -> str:
+    if not values:
+        return "-"
+    m = sum(values) / len(values)
+    if len(values) == 1:
+        return f"{m:.2f}"
+    s = math.sqrt(sum((v - m) ** 2 for v in values) / (len(values) - 1))
+    return f"{m:.2f}±{s:.2f}"
+
+
+def table(results: list[dict], field: str, ks=(1, 3, 5)) -> list[str]:
+    groups = sorted(
+        {(r["task"], r["regime"]) for r in results}, key=lambda g: (TASKS.index(g[0]), g[1] != "spread")
+    )
+    names = list(dict.fromkeys(name for r in results for name in r["rows"] if field in r["rows"][name]))
+    head = "| model | " + " | ".join(f"{t} {g} (seeds)" for t, g in groups) + " |"
+    lines = [head, "|---" * (len(groups) + 1) + "|"]
+    for name in names:
+        cells = []
+        for task, regime in groups:
+            runs = [r for r in results if (r["task"], r["regime"]) == (task, regime) and name in r["rows"]]
+            per_k = [mean_std([r["rows"][name][field][k - 1] for r in runs]) for k in ks]
+            cells.append(" / ".join(per_k) + f" ({len(runs)})")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = sorted(
+        {(r["task"], r["regime"]) for r in results}, key=lambda g: (TASKS.index(g[0]), g[1] != "spread")
+    )
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.4), squeeze=False)
+    names = list(dict.fromkeys(name for r in results for name in r["rows"]))
+    for ax, (task, regime) in zip(axes[0], groups, strict=True):
+        runs = [r for r in results if (r["task"], r["regime"]) == (task, regime)]
+        for name in names:
+            curves = torch.tensor([r["rows"][name]["held_out"] for r in runs if name in r["rows"]])
+            ks = range(1, curves.shape[1] + 1)
+            ax.errorbar(
+                ks,
+                curves.mean(0),
+                yerr=curves.std(0) if len(curves) > 1 else None,
+                label=name,
+                capsize=2,
+                marker="o",
+                ms=3,
+            )
+        ax.axhline(1.0, color="grey", lw=0.8, ls="--")
+        ax.set_title(f"{task}, {regime} ({len(runs)} seeds)")
+        ax.set_xlabel("steps ahead k")
+        ax.set_ylim(0, 1.6)
+    axes[0][0].set_ylabel("held-out MSE / no change")
+    axes[0][-1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def report(results: list[dict], args, path: Path) -> None:
+    command = "python benchmarks/bench_latent_model.py " + " ".join(
+        f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
+        for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds), ("steps", args.steps),
+                     ("sphere_dim", args.sphere_dim), ("hidden", args.hidden))
+    )  # fmt: skip
+    seconds = [
+        r["rows"][n]["seconds"]
+        for r in results
+        for n in r["rows"]
+        if "seconds" in r["rows"][n] and n.startswith("latent")
+    ]
+    mlp_seconds = [r["rows"][n]["seconds"] for r in results for n in r["rows"] if n.startswith("MLP")]
+    lines = [
+        "# Rotations over a learned latent space: held-out prediction",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Machine: {machine()}.",
+        "",
+        f"Data: 8 fixed random primitives, {EPISODES} episodes of {STEPS} agent steps (action repeat 2), "
+        f"{TRAIN_EPISODES} for training and {EPISODES - TRAIN_EPISODES} held out; `spread`: a fresh primitive "
+        "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and both latent "
+        f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {SLICE} steps), "
+        f"lr {args.lr}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
+        f"Training took {mean_std(seconds)} s per latent model and {mean_std(mlp_seconds)} s per MLP.",
+        "",
+        "Held-out open-loop MSE (training std units) divided by no change's, at k = 1 / 3 / 5 steps, mean±std "
+        "over seeds (count in brackets); below 1 beats no change:",
+        "",
+        *table(results, "held_out"),
+        "",
+        "The same ratio on the training episodes (how much the learned models overfit):",
+        "",
+        *table(results, "train"),
+        "",
+        "Reward along the held-out windows: MSE of the reward that one reward head (an MLP fitted on the training "
+        "transitions) reads off each k-step prediction, against the reward the env gave, divided by the same error "
+        "of no change:",
+        "",
+        *table(results, "reward"),
+        "",
+        "Latent models: latent MSE of the rotated point against the encoded target, divided by no change's in the "
+        "same frozen encoder (a collapsing latent cannot make this small):",
+        "",
+        *table(results, "latent"),
+        "",
+        f"Figure: [`latent_model.png`](latent_model.png), k = 1..{K_MAX}.",
+        "",
+    ]
+    path.write_text("\n".join(lines))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--tasks", nargs="*", choices=TASKS, default=list(TASKS))
+    parser.add_argument("--regimes", nargs="*", choices=list(REGIMES), default=list(REGIMES))
+    parser.add_argument("--seeds", nargs="*", type=int, default=[1, 2, 3])
+    parser.add_argument("--steps", type=int, default=1000, help="Adam steps of every learned model")
+    parser.add_argument("--sphere-dim", type=int, default=128)
+    parser.add_argument("--hidden", type=int, default=256)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument(
+        "--quick", action="store_true", help="tiny sizes in a temporary folder; writes nothing"
+    )
+    parser.add_argument("--out", type=Path, default=HERE / "latent_model")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    args.episodes, args.episode_steps = EPISODES, STEPS
+    if args.quick:
+        args.tasks, args.regimes, args.seeds = args.tasks[:1], args.regimes[:1], args.seeds[:1]
+        args.steps, args.sphere_dim, args.hidden, args.episodes, args.episode_steps = 4, 8, 16, 3, 20
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = Path(tmp) if args.quick else HERE / ".cache" / "latent"
+        store = args.out.with_suffix(".json")
+        results = [] if args.quick or not store.exists() else json.loads(store.read_text())
+        for task in args.tasks:
+            for regime in args.regimes:
+                for seed in args.seeds:
+                    if any((r["task"], r["regime"], r["seed"]) == (task, regime, seed) for r in results):
+                        continue
+                    result = evaluate(task, regime, seed, args, cache)
+                    results.append(result)
+                    for name, row in result["rows"].items():
+                        print(f"{task} {regime} seed {seed} | {name}: held-out MSE / no change at k=1..5 "
+                              + " ".join(f"{v:.3f}" for v in row["held_out"]))  # fmt: skip
+                    if not args.quick:
+                        store.write_text(json.dumps(results, indent=1))
+        if not args.quick:
+            report(results, args, args.out.with_suffix(".md"))
+            plot(results, args.out.with_suffix(".png"))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,28 @@
+"""Rotations over a learned latent space: the paper's second representation, trained end to end.
+
+* :class:`LearnedSphereEmbedding`: an encoder from observations onto a sphere, and an optional decoder;
+* :class:`GeneratorRotations`: rotations ``exp(G_k)`` learned by gradient (the closed-form learner is
+  :class:`~torchrl_sileo.world_model.PrimitiveRotations`, the paper's Wahba fit);
+* :class:`LatentRotationLoss`: multi-step latent consistency, decoded prediction and reconstruction;
+* :class:`LatentModelTrainer`: the optimisation, with the closed-form refits between gradient steps.
+
+A :class:`~torchrl_sileo.RotationWorldModel` built with ``embedding=LearnedSphereEmbedding(...)`` (and
+optionally ``primitives=GeneratorRotations(...)``) predicts with them; composites stay exact products of their
+primitives' rotations.
+"""
+
+from __future__ import annotations
+
+from torchrl_sileo.latent.embedding import LearnedSphereEmbedding, SphereProjection
+from torchrl_sileo.latent.generators import GeneratorRotations, rotation_log
+from torchrl_sileo.latent.loss import LatentRotationLoss
+from torchrl_sileo.latent.trainer import LatentModelTrainer
+
+__all__ = [
+    "GeneratorRotations",
+    "LatentModelTrainer",
+    "LatentRotationLoss",
+    "LearnedSphereEmbedding",
+    "SphereProjection",
+    "rotation_log",
+]

@@ -1,0 +1,178 @@
+"""The objective of rotations over a learned latent: multi-step consistency, decoded prediction, reconstruction."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from torchrl_sileo._validation import check_real
+from torchrl_sileo.geometry.products import rotate_points
+from torchrl_sileo.latent.embedding import LearnedSphereEmbedding
+
+__all__ = ["LatentRotationLoss"]
+
+
+class LatentRotationLoss(LossModule):
+    """Train a learned sphere embedding (and gradient-learned rotations) so that skills act as rotations.
+
+    On slices of ``H`` consecutive primitive transitions (``[B, H]``, torchrl's ``SliceSampler`` layout
+    ``"batch_time"``), the first observation is encoded, ``z_0 = p(x_0)``, and rolled out open loop by the
+    executed skills' rotations, ``z_(t+1) = R_(k_t) z_t``. Three terms, each weighted by ``rho^t`` over the
+    horizon and divided by ``H`` as in TD-MPC2 (``tdmpc2.py``, ``_update``):
+
+    * ``loss_consistency``: ``|z_(t+1) - sg(p(x_(t+1)))|^2``, the targets encoded without gradient;
+    * ``loss_prediction``: ``|decode(z_(t+1)) - x_(t+1)|^2`` in standardised units (with a decoder);
+    * ``loss_reconstruction``: ``|decode(p(x)) - x|^2`` over every observation of the slice (with a decoder).
+
+    The decoded terms keep the latent from collapsing: a constant latent has zero consistency error. The
+    rotations are the model's primitives': with :class:`~torchrl_sileo.latent.GeneratorRotations` they receive
+    gradients; with the closed-form :class:`~torchrl_sileo.world_model.PrimitiveRotations` they are constants
+    here and refitted by Wahba between steps (:class:`~torchrl_sileo.latent.LatentModelTrainer`).
+
+    Reference: SILEO paper, sections 1 and 5; TD-MPC2 (Hansen et al., ICLR 2024) for the latent consistency;
+    the Homomorphism Autoencoder (Keurti et al., ICML 2023) for rotations ``exp(G)`` trained with a decoder.
+
+    Args:
+        model: a :class:`~torchrl_sileo.RotationWorldModel` whose embedding is a
+            :class:`~torchrl_sileo.latent.LearnedSphereEmbedding`.
+
+    Keyword Args:
+        rho: weight decay over the horizon, in ``(0, 1]``. Defaults to 0.5 (TD-MPC2's).
+        consistency_coef: weight of the latent consistency. Defaults to 1.
+        prediction_coef: weight of the decoded prediction. Defaults to 1.
+        reconstruction_coef: weight of the reconstruction. Defaults to 1.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sileo import RotationWorldModel
+        >>> from torchrl_sileo.latent import GeneratorRotations, LatentRotationLoss, LearnedSphereEmbedding
+        >>> embedding = LearnedSphereEmbedding(4, sphere_dim=6, hidden=16)
+        >>> model = RotationWorldModel(4, 2, embedding=embedding, primitives=GeneratorRotations(2, 6))
+        >>> loss = LatentRotationLoss(model)
+        >>> x = torch.randn(8, 3, 4)  # 8 slices of 3 steps
+        >>> batch = TensorDict({"observation": x, "skill": torch.zeros(8, 3, dtype=torch.long),
+        ...                     ("next", "observation"): x + 0.1}, [8, 3])
+        >>> out = loss(batch)
+        >>> sorted(out.keys())
+        ['loss_consistency', 'loss_prediction', 'loss_reconstruction']
+        >>> sum(out.values()).backward()
+        >>> model.primitives.generators.grad is not None
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys, set with ``.set_keys(key_name=key_value)``.
+
+        Attributes:
+            observation (NestedKey): the observations ``[B, H, d]``. Defaults to ``"observation"``.
+            skill (NestedKey): the executed primitive slots ``[B, H]``. Defaults to ``"skill"``.
+            next_observation (NestedKey): the observations after each step. Defaults to ``("next", "observation")``.
+        """
+
+        observation: NestedKey = "observation"
+        skill: NestedKey = "skill"
+        next_observation: NestedKey = ("next", "observation")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        model,
+        *,
+        rho: float = 0.5,
+        consistency_coef: float = 1.0,
+        prediction_coef: float = 1.0,
+        reconstruction_coef: float = 1.0,
+    ) -> None:
+        embedding = getattr(model, "embedding", None)
+        if not isinstance(embedding, LearnedSphereEmbedding):
+            raise ValueError(
+                "model must be a RotationWorldModel built with embedding=LearnedSphereEmbedding(...), got an "
+                f"embedding of type {type(embedding).__name__}."
+            )
+        super().__init__()
+        self.model = model
+        self.rho = check_real("rho", rho, minimum=0.0, maximum=1.0, open_minimum=True)
+        self.consistency_coef = check_real("consistency_coef", consistency_coef, minimum=0.0)
+        self.prediction_coef = check_real("prediction_coef", prediction_coef, minimum=0.0)
+        self.reconstruction_coef = check_real("reconstruction_coef", reconstruction_coef, minimum=0.0)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        return [keys.observation, keys.skill, keys.next_observation]
+
+    @property
+    def out_keys(self) -> list[str]:
+        return ["loss_consistency", "loss_prediction", "loss_reconstruction"]
+
+    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        keys, d = self.tensor_keys, self.model.observation_dim
+        values = []
+        for name in ("observation", "skill", "next_observation"):
+            key = getattr(keys, name)
+            value = tensordict.get(key, None)
+            if value is None:
+                raise ValueError(
+                    f"the input has no {name} at key {key!r} (keys: {list(tensordict.keys(True, True))}); rename "
+                    f"the key with set_keys({name}=...)."
+                )
+            values.append(value)
+        x, skill, x_next = values
+        if tensordict.batch_dims != 2 or x.shape != (*tensordict.batch_size, d) or x_next.shape != x.shape:
+            raise ValueError(
+                f"the input must be slices [B, H] of observations (B, H, {d}) and next observations of the same "
+                f"shape, got batch size {tuple(tensordict.batch_size)}, observation {tuple(x.shape)} and next "
+                f"observation {tuple(x_next.shape)}."
+            )
+        if skill.dtype.is_floating_point or skill.dtype == torch.bool:
+            raise ValueError(f"{keys.skill!r} must hold integer skill indices, got dtype {skill.dtype}.")
+        skill = skill.reshape(tensordict.batch_size).long()
+        num_slots = self.model.primitives.num_slots
+        if not bool(((skill >= 0) & (skill < num_slots)).all()):
+            raise ValueError(f"{keys.skill!r} must hold primitive slots in [0, {num_slots}).")
+        return x, skill, x_next
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Return ``loss_consistency``, ``loss_prediction`` and ``loss_reconstruction`` (0 without a decoder)."""
+        x, skill, x_next = self._inputs(tensordict)
+        embedding: LearnedSphereEmbedding = self.model.embedding
+        horizon = x.shape[1]
+        # one batched product per step, each rotation read once (differentiable, unlike the model's fastest path)
+        transposed = self.model.primitives.rotations.mT
+        with torch.no_grad():
+            targets = embedding.embed(x_next)
+        z = embedding.embed(x[:, 0])
+        consistency = prediction = z.new_zeros(())
+        decode = embedding.has_decoder
+        target_obs = embedding.standardise(x_next) if decode else None
+        for t in range(horizon):
+            z = rotate_points(z, skill[:, t], transposed, "padded")
+            weight = self.rho**t
+            consistency = consistency + weight * (z - targets[:, t]).pow(2).sum(-1).mean()
+            if decode:
+                prediction = prediction + weight * (embedding.decode(z) - target_obs[:, t]).pow(2).mean()
+        reconstruction = z.new_zeros(())
+        if decode:
+            every = torch.cat([x, x_next[:, -1:]], 1)
+            reconstruction = (
+                (embedding.decode(embedding.embed(every)) - embedding.standardise(every)).pow(2).mean()
+            )
+        return TensorDict(
+            {
+                "loss_consistency": self.consistency_coef * consistency / horizon,
+                "loss_prediction": self.prediction_coef * prediction / horizon,
+                "loss_reconstruction": self.reconstruction_coef * reconstruction,
+            },
+            batch_size=[],
+        )
