@@ -66,18 +66,22 @@ K_MAX, SLICE, BATCH = 5, 3, 256
 
 
 # ------------------------------------------------------------------------------------------------ data
-def collect(task: str, regime: str, seed: int, cache: Path, episodes: int, steps: int) -> dict:
-    """Roll out the fixed random primitives (cached): obs, next obs ``(E, T, d)``, skills ``(E, T)``."""
-    path = cache / f"{task}_{regime}_e{episodes}_t{steps}_s{seed}_r.pt"
+def collect(
+    task: str, regime: str, seed: int, cache: Path, episodes: int, steps: int, variant: int = 0
+) -> dict:
+    """Roll out the fixed random primitives of ``seed`` (cached): obs, next obs ``(E, T, d)``, skills ``(E, T)``,
+    rewards ``(E, T)`` and the primitives' actions; ``variant`` draws other episodes with the same primitives."""
+    path = cache / f"{task}_{regime}_e{episodes}_t{steps}_s{seed}_v{variant}.pt"
     if path.exists():
         return torch.load(path)
     from torchrl_sileo.envs import make_dmc_env
 
     env = make_dmc_env(task, episode_length=steps)
-    env.set_seed(seed)
+    env.set_seed(seed + 1000 * variant)
     g = torch.Generator().manual_seed(seed)
     primitives = torch.rand(NUM_PRIMITIVES, env.action_spec.shape[-1], generator=g) * 2 - 1
     hold = REGIMES[regime]
+    g = torch.Generator().manual_seed(seed + 1000 * variant + 1)
     draws = torch.randint(NUM_PRIMITIVES, (episodes, -(-steps // hold)), generator=g)
     skills = draws.repeat_interleave(hold, 1)[:, :steps]
     d = env.observation_spec["observation"].shape[-1]
@@ -93,7 +97,7 @@ def collect(task: str, regime: str, seed: int, cache: Path, episodes: int, steps
             reward[e, t] = td["next", "reward"].reshape(())
             td = env.step_mdp(td)
     env.close()
-    data = {"obs": obs, "nxt": nxt, "skill": skills, "reward": reward}
+    data = {"obs": obs, "nxt": nxt, "skill": skills, "reward": reward, "primitives": primitives}
     cache.mkdir(parents=True, exist_ok=True)
     torch.save(data, path)
     return data
@@ -158,11 +162,12 @@ def slices(split: Split, horizon: int) -> TensorDict:
 
 
 # ---------------------------------------------------------------------------------------------- models
-def latent_model(d: int, args, learner: str) -> RotationWorldModel:
+def latent_model(d: int, args, learner: str, library=None) -> RotationWorldModel:
     embedding = LearnedSphereEmbedding(d, args.sphere_dim, hidden=args.hidden)
     primitives = GeneratorRotations(NUM_PRIMITIVES, args.sphere_dim) if learner == "generators" else None
+    slots = None if library is not None else NUM_PRIMITIVES
     return RotationWorldModel(
-        d, NUM_PRIMITIVES, embedding=embedding, primitives=primitives, min_transitions=0
+        d, slots, library=library, embedding=embedding, primitives=primitives, min_transitions=0
     )
 
 
@@ -270,6 +275,52 @@ def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
     return {"task": task, "regime": regime, "seed": seed, "d": d, "windows": len(starts), "rows": rows}
 
 
+TRANSFER_SETS = (
+    ("walk", "walker-walk", 0),
+    ("walk, other episodes", "walker-walk", 1),
+    ("run", "walker-run", 2),
+)
+
+
+def transfer(seed: int, args, cache: Path) -> dict:
+    """Section 3.3 between learned latents: walk vs run against the walk vs walk control (other episodes).
+
+    The three sets share the primitives' actions (the same seed) but not their episodes, and each latent model
+    starts from its own initialisation: the right matching pairs each primitive with itself. walker-walk and
+    walker-run share the body and differ only in the reward, so under fixed primitives their skills are the same
+    and walk vs run must come out as close as the control. The basis change is estimated from the held-out
+    observations of all three sets."""
+    from torchrl_sileo import SkillLibrary
+    from torchrl_sileo.transfer import SkillSet, match_skill_sets
+
+    sets, observations = {}, []
+    for index, (name, task, variant) in enumerate(TRANSFER_SETS):
+        data = collect(task, "spread", seed, cache, args.episodes, args.episode_steps, variant)
+        train, test, _, _ = splits(data, args.episodes - (EPISODES - TRAIN_EPISODES))
+        d = train.obs.shape[-1]
+        library = SkillLibrary(data["primitives"].shape[-1], max_skills=NUM_PRIMITIVES)
+        for action in data["primitives"]:
+            library.add_primitive(action, step=0)
+        latent = latent_model(d, args, "generators", library)
+        train_latent(latent, train, args, 100 * seed + index)
+        observed = RotationWorldModel(d, library=library, min_transitions=0)  # every primitive takes part
+        observed.observe(observed.transitions_batch(train.obs, train.skill, train.nxt))
+        observed.solve()
+        sets[name] = {"latent": SkillSet(latent, library), "observation sphere": SkillSet(observed, library)}
+        observations.append(test.obs)
+    shared = torch.cat(observations)
+    out = {"seed": seed}
+    for other in ("run", "walk, other episodes"):
+        for space in ("latent", "observation sphere"):
+            with torch.no_grad():
+                result = match_skill_sets(sets[other][space], sets["walk"][space], shared)
+            out[f"walk vs {other}, {space}"] = {
+                "mean": float(result.mean), "std": float(result.std), "residual": float(result.basis.residual),
+                "self_pairs": float((result.pairs[:, 0] == result.pairs[:, 1]).double().mean()),
+            }  # fmt: skip
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- report
 def mean_std(values: list[float]) -> str:
     if not values:
@@ -334,10 +385,24 @@ def plot(results: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def report(results: list[dict], args, path: Path) -> None:
+def transfer_table(transfers: list[dict]) -> list[str]:
+    names = [name for name in transfers[0] if name != "seed"] if transfers else []
+    lines = ["| pair, space | task distance (mean of matched geodesic distances) | basis residual (rad) | primitives matched to themselves |",
+             "|---|---|---|---|"]  # fmt: skip
+    for name in names:
+        rows = [t[name] for t in transfers]
+        lines.append(
+            f"| {name} | {mean_std([r['mean'] for r in rows])} | {mean_std([r['residual'] for r in rows])} | "
+            f"{mean_std([r['self_pairs'] for r in rows])} |"
+        )
+    return lines
+
+
+def report(results: list[dict], transfers: list[dict], args, path: Path) -> None:
     command = "python benchmarks/bench_latent_model.py " + " ".join(
         f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
-        for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds), ("steps", args.steps),
+        for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds),
+                     ("transfer_seeds", args.transfer_seeds), ("steps", args.steps),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden))
     )  # fmt: skip
     seconds = [
@@ -383,6 +448,19 @@ def report(results: list[dict], args, path: Path) -> None:
         "",
         f"Figure: [`latent_model.png`](latent_model.png), k = 1..{K_MAX}.",
         "",
+        "## Transfer across learned latents (section 3.3)",
+        "",
+        "walker-walk against walker-run, and against walker-walk on other episodes (the control), with the same 8 "
+        "primitives (spread regime) and other episodes each, each set with its own latent model (generators, its "
+        "own initialisation) and its own observation-space rotations. The basis change between two latents is "
+        "estimated by Wahba from the held-out observations of the three sets; the skills are matched by "
+        "Gale-Shapley on the geodesic distance, and the right matching pairs each primitive with itself. walker-walk "
+        "and walker-run share the body and differ only in the reward, so under fixed primitives their skills are "
+        "the same: walk vs run must come out as close as the control. "
+        f"Mean±std over {len(transfers)} seeds ({', '.join(str(t['seed']) for t in transfers)}):",
+        "",
+        *transfer_table(transfers),
+        "",
     ]
     path.write_text("\n".join(lines))
 
@@ -401,17 +479,23 @@ def main() -> None:
     parser.add_argument(
         "--quick", action="store_true", help="tiny sizes in a temporary folder; writes nothing"
     )
+    parser.add_argument("--transfer-seeds", nargs="*", type=int, default=[1, 2, 3])
     parser.add_argument("--out", type=Path, default=HERE / "latent_model")
     args = parser.parse_args()
     torch.set_num_threads(1)
     args.episodes, args.episode_steps = EPISODES, STEPS
     if args.quick:
         args.tasks, args.regimes, args.seeds = args.tasks[:1], args.regimes[:1], args.seeds[:1]
+        args.transfer_seeds = args.transfer_seeds[:1]
         args.steps, args.sphere_dim, args.hidden, args.episodes, args.episode_steps = 4, 8, 16, 3, 20
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) if args.quick else HERE / ".cache" / "latent"
         store = args.out.with_suffix(".json")
-        results = [] if args.quick or not store.exists() else json.loads(store.read_text())
+        settings = {"steps": args.steps, "sphere_dim": args.sphere_dim, "hidden": args.hidden, "lr": args.lr}
+        saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
+        if saved.get("settings") != settings:
+            saved = {"settings": settings, "prediction": [], "transfer": []}
+        results, transfers = saved["prediction"], saved["transfer"]
         for task in args.tasks:
             for regime in args.regimes:
                 for seed in args.seeds:
@@ -420,12 +504,24 @@ def main() -> None:
                     result = evaluate(task, regime, seed, args, cache)
                     results.append(result)
                     for name, row in result["rows"].items():
-                        print(f"{task} {regime} seed {seed} | {name}: held-out MSE / no change at k=1..5 "
-                              + " ".join(f"{v:.3f}" for v in row["held_out"]))  # fmt: skip
+                        errors = " ".join(f"{v:.3f}" for v in row["held_out"])
+                        print(
+                            f"{task} {regime} seed {seed} | {name}: held-out MSE / no change at k=1..5 {errors}"
+                        )
                     if not args.quick:
-                        store.write_text(json.dumps(results, indent=1))
+                        store.write_text(json.dumps(saved, indent=1))
+        for seed in args.transfer_seeds:
+            if any(t["seed"] == seed for t in transfers):
+                continue
+            transfers.append(transfer(seed, args, cache))
+            for name, row in transfers[-1].items():
+                if name != "seed":
+                    print(f"transfer seed {seed} | {name}: distance {row['mean']:.3f} +- {row['std']:.3f}, "
+                          f"{row['self_pairs']:.0%} of primitives matched to themselves")  # fmt: skip
+            if not args.quick:
+                store.write_text(json.dumps(saved, indent=1))
         if not args.quick:
-            report(results, args, args.out.with_suffix(".md"))
+            report(results, transfers, args, args.out.with_suffix(".md"))
             plot(results, args.out.with_suffix(".png"))
 
 

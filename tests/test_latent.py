@@ -90,7 +90,7 @@ def test_a_learned_encoder_makes_planted_skills_rotations():
     embedding.fit(train["observation"])
     trainer = LatentModelTrainer(LatentRotationLoss(model))
     gen = torch.Generator().manual_seed(0)
-    trainer.train(lambda: train[torch.randint(512, (128,), generator=gen)], steps=600, progress=False)
+    trainer.train(lambda: train[torch.randint(512, (128,), generator=gen)], steps=300, progress=False)
     with torch.no_grad():
         z = embedding.embed(test["observation"][:, 0])
         for t in range(3):
