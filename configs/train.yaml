@@ -7,7 +7,7 @@ defaults:
   - model: 5M          # the published DMControl curves are of the 5M model
   - logger: wandb
   - budget: full       # full | demo (CPU minutes) | tiny (tests, seconds)
-  - override hydra/launcher: basic
+  - override hydra/launcher: local
   - _self_
 
 hydra:

@@ -69,7 +69,7 @@ def test_two_point_pruning_sweep_with_the_local_launcher(tmp_path):
     """``-m +sweep=pruning`` with one knob at two values: two folders, two runs, one wandb group."""
     sweep = tmp_path / "pruning-test"
     subprocess.run(
-        [*TRAIN, "-m", "+sweep=pruning", "hydra/launcher=basic", "seed=1", "agent.skills.deviation=1.0,3.0",
+        [*TRAIN, "-m", "+sweep=pruning", "hydra/launcher=local", "seed=1", "agent.skills.deviation=1.0,3.0",
          "logger.backend=wandb", *TINY_SILEO, f"hydra.sweep.dir={sweep}"],
         env=ENV, check=True, capture_output=True, timeout=300,
     )  # fmt: skip

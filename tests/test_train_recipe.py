@@ -165,7 +165,7 @@ def test_multirun_two_seeds_with_local_launcher(tmp_path, monkeypatch):
         from train import main
     finally:
         sys.path.pop(0)
-    monkeypatch.setattr(sys, "argv", ["train.py", "-m", "seed=1,2", "hydra/launcher=basic", *FAST, "steps=8",
+    monkeypatch.setattr(sys, "argv", ["train.py", "-m", "seed=1,2", "hydra/launcher=local", *FAST, "steps=8",
                                       "seed_steps=6", "eval_every=8", "eval_at_start=false", "checkpoint_every=0",
                                       f"hydra.sweep.dir={tmp_path}"])  # fmt: skip
     main()

@@ -343,7 +343,7 @@ def register_configs() -> None:
     for name in ("wandb", "csv", "none"):
         cs.repo.get("logger", {}).pop(f"{name}.yaml", None)
     launchers = cs.repo.get("hydra", {}).get("launcher", {})
-    for name in ("basic", "joblib", "submitit_local", "submitit_slurm"):
+    for name in ("joblib", "submitit_local", "submitit_slurm"):
         launchers.pop(f"{name}.yaml", None)
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(group="task", name="task_schema", node=TaskConfig)
