@@ -5,7 +5,7 @@ STAMP  := $(VENV)/.installed
 export WANDB_MODE ?= offline
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test lint format demo bench clean
+.PHONY: setup test lint format demo bench docs clean
 
 setup: $(STAMP)
 
@@ -36,8 +36,20 @@ format: $(STAMP)
 demo: $(STAMP)
 	$(PY) recipes/demo.py
 
+# The documentation site (docs/, sphinx): warnings are errors, every cross-reference must resolve (-n); -E
+# rebuilds from scratch so that no warning hides in an unchanged page. Output: docs/_build/html/index.html.
+# The docs extra of pyproject.toml is installed once, as its requirements alone (no reinstall of the package).
+DOCS_STAMP := $(VENV)/.docs-installed
+$(DOCS_STAMP): pyproject.toml $(STAMP)
+	$(PY) -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['docs']))" > $(VENV)/docs-requirements.txt
+	$(PY) -m pip install -q -r $(VENV)/docs-requirements.txt
+	touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
+	$(PY) -m sphinx -b html -W --keep-going -n -E -q docs docs/_build/html
+
 bench: $(STAMP)
 	for f in benchmarks/bench_*.py; do $(PY) $$f || exit 1; done
 
 clean:
-	rm -rf $(VENV) outputs multirun .pytest_cache
+	rm -rf $(VENV) outputs multirun .pytest_cache docs/_build docs/auto_tutorials

@@ -263,8 +263,8 @@ def seed_steps(cfg: TrainConfig) -> int:
     return cfg.seed_steps if cfg.seed_steps is not None else max(1000, 5 * cfg.task.episode_length)
 
 
-# Overrides left out of a sweep run's folder name: in the path already (seed, task, agent, model size) or
-# without effect on what a run computes.
+#: The overrides left out of a sweep run's folder name, because the path holds them already (seed, task, agent,
+#: model size) or they have no effect on what a run computes.
 SWEEP_DIR_EXCLUDED = frozenset({
     "seed", "task", "task.name", "agent", "agent.name", "model", "model.size", "sweep", "logger", "logger.backend",
     "logger.project", "logger.entity", "logger.group", "logger.log_every", "progress", "run_dir", "resume",

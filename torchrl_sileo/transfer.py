@@ -61,7 +61,7 @@ class SkillSet(NamedTuple):
 
     @property
     def rotations(self) -> RotationWorldModel:
-        """Deprecated alias of :attr:`dynamics`, kept for one release."""
+        """Deprecated alias of ``dynamics``, kept for one release."""
         warnings.warn(
             "SkillSet.rotations is deprecated: use SkillSet.dynamics.", DeprecationWarning, stacklevel=2
         )

@@ -100,7 +100,7 @@ class ReplayStore:
 
     @property
     def next_episode(self) -> int:
-        """The episode id after every one added: the ``episode_offset`` of a later collector."""
+        """The episode id after every one added, the ``episode_offset`` of a later collector."""
         return int(self._max_episode) + 1
 
     def restore(self, episode_offset: int, pending: TensorDictBase | None = None) -> None:

@@ -18,7 +18,7 @@ pruning -> skill library -> rotation dynamics -> skill planner -> environment.
    last ``prune_buffer_size`` transitions, up to the library's ``max_skills``. At each pruning the normalisation
    follows the data (``refit=True``): it is refitted to the pruning buffer and every primitive's statistics are
    rebuilt from the buffer's labelled transitions, so that ``B`` and the embedding agree.
-4. **Honest metrics.** Every ``holdout_every``-th episode is never observed by the rotations; :meth:`metrics`
+4. **Honest metrics.** Every ``holdout_every``-th episode is never observed by the rotations; :meth:`SileoAgent.metrics`
    reports their 1- and 5-step prediction error against "no change", with freshly solved rotations, on the
    skill-phase steps of the skill planner (not those of the boosted agent's continuous envs).
 
@@ -175,7 +175,7 @@ class SileoAgent:
 
     @property
     def planner(self) -> SkillPolicy:
-        """Deprecated alias of :attr:`policy` (the collector's policy), kept for one release."""
+        """Deprecated alias of ``policy`` (the collector's policy), kept for one release."""
         warnings.warn(
             "SileoAgent.planner is deprecated: use SileoAgent.policy.", DeprecationWarning, stacklevel=2
         )
@@ -183,7 +183,7 @@ class SileoAgent:
 
     @property
     def rotations(self) -> RotationWorldModel:
-        """Deprecated alias of :attr:`dynamics`, kept for one release."""
+        """Deprecated alias of ``dynamics``, kept for one release."""
         warnings.warn(
             "SileoAgent.rotations is deprecated: use SileoAgent.dynamics.", DeprecationWarning, stacklevel=2
         )

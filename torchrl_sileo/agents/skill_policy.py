@@ -22,7 +22,7 @@ __all__ = ["SkillPolicy"]
 class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
     """Acts with TD-MPC2's continuous planner until skills exist, then with skills (SILEO, section 4).
 
-    Once :attr:`skills_enabled` is set, every environment whose current skill has finished (or that was just
+    Once ``skills_enabled`` is set, every environment whose current skill has finished (or that was just
     reset) asks the :class:`~torchrl_sileo.DiscreteMPPIPlanner` for a new skill; the skill's primitive actions
     are then emitted one per environment step (:meth:`SkillLibrary.primitive_at`), so the env, the collector
     and the replay buffer keep TD-MPC2's primitive transitions and a composite of duration ``L`` spans ``L``

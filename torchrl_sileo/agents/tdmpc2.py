@@ -204,7 +204,7 @@ class TdMpc2Agent:
 
     @property
     def policy(self) -> TdMpc2Planner:
-        """The collector's policy: the planner (every agent exposes ``policy``)."""
+        """The collector's policy, which is the planner (every agent exposes ``policy``)."""
         return self.planner
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:

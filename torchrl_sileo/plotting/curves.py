@@ -124,7 +124,7 @@ def plot_pruning_curves(runs: dict[str, str], out: str | Path, *, x: str = "upda
         x: ``"updates"`` (default; the pruning frequency counts agent steps) or ``"env_steps"``.
 
     Returns:
-        the figure: axes 0 the skills, axes 1 the composites, one mean line per label in each.
+        the figure, whose axes 0 are the skills and axes 1 the composites, one mean line per label in each.
 
     Examples:
         >>> import tempfile

@@ -31,7 +31,7 @@ def plot_transfer(panels: Sequence[TransferPanel], out: str | Path) -> Figure:
     standard error over episodes), into the PNG ``out``.
 
     Returns:
-        the figure: two axes per pair, the histogram first.
+        the figure, with two axes per pair, the histogram first.
 
     Examples:
         >>> import tempfile

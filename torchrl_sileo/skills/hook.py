@@ -24,7 +24,7 @@ class SkillPruningHook(TrainerHookBase):
     ``collected_frames`` has passed the next multiple of ``every``, the last ``buffer_size`` transitions of
     ``trainer.replay_buffer`` (all of them when ``None``) are pruned with :func:`prune_skills`. ``protected``
     is an optional callable returning the skill ids that must not be retired (e.g. the planner's plan). The
-    summaries are kept in :attr:`summaries` for logging, and passed to each callable of :attr:`listeners`, e.g.
+    summaries are kept in ``hook.summaries`` for logging, and passed to each callable of ``hook.listeners``, e.g.
     ``hook.listeners.append(lambda s: model.fit(s.labelled(), s.primitives))`` for a dynamics model.
 
     Args:

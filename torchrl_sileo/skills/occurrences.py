@@ -25,7 +25,7 @@ __all__ = [
 ]
 
 _MATCH_CHUNK = 4096
-#: Label of a transition set apart (nearest to a candidate medoid): no skill sequence matches it.
+#: The label of a transition set apart (nearest to a candidate medoid), which no skill sequence matches.
 APART = -3
 
 

@@ -121,6 +121,7 @@ class PruningSummary:
         return self.transitions[torch.isin(self.transitions.get("skill"), skills.to(self.transitions.device))]
 
     def as_dict(self) -> dict[str, float]:
+        """The decision as ``{name: scalar}``, for a logger."""
         return {
             "pruning/primitives_added": float(len(self.primitives)),
             "pruning/composites_added": float(len(self.composites)),

@@ -12,7 +12,7 @@ __all__ = ["MOVED_ATTRIBUTES", "move_old_state", "moved_attribute"]
 # Buffers that lived on the model before they moved to its ``primitives`` (old checkpoints still load).
 _MOVED_STATE = ("rotations", "fitted", "planted", "unique", "transitions", "pending", "accumulator.B",
                 "accumulator.count")  # fmt: skip
-# Attributes that moved to ``primitives``: deprecated aliases on the model for one release.
+#: Attributes that moved to ``primitives``: deprecated aliases on the model for one release.
 MOVED_ATTRIBUTES = frozenset({"fitted", "planted", "unique", "transitions", "pending", "accumulator",
                               "identity_prior", "min_transitions", "allow_non_unique", "forgetting",
                               "resolve_every"})  # fmt: skip
