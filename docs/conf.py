@@ -17,6 +17,7 @@ import importlib
 import inspect
 import os
 import pkgutil
+import re
 import sys
 from pathlib import Path
 
@@ -191,6 +192,56 @@ def _write_api_pages() -> None:
 
 
 _write_api_pages()
+
+# ---------------------------------------------------------------------------------------------------------
+# The results: benchmarks/RESULTS.md and the reports it links, as pages under results/ (written here at each
+# build, so that benchmarks/ stays the one copy). Their relative links are mended for the site: a linked
+# Markdown report becomes a page, any other file of benchmarks/ a download, a folder its path in the repository.
+_LINK = re.compile(r"(?<!!)\[([^\]]*)\]\(([^)\s]+)\)")
+
+
+def _results_link(source: Path, text: str, target: str, queue: list[Path]) -> str:
+    if re.match(r"[a-z]+:", target) or target.startswith("#"):
+        return f"[{text}]({target})"
+    path, _, anchor = target.partition("#")
+    linked = (source.parent / path).resolve()
+    if linked.suffix == ".md" and linked.is_file():
+        queue.append(linked)
+        if linked.name == "RESULTS.md":  # the page results/index.md
+            target = str(Path(path).with_name("index.md")) + (f"#{anchor}" if anchor else "")
+        return f"[{text}]({target})"
+    if linked.is_file():
+        out = DOCS / "results" / source.relative_to(ROOT / "benchmarks")
+        rel = os.path.relpath(linked, out.parent)
+        return f"{{download}}`{text.strip('`')} <{rel}>`"
+    return f"{text} (`{linked.relative_to(ROOT).as_posix()}/`)"
+
+
+def _write_results_pages() -> None:
+    root = ROOT / "benchmarks"
+    queue, done = [root / "RESULTS.md"], set()
+    while queue:
+        source = queue.pop()
+        if source in done:
+            continue
+        done.add(source)
+        text = source.read_text()
+        text = _LINK.sub(lambda m, s=source: _results_link(s, m.group(1), m.group(2), queue), text)
+        if not text.lstrip().startswith("# "):
+            text = f"# {source.relative_to(ROOT).as_posix()}\n\n{text}"
+        rel = source.relative_to(root)
+        if source.name == "RESULTS.md":
+            rel = rel.with_name("index.md")
+        out = DOCS / "results" / rel
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _write_if_changed(out, text)
+    reports = sorted(p.relative_to(root).with_suffix("").as_posix() for p in done if p.name != "RESULTS.md")
+    index = DOCS / "results" / "index.md"
+    toctree = "\n".join(["", "```{toctree}", ":hidden:", "", *reports, "```", ""])
+    _write_if_changed(index, index.read_text() + toctree)
+
+
+_write_results_pages()
 
 
 def _resolve_reexport(app, env, node, contnode):
