@@ -5,7 +5,7 @@ synthetic world of ``synthetic.num_skills`` rotations in SO(``synthetic.dim``), 
 observations of planted sequences (exact, noisy) or Haar-random rotations; and the skills of a SILEO agent on
 walker-walk (``walker.run``, or a small run trained here), with targets fitted from its replay buffer's
 observations ``L`` agent steps apart (:func:`~torchrl_sileo.factoring.matched_windows`). Prints the tables
-(README, "Factoring a rotation into skills") and writes them with the figure (``factoring.md``,
+(documentation: components, "Factoring a rotation into skills") and writes them with the figure (``factoring.md``,
 ``factoring.png``, ``synthetic.csv``) to the hydra run directory::
 
     python recipes/factoring.py                                   # synthetic + a small walker run, CPU minutes
