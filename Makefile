@@ -5,7 +5,7 @@ STAMP  := $(VENV)/.installed
 export WANDB_MODE ?= offline
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test lint format demo bench docs clean
+.PHONY: setup test lint format demo bench docs wheel-check clean
 
 setup: $(STAMP)
 
@@ -47,6 +47,11 @@ $(DOCS_STAMP): pyproject.toml $(STAMP)
 
 docs: $(DOCS_STAMP)
 	$(PY) -m sphinx -b html -W --keep-going -n -E -q docs docs/_build/html
+
+# Build the wheel from a clean copy of the checkout, check its contents, install it outside the repository and
+# run the README's example with it (.ci/check_wheel.py).
+wheel-check: $(STAMP)
+	$(PY) .ci/check_wheel.py
 
 bench: $(STAMP)
 	for f in benchmarks/bench_*.py; do $(PY) $$f || exit 1; done
