@@ -13,7 +13,8 @@ Models, each fitted on the training episodes only:
 * ``MLP``: one shared MLP of TD-MPC2's width, ``[z, onehot(k)] -> z' - z`` (``bench_model_quality.MLPPredictor``),
   trained for the same number of Adam steps of the same batch size as the latent models;
 * ``latent, generators``: ``LearnedSphereEmbedding(d, n)`` with ``GeneratorRotations`` trained together by
-  ``LatentRotationLoss`` (horizon 3, rho 0.5) through ``LatentModelTrainer``;
+  ``LatentRotationLoss`` (slices of ``--horizon`` 5 steps, the longest horizon evaluated; rho 0.5) through
+  ``LatentModelTrainer``;
 * ``latent, Wahba``: the same embedding with the closed-form ``PrimitiveRotations``, refitted by Wahba under the
   current encoder every 100 steps, the last 20 % of the steps aligning encoder and decoder to the final fit.
 
@@ -62,7 +63,7 @@ HERE = Path(__file__).resolve().parent
 TASKS = ("walker-walk", "humanoid-walk", "dog-run")
 REGIMES = {"spread": 1, "confined": 25}  # agent steps each primitive is held
 NUM_PRIMITIVES, EPISODES, TRAIN_EPISODES, STEPS = 8, 12, 10, 250
-K_MAX, SLICE, BATCH = 5, 3, 256
+K_MAX, BATCH = 5, 256
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -175,7 +176,7 @@ def train_latent(model: RotationWorldModel, train: Split, args, seed: int) -> fl
     """Train on slices of the training episodes; returns the seconds it took."""
     torch.manual_seed(seed)
     model.embedding.fit(torch.cat([train.obs, train.nxt]))
-    data = slices(train, SLICE)
+    data = slices(train, args.horizon)
     flat = model.transitions_batch(train.obs, train.skill, train.nxt)
     g = torch.Generator().manual_seed(seed)
     trainer = LatentModelTrainer(LatentRotationLoss(model), lr=args.lr)
@@ -402,7 +403,7 @@ def report(results: list[dict], transfers: list[dict], args, path: Path) -> None
     command = "python benchmarks/bench_latent_model.py " + " ".join(
         f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
         for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds),
-                     ("transfer_seeds", args.transfer_seeds), ("steps", args.steps),
+                     ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden))
     )  # fmt: skip
     seconds = [
@@ -422,7 +423,7 @@ def report(results: list[dict], transfers: list[dict], args, path: Path) -> None
         f"Data: 8 fixed random primitives, {EPISODES} episodes of {STEPS} agent steps (action repeat 2), "
         f"{TRAIN_EPISODES} for training and {EPISODES - TRAIN_EPISODES} held out; `spread`: a fresh primitive "
         "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and both latent "
-        f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {SLICE} steps), "
+        f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {args.horizon} steps), "
         f"lr {args.lr}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
         f"Training took {mean_std(seconds)} s per latent model and {mean_std(mlp_seconds)} s per MLP.",
         "",
@@ -472,14 +473,24 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="*", choices=TASKS, default=list(TASKS))
     parser.add_argument("--regimes", nargs="*", choices=list(REGIMES), default=list(REGIMES))
     parser.add_argument("--seeds", nargs="*", type=int, default=[1, 2, 3])
-    parser.add_argument("--steps", type=int, default=1000, help="Adam steps of every learned model")
-    parser.add_argument("--sphere-dim", type=int, default=128)
+    parser.add_argument("--steps", type=int, default=800, help="Adam steps of every learned model")
+    parser.add_argument(
+        "--horizon", type=int, default=5, help="steps per training slice of the latent models"
+    )
+    parser.add_argument("--sphere-dim", type=int, default=64)
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument(
         "--quick", action="store_true", help="tiny sizes in a temporary folder; writes nothing"
     )
     parser.add_argument("--transfer-seeds", nargs="*", type=int, default=[1, 2, 3])
+    parser.add_argument(
+        "--merge",
+        nargs="*",
+        type=Path,
+        default=[],
+        help="also take the results stored in these .json files (runs made in parallel)",
+    )
     parser.add_argument("--out", type=Path, default=HERE / "latent_model")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -491,10 +502,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) if args.quick else HERE / ".cache" / "latent"
         store = args.out.with_suffix(".json")
-        settings = {"steps": args.steps, "sphere_dim": args.sphere_dim, "hidden": args.hidden, "lr": args.lr}
+        settings = {"steps": args.steps, "horizon": args.horizon, "sphere_dim": args.sphere_dim,
+                    "hidden": args.hidden, "lr": args.lr}  # fmt: skip
         saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
         if saved.get("settings") != settings:
             saved = {"settings": settings, "prediction": [], "transfer": []}
+        for other in args.merge:
+            more = json.loads(other.read_text())
+            if more.get("settings") != settings:
+                raise SystemExit(f"error: {other} holds results of other settings ({more.get('settings')})")
+            saved["prediction"] += [r for r in more["prediction"] if r not in saved["prediction"]]
+            saved["transfer"] += [t for t in more["transfer"] if t not in saved["transfer"]]
         results, transfers = saved["prediction"], saved["transfer"]
         for task in args.tasks:
             for regime in args.regimes:

@@ -151,6 +151,7 @@ nitpick_ignore_regex = [
 PACKAGES = {
     "geometry": "Sphere maps, Wahba's problem, rotations, distances and matching: pure, batched functions.",
     "world_model": "The rotation dynamics model: one rotation of the observation sphere per primitive skill.",
+    "latent": "Rotations over a learned latent space: the learned sphere embedding, generators, loss and trainer.",
     "skills": "The skill graph, k-medoids clustering, the SkillPruner transform and Algorithm 1.",
     "planners": "Planning over sequences of skills.",
     "agents": "TD-MPC2 assembled from torchrl, the SILEO agent and the online trainer.",

@@ -39,8 +39,8 @@ class LearnedSphereEmbedding(nn.Module):
 
     The encoder is an MLP (TD-MPC2's block: Linear, LayerNorm, Mish) whose output is projected onto the sphere
     (:class:`SphereProjection`); the optional decoder maps points of the sphere back to standardised
-    observations. Both are :class:`~tensordict.nn.TensorDictModule` s (:attr:`encoder`: ``"observation"`` ->
-    ``"latent"``, :attr:`decoder`: ``"latent"`` -> ``"reconstruction"``; rename them with their ``in_keys`` /
+    observations. Both are :class:`~tensordict.nn.TensorDictModule` s (``encoder``: ``"observation"`` ->
+    ``"latent"``, ``decoder``: ``"latent"`` -> ``"reconstruction"``; rename them with their ``in_keys`` /
     ``out_keys``), so they can run in a torchrl pipeline on their own. The standardisation (``loc``, ``scale``)
     is set once by :meth:`fit` and then frozen: the encoder's input does not drift under it while it learns.
 

@@ -49,8 +49,9 @@ class GeneratorRotations(PrimitiveRotations):
     can support (Homomorphism Autoencoder, Keurti et al., ICML 2023: ``rho = exp o phi``).
 
     Everything :class:`~torchrl_sileo.world_model.PrimitiveRotations` does still holds: the Wahba statistics,
-    :meth:`solve` (the closed-form rotation, written as its logarithm: a warm start for gradient training),
-    :meth:`plant`, :meth:`reset` and the usability rule. :attr:`rotations` is differentiable while gradients are
+    :meth:`~torchrl_sileo.world_model.PrimitiveRotations.solve` (the closed-form rotation, written as its logarithm: a warm start for gradient training),
+    :meth:`~torchrl_sileo.world_model.PrimitiveRotations.plant`,
+    :meth:`~torchrl_sileo.world_model.PrimitiveRotations.reset` and the usability rule. :attr:`rotations` is differentiable while gradients are
     enabled, and cached (same tensor until a parameter changes) when they are not. A slot trained by gradient is
     marked usable by :meth:`mark_learned`.
 
