@@ -1,0 +1,77 @@
+"""One latent dynamics step: a skill rotation of TD-MPC2-sized latents against TD-MPC2's dynamics MLP.
+
+TD-MPC2 predicts the next latent with an MLP of ``[z, a]`` (two hidden layers of ``mlp_dim``, LayerNorm, Mish,
+then SimNorm); a skill whose dynamics is a rotation predicts it with one mat-vec, ``R_k z``, by the product
+:class:`~torchrl_sileo.RotationWorldModel` picks for the shape (``rotate_points``, ``"auto"``). Both are timed on
+one batch of 512 latents (the planner's sample count) on one thread, at the 1M model's latent size (128) and the
+5M model's (512), with K skills, best of ``--repeats`` alternated runs; the figure is the MLP's time divided by
+the rotation's, measured in the same run.
+
+Usage::
+
+    python benchmarks/bench_latent_speed.py              # prints the table
+    python benchmarks/bench_latent_speed.py --quick      # tiny sizes, seconds
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import torch
+from _timing import race
+from bench_model_quality import machine
+
+from torchrl_sileo.agents.tdmpc2 import make_tdmpc2_modules
+from torchrl_sileo.geometry import random_rotation
+from torchrl_sileo.geometry.products import product_path, rotate_points
+
+SIZES = {"1M": {"latent_dim": 128, "mlp_dim": 384}, "5M": {"latent_dim": 512, "mlp_dim": 512}}
+ACTION_DIM = 6  # walker
+
+
+def time_step(net, z, action, skill, transposed, repeats: int) -> tuple[float, float]:
+    """Best-of-``repeats`` seconds of one MLP step and of one rotation step on the same batch."""
+    return race(lambda: net(z, action), lambda: rotate_points(z, skill, transposed), repeats)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--batch", type=int, default=512)
+    parser.add_argument("--skills", nargs="*", type=int, default=[24, 64])
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, a smoke run")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    sizes = SIZES
+    if args.quick:
+        sizes = {"tiny": {"latent_dim": 16, "mlp_dim": 16}}
+        args.batch, args.skills, args.repeats = 32, [4], 2
+    g = torch.Generator().manual_seed(0)
+    print(f"machine: {machine()}")
+    print(
+        "| model | latent | skills K | rotation path | dynamics MLP (ms) | rotation (ms) | MLP / rotation |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for size, dims in sizes.items():
+        world_model, _, _ = make_tdmpc2_modules(observation_dim=24, action_dim=ACTION_DIM, num_q=2, **dims)
+        net = world_model.dynamics.module  # MLP([z, a]) with SimNorm, as TdMpc2Planner calls it
+        n = dims["latent_dim"]
+        z = torch.nn.functional.normalize(torch.randn(args.batch, n, generator=g), dim=-1)
+        action = torch.rand(args.batch, ACTION_DIM, generator=g) * 2 - 1
+        for k in args.skills:
+            transposed = random_rotation(n, (k,), generator=g).mT.contiguous()
+            skill = torch.randint(k, (args.batch,), generator=g)
+            with torch.no_grad():
+                mlp, rotation = time_step(net, z, action, skill, transposed, args.repeats)
+            path = product_path(args.batch, k, n)
+            print(
+                f"| {size} | {n} | {k} | {path} | {mlp * 1e3:.3f} | {rotation * 1e3:.3f} | {mlp / rotation:.2f} |"
+            )
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    main()
