@@ -237,7 +237,7 @@ def test_state_dict_round_trip():
     assert {
         "primitives.accumulator.B", "primitives.accumulator.count", "primitives.rotations", "primitives.fitted",
         "primitives.unique", "primitives.pending", "primitives.planted", "primitives.transitions", "embedding.loc",
-        "embedding.scale", "embedding.stat_m2", "embedding.stat_mean", "embedding.stat_count",
+        "embedding.scale", "embedding.stat_m2", "embedding.stat_mean", "embedding.stat_count", "embedding.stored_sphere_scale",
     } == set(model.state_dict())  # fmt: skip
     # a checkpoint written before the primitives' buffers moved under ``primitives`` still loads
     old = {k.removeprefix("primitives."): v for k, v in model.state_dict().items()}

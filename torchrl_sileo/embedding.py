@@ -35,7 +35,9 @@ class SphereEmbedding(nn.Module):
     Keyword Args:
         sphere_map: ``"stereographic"`` (the paper's, conformal; default) or ``"geodesic"`` (isometric along
             geodesics through the pole, A.1.2).
-        sphere_scale: scale of the sphere map; defaults to ``sqrt(d)`` with a normalisation, 1 without.
+        sphere_scale: scale of the sphere map; defaults to ``sqrt(d)`` with a normalisation, 1 without. It can
+            be set later (:attr:`sphere_scale`, e.g. chosen from data by
+            :func:`~torchrl_sileo.world_model.choose_sphere_scale`) and is saved in the ``state_dict``.
         normalization: one of :data:`NORMALIZATIONS` (default ``"running"``).
         min_scale: lower bound of the standard deviation of each dimension. Defaults to 1e-4.
         dtype: ``torch.float32`` (default) or ``torch.float64``; observations are converted to it.
@@ -51,10 +53,16 @@ class SphereEmbedding(nn.Module):
         (torch.Size([4, 4]), True)
         >>> torch.allclose(embedding.unembed(points), x, atol=1e-4)
         True
+        >>> embedding.sphere_scale = 0.5  # a checkpoint keeps it
+        >>> restored = SphereEmbedding(3, normalization="fixed")
+        >>> _ = restored.load_state_dict(embedding.state_dict())
+        >>> restored.sphere_scale, restored.same_as(embedding)
+        (0.5, True)
     """
 
     loc: torch.Tensor
     scale: torch.Tensor
+    stored_sphere_scale: torch.Tensor
 
     def __init__(
         self,
@@ -72,7 +80,6 @@ class SphereEmbedding(nn.Module):
         self.normalization = check_one_of("normalization", normalization, NORMALIZATIONS)
         if sphere_scale is None:
             sphere_scale = 1.0 if normalization == "none" else math.sqrt(observation_dim)
-        self.sphere_scale = check_real("sphere_scale", sphere_scale, minimum=0.0, open_minimum=True)
         self.min_scale = check_real("min_scale", min_scale, minimum=0.0, open_minimum=True)
         check_one_of("dtype", dtype, (torch.float32, torch.float64))
         self.observation_dim = observation_dim
@@ -82,8 +89,24 @@ class SphereEmbedding(nn.Module):
         self.register_buffer("stat_count", torch.zeros((), **factory))
         self.register_buffer("stat_mean", torch.zeros(observation_dim, **factory))
         self.register_buffer("stat_m2", torch.zeros(observation_dim, **factory))
+        # the sphere scale: a float read by the hot paths, mirrored in a float64 buffer for checkpoints
+        self.register_buffer("stored_sphere_scale", torch.zeros((), dtype=torch.float64, device=device))
         self._cache: dict[str, object] = {}
-        self.register_load_state_dict_post_hook(lambda module, _: module._cache.clear())
+        self.sphere_scale = sphere_scale
+        self.register_load_state_dict_pre_hook(_keep_scale_of_old_checkpoints)
+        self.register_load_state_dict_post_hook(_read_loaded_scale)
+
+    @property
+    def sphere_scale(self) -> float:
+        """The scale of the sphere map (positive); setting it clears the cached affine map."""
+        return self._sphere_scale
+
+    @sphere_scale.setter
+    def sphere_scale(self, value: float) -> None:
+        value = check_real("sphere_scale", value, minimum=0.0, open_minimum=True)
+        self._sphere_scale = float(value)
+        self.stored_sphere_scale.fill_(value)
+        self._cache.clear()
 
     def extra_repr(self) -> str:
         return (
@@ -201,3 +224,13 @@ class SphereEmbedding(nn.Module):
             and torch.equal(self.loc, other.loc.to(self.loc))
             and torch.equal(self.scale, other.scale.to(self.scale))
         )
+
+
+def _keep_scale_of_old_checkpoints(module: SphereEmbedding, state_dict: dict, prefix: str, *args) -> None:
+    """A checkpoint written before the sphere scale was saved keeps the module's scale (a load pre-hook)."""
+    state_dict.setdefault(prefix + "stored_sphere_scale", module.stored_sphere_scale.clone())
+
+
+def _read_loaded_scale(module: SphereEmbedding, incompatible) -> None:
+    """After a load, the hot paths' float follows the loaded buffer (a load post-hook)."""
+    module.sphere_scale = float(module.stored_sphere_scale)
