@@ -23,6 +23,7 @@ from torchrl_sileo import (
     SkillLibrary,
     SkillPruner,
     SkillSet,
+    choose_sphere_scale,
     estimate_basis_change,
     match_skill_sets,
     prune_skills,
@@ -206,6 +207,42 @@ WORLD_MODEL = {
         "observations must hold at least 2",
     ),
     "solve out of range": (lambda m: m.solve([5]), r"skills must be in \[0, 3\)"),
+    "choose_sphere_scale empty grid": (
+        lambda m: choose_sphere_scale(m, _transitions(), candidates=()),
+        "candidates must hold at least one sphere scale",
+    ),
+    "choose_sphere_scale zero scale": (
+        lambda m: choose_sphere_scale(m, _transitions(), candidates=(1.0, 0.0)),
+        r"candidates\[1\] must be a finite number > 0.0, got 0.0",
+    ),
+    "choose_sphere_scale nan scale": (
+        lambda m: choose_sphere_scale(m, _transitions(), candidates=(NAN,)),
+        r"candidates\[0\] must be a finite number",
+    ),
+    "choose_sphere_scale one fold": (
+        lambda m: choose_sphere_scale(m, _transitions(), folds=1),
+        "folds must be an integer >= 2",
+    ),
+    "choose_sphere_scale too few transitions": (
+        lambda m: choose_sphere_scale(m, _transitions(), folds=4),
+        "transitions must hold at least folds=4 transitions",
+    ),
+    "choose_sphere_scale too few episodes": (
+        lambda m: choose_sphere_scale(m, _transitions(), episode=torch.tensor([0, 0, 1])),
+        "episode must hold at least folds=3 distinct episodes",
+    ),
+    "choose_sphere_scale episode shape": (
+        lambda m: choose_sphere_scale(m, _transitions(), episode=torch.arange(4)),
+        r"episode must have the transitions' batch shape \(3,\)",
+    ),
+    "choose_sphere_scale float episode": (
+        lambda m: choose_sphere_scale(m, _transitions(), episode=torch.zeros(3)),
+        "episode must be an integer tensor",
+    ),
+    "choose_sphere_scale non-finite": (
+        lambda m: choose_sphere_scale(m, _transitions(torch.full((3, 4), NAN))),
+        "'observation' holds 12 non-finite",
+    ),
 }
 
 

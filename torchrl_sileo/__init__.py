@@ -52,7 +52,7 @@ from torchrl_sileo.transfer import (
     match_skill_sets,
     substitute_skills,
 )
-from torchrl_sileo.world_model import RotationWorldModel
+from torchrl_sileo.world_model import RotationWorldModel, SphereScaleChoice, choose_sphere_scale
 
 __version__ = "0.1.0"
 
@@ -80,7 +80,9 @@ __all__ = [
     "SkillTransfer",
     "SkillValue",
     "SphereEmbedding",
+    "SphereScaleChoice",
     "TdMpc2Agent",
+    "choose_sphere_scale",
     "chordal_distance",
     "compose",
     "estimate_basis_change",

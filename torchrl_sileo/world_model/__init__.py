@@ -8,6 +8,8 @@
 - ``composites.py`` derives every skill's primitive sequence, duration, usability and rotation from the library
   and the primitives (a composite's rotation is the product of its primitives').
 - ``inputs.py`` validates what the model is given, so that a bad batch raises before anything changes.
+- ``sphere_scale.py`` chooses the embedding's sphere scale from training transitions
+  (:func:`choose_sphere_scale`, held-out-within-training error) and refits the rotations under it.
 - ``compat.py`` keeps old checkpoints loading and the attributes that moved to ``primitives`` as deprecated aliases.
 """
 
@@ -15,5 +17,16 @@ from __future__ import annotations
 
 from torchrl_sileo.world_model.model import RotationWorldModel
 from torchrl_sileo.world_model.primitives import PrimitiveRotations
+from torchrl_sileo.world_model.sphere_scale import (
+    SphereScaleChoice,
+    choose_sphere_scale,
+    default_sphere_scales,
+)
 
-__all__ = ["PrimitiveRotations", "RotationWorldModel"]
+__all__ = [
+    "PrimitiveRotations",
+    "RotationWorldModel",
+    "SphereScaleChoice",
+    "choose_sphere_scale",
+    "default_sphere_scales",
+]
