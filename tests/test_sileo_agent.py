@@ -17,7 +17,7 @@ from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillReward
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.agents.trainer import OnlineTrainer
-from torchrl_sileo.config import DMC_TASKS
+from torchrl_sileo.config import DMC_TASKS, validate
 from torchrl_sileo.geometry import random_rotation
 from torchrl_sileo.planners.prefix_tree import _latent_head
 from torchrl_sileo.skills import PruningConfig, recent_transitions
@@ -136,6 +136,58 @@ def test_bad_configs_fail_at_start(tmp_path):
         OnlineTrainer(
             _compose("agent=sileo", *fast, "agent.skills.pretrain_steps=40", "agent.skills.sphere_map=cube")
         )
+    for value in ("0", "-2.5", "nan", "big", "true"):
+        with pytest.raises(
+            ValueError, match=r"^agent.skills.sphere_scale must be 'auto', null \(sqrt\(d\)\) or a"
+        ):
+            OnlineTrainer(_compose("agent=sileo", *fast, "agent.skills.pretrain_steps=40",
+                                   f"agent.skills.sphere_scale={value}"))  # fmt: skip
+    assert not (tmp_path / "checkpoint").exists()
+
+
+@pytest.mark.parametrize(("value", "expected"), [("auto", "auto"), ("null", None), ("2.5", 2.5), ("3", 3)])
+def test_sphere_scale_setting_reaches_the_agent(value, expected, tmp_path):
+    from torchrl_sileo.agents.registry import AGENTS as REGISTRY
+
+    cfg = _compose("agent=sileo", "budget=tiny", f"run_dir={tmp_path}", "agent.skills.pretrain_steps=40",
+                   f"agent.skills.sphere_scale={value}")  # fmt: skip
+    assert cfg.agent.skills.sphere_scale == expected
+    validate(cfg)
+    agent = REGISTRY["sileo"](cfg, 5, 2, 0.99)
+    assert agent.sphere_scale == expected
+    scale = agent.dynamics.embedding.sphere_scale
+    assert scale == (math.sqrt(5) if expected in ("auto", None) else expected)
+
+
+def test_a_pruning_chooses_the_sphere_scale_from_the_buffer_and_a_fixed_scale_stays():
+    # a planted buffer: every transition rotates exactly on the sphere of scale 0.5 * sqrt(d) after standardisation
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    from torchrl_sileo import SphereEmbedding
+
+    g = torch.Generator().manual_seed(0)
+    n, d = 240, 5
+    x = torch.randn(n, d, generator=g) * 2
+    truth = SphereEmbedding(d, sphere_scale=0.5 * math.sqrt(d), normalization="fixed")
+    a = torch.randn(d + 1, d + 1, generator=g)
+    rotation = torch.linalg.matrix_exp(0.1 * (a - a.T))
+    action = torch.tensor([0.5, -0.5]).expand(n, 2)
+    scales = {}
+    for setting in ("auto", 1.7):
+        agent = _tiny_agent(sphere_scale=setting, holdout_every=0, identity_prior=0.0)
+        truth.fit(x)  # the agent fits its normalisation to the buffer's observations
+        x_next = truth.unembed(truth.embed(x) @ rotation.T)
+        data = TensorDict({"observation": x, "action": action, ("next", "observation"): x_next,
+                           "episode": torch.arange(n) // 40, ("next", "done"): (torch.arange(n) % 40 == 39)[:, None],
+                           ("next", "reward"): torch.zeros(n, 1)}, [n])  # fmt: skip
+        buffer = ReplayBuffer(storage=LazyTensorStorage(n))
+        buffer.extend(data)
+        out = agent.prune(buffer, step=10, first=True)
+        scales[setting] = out["pruning/sphere_scale"]
+        if setting == "auto":
+            assert agent.last_scale_choice is not None and agent.last_scale_choice.by_episode
+    assert scales["auto"] == pytest.approx(0.5 * math.sqrt(d))
+    assert scales[1.7] == 1.7
 
 
 def _sileo_run(tmp_path: Path, agent: str, task: str = "walker-walk", *extra: str):

@@ -9,6 +9,7 @@ the place in the official TD-MPC2 code it comes from (``tdmpc2/config.yaml``, ``
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -76,6 +77,10 @@ class SkillsConfig(PruningConfig):
     max_length: int = 8  # longest composite, primitive steps
     sphere_map: str = "stereographic"  # sphere map of the rotation dynamics (paper A.1.1)
     prune_sphere_map: str | None = None  # walker "two projections" ablation: the pruning buffer's map
+    # the sphere map's scale: auto (chosen from the pruning buffer at each pruning that refits the normalisation;
+    # benchmarks/sphere_scale.md: better than sqrt(d) held out), a positive number, or null (sqrt(d)).
+    # Typed Any: OmegaConf has no union of str and float.
+    sphere_scale: Any = "auto"
     resolve_every: int = 64  # re-solve a skill's rotation after this many new transitions
     forgetting: float = 1.0  # decay of the rotation accumulators per transition
     identity_prior: float = 2.0  # B + prior * I: pseudo "no change" transitions per dimension (model quality)
@@ -248,6 +253,11 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
     check("agent.skills.sphere_map", sk.sphere_map, sk.sphere_map in maps, f"one of {maps}")
     check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map in (None, *maps),
           f"null or one of {maps}")  # fmt: skip
+    scale = sk.sphere_scale
+    number = isinstance(scale, (int, float)) and not isinstance(scale, bool)
+    check("agent.skills.sphere_scale", scale,
+          scale is None or scale == "auto" or (number and math.isfinite(scale) and scale > 0),
+          "'auto', null (sqrt(d)) or a positive finite number")  # fmt: skip
     check("agent.skills.continuous_envs", sk.continuous_envs, 0 <= sk.continuous_envs < cfg.num_envs,
           f"in [0, num_envs = {cfg.num_envs})")  # fmt: skip
 

@@ -5,3 +5,7 @@
 defaults:
   - agent_schema
 name: sileo
+skills:
+  # auto: chosen from the pruning buffer at each pruning that refits the normalisation (held-out error of
+  # sqrt(d) * {1/4, 1/2, 1, 2} and 1; benchmarks/sphere_scale.md); a positive number fixes it; null: sqrt(d)
+  sphere_scale: auto

@@ -70,7 +70,7 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         build_tdmpc2(cfg, observation_dim, action_dim, discount), observation_dim, action_dim,
         pretrain_steps=sk.pretrain_steps, prune_every=sk.prune_every, prune_buffer_size=sk.prune_buffer_size,
         pruning=pruning, max_skills=sk.max_skills, max_length=sk.max_length, sphere_map=sk.sphere_map,
-        prune_sphere_map=sk.prune_sphere_map, resolve_every=sk.resolve_every, forgetting=sk.forgetting,
+        prune_sphere_map=sk.prune_sphere_map, sphere_scale=sk.sphere_scale, resolve_every=sk.resolve_every, forgetting=sk.forgetting,
         identity_prior=sk.identity_prior, min_transitions=sk.min_transitions, refit=sk.refit,
         seed_steps=seed_steps(cfg), fit_seed_phase=sk.fit_seed_phase, holdout_every=sk.holdout_every,
         continuous_envs=continuous, horizon=a.horizon, num_samples=a.num_samples, num_elites=a.num_elites,

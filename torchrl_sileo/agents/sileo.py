@@ -17,7 +17,10 @@ pruning -> skill library -> rotation dynamics -> skill planner -> environment.
    rotations are updated online from the executed transitions; pruning repeats every ``prune_every`` steps on the
    last ``prune_buffer_size`` transitions, up to the library's ``max_skills``. At each pruning the normalisation
    follows the data (``refit=True``): it is refitted to the pruning buffer and every primitive's statistics are
-   rebuilt from the buffer's labelled transitions, so that ``B`` and the embedding agree.
+   rebuilt from the buffer's labelled transitions, so that ``B`` and the embedding agree. With
+   ``sphere_scale="auto"`` (default) the sphere scale is chosen there too, from the same transitions
+   (:func:`~torchrl_sileo.world_model.choose_sphere_scale`: 3 folds by episode, 1-step validation error; on
+   held-out DMControl data it beats ``sqrt(d)``, ``benchmarks/sphere_scale.md``).
 4. **Honest metrics.** Every ``holdout_every``-th episode is never observed by the rotations; :meth:`metrics`
    reports their 1- and 5-step prediction error against "no change", with freshly solved rotations, on the
    skill-phase steps of the skill planner (not those of the boosted agent's continuous envs).
@@ -38,7 +41,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_sileo._validation import check_integer
+from torchrl_sileo._validation import check_integer, check_real
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent
@@ -47,7 +50,7 @@ from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
 from torchrl_sileo.skills.data import recent_transitions
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, prune_skills
-from torchrl_sileo.world_model import RotationWorldModel
+from torchrl_sileo.world_model import RotationWorldModel, SphereScaleChoice, choose_sphere_scale
 
 __all__ = ["SileoAgent"]
 
@@ -76,6 +79,9 @@ class SileoAgent:
         max_skills, max_length: the library's capacity and longest composite.
         sphere_map: the sphere map of the rotation dynamics; ``prune_sphere_map`` the one a pruning's new
             rotations are fitted under (the same by default).
+        sphere_scale: the sphere map's scale: ``"auto"`` (default) chooses it from the pruning buffer at each
+            pruning that refits the normalisation (the first, and every one with ``refit``); a positive number
+            fixes it; ``None`` fixes it to ``sqrt(d)``.
         resolve_every: re-solve a skill's rotation after this many new transitions.
         forgetting: decay of the rotation accumulators per transition.
         identity_prior, min_transitions: the rotations' prior and usability rule (:class:`RotationWorldModel`).
@@ -113,6 +119,7 @@ class SileoAgent:
         max_length: int = 8,
         sphere_map: str = "stereographic",
         prune_sphere_map: str | None = None,
+        sphere_scale: float | str | None = "auto",
         resolve_every: int | None = 64,
         forgetting: float = 1.0,
         identity_prior: float = 2.0,
@@ -148,6 +155,10 @@ class SileoAgent:
         self.fit_seed_phase = bool(fit_seed_phase)
         self.holdout_every = check_integer("holdout_every", holdout_every, minimum=0)
         self.prune_sphere_map = prune_sphere_map if prune_sphere_map != sphere_map else None
+        if sphere_scale not in ("auto", None):
+            sphere_scale = check_real("sphere_scale", sphere_scale, minimum=0.0, open_minimum=True)
+        self.sphere_scale = sphere_scale
+        self.last_scale_choice: SphereScaleChoice | None = None
         latent_model, prior, q_ensemble = (
             tdmpc2.loss.world_model,
             tdmpc2.loss.policy_prior,
@@ -156,7 +167,7 @@ class SileoAgent:
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
         self.dynamics = RotationWorldModel(
             observation_dim, library=self.library, sphere_map=sphere_map, normalization="fixed",
-            resolve_every=resolve_every, forgetting=forgetting, identity_prior=identity_prior,
+            sphere_scale=None if sphere_scale == "auto" else sphere_scale, resolve_every=resolve_every, forgetting=forgetting, identity_prior=identity_prior,
             min_transitions=min_transitions,
         )  # fmt: skip
         # composites are scored step by step: the dynamics writes the observation after each primitive step
@@ -197,9 +208,7 @@ class SileoAgent:
     def held_out(self, data: TensorDictBase) -> torch.Tensor:
         """Which transitions of ``data`` the rotations never observe: those of every ``holdout_every``-th episode,
         by the ``"episode"`` id the trainer stores (or the collector's ``("collector", "traj_ids")``)."""
-        episode = data.get("episode", None)
-        episode = data.get(("collector", "traj_ids")) if episode is None else episode
-        episode = episode.reshape(data.shape)
+        episode = _episodes(data)
         if not self.holdout_every:
             return torch.zeros_like(episode, dtype=torch.bool)
         return episode % self.holdout_every == self.holdout_every - 1
@@ -274,12 +283,14 @@ class SileoAgent:
             )  # fmt: skip
             # the held-out episodes are never fitted; with refit, every live primitive with transitions in the
             # buffer is refitted under the new normalisation, else only the new primitives are
-            transitions = summary.transitions[~self.held_out(data.reshape(-1))]
+            fitted = ~self.held_out(data.reshape(-1))
+            transitions, episode = summary.transitions[fitted], _episodes(data.reshape(-1))[fitted]
             labelled = transitions.get("skill").unique()
             new = torch.tensor(summary.primitives, dtype=torch.long)
             skills = labelled[torch.isin(labelled, self.library.live_primitives() if self.refit else new)]
             if skills.numel():
-                self.dynamics.fit(_labelled(transitions, skills), skills, sphere_map=self.prune_sphere_map)
+                chosen = torch.isin(transitions.get("skill"), skills)
+                self._fit_rotations(transitions[chosen], skills, episode[chosen], choose=first or self.refit)
             unbacked = new[~torch.isin(new, labelled)]
             if (
                 unbacked.numel()
@@ -305,7 +316,24 @@ class SileoAgent:
             summary.occurrence_entropy,
         )  # fmt: skip
         return {**summary.as_dict(), "pruning/not_usable": float(len(not_usable)),
-                "pruning/normalization_shift": shift}  # fmt: skip
+                "pruning/normalization_shift": shift,
+                "pruning/sphere_scale": self.dynamics.embedding.sphere_scale}  # fmt: skip
+
+    def _fit_rotations(
+        self, transitions: TensorDictBase, skills: torch.Tensor, episode: torch.Tensor, *, choose: bool
+    ) -> None:
+        """Fit the rotations of ``skills`` from their labelled ``transitions``; with ``sphere_scale="auto"`` and
+        ``choose``, choose the sphere scale from them first (3 folds by episode, or contiguous folds in time
+        order while the buffer holds fewer than 3 episodes; the scale is kept with fewer than 3 transitions)."""
+        folds = 3
+        if choose and self.sphere_scale == "auto" and transitions.numel() >= folds:
+            by_episode = int(episode.unique().numel()) >= folds
+            self.last_scale_choice = choose_sphere_scale(
+                self.dynamics, transitions, skills, episode=episode if by_episode else None, folds=folds,
+                sphere_map=self.prune_sphere_map,
+            )  # fmt: skip
+            return
+        self.dynamics.fit(transitions, skills, sphere_map=self.prune_sphere_map)
 
     def uniform_skill_policy(self) -> SkillPolicy:
         """The same agent choosing uniformly among its usable skills instead of planning: the baseline its
@@ -381,5 +409,9 @@ def _written(buffer) -> int:
     return buffer.write_count * buffer.storage.shape[1:].numel() if buffer.write_count else 0
 
 
-def _labelled(transitions: TensorDictBase, skills: torch.Tensor) -> TensorDictBase:
-    return transitions[torch.isin(transitions.get("skill"), skills)]
+def _episodes(data: TensorDictBase) -> torch.Tensor:
+    """The episode ids of ``data``: the ``"episode"`` the trainer stores, or the collector's
+    ``("collector", "traj_ids")``."""
+    episode = data.get("episode", None)
+    episode = data.get(("collector", "traj_ids")) if episode is None else episode
+    return episode.reshape(data.shape)
