@@ -117,3 +117,13 @@ def test_an_old_checkpoint_without_the_scale_loads_with_the_constructor_scale():
     default = RotationWorldModel(D, 2, normalization="fixed")
     default.load_state_dict(state)
     assert default.embedding.sphere_scale == math.sqrt(D)
+
+
+def test_a_tie_keeps_the_current_scale():
+    # no skill is usable in any fold (too few transitions for the rule): every candidate scores as no change
+    x, skill, x_next, episode, _ = planted_world(1.0)
+    model = RotationWorldModel(D, 2, normalization="fixed", min_transitions=10_000, dtype=torch.float64)
+    model.fit_normalization(x)
+    choice = choose_sphere_scale(model, model.transitions_batch(x, skill, x_next), episode=episode)
+    assert all(score == pytest.approx(1.0) for score in choice.scores)
+    assert choice.sphere_scale == math.sqrt(D) == model.embedding.sphere_scale

@@ -81,7 +81,8 @@ def choose_sphere_scale(
     fitted on the other folds exactly as :meth:`RotationWorldModel.fit` would (the model's identity prior,
     forgetting and usability rule; an unusable skill predicts no change), and the fold's 1-step squared error in
     standardised units is divided by that of "no change". The candidate with the lowest pooled ratio becomes
-    :attr:`SphereEmbedding.sphere_scale` and the rotations of ``skills`` are refitted on all ``transitions``
+    :attr:`SphereEmbedding.sphere_scale` (on a tie, the current scale if it is a candidate, else the first) and
+    the rotations of ``skills`` are refitted on all ``transitions``
     (:meth:`RotationWorldModel.fit`). The model's normalisation is used as it is: fit it first. The cost is one
     accumulation and one batched SVD per candidate and fold.
 
@@ -154,7 +155,9 @@ def choose_sphere_scale(
             predicted = torch.where(slots.usable[k, None], predicted, z[held])
             error = error + (predicted - z_next[held]).pow(2).sum()
         scores.append(float(error / base.sum().clamp_min(torch.finfo(base.dtype).tiny)))
-    best = min(range(len(grid)), key=lambda i: (not math.isfinite(scores[i]), scores[i]))
+    # ties (e.g. no skill usable in any fold: every score 1) keep the current scale when it is a candidate
+    current = embedding.sphere_scale
+    best = min(range(len(grid)), key=lambda i: (not math.isfinite(scores[i]), scores[i], grid[i] != current))
 
     # ---- the choice, and the refit on all transitions
     embedding.sphere_scale = grid[best]
