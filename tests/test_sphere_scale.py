@@ -127,3 +127,16 @@ def test_a_tie_keeps_the_current_scale():
     choice = choose_sphere_scale(model, model.transitions_batch(x, skill, x_next), episode=episode)
     assert all(score == pytest.approx(1.0) for score in choice.scores)
     assert choice.sphere_scale == math.sqrt(D) == model.embedding.sphere_scale
+
+
+def test_folds_predict_with_the_skills_the_refitted_model_will_use():
+    # each skill has about 180 transitions, 120 per fit fold: a rule of 150 holds on all of them, never in a fold
+    s0 = math.sqrt(D) / 2
+    x, skill, x_next, episode, _ = planted_world(s0)
+    model = RotationWorldModel(D, 2, normalization="fixed", identity_prior=0.0, min_transitions=150,
+                               dtype=torch.float64)  # fmt: skip
+    model.fit_normalization(x)
+    assert int(torch.bincount(skill).min()) >= 150
+    choice = choose_sphere_scale(model, model.transitions_batch(x, skill, x_next), episode=episode)
+    assert choice.sphere_scale == pytest.approx(s0) and min(choice.scores) < 1e-8
+    assert model.primitive_usable.all()

@@ -78,13 +78,14 @@ def choose_sphere_scale(
     The transitions are split into ``folds`` folds: by episode when ``episode`` ids are given (contiguous blocks
     of the episodes in the order of their ids), else into contiguous runs of the transitions in the order given
     (time order, for a replay buffer's). For each candidate scale and each fold, the rotations of the skills are
-    fitted on the other folds exactly as :meth:`RotationWorldModel.fit` would (the model's identity prior,
-    forgetting and usability rule; an unusable skill predicts no change), and the fold's 1-step squared error in
-    standardised units is divided by that of "no change". The candidate with the lowest pooled ratio becomes
+    fitted on the other folds as :meth:`RotationWorldModel.fit` fits them (the model's identity prior and
+    forgetting), a skill predicts where the refitted model will (its usability rule, the count taken on all
+    ``transitions``; no change otherwise), and the fold's 1-step squared error in standardised units is divided
+    by that of "no change". The candidate with the lowest pooled ratio becomes
     :attr:`SphereEmbedding.sphere_scale` (on a tie, the current scale if it is a candidate, else the first) and
-    the rotations of ``skills`` are refitted on all ``transitions``
-    (:meth:`RotationWorldModel.fit`). The model's normalisation is used as it is: fit it first. The cost is one
-    accumulation and one batched SVD per candidate and fold.
+    the rotations of ``skills`` are refitted on all ``transitions`` (:meth:`RotationWorldModel.fit`). The
+    model's normalisation is used as it is: fit it first. The cost is one accumulation and one batched SVD per
+    candidate and fold.
 
     Args:
         model: the :class:`~torchrl_sileo.RotationWorldModel` whose sphere scale is chosen.
@@ -141,6 +142,9 @@ def choose_sphere_scale(
     loc, scale = embedding.loc.to(x), embedding.scale.to(x)
     z, z_next = (x - loc) / scale, (x_next - loc) / scale
     base = (z - z_next).pow(2).sum(-1)
+    # a skill predicts in a fold when the refitted model will predict with it: the usability rule's count is
+    # that of all the transitions, not of the fold's share
+    enough = torch.bincount(skill, minlength=model.max_skills) >= model.primitives.min_transitions
     scores = []
     for s in grid:
         y, y_next = sphere.to_sphere(z, s), sphere.to_sphere(z_next, s)
@@ -152,7 +156,7 @@ def choose_sphere_scale(
             transposed = slots.rotations.mT.contiguous()
             path = product_path(int(held.sum()), slots.num_slots, slots.sphere_dim)
             predicted = sphere.from_sphere(rotate_points(y[held], k, transposed, path), s)
-            predicted = torch.where(slots.usable[k, None], predicted, z[held])
+            predicted = torch.where((slots.usable & enough)[k, None], predicted, z[held])
             error = error + (predicted - z_next[held]).pow(2).sum()
         scores.append(float(error / base.sum().clamp_min(torch.finfo(base.dtype).tiny)))
     # ties (e.g. no skill usable in any fold: every score 1) keep the current scale when it is a candidate
@@ -197,11 +201,12 @@ def _folds(transitions: TensorDictBase, episode: torch.Tensor | None, count: int
 def _fitted_slots(
     model: RotationWorldModel, skill: torch.Tensor, y: torch.Tensor, y_next: torch.Tensor
 ) -> PrimitiveRotations:
-    """Fresh primitive rotations with the model's rules, fitted on ``y -> y_next`` (as ``model.fit`` fits)."""
+    """Fresh primitive rotations with the model's prior and forgetting, fitted on ``y -> y_next`` as ``model.fit``
+    fits; usable when fitted and unique (unless the model allows otherwise), whatever their count."""
     own = model.primitives
     slots = PrimitiveRotations(
         own.num_slots, own.sphere_dim, forgetting=own.forgetting, identity_prior=own.identity_prior,
-        min_transitions=own.min_transitions, allow_non_unique=own.allow_non_unique,
+        min_transitions=0, allow_non_unique=own.allow_non_unique,
         dtype=own.rotations.dtype, device=own.rotations.device,
     )  # fmt: skip
     slots.add(skill, y, y_next)
