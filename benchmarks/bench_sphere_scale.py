@@ -1,6 +1,6 @@
 """The sphere scale chosen from the training data (issue 19, item 4): held-out open-loop error against no change.
 
-Data, per task (walker-walk d = 24, humanoid-walk d = 67) and seed: 8 fixed random primitives (uniform in
+Data, per task (walker-walk d = 24, humanoid-walk d = 67, dog-run d = 223) and seed: 8 fixed random primitives (uniform in
 [-1, 1]^A, seeded); 12 episodes of 250 agent steps at action repeat 2, the first 10 train and the last 2 are held
 out. Two regimes: ``spread`` draws a fresh primitive every step, ``confined`` holds each one for 25 steps.
 
@@ -44,7 +44,7 @@ from bench_model_quality import CACHE, NUM_PRIMITIVES, Normaliser, Split, librar
 from torchrl_sileo import RotationWorldModel  # noqa: E402
 from torchrl_sileo.world_model import choose_sphere_scale, default_sphere_scales  # noqa: E402
 
-TASKS = ("walker-walk", "humanoid-walk")
+TASKS = ("walker-walk", "humanoid-walk", "dog-run")
 REGIMES = {"spread": 1, "confined": 25}  # steps each primitive is held
 EPISODES, TRAIN_EPISODES, STEPS = 12, 10, 250
 HORIZONS = (1, 3, 5)
@@ -216,7 +216,9 @@ def main() -> None:
         "Held-out open-loop MSE k steps ahead divided by no change's on the same windows (mean over seeds "
         f"{', '.join(map(str, args.seeds))}, min-max in parentheses); {TRAIN_EPISODES} training and "
         f"{EPISODES - TRAIN_EPISODES} held-out episodes of {STEPS} agent steps, 8 fixed random primitives. See the "
-        "script's docstring for the models.",
+        "script's docstring for the models. Where every scale ties (no primitive usable: on dog-run spread each "
+        "has about 310 training transitions, below the usability rule's 2d = 446) the oracle lists the grid's "
+        "first scale, 1, and the chooser keeps sqrt(d).",
         "",
     ]
     args.out.write_text("\n".join(header + lines) + "\n")
