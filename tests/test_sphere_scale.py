@@ -140,3 +140,13 @@ def test_folds_predict_with_the_skills_the_refitted_model_will_use():
     choice = choose_sphere_scale(model, model.transitions_batch(x, skill, x_next), episode=episode)
     assert choice.sphere_scale == pytest.approx(s0) and min(choice.scores) < 1e-8
     assert model.primitive_usable.all()
+
+
+def test_a_model_without_a_sphere_embedding_is_refused():
+    x, skill, x_next, _, _ = planted_world(1.0)
+    model = _model()
+    model.embedding = torch.nn.Identity()  # e.g. a learned embedding: it has no sphere scale to choose
+    with pytest.raises(
+        ValueError, match="model must embed observations with a SphereEmbedding .* got Identity"
+    ):
+        choose_sphere_scale(model, model.transitions_batch(x, skill, x_next))

@@ -19,6 +19,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_sileo._validation import check_integer, check_real
+from torchrl_sileo.embedding import SphereEmbedding
 from torchrl_sileo.geometry.products import product_path, rotate_points
 from torchrl_sileo.geometry.sphere import SPHERE_MAPS
 from torchrl_sileo.world_model import inputs
@@ -104,9 +105,10 @@ def choose_sphere_scale(
         A :class:`SphereScaleChoice`.
 
     Raises:
-        ValueError: naming the argument, for an empty grid, a non-positive or non-finite candidate, ``folds`` below
-            2, episode ids of the wrong shape or dtype, a fold without transitions, or transitions that
-            :meth:`RotationWorldModel.fit` refuses; nothing changes then.
+        ValueError: naming the argument, for a model without a :class:`~torchrl_sileo.SphereEmbedding`, an
+            empty grid, a non-positive or non-finite candidate, ``folds`` below 2, episode ids of the wrong shape
+            or dtype, a fold without transitions, or transitions that :meth:`RotationWorldModel.fit` refuses;
+            nothing changes then.
 
     Examples:
         >>> import torch
@@ -126,6 +128,11 @@ def choose_sphere_scale(
         (3.0, 3.0, True)
     """
     # ---- validate everything before anything changes
+    if not isinstance(model.embedding, SphereEmbedding):
+        raise ValueError(
+            f"model must embed observations with a SphereEmbedding (a sphere map with a scale), got "
+            f"{type(model.embedding).__name__}."
+        )
     skill, x, x_next, _, skills = inputs.check_fit(model, transitions, skills, sphere_map, None)
     grid = default_sphere_scales(model.observation_dim) if candidates is None else tuple(candidates)
     if not grid:
