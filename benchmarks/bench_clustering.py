@@ -11,7 +11,8 @@ Figures (each a ratio against FasterPAM measured in the same run):
 * 50k, our sampled mode: time, peak resident memory (``resource`` in a fresh subprocess, so the 20k matrices
   do not count), and the loss of its medoids on the 20k subset relative to FasterPAM's loss there.
 
-Run: ``PYTHONPATH=$PWD python benchmarks/bench_clustering.py [--threads 2]``
+Run: ``PYTHONPATH=$PWD python benchmarks/bench_clustering.py [--threads 2]``; ``--quick``: 1000 points, a
+500 subset and samples of 100 (``--max-full 200``), the same steps in seconds (the tests run it).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import sys
 import time
 
 import torch
+from _quick import parse_args
 
 from torchrl_sileo.skills.clustering import kmedoids
 
@@ -32,7 +34,7 @@ logger = logging.getLogger("bench_clustering")
 K = 16
 
 
-def _data(n: int = 50_000, d: int = 38, seed: int = 0) -> torch.Tensor:
+def _data(n: int, d: int = 38, seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     centres = torch.rand(32, d, generator=g) * 2 - 1
     idx = torch.randint(32, (n,), generator=g)
@@ -43,11 +45,11 @@ def _loss_on(x: torch.Tensor, medoids: torch.Tensor) -> float:
     return float(torch.cdist(x, medoids).min(1).values.double().sum())
 
 
-def _sampled_50k(seed: int) -> dict:
-    x = _data()
+def _sampled_all(seed: int, points: int, max_full: int) -> dict:
+    x = _data(points)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t = time.perf_counter()
-    res = kmedoids(x, K, generator=torch.Generator().manual_seed(seed))
+    res = kmedoids(x, K, max_full=max_full, generator=torch.Generator().manual_seed(seed))
     elapsed = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return {
@@ -62,11 +64,14 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--part", default="all", choices=["all", "sampled50k"])
-    args = parser.parse_args()
+    parser.add_argument("--part", default="all", choices=["all", "sampled"])
+    parser.add_argument("--points", type=int, default=50_000, help="actions of the sampled run")
+    parser.add_argument("--subset", type=int, default=20_000, help="the first ones, compared with FasterPAM")
+    parser.add_argument("--max-full", type=int, default=8192, help="kmedoids' max_full in the sampled runs")
+    args = parse_args(parser, {"points": 1000, "subset": 500, "max_full": 200, "threads": 1})
     torch.set_num_threads(args.threads)
-    if args.part == "sampled50k":
-        sys.stdout.write(json.dumps(_sampled_50k(args.seed)))
+    if args.part == "sampled":
+        sys.stdout.write(json.dumps(_sampled_all(args.seed, args.points, args.max_full)))
         return
     import kmedoids as kmedoids_ref  # GPL-3: benchmark reference only
 
@@ -76,7 +81,11 @@ def main() -> None:
             sys.executable,
             __file__,
             "--part",
-            "sampled50k",
+            "sampled",
+            "--points",
+            str(args.points),
+            "--max-full",
+            str(args.max_full),
             "--threads",
             str(args.threads),
             "--seed",
@@ -87,8 +96,9 @@ def main() -> None:
         text=True,
     )
     s50 = json.loads(out.stdout)
-    x = _data()
-    sub = x[:20_000]
+    x = _data(args.points)
+    sub = x[: args.subset]
+    small, large = (f"{n // 1000}k" if n % 1000 == 0 else str(n) for n in (args.subset, args.points))
 
     t = time.perf_counter()
     diss = torch.cdist(sub, sub)
@@ -101,33 +111,37 @@ def main() -> None:
     del diss
 
     t = time.perf_counter()
-    full = kmedoids(sub, K, max_full=20_000, generator=torch.Generator().manual_seed(args.seed))
+    full = kmedoids(sub, K, max_full=args.subset, generator=torch.Generator().manual_seed(args.seed))
     t_full = time.perf_counter() - t
     t = time.perf_counter()
-    samp = kmedoids(sub, K, generator=torch.Generator().manual_seed(args.seed))
+    samp = kmedoids(sub, K, max_full=args.max_full, generator=torch.Generator().manual_seed(args.seed))
     t_samp = time.perf_counter() - t
     loss50_on_sub = _loss_on(sub, x[torch.tensor(s50["medoid_indices"])])
 
     logger.info("threads=%d seed=%d k=%d", args.threads, args.seed, K)
-    logger.info("20k full  : fasterpam %.2f s (+ %.2f s matrix), loss %.1f", t_ref, t_matrix, ref_loss)
+    logger.info("%s full  : fasterpam %.2f s (+ %.2f s matrix), loss %.1f", small, t_ref, t_matrix, ref_loss)
     logger.info(
-        "20k full  : ours %.2f s (matrix included), loss ratio %.4f, time ratio %.2f (vs fasterpam + matrix)",
+        "%s full  : ours %.2f s (matrix included), loss ratio %.4f, time ratio %.2f (vs fasterpam + matrix)",
+        small,
         t_full,
         float(full.loss) / ref_loss,
         t_full / (t_ref + t_matrix),
     )
     logger.info(
-        "20k sample: ours %.2f s, loss ratio %.4f, time ratio %.2f",
+        "%s sample: ours %.2f s, loss ratio %.4f, time ratio %.2f",
+        small,
         t_samp,
         float(samp.loss) / ref_loss,
         t_samp / (t_ref + t_matrix),
     )
     logger.info(
-        "50k sample: ours %.2f s, peak RSS %.0f MiB (+%.0f MiB over the loaded data), "
-        "loss of its medoids on the 20k subset / fasterpam's %.4f",
+        "%s sample: ours %.2f s, peak RSS %.0f MiB (+%.0f MiB over the loaded data), "
+        "loss of its medoids on the %s subset / fasterpam's %.4f",
+        large,
         s50["time_s"],
         s50["peak_rss_mib"],
         s50["peak_rss_increase_mib"],
+        small,
         loss50_on_sub / ref_loss,
     )
 

@@ -13,10 +13,11 @@
 
 Usage::
 
-    python benchmarks/bench_geometry.py                 # all three, full size (pairwise takes minutes)
+    python benchmarks/bench_geometry.py                 # all four, full size (pairwise takes minutes)
     python benchmarks/bench_geometry.py --only solve accumulate
     python benchmarks/bench_geometry.py --only det
     python benchmarks/bench_geometry.py --pairwise-sets 128   # a quicker pairwise run on 128 x 128
+    python benchmarks/bench_geometry.py --quick               # all four at tiny sizes, seconds (the tests run it)
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import platform
 import time
 
 import torch
+from _quick import parse_args
 from _timing import race
 
 from torchrl_sileo.geometry import (
@@ -120,7 +122,9 @@ def main() -> None:
     parser.add_argument("--naive-sample", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
-    args = parser.parse_args()
+    quick = {"n": 25, "actions": 16, "transitions": 2048, "pairwise_sets": 8, "naive_sample": 4, "repeats": 1,
+             "threads": 1}  # fmt: skip
+    args = parse_args(parser, quick)
     if args.threads:
         torch.set_num_threads(args.threads)
     print(

@@ -1,7 +1,8 @@
 """Planner benchmark: planning latency per environment step, DiscreteMPPIPlanner over TdMpc2Planner.
 
-Both planners search with the same horizon (3), samples (512), elites (64), effective iterations (6; torchrl's
-planner adds 2 when ``action_dim >= 20``, so it is given 4 on dog), temperature (0.5) and the same TD-MPC2 5M
+Both planners search with the same horizon (3), samples (512, ``--samples``), elites (64: an eighth), effective
+iterations (6; torchrl's planner adds 2 when ``action_dim >= 20``, so it is given 4 on dog), temperature (0.5) and
+the same TD-MPC2 5M
 heads (latent 512, mlp 512, torchrl's factories): the reward head and the Q ensemble (average of two random
 heads) at the terminal state with the policy prior's action. ``TdMpc2Planner`` imagines with its latent
 dynamics MLP and evaluates 24 policy-prior trajectories by default; here it gets none (``num_pi_trajs=0``), which
@@ -15,7 +16,7 @@ every imagined return is 0, the elites are weighted uniformly and the categorica
 case for :class:`~torchrl_sileo.DiscreteMPPIPlanner`'s reuse of distinct prefixes); ``--heads informative``
 re-draws those zero layers from N(0, 0.02^2), so returns differ and the search concentrates as it does with
 trained heads. The time of ``TdMpc2Planner`` does not depend on the values. The line also gives the distinct
-sequences our planner evaluated per iteration (of 512).
+sequences our planner evaluated per iteration (of the samples).
 
 Timings are best-of-``repeats``, alternating the planners, on one intra-op thread (the machine is shared).
 
@@ -23,6 +24,7 @@ Usage::
 
     python benchmarks/bench_planner.py
     python benchmarks/bench_planner.py --repeats 5 --envs 1 4 16
+    python benchmarks/bench_planner.py --quick     # walker, 1 env, 8 skills, 64 samples, one repeat: seconds (the tests run it)
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import argparse
 import platform
 
 import torch
+from _quick import parse_args
 from _timing import race
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -68,7 +71,9 @@ def _informative(*modules: torch.nn.Module, std: float = 0.02, generator=None) -
                 p.data.normal_(0.0, std, generator=generator)
 
 
-def bench_task(task: str, envs: list[int], num_skills: int, repeats: int, heads: str = "zero") -> None:
+def bench_task(
+    task: str, envs: list[int], num_skills: int, repeats: int, heads: str = "zero", samples: int = 512
+) -> None:
     dim, action_dim = TASKS[task]
     g = torch.Generator().manual_seed(0)
     world_model = _make_tdmpc2_world_model(
@@ -83,8 +88,8 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int, heads:
         policy_prior,
         q_ensemble,
         horizon=3,
-        num_samples=512,
-        num_elites=64,
+        num_samples=samples,
+        num_elites=samples // 8,
         num_pi_trajs=0,
         iterations=6 - 2 * int(action_dim >= 20),
         temperature=0.5,
@@ -96,8 +101,8 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int, heads:
         SkillReward(world_model, library, q_ensemble),
         SkillValue(world_model, policy_prior, q_ensemble),
         horizon=3,
-        num_samples=512,
-        num_elites=64,
+        num_samples=samples,
+        num_elites=samples // 8,
         iterations=6,
         temperature=0.5,
     )
@@ -127,7 +132,7 @@ def bench_task(task: str, envs: list[int], num_skills: int, repeats: int, heads:
         print(
             f"plan  {task:6s} d={dim:3d} {count:2d} env(s) heads {heads}: DiscreteMPPIPlanner "
             f"{ours_time * 1e3:8.1f} ms, TdMpc2Planner {base_time * 1e3:8.1f} ms, speed-up "
-            f"{base_time / ours_time:5.2f}x ({per_iteration:5.1f} distinct sequences / iteration / env)"
+            f"{base_time / ours_time:5.2f}x ({per_iteration:5.1f} distinct sequences / iteration / env, of {samples})"
         )
 
 
@@ -138,19 +143,22 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--envs", type=int, nargs="*", default=[1, 4])
     parser.add_argument("--skills", type=int, default=64)
+    parser.add_argument(
+        "--samples", type=int, default=512, help="samples per iteration (elites: 1/8 of them)"
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--tasks", nargs="*", choices=list(TASKS), default=list(TASKS))
     parser.add_argument(
         "--heads", nargs="*", choices=["zero", "informative"], default=["zero", "informative"]
     )
-    args = parser.parse_args()
+    args = parse_args(parser, {"repeats": 1, "envs": [1], "skills": 8, "tasks": ["walker"], "samples": 64})
     torch.set_num_threads(args.threads)
     print(
         f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)"
     )
     for heads in args.heads:
         for task in args.tasks:
-            bench_task(task, args.envs, args.skills, args.repeats, heads)
+            bench_task(task, args.envs, args.skills, args.repeats, heads, args.samples)
 
 
 if __name__ == "__main__":

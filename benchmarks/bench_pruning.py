@@ -14,7 +14,8 @@ Figures, each against a baseline measured in the same run:
   ``min_continuation_fraction=0``) the library fills up to ``max_skills`` in 16 .. 512; time of the composite
   phase and its time per composite, as a ratio to the 64-slot case (16 slots leave no room for composites).
 
-Run: ``PYTHONPATH=$PWD python benchmarks/bench_pruning.py [--threads 1]``
+Run: ``PYTHONPATH=$PWD python benchmarks/bench_pruning.py [--threads 1]``; ``--quick``: 1000 transitions and
+``max_skills`` 16 and 64, the same steps in seconds (the tests run it).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import time
 import warnings
 
 import torch
+from _quick import parse_args
 from tensordict import TensorDict
 
 from torchrl_sileo.skills import continuations, pruning
@@ -40,7 +42,7 @@ from torchrl_sileo.world_model import RotationWorldModel
 logger = logging.getLogger("bench_pruning")
 
 
-def _buffer(n: int = 50_000, obs_dim: int = 223, act_dim: int = 38, seed: int = 0) -> TensorDict:
+def _buffer(n: int, obs_dim: int = 223, act_dim: int = 38, seed: int = 0) -> TensorDict:
     g = torch.Generator().manual_seed(seed)
     centres = torch.rand(16, act_dim, generator=g) * 2 - 1
     trans = torch.ones(16, 16)
@@ -70,8 +72,8 @@ def _buffer(n: int = 50_000, obs_dim: int = 223, act_dim: int = 38, seed: int = 
     )
 
 
-def _prune_once(seed: int, with_model: bool) -> dict:
-    data = _buffer()
+def _prune_once(seed: int, with_model: bool, transitions: int) -> dict:
+    data = _buffer(transitions)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     lib = SkillLibrary(38, max_skills=512, max_length=8)
     model = RotationWorldModel(223, library=lib) if with_model else None
@@ -96,8 +98,8 @@ def _prune_once(seed: int, with_model: bool) -> dict:
     }
 
 
-def _composite_scaling(seed: int) -> list[tuple[int, float, int]]:
-    data = _buffer()
+def _composite_scaling(seed: int, transitions: int, sizes: list[int]) -> list[tuple[int, float, int]]:
+    data = _buffer(transitions)
     spent: list[float] = []
     original = continuations.split_overused
 
@@ -111,7 +113,7 @@ def _composite_scaling(seed: int) -> list[tuple[int, float, int]]:
     rows = []
     config = PruningConfig(deviation=0.0, min_continuation_fraction=0.0)
     try:
-        for max_skills in (16, 64, 128, 256, 512):
+        for max_skills in sizes:
             lib = SkillLibrary(38, max_skills=max_skills, max_length=8)
             config.num_primitives = min(16, max_skills)
             with warnings.catch_warnings():
@@ -128,14 +130,19 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--part", default="all", choices=["all", "prune", "prune_model"])
-    args = parser.parse_args()
+    parser.add_argument("--transitions", type=int, default=50_000)
+    parser.add_argument("--max-skills", type=int, nargs="+", default=[16, 64, 128, 256, 512],
+                        help="library sizes of the composite phase (16 and 64 first: the baseline)")  # fmt: skip
+    args = parse_args(parser, {"transitions": 1000, "max_skills": [16, 64], "threads": 1})
     torch.set_num_threads(args.threads)
     logging.getLogger("torchrl_sileo").setLevel(logging.WARNING)
     if args.part in ("prune", "prune_model"):
-        sys.stdout.write(json.dumps(_prune_once(args.seed, args.part == "prune_model")))
+        sys.stdout.write(json.dumps(_prune_once(args.seed, args.part == "prune_model", args.transitions)))
         return
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    logger.info("threads=%d seed=%d; buffer 50k x (223 obs, 38 act)", args.threads, args.seed)
+    logger.info(
+        "threads=%d seed=%d; buffer %d x (223 obs, 38 act)", args.threads, args.seed, args.transitions
+    )
     for part in ("prune_model", "prune"):
         cmd = [
             sys.executable,
@@ -146,6 +153,8 @@ def main() -> None:
             str(args.threads),
             "--seed",
             str(args.seed),
+            "--transitions",
+            str(args.transitions),
         ]
         res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
         logger.info(
@@ -165,7 +174,7 @@ def main() -> None:
             res["usable"],
             res["entropy"],
         )
-    rows = _composite_scaling(args.seed)
+    rows = _composite_scaling(args.seed, args.transitions, args.max_skills)
     # With 16 slots the library is full after the primitives: the per-composite baseline is the 64-slot run.
     base = rows[1][1] / (rows[1][2] - 16)
     for max_skills, spent, active in rows:

@@ -18,7 +18,8 @@ one length, the slices are uniform over the stored transitions (up to the horizo
 end that start no slice). ``buffer_store=episode`` stores the same way; ``buffer_store=step`` extends the buffer
 at every step, which makes the running episode, however short, one of the ``K + 1`` episodes drawn from.
 
-Run: ``PYTHONPATH=$PWD python benchmarks/bench_replay_sampling.py [--episodes 5 20] [--length 500]`` (seconds).
+Run: ``PYTHONPATH=$PWD python benchmarks/bench_replay_sampling.py [--episodes 5 20] [--length 500]`` (seconds);
+``--quick``: 2 episodes of 50 steps, a smoke run of the same code (the tests run it).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import argparse
 import time
 
 import torch
+from _quick import parse_args
 from tensordict import TensorDict
 
 from torchrl_sileo.agents.replay import ReplayStore, make_replay_buffer
@@ -68,7 +70,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256, help="slices per batch")
     parser.add_argument("--draws", type=int, default=20, help="batches sampled at each point")
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    quick = {"episodes": [2], "length": 50, "running": [3, 10, 49], "batch_size": 32, "draws": 4}
+    args = parse_args(parser, quick)
     torch.manual_seed(args.seed)
     start = time.perf_counter()
     print(f"L = {args.length}-step episodes, horizon {args.horizon}, {args.draws} x {args.batch_size} slices per "

@@ -17,6 +17,7 @@ Usage::
 
     python benchmarks/bench_scaling.py
     python benchmarks/bench_scaling.py --only predict --repeats 15
+    python benchmarks/bench_scaling.py --quick    # d = 24, K = 16, 64, one repeat; its plot in a temporary folder
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from _quick import parse_args, quick_dir
 from bench_planner import random_skills
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -67,17 +69,17 @@ def _model(dim: int, num_skills: int, g: torch.Generator) -> RotationWorldModel:
     return model
 
 
-def bench_predict(repeats: int) -> list[dict]:
+def bench_predict(repeats: int, dims: dict[int, int], skills: tuple[int, ...]) -> list[dict]:
     g = torch.Generator().manual_seed(0)
     rows = []
-    for dim, action_dim in DIMS.items():
+    for dim, action_dim in dims.items():
         mlp = _make_tdmpc2_world_model(
             observation_dim=dim, action_dim=action_dim, latent_dim=512, mlp_dim=512
         ).dynamics.eval()
         mlp_td = TensorDict(
             {"latent": torch.randn(BATCH, 512), "action": torch.rand(BATCH, action_dim) * 2 - 1}, [BATCH]
         )
-        for num_skills in SKILLS:
+        for num_skills in skills:
             model = _model(dim, num_skills, g)
             x = torch.randn(BATCH, dim, generator=g) * 5
             skill = torch.randint(num_skills, (BATCH,), generator=g)
@@ -133,9 +135,9 @@ def _planners(dim: int, action_dim: int, num_skills: int, g: torch.Generator):
     return ours, tdmpc2
 
 
-def bench_plan(repeats: int) -> list[dict]:
+def bench_plan(repeats: int, dims: dict[int, int], skills: tuple[int, ...]) -> list[dict]:
     g = torch.Generator().manual_seed(1)
-    configs = [(dim, 64) for dim in DIMS] + [(24, k) for k in SKILLS if k != 64]
+    configs = [(dim, 64) for dim in dims] + [(24, k) for k in skills if k != 64]
     rows = []
     for dim, num_skills in configs:
         ours, tdmpc2 = _planners(dim, DIMS[dim], num_skills, g)
@@ -153,7 +155,9 @@ def bench_plan(repeats: int) -> list[dict]:
     return rows
 
 
-def plot(predict: list[dict], plan: list[dict], out: Path) -> None:
+def plot(
+    predict: list[dict], plan: list[dict], out: Path, dims: dict[int, int], skills: tuple[int, ...]
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -161,7 +165,7 @@ def plot(predict: list[dict], plan: list[dict], out: Path) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     ax = axes[0]
-    for num_skills, style in zip(SKILLS, ("o-", "s-", "^-"), strict=True):
+    for num_skills, style in zip(skills, ("o-", "s-", "^-"), strict=False):
         rows = [r for r in predict if r["K"] == num_skills]
         ax.plot([r["d"] for r in rows], [r["auto"] * 1e3 for r in rows], style, label=f"auto, K={num_skills}")
     rows = [r for r in predict if r["K"] == 64]
@@ -173,7 +177,7 @@ def plot(predict: list[dict], plan: list[dict], out: Path) -> None:
            title="prediction vs d")  # fmt: skip
     ax.legend(fontsize=7)
     ax = axes[1]
-    for dim, style in zip(DIMS, ("o-", "s-", "^-"), strict=True):
+    for dim, style in zip(dims, ("o-", "s-", "^-"), strict=False):
         rows = [r for r in predict if r["d"] == dim]
         ax.plot([r["K"] for r in rows], [r["auto"] * 1e3 for r in rows], style, label=f"auto, d={dim}")
         ax.plot([r["K"] for r in rows], [r["stream"] * 1e3 for r in rows], style[0] + ":", alpha=0.6,
@@ -202,21 +206,25 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", choices=["predict", "plan"], default=["predict", "plan"])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--plan-repeats", type=int, default=2)
-    parser.add_argument("--out", default=str(Path(__file__).with_name("scaling.png")))
-    args = parser.parse_args()
+    parser.add_argument("--out", type=Path, default=None, help="the plot (default: benchmarks/scaling.png)")
+    parser.add_argument("--dims", type=int, nargs="+", choices=list(DIMS), default=list(DIMS))
+    parser.add_argument("--skills", type=int, nargs="+", default=list(SKILLS))
+    args = parse_args(parser, {"dims": [24], "skills": [16, 64], "repeats": 1, "plan_repeats": 1})
+    out = args.out or (quick_dir() if args.quick else Path(__file__).parent) / "scaling.png"
+    dims, skills = {d: DIMS[d] for d in args.dims}, tuple(args.skills)
     torch.set_num_threads(1)
     print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread")
     predict, plan = [], []
     if "predict" in args.only:
         print("\n| d | K | sparse us | padded us | buckets us | dense us | auto us (path) | one GEMM us | "
               "stream K R us | MLP us | MLP / auto |\n|---|---|---|---|---|---|---|---|---|---|---|")  # fmt: skip
-        predict = bench_predict(args.repeats)
+        predict = bench_predict(args.repeats, dims, skills)
     if "plan" in args.only:
         print("\n| d | K | DiscreteMPPI ms | TdMpc2Planner ms | speed-up |\n|---|---|---|---|---|")
-        plan = bench_plan(args.plan_repeats)
+        plan = bench_plan(args.plan_repeats, dims, skills)
     if predict:
-        plot(predict, plan, Path(args.out))
-        print(f"\nplot: {args.out}")
+        plot(predict, plan, out, dims, skills)
+        print(f"\nplot: {out}")
 
 
 if __name__ == "__main__":

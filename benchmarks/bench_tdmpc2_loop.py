@@ -10,6 +10,7 @@ torchrl / ours (loop: env steps per CPU second).
     python benchmarks/bench_tdmpc2_loop.py                    # walker and dog, 1M and 5M, short
     python benchmarks/bench_tdmpc2_loop.py --reps 5 --loop-steps 40 --envs 1 4
     python benchmarks/bench_tdmpc2_loop.py --tasks walker-walk --sizes 1M --loop-steps 0 --sileo --compile
+    python benchmarks/bench_tdmpc2_loop.py --quick     # walker 1M, 64 samples, batch 32, one rep, --sileo
 
 ``--sileo`` adds the SILEO agent against our TD-MPC2 agent at the same settings (same networks, 512 samples, 6
 iterations, 1 env), from their components: one agent step is a plan plus an update (the update is TD-MPC2's in
@@ -35,6 +36,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch  # noqa: E402
+from _quick import parse_args  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
@@ -45,6 +47,8 @@ SIZES = {
     "5M": {"latent_dim": 512, "mlp_dim": 512, "num_q": 5},
 }
 TASKS = {"walker-walk": (24, 6), "dog-run": (223, 38)}
+# The published search and batch; --samples and --batch-size (the quick mode) set them for the whole run.
+SEARCH = {"num_samples": 512, "num_elites": 64, "num_pi_trajs": 24, "batch_size": 256}
 log = logging.getLogger("bench")
 
 
@@ -54,7 +58,8 @@ def _agent(task: str, size: str, optimized: bool, compile: bool = False) -> TdMp
     modules = make_tdmpc2_modules(
         observation_dim=obs_dim, action_dim=act_dim, fast_mish=optimized, **SIZES[size]
     )
-    return TdMpc2Agent(*modules, optimized=optimized, compile=compile)
+    search = {k: v for k, v in SEARCH.items() if k != "batch_size"}
+    return TdMpc2Agent(*modules, optimized=optimized, compile=compile, **search)
 
 
 def _plan_input(task: str, envs: int) -> TensorDict:
@@ -68,11 +73,12 @@ def _plan_input(task: str, envs: int) -> TensorDict:
 
 def _update_batch(task: str) -> TensorDict:
     obs_dim, act_dim = TASKS[task]
+    n = SEARCH["batch_size"]
     return TensorDict(
-        {"observation": torch.randn(256, 3, obs_dim), "action": torch.rand(256, 3, act_dim) * 2 - 1,
-         "next": {"observation": torch.randn(256, 3, obs_dim), "reward": torch.rand(256, 3, 1),
-                  "terminated": torch.zeros(256, 3, 1, dtype=torch.bool)}},
-        batch_size=[256, 3],
+        {"observation": torch.randn(n, 3, obs_dim), "action": torch.rand(n, 3, act_dim) * 2 - 1,
+         "next": {"observation": torch.randn(n, 3, obs_dim), "reward": torch.rand(n, 3, 1),
+                  "terminated": torch.zeros(n, 3, 1, dtype=torch.bool)}},
+        batch_size=[n, 3],
     )  # fmt: skip
 
 
@@ -177,7 +183,7 @@ def _torchrl_trainer(task: str, size: str, seed_steps: int, steps: int):
     )
     return TdMpc2Trainer(
         collector=collector, total_frames=seed_steps + steps, loss_module=agent.loss, planner=agent.planner,
-        optimization_stepper=agent.stepper, replay_buffer=buffer, batch_size=256, frame_skip=1,
+        optimization_stepper=agent.stepper, replay_buffer=buffer, batch_size=SEARCH["batch_size"], frame_skip=1,
         seed_pretrain_steps=seed_steps, progress_bar=False, clip_norm=20.0, save_trainer_interval=10**9,
         log_interval=10**9,
     )  # fmt: skip
@@ -190,7 +196,7 @@ def _our_trainer(task: str, size: str, seed_steps: int, steps: int, envs: int, r
     # buffer_store="step", as torchrl's trainer: a run this short ends no 500-step episode, so a buffer that
     # receives whole episodes would stay empty and the loop would make no update
     cfg = TrainConfig(
-        task=TaskConfig(name=task), agent=AgentConfig(), model=ModelConfig(size=size, **SIZES[size]),
+        task=TaskConfig(name=task), agent=AgentConfig(**SEARCH), model=ModelConfig(size=size, **SIZES[size]),
         logger=LoggerConfig(backend="none"), steps=seed_steps + steps, seed_steps=seed_steps, num_envs=envs,
         buffer_store="step", eval_every=0, checkpoint_every=0, run_dir=run_dir, progress=False, seed=0,
     )  # fmt: skip
@@ -223,7 +229,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--sileo", action="store_true", help="the SILEO agent's step against TD-MPC2's")
     parser.add_argument("--compile", action="store_true", help="time TdMpc2Agent(compile=True)")
-    args = parser.parse_args()
+    parser.add_argument("--samples", type=int, default=512, help="planner samples (elites 1/8, policy 3/64)")
+    parser.add_argument("--batch-size", type=int, default=256, help="update batch")
+    quick = {"tasks": ["walker-walk"], "sizes": ["1M"], "reps": 1, "loop_steps": 2, "loop_seed_steps": 4,
+             "sileo": True, "samples": 64, "batch_size": 32, "threads": 1}  # fmt: skip
+    args = parse_args(parser, quick)
+    SEARCH.update(num_samples=args.samples, num_elites=args.samples // 8, num_pi_trajs=3 * args.samples // 64,
+                  batch_size=args.batch_size)  # fmt: skip
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     torch.set_num_threads(args.threads)

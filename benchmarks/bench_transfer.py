@@ -12,6 +12,7 @@ Usage::
 
     python benchmarks/bench_transfer.py                     # N = 4096 observations, K = 64 skills per task
     python benchmarks/bench_transfer.py --skills 16 --points 1024
+    python benchmarks/bench_transfer.py --quick             # S^23, 256 points, 4 skills: seconds (the tests run it)
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import time
 import numpy as np
 import scipy.linalg
 import torch
+from _quick import parse_args
 from _timing import race
 from scipy.optimize import linear_sum_assignment
 
@@ -128,7 +130,8 @@ def main() -> None:
     parser.add_argument("--sample-pairs", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None)
-    args = parser.parse_args()
+    quick = {"points": 256, "skills": 4, "dim": 23, "sample_pairs": 4, "repeats": 1, "threads": 1}
+    args = parse_args(parser, quick)
     if args.threads:
         torch.set_num_threads(args.threads)
     print(

@@ -17,6 +17,7 @@ Usage::
 
     python benchmarks/bench_world_model.py
     python benchmarks/bench_world_model.py --only predict --repeats 20
+    python benchmarks/bench_world_model.py --quick      # 8 skills, d = 14, 28, 56, one repeat: seconds (tests)
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import platform
 from collections.abc import Callable
 
 import torch
+from _quick import parse_args
 from _timing import race
 from tensordict import TensorDict
 from torchrl.trainers.algorithms.configs.modules import _make_tdmpc2_world_model
@@ -159,17 +161,25 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", choices=["predict", "observe"], default=["predict", "observe"])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
+    parser.add_argument("--skills", type=int, default=64, help="skills of the predict benchmark")
+    parser.add_argument(
+        "--calls", type=int, default=20, help="predictions per timing of the predict benchmark"
+    )
+    parser.add_argument(
+        "--dims", type=int, nargs="+", default=[56, 112, 224], help="d of the observe benchmark"
+    )
+    parser.add_argument("--transitions", type=int, default=16384, help="transitions of the observe benchmark")
+    quick = {"repeats": 1, "skills": 8, "calls": 2, "dims": [14, 28, 56], "transitions": 2048}
+    args = parse_args(parser, quick)
     torch.set_num_threads(args.threads)
     print(
         f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)"
     )
     if "predict" in args.only:
-        bench_predict(batch=512, num_skills=64, repeats=args.repeats, calls=20)
+        bench_predict(batch=512, num_skills=args.skills, repeats=args.repeats, calls=args.calls)
     if "observe" in args.only:
-        bench_observe(
-            [56, 112, 224], num_skills=16, transitions=16384, batch=256, repeats=max(2, args.repeats // 3)
-        )
+        bench_observe(args.dims, num_skills=16, transitions=args.transitions, batch=256,
+                      repeats=max(2, args.repeats // 3))  # fmt: skip
 
 
 if __name__ == "__main__":
