@@ -43,7 +43,7 @@ Collected transitions and SILEO runs are cached under ``benchmarks/.cache/`` (gi
 Usage::
 
     python benchmarks/bench_model_quality.py                      # everything, writes model_quality.{md,png}
-    python benchmarks/bench_model_quality.py --quick              # smoke run, tiny sizes, writes nothing
+    python benchmarks/bench_model_quality.py --quick              # walker, seconds, a temporary cache (tests)
     python benchmarks/bench_model_quality.py --tasks walker-walk --regimes random held
 """
 
@@ -61,6 +61,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
 
 import torch  # noqa: E402
+from _quick import parse_args, quick_dir  # noqa: E402
 from _timing import race  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torch import nn  # noqa: E402
@@ -746,6 +747,7 @@ def plot(results: dict, path: Path) -> None:
 
 
 def main() -> None:
+    global CACHE
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -755,7 +757,6 @@ def main() -> None:
                         help="tasks for which the 'agent' regime runs the train recipe (CPU minutes each)")  # fmt: skip
     parser.add_argument("--agent-seeds", nargs="*", type=int, default=[1, 2, 3],
                         help="seeds of the agent regime's runs (those of bench_skill_planner.py)")  # fmt: skip
-    parser.add_argument("--quick", action="store_true", help="tiny sizes, a smoke run; writes no report")
     parser.add_argument("--mlp-steps", type=int, default=None, help="Adam steps of the MLP (default 2000)")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
@@ -768,7 +769,9 @@ def main() -> None:
         action="store_true",
         help="merge these tasks and regimes into the last run's results (the others are kept) and rewrite the report",
     )
-    args = parser.parse_args()
+    args = parse_args(
+        parser, {"tasks": ["walker-walk"], "agent_seeds": [1]}
+    )  # --quick: tiny, writes no report
     dump = CACHE / "model_quality_results.pt"
     if args.report_only:
         saved = torch.load(dump, weights_only=False)
@@ -780,6 +783,7 @@ def main() -> None:
         args.mlp_steps = 50 if args.quick else 2000
     if args.quick:
         args.repeats = 2
+        CACHE = quick_dir()  # a fresh temporary cache: a smoke run leaves benchmarks/.cache alone
     started = time.perf_counter()
     results: dict[tuple[str, str], tuple[list[Row], dict]] = {}
     notes = {}

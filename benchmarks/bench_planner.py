@@ -2,8 +2,8 @@
 
 Both planners search with the same horizon (3), samples (512, ``--samples``), elites (64: an eighth), effective
 iterations (6; torchrl's planner adds 2 when ``action_dim >= 20``, so it is given 4 on dog), temperature (0.5) and
-the same TD-MPC2 5M
-heads (latent 512, mlp 512, torchrl's factories): the reward head and the Q ensemble (average of two random
+the same TD-MPC2 5M heads
+(latent 512, mlp 512, torchrl's factories): the reward head and the Q ensemble (average of two random
 heads) at the terminal state with the policy prior's action. ``TdMpc2Planner`` imagines with its latent
 dynamics MLP and evaluates 24 policy-prior trajectories by default; here it gets none (``num_pi_trajs=0``), which
 only makes it cheaper. ``DiscreteMPPIPlanner`` imagines with a :class:`~torchrl_sileo.RotationWorldModel` of 64

@@ -28,12 +28,16 @@ Diagnostics (the agent's planner, policy a), to explain the comparison:
   rotations), ``imagination.prediction_error`` with the executed primitives, against no change, and what that
   error does to the value the planner reads: ``|V(x_hat_{t+k}) - V(x_{t+k})|`` against the value part's spread.
 
-Runs live in ``benchmarks/.cache/planner_study/walker-walk-seed<N>`` (gitignored) and are reused when present; their
-``eval.csv`` and ``skills.csv`` are copied to ``benchmarks/planner_study/seed<N>/`` with the per-episode returns
-(``returns.csv``). Usage::
+Runs live in ``benchmarks/.cache/planner_study/walker-walk-seed<N>`` (gitignored): a run is started when its
+folder holds no checkpoint, resumed when it holds one short of the budget, and reused once it reached the budget;
+their ``eval.csv`` and ``skills.csv`` are copied to ``benchmarks/planner_study/seed<N>/`` with the per-episode
+returns (``returns.csv``). ``--quick`` trains a run of seconds (``budget=tiny``'s networks, 64 agent steps on
+12-step episodes, pruning from step 32) in a fresh temporary folder and evaluates seed 1 on 2 episodes (1 for the
+256x4 planner): the same code, and nothing of the repository is read or written. Usage::
 
     PYTHONPATH=$PWD MUJOCO_GL=egl WANDB_MODE=offline python benchmarks/bench_skill_planner.py
-    python benchmarks/bench_skill_planner.py --seeds 1 --episodes 2 --quick   # smoke test, writes nothing
+    python benchmarks/bench_skill_planner.py --seeds 7      # one seed, trained here first
+    python benchmarks/bench_skill_planner.py --quick        # smoke run, seconds (the tests run it)
 """
 
 from __future__ import annotations
@@ -53,9 +57,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
 
 import torch  # noqa: E402
+from _quick import parse_args, quick_dir  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import RandomPolicy  # noqa: E402
 
+from torchrl_sileo.agents.checkpoints import has_checkpoint  # noqa: E402
 from torchrl_sileo.agents.skill_policy import SkillPolicy  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
@@ -85,26 +91,41 @@ STEPS = 3000
 POLICIES = ("planner", "planner 256x4", "uniform skills", "random actions")
 
 
-QUICK_OVERRIDES = ["steps=300", "seed_steps=100", "agent.skills.pretrain_steps=150", "eval_every=150"]
+# --quick: budget=tiny's networks (in place of budget=demo), a run of seconds that still prunes (at 32, every 16)
+# and fits usable rotations (4 transitions suffice)
+QUICK_STEPS = 64
+QUICK_OVERRIDES = [
+    f"steps={QUICK_STEPS}", "seed_steps=16", "task.episode_length=12", "eval_every=64", "agent.num_samples=16",
+    "agent.num_elites=4", "agent.num_pi_trajs=2", "agent.iterations=1", "agent.batch_size=8",
+    "agent.skills.pretrain_steps=32", "agent.skills.prune_every=16", "agent.skills.prune_buffer_size=64",
+    "agent.skills.max_skills=16", "agent.skills.max_length=3", "agent.skills.num_primitives=4",
+    "agent.skills.min_transitions=4",
+]  # fmt: skip
 
 
 def run_dir(seed: int, quick: bool = False, task: str = TASK) -> Path:
-    return CACHE / f"{'quick-' if quick else ''}{task}-seed{seed}"
+    """The run's folder: under ``benchmarks/.cache/planner_study``, or a fresh temporary folder with ``quick``."""
+    return (quick_dir() if quick else CACHE) / f"{task}-seed{seed}"
 
 
 def train_command(seed: int, quick: bool = False, task: str = TASK) -> list[str]:
-    """The train recipe's command line of a run (also the agent regime of ``bench_model_quality.py``)."""
+    """The train recipe's command line of a run (also the agent regime of ``bench_model_quality.py``): it resumes
+    the run when its folder holds a checkpoint, and starts it otherwise (the trainer refuses ``resume=true``
+    without one)."""
     d = run_dir(seed, quick, task)
-    return ["recipes/train.py", f"task={task}", *TRAIN_OVERRIDES, *(QUICK_OVERRIDES if quick else []),
-            f"seed={seed}", "resume=true", f"run_dir={d}", f"hydra.run.dir={d}"]  # fmt: skip
+    overrides = (
+        [o.replace("budget=demo", "budget=tiny") for o in TRAIN_OVERRIDES] if quick else TRAIN_OVERRIDES
+    )
+    return ["recipes/train.py", f"task={task}", *overrides, *(QUICK_OVERRIDES if quick else []), f"seed={seed}",
+            f"resume={str(has_checkpoint(d)).lower()}", f"run_dir={d}", f"hydra.run.dir={d}"]  # fmt: skip
 
 
 def ensure_run(seed: int, quick: bool, task: str = TASK) -> Path:
-    """The trained run of ``seed``: reused when its checkpoint reached the budget, else trained (or resumed)."""
+    """The trained run of ``seed``: reused when its checkpoint reached the budget, else started or resumed."""
     command = train_command(seed, quick, task)
     d = Path(command[-2].split("=", 1)[1])
     state = d / "checkpoint" / "state.pt"
-    steps = 300 if quick else STEPS
+    steps = QUICK_STEPS if quick else STEPS
     if state.exists() and torch.load(state, weights_only=False, mmap=True)["step"] >= steps:
         return d
     print("running python", " ".join(command), flush=True)
@@ -553,9 +574,8 @@ def main() -> None:
                         help="episodes (the first of the same ones) of the 256x4 planner, the costliest policy")  # fmt: skip
     parser.add_argument("--big-seeds", nargs="*", type=int, default=None,
                         help="seeds on which the 256x4 planner is evaluated (default: all)")  # fmt: skip
-    parser.add_argument("--quick", action="store_true", help="tiny runs, a smoke test; writes no report")
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
-    args = parser.parse_args()
+    args = parse_args(parser, {"seeds": [1], "episodes": 2, "big_episodes": 1})
     torch.set_num_threads(1)
     dump = CACHE / "results.pt"
     if args.report_only:
