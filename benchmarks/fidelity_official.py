@@ -34,6 +34,10 @@ Usage::
 
     PYTHONPATH=. python benchmarks/fidelity_official.py --tdmpc2 path/to/tdmpc2
     PYTHONPATH=. python benchmarks/fidelity_official.py --tdmpc2 PATH --sizes 1M --repeats 3 --no-loop
+    TDMPC2_OFFICIAL=PATH python benchmarks/fidelity_official.py --quick   # 1M, one timed plan, no loop traces
+
+``--tdmpc2`` defaults to ``$TDMPC2_OFFICIAL``; without either the script stops at once with a message saying how
+to get the checkout. ``--quick`` (``--sizes 1M --repeats 1 --no-loop``) writes its report to a temporary folder.
 """
 
 from __future__ import annotations
@@ -64,6 +68,7 @@ import numpy as np  # noqa: E402
 import tensordict  # noqa: E402
 import torch  # noqa: E402
 import torchrl  # noqa: E402
+from _quick import parse_args, quick_dir  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torch import nn  # noqa: E402
@@ -77,6 +82,10 @@ from torchrl_sileo.config import AgentConfig, ModelConfig, TaskConfig, TrainConf
 from torchrl_sileo.config import seed_steps as our_seed_steps  # noqa: E402
 
 OFFICIAL_COMMIT = "e9f5932"
+NO_CHECKOUT = (
+    "fidelity_official.py compares against a checkout of the official TD-MPC2: pass --tdmpc2 PATH or set "
+    f"TDMPC2_OFFICIAL (git clone https://github.com/nicklashansen/tdmpc2 && git -C tdmpc2 checkout {OFFICIAL_COMMIT})."
+)
 OBS_DIM, ACTION_DIM = 24, 6
 TOL = 1e-5
 REPO = Path(__file__).resolve().parents[1]
@@ -984,14 +993,22 @@ def machine() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--tdmpc2", type=Path, required=True, help="checkout of nicklashansen/tdmpc2 at e9f5932"
+        "--tdmpc2",
+        type=Path,
+        default=os.environ.get("TDMPC2_OFFICIAL"),
+        help="checkout of nicklashansen/tdmpc2 at e9f5932 (default: $TDMPC2_OFFICIAL)",
     )
     parser.add_argument("--sizes", nargs="+", default=["1M", "5M"], choices=["1M", "5M"])
     parser.add_argument("--repeats", type=int, default=7, help="timed plans per side and size")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-loop", action="store_true", help="skip the training-loop traces")
-    parser.add_argument("--out", type=Path, default=OUT)
-    args = parser.parse_args()
+    parser.add_argument(
+        "--out", type=Path, default=None, help=f"the report (default: {OUT.relative_to(REPO)})"
+    )
+    args = parse_args(parser, {"sizes": ["1M"], "repeats": 1, "no_loop": True})
+    if args.tdmpc2 is None:
+        raise SystemExit(NO_CHECKOUT)
+    args.out = args.out or (quick_dir() / OUT.name if args.quick else OUT)
     torch.set_num_threads(1)
     commit = check_commit(args.tdmpc2.resolve())
     subject = subprocess.run(

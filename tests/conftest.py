@@ -14,3 +14,10 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers",
+        "slow: a costly end-to-end run (tests/test_quick_modes.py); CI runs it, -m 'not slow' skips it",
+    )

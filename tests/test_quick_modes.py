@@ -1,0 +1,169 @@
+"""Every benchmark script and every recipe runs in its quick mode and prints its figure: a script that breaks fails
+the suite. Each runs as documented, from the repository root, in a subprocess with a time limit; a quick mode
+writes nothing into the repository. And the benchmark runs start or resume as their folder says.
+
+``benchmarks/bench_*.py`` is globbed, so a new script is run here as soon as it exists (and fails until its figure
+line is added to ``FIGURES``). The quick modes that cost the most are marked ``slow``: CI runs them all;
+``-m "not slow"`` leaves them out of a local run.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {
+    **os.environ,
+    "PYTHONPATH": str(ROOT),
+    "OMP_NUM_THREADS": "1",
+    "WANDB_MODE": "offline",
+    "MUJOCO_GL": "egl",
+}
+TIMEOUT = 280  # seconds per script, under the suite's 300 s per test
+NUMBER = r"-?[0-9.]+(?:e[-+][0-9]+)?"
+
+# The figure line(s) of each benchmark's quick run: its ratio against a baseline measured in the same run.
+FIGURES = {
+    "bench_clustering.py": [rf"full  : ours {NUMBER} s \(matrix included\), loss ratio {NUMBER}, time ratio {NUMBER}",
+                            rf"sample: ours {NUMBER} s, loss ratio {NUMBER}, time ratio {NUMBER}",
+                            rf"subset / fasterpam's {NUMBER}"],
+    "bench_geometry.py": [rf"^solve .* ratio {NUMBER} \(goal <= 1.3\)", rf"^accumulate .* fraction {NUMBER}",
+                          rf"^det .*SO\(224\).* cost ratio {NUMBER}", rf"^pairwise .* speed-up {NUMBER}x",
+                          rf"^task .* \(distance {NUMBER} \+- {NUMBER}\)"],
+    "bench_model_quality.py": [r"^## walker-walk, random$", r"^## walker-walk, agent \(seed 1\)$",
+                               rf"^\| rotation, defaults .* \| \*\*{NUMBER}\*\* \|", rf"^\| MLP .* \| \*\*{NUMBER}\*\* \|"],
+    "bench_planner.py": [rf"heads zero: DiscreteMPPIPlanner .* speed-up +{NUMBER}x",
+                         rf"heads informative: DiscreteMPPIPlanner .* speed-up +{NUMBER}x"],
+    "bench_pruning.py": [rf"^prune \+ RotationWorldModel\(223, 512\): {NUMBER} s \({NUMBER} of the 30 s budget\)",
+                         rf"^prune, no world model: {NUMBER} s", rf"max_skills= 64: .* \(x{NUMBER} vs 64 slots\)"],
+    "bench_replay_sampling.py": [rf"sampled {NUMBER}x as often as uniform when stored every step"],
+    "bench_scaling.py": [rf"^\|  24 \|  64 \| .* \| +{NUMBER}x \|$", r"^plot: .*scaling\.png$"],
+    "bench_skill_planner.py": [rf"^\| pooled \| — \| {NUMBER} ± {NUMBER} \|", r"^\* Returns: the planner scores"],
+    "bench_tdmpc2_loop.py": [rf"^walker-walk  1M +1 \| .* {NUMBER}x \| .* {NUMBER}x$",
+                             rf"^sileo walker-walk 1M heads informative: .*: {NUMBER}x$",
+                             rf"^loop walker-walk 1M, 1 env, .*: {NUMBER}x$"],
+    "bench_transfer.py": [rf"^basis .* speed-up {NUMBER}x", rf"^match .* speed-up {NUMBER}x"],
+    "bench_world_model.py": [rf"^predict  walker .* speed-up +{NUMBER}x", rf"^observe  d 28 -> 56: time x{NUMBER}"],
+}  # fmt: skip
+# The costliest quick runs (CPU seconds on the 2-core CI machine, most of it two or three Python start-ups).
+SLOW = {
+    "bench_model_quality.py",
+    "bench_skill_planner.py",
+    "bench_pruning.py",
+    "bench_tdmpc2_loop.py",
+    "transfer",
+}
+
+# Each recipe's quick command (run from the repository root; {out} is the test's temporary folder), its figure
+# line and the file it draws.
+RECIPES = {
+    "train": (["recipes/train.py", "budget=tiny", "progress=false", "logger=csv", "run_dir={out}",
+               "hydra.run.dir={out}"], [rf"eval at \d+ env steps: return {NUMBER} \+- {NUMBER}"], "eval.csv"),
+    "demo": (["recipes/demo.py", "--config-name", "demo_quick", "hydra.run.dir={out}"],
+             [rf"^  planner\s+{NUMBER} \+-", rf"held-out 1-step error, rotation {NUMBER} vs no change {NUMBER}"],
+             "demo.png"),
+    "factoring": (["recipes/factoring.py", "--config-name", "factoring_quick", "hydra.run.dir={out}"],
+                  [r"Planted check on walker's primitives", r"^\| planted \| 2 \| 2 \|"], "factoring.png"),
+    "transfer": (["recipes/transfer.py", "--config-name", "transfer_quick", "hydra.run.dir={out}"],
+                 [rf"^\| walker \(walker-walk vs walker-run\) \| {NUMBER} ± {NUMBER} \| 24 \| {NUMBER} \("],
+                 "transfer.png"),
+    "plot": (["recipes/plot.py", "curves", "--task", "walker-walk", "ours=benchmarks/fidelity/walker-walk-1M-seed*",
+              "--out", "{out}/curves.png"], [r"wrote .*curves\.png"], "curves.png"),
+}  # fmt: skip
+
+
+def _repository_files() -> dict[Path, int]:
+    """Every file of the repository's benchmarks, configs and recipes (caches included) with its mtime."""
+    return {
+        p: p.stat().st_mtime_ns
+        for folder in ("benchmarks", "configs", "recipes")
+        for p in (ROOT / folder).rglob("*")
+        if p.is_file() and "__pycache__" not in p.parts
+    }
+
+
+def _run(command: list[str], env: dict[str, str] = ENV) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, *command], cwd=ROOT, env=env, capture_output=True, text=True, timeout=TIMEOUT
+    )
+
+
+def _check(result: subprocess.CompletedProcess, figures: list[str]) -> None:
+    output = result.stdout + result.stderr  # logging writes to stderr
+    assert result.returncode == 0, output[-4000:]
+    for figure in figures:
+        assert re.search(figure, output, re.M), f"no line matches {figure!r} in:\n{output[-4000:]}"
+
+
+def _param(name: str):
+    return (
+        pytest.param(name, marks=pytest.mark.slow, id=name) if name in SLOW else pytest.param(name, id=name)
+    )
+
+
+@pytest.mark.parametrize("script", [_param(p.name) for p in sorted((ROOT / "benchmarks").glob("bench_*.py"))])
+def test_benchmark_quick_mode_prints_its_figure(script):
+    assert script in FIGURES, f"benchmarks/{script}: add its figure line(s) to FIGURES"
+    before = _repository_files()
+    _check(_run([f"benchmarks/{script}", "--quick"]), FIGURES[script])
+    assert _repository_files() == before  # no committed artefact, nothing under benchmarks/.cache
+
+
+def test_fidelity_official_without_the_checkout_says_how_to_get_it():
+    env = {k: v for k, v in ENV.items() if k != "TDMPC2_OFFICIAL"}
+    result = _run(["benchmarks/fidelity_official.py", "--quick"], env=env)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1] == (
+        "fidelity_official.py compares against a checkout of the official TD-MPC2: pass --tdmpc2 PATH or set "
+        "TDMPC2_OFFICIAL (git clone https://github.com/nicklashansen/tdmpc2 && git -C tdmpc2 checkout e9f5932)."
+    )
+
+
+@pytest.mark.parametrize("recipe", [_param(name) for name in RECIPES])
+def test_recipe_quick_mode_prints_its_figure(recipe, tmp_path):
+    command, figures, drawn = RECIPES[recipe]
+    before = _repository_files()
+    _check(_run([part.format(out=tmp_path) for part in command]), figures)
+    assert (tmp_path / drawn).stat().st_size > 0
+    assert _repository_files() == before
+
+
+@pytest.fixture
+def skill_planner(monkeypatch, tmp_path):
+    """``benchmarks/bench_skill_planner.py`` as a module, its quick runs in ``tmp_path``."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    module = importlib.import_module("bench_skill_planner")
+    monkeypatch.setattr(module, "quick_dir", lambda: tmp_path)
+    return module
+
+
+def test_a_benchmark_run_starts_without_a_checkpoint_and_resumes_with_one(
+    skill_planner, monkeypatch, tmp_path
+):
+    commands, steps_written = [], iter([32, 64])  # a run killed at step 32, then one that reached the budget
+
+    def train(command, check, cwd):  # the trainer's part: it leaves a checkpoint at the step it reached
+        commands.append(command[1:])
+        run_dir = Path(next(c for c in command if c.startswith("run_dir=")).split("=", 1)[1])
+        (run_dir / "checkpoint").mkdir(parents=True, exist_ok=True)
+        torch.save({"step": next(steps_written)}, run_dir / "checkpoint" / "state.pt")
+
+    monkeypatch.setattr(skill_planner.subprocess, "run", train)
+    run_dir = tmp_path / "walker-walk-seed7"
+    for _ in range(3):
+        assert skill_planner.ensure_run(7, quick=True) == run_dir
+    assert skill_planner.QUICK_STEPS == 64
+    started, resumed = commands  # the third call found the budget reached: no command
+    assert "resume=false" in started and "resume=true" in resumed
+    assert [c for c in started if not c.startswith("resume=")] == [
+        c for c in resumed if not c.startswith("resume=")
+    ]
+    assert f"run_dir={run_dir}" in started and "seed=7" in started
