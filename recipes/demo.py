@@ -21,6 +21,7 @@ change. Prints the table and writes ``demo.png`` (and ``demo.txt``) to the hydra
 
     python recipes/demo.py                       # about 3 minutes on 2 CPU cores
     python recipes/demo.py episodes=20 online_episodes=10
+    python recipes/demo.py --config-name demo_quick  # every step at tiny sizes, seconds (the tests run it)
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ observations ``L`` agent steps apart (:func:`~torchrl_sileo.factoring.matched_wi
     python recipes/factoring.py                                   # synthetic + a small walker run, CPU minutes
     python recipes/factoring.py walker.run=outputs/walker-walk/sileo-1M/seed1   # a trained SILEO run
     python recipes/factoring.py walker.enabled=false synthetic.dim=10           # synthetic only, seconds
+    python recipes/factoring.py --config-name factoring_quick   # both worlds at tiny sizes (the tests run it)
 """
 
 from __future__ import annotations

@@ -14,6 +14,8 @@ spread. Subcommands::
     python recipes/plot.py sweep multirun/pruning-2026-01-01_00-00-00 --skills
     # the transfer table (recipes/transfer.py) over seeds: mean +- std per task pair
     python recipes/plot.py transfer 'outputs/transfer/seed*'
+    # seconds, on a run committed in the repository (the tests run it)
+    python recipes/plot.py curves --task walker-walk ours='benchmarks/fidelity/walker-walk-1M-seed*' --out curves.png
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ Config groups live in ``configs/`` (task, agent, model, logger, budget, hydra/la
 ``torchrl_sileo/config.py``. Examples::
 
     python recipes/train.py task=walker-walk model=1M budget=demo            # CPU demo, minutes
+    python recipes/train.py budget=tiny run_dir=$(mktemp -d)                 # tiny networks, seconds (tests)
     python recipes/train.py -m task=dog-run seed=1,2,3 hydra/launcher=joblib  # sweep
     python recipes/train.py -m +sweep=pruning hydra/launcher=submitit_slurm  # seeds x the pruning knobs
     python recipes/train.py task=walker-walk resume=true                      # continue a killed run

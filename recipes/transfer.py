@@ -21,6 +21,7 @@ For each pair of ``configs/transfer.yaml`` (a current task and a reference task)
     python recipes/transfer.py                                   # walker-walk vs walker-run, CPU-small budget
     python recipes/transfer.py pairs.walker.current_run=A pairs.walker.reference_run=B   # two trained runs
     python recipes/transfer.py --config-name transfer_paper      # dog and humanoid pairs, GPU budgets
+    python recipes/transfer.py --config-name transfer_quick      # tiny runs, every step (the tests run it)
 """
 
 from __future__ import annotations
