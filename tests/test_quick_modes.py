@@ -81,12 +81,12 @@ RECIPES = {
 
 
 def _repository_files() -> dict[Path, int]:
-    """Every file of the repository's benchmarks, configs and recipes (caches included) with its mtime."""
+    """What a script could write in the repository: every file under ``benchmarks/`` but the scripts (the committed
+    figures, reports and runs, and ``benchmarks/.cache/``), with its mtime."""
     return {
         p: p.stat().st_mtime_ns
-        for folder in ("benchmarks", "configs", "recipes")
-        for p in (ROOT / folder).rglob("*")
-        if p.is_file() and "__pycache__" not in p.parts
+        for p in (ROOT / "benchmarks").rglob("*")
+        if p.is_file() and p.suffix != ".py" and "__pycache__" not in p.parts
     }
 
 
