@@ -1,5 +1,6 @@
-"""`make demo` (recipes/demo.py) at a reduced size: it runs, prints its table and draws its figure, and its claims
-that are claims hold (the rotation model beats "no change" in the planted rotation world)."""
+"""`make demo` (recipes/demo.py) in its quick mode (``--config-name demo_quick``): it runs, prints its table and draws
+its figure, and its claims that are claims hold (the rotation model beats "no change" in the planted rotation
+world). The demo's quick run lives here, not in tests/test_quick_modes.py, which runs the other recipes'."""
 
 import re
 import subprocess
@@ -11,9 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_demo_runs_small_prints_its_table_and_draws_its_figure(tmp_path):
     out = subprocess.run(
-        [sys.executable, str(ROOT / "recipes" / "demo.py"), "episodes=3", "held_out_episodes=1",
-         "episode_length=40", "horizon_steps=2", "eval_episodes=2", "online_episodes=1", "planner_samples=16",
-         "planner_iterations=1", "curve_episode_length=20", "min_transitions=4", f"hydra.run.dir={tmp_path}"],
+        [sys.executable, str(ROOT / "recipes" / "demo.py"), "--config-name", "demo_quick",
+         f"hydra.run.dir={tmp_path}"],
         capture_output=True, text=True, timeout=300, check=True,
     )  # fmt: skip
     text = out.stdout

@@ -2,7 +2,8 @@
 the suite. Each runs as documented, from the repository root, in a subprocess with a time limit; a quick mode
 writes nothing into the repository. And the benchmark runs start or resume as their folder says.
 
-``benchmarks/bench_*.py`` is globbed, so a new script is run here as soon as it exists (and fails until its figure
+``recipes/demo.py``'s quick mode (``--config-name demo_quick``) is run by tests/test_demo.py, which also checks
+its claims. ``benchmarks/bench_*.py`` is globbed, so a new script is run here as soon as it exists (and fails until its figure
 line is added to ``FIGURES``). The quick modes that cost the most are marked ``slow``: CI runs them all;
 ``-m "not slow"`` leaves them out of a local run.
 """
@@ -67,9 +68,6 @@ SLOW = {
 RECIPES = {
     "train": (["recipes/train.py", "budget=tiny", "progress=false", "logger=csv", "run_dir={out}",
                "hydra.run.dir={out}"], [rf"eval at \d+ env steps: return {NUMBER} \+- {NUMBER}"], "eval.csv"),
-    "demo": (["recipes/demo.py", "--config-name", "demo_quick", "hydra.run.dir={out}"],
-             [rf"^  planner\s+{NUMBER} \+-", rf"held-out 1-step error, rotation {NUMBER} vs no change {NUMBER}"],
-             "demo.png"),
     "factoring": (["recipes/factoring.py", "--config-name", "factoring_quick", "hydra.run.dir={out}"],
                   [r"Planted check on walker's primitives", r"^\| planted \| 2 \| 2 \|"], "factoring.png"),
     "transfer": (["recipes/transfer.py", "--config-name", "transfer_quick", "hydra.run.dir={out}"],
