@@ -85,22 +85,24 @@ def _mock_env() -> TransformedEnv:
 
 
 # ---------------------------------------------------------------- contract
-@pytest.mark.parametrize("skill_key", [None, "skill"])
+@pytest.mark.parametrize("skill_key", ["skill", "action"])
 def test_single_trans_env_check(skill_key):
     env = TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(_library(), skill_key=skill_key))
     check_env_specs(env)
-    assert env.full_action_spec[skill_key or "action"].space.n == 16
+    assert env.full_action_spec[skill_key].space.n == 16
+    # the skill replaces the base action only when it is written at the base action's key
+    assert ("action" in env.full_action_spec.keys()) == (skill_key == "action")
 
 
 def test_serial_trans_env_check():
     # A batched env rebuilds its specs from its workers' metadata and drops the mask: torchrl's ActionMask on
     # top reads the mask the transform writes, as for any masked env.
-    assert SerialEnv(2, _mock_env).full_action_spec["action"].mask is None
-    check_env_specs(TransformedEnv(SerialEnv(2, _mock_env), ActionMask()))
+    assert SerialEnv(2, _mock_env).full_action_spec["skill"].mask is None
+    check_env_specs(TransformedEnv(SerialEnv(2, _mock_env), ActionMask(action_key="skill", mask_key="skill_mask")))
 
 
 def test_parallel_trans_env_check():
-    env = TransformedEnv(ParallelEnv(2, _mock_env, mp_start_method="fork"), ActionMask())
+    env = TransformedEnv(ParallelEnv(2, _mock_env, mp_start_method="fork"), ActionMask(action_key="skill", mask_key="skill_mask"))
     try:
         check_env_specs(env)
     finally:
@@ -155,7 +157,7 @@ def test_transform_rb():
     prim = sample["next", "primitives"]
     assert prim.batch_size == torch.Size([4, 3])
     # The stored primitive transitions are the real ones: each valid action is its skill's expansion.
-    actions, lengths = env.transform.library.expand(sample["action"])
+    actions, lengths = env.transform.library.expand(sample["skill"])
     assert torch.equal(prim["action"], actions)
     assert torch.equal(prim["valid"].sum(-1, keepdim=True), sample["next", "skill_length"])
     assert torch.equal(lengths.unsqueeze(-1), sample["next", "skill_length"])
@@ -174,7 +176,7 @@ def test_state_dict_round_trip():
     assert fresh.library.skill_graph() == t.library.skill_graph()
     env = TransformedEnv(ContinuousActionVecMockEnv(), fresh)
     td = env.reset()
-    td["action"] = torch.tensor(4)
+    td["skill"] = torch.tensor(4)
     assert int(env.step(td)["next", "skill_length"]) == 3
 
 
@@ -183,7 +185,7 @@ def test_composite_runs_its_primitives_and_sums_rewards():
     lib = _library(2)
     env = TransformedEnv(WalkEnv(), SkillPruner(lib))
     td = env.reset()
-    td["action"] = torch.tensor(4)  # (a then b) then c
+    td["skill"] = torch.tensor(4)  # (a then b) then c
     out = env.step(td)["next"]
     a, b, c = lib.primitive_action[:3]
     torch.testing.assert_close(out["position"], a + b + c)
@@ -200,7 +202,7 @@ def test_stops_early_on_done():
     lib = _library(2)
     env = TransformedEnv(WalkEnv(horizon=2), SkillPruner(lib))
     td = env.reset()
-    td["action"] = torch.tensor(4)
+    td["skill"] = torch.tensor(4)
     out = env.step(td)["next"]
     a, b, _ = lib.primitive_action[:3]
     assert bool(out["done"]) and int(out["skill_length"]) == 2
@@ -213,7 +215,7 @@ def test_batched_skills_of_different_lengths():
     lib = _library(2)
     env = TransformedEnv(SerialEnv(3, lambda: WalkEnv(horizon=2)), SkillPruner(lib))
     td = env.reset()
-    td["action"] = torch.tensor([0, 3, 4])  # lengths 1, 2, 3 (the last one cut by done at 2)
+    td["skill"] = torch.tensor([0, 3, 4])  # lengths 1, 2, 3 (the last one cut by done at 2)
     out = env.step(td)["next"]
     a, b, _ = lib.primitive_action[:3]
     assert out["skill_length"].squeeze(-1).tolist() == [1, 2, 2]
@@ -229,20 +231,20 @@ def test_batched_skills_of_different_lengths():
 def test_action_mask_follows_the_library():
     lib = _library(2)
     env = TransformedEnv(WalkEnv(), SkillPruner(lib))
-    mask = env.reset()["action_mask"]
+    mask = env.reset()["skill_mask"]
     assert mask.tolist() == [True] * 5 + [False] * 11
     lib.retire([4])
     td = env.reset()
-    assert td["action_mask"].tolist() == [True] * 4 + [False] * 12
-    samples = torch.stack([env.full_action_spec["action"].rand() for _ in range(200)])
+    assert td["skill_mask"].tolist() == [True] * 4 + [False] * 12
+    samples = torch.stack([env.full_action_spec["skill"].rand() for _ in range(200)])
     assert samples.unique().tolist() == [0, 1, 2, 3]
-    td["action"] = torch.tensor(4)
+    td["skill"] = torch.tensor(4)
     with pytest.raises(ValueError, match="inactive"):
         env.step(td)
     new = lib.add_primitive(torch.tensor([0.1, 0.1]), step=1)
     assert new == 4  # the retired slot, no longer referenced, is reused
     env.transform.update_mask()
-    samples = torch.stack([env.full_action_spec["action"].rand() for _ in range(200)])
+    samples = torch.stack([env.full_action_spec["skill"].rand() for _ in range(200)])
     assert samples.unique().tolist() == [0, 1, 2, 3, 4]
 
 
@@ -277,7 +279,7 @@ def test_dmcontrol_walker_composite_matches_primitives():
     skills_env = TransformedEnv(DMControlEnv("walker", "walk"), SkillPruner(lib))
     skills_env.set_seed(3)
     td = skills_env.reset()
-    td["action"] = torch.tensor(abc)
+    td["skill"] = torch.tensor(abc)
     out = skills_env.step(td)["next"]
 
     plain = DMControlEnv("walker", "walk")
@@ -305,13 +307,13 @@ def test_parallel_workers_see_library_changes_through_shared_memory():
     def make_env():
         return TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(lib))
 
-    env = TransformedEnv(ParallelEnv(2, make_env, mp_start_method="fork"), ActionMask())
+    env = TransformedEnv(ParallelEnv(2, make_env, mp_start_method="fork"), ActionMask(action_key="skill", mask_key="skill_mask"))
     try:
         env.reset()
         new = lib.add_primitive(torch.full((DIM,), 0.125), step=1)  # added after the workers started
         td = env.reset()
-        assert bool(td["action_mask"][:, new].all())
-        td["action"] = torch.tensor([new, new])
+        assert bool(td["skill_mask"][:, new].all())
+        td["skill"] = torch.tensor([new, new])
         out = env.step(td)["next"]
         torch.testing.assert_close(out["primitives", "action"][:, 0], torch.full((2, DIM), 0.125))
     finally:
@@ -322,7 +324,44 @@ def test_without_recorded_observations():
     env = TransformedEnv(WalkEnv(), SkillPruner(_library(2), record_observations=False))
     check_env_specs(env)
     td = env.reset()
-    td["action"] = torch.tensor(3)
+    td["skill"] = torch.tensor(3)
     prim = env.step(td)["next", "primitives"]
-    assert set(prim.keys()) == {"action", "reward", "valid"}
+    assert set(prim.keys()) == {"skill", "action", "reward", "valid"}
+    assert prim["skill"].tolist() == [0, 1, -1]  # skill 3 is (a then b): the executed primitives' ids
     assert prim["valid"].tolist() == [True, True, False]
+
+
+def test_record_holds_the_executed_primitive_ids():
+    # Skills 0, 3 = (a, b) and 4 = ((a, b), c) in envs that end after 2 steps: the ids of what actually ran.
+    lib = _library(2)
+    env = TransformedEnv(SerialEnv(3, lambda: WalkEnv(horizon=2)), SkillPruner(lib))
+    td = env.reset()
+    td["skill"] = torch.tensor([0, 3, 4])
+    prim = env.step(td)["next", "primitives"]
+    assert prim["skill"].tolist() == [[0, -1, -1], [0, 1, -1], [0, 1, -1]]
+    torch.testing.assert_close(prim["action"], lib.primitive_action[prim["skill"].clamp_min(0)]
+                               * prim["valid"].unsqueeze(-1))  # fmt: skip
+
+
+def test_missing_skill_key_is_named():
+    env = TransformedEnv(WalkEnv(), SkillPruner(_library(2)))
+    td = env.reset()
+    td["action"] = torch.tensor(0)  # the old default key: not read any more
+    with pytest.raises(ValueError, match=r"skill_key='skill'.*no such key"):
+        env.step(td)
+
+
+def test_drop_root_record_keeps_one_copy_in_the_buffer():
+    from torchrl.collectors import Collector
+
+    pruner = SkillPruner(_library(2))
+    env = TransformedEnv(WalkEnv(), pruner)
+    collector = Collector(env, None, frames_per_batch=4, total_frames=4, postproc=pruner.drop_root_record)
+    rb = ReplayBuffer(storage=LazyTensorStorage(8))
+    for batch in collector:
+        rb.extend(batch)
+    collector.shutdown()
+    stored = rb[:]
+    assert "primitives" not in stored.keys() and ("next", "primitives", "action") in stored.keys(True)
+    actions, _ = pruner.library.expand(stored["skill"])
+    assert torch.equal(stored["next", "primitives", "action"], actions)

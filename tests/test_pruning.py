@@ -340,7 +340,7 @@ def test_transform_prune_updates_the_mask():
     tokens = torch.randint(4, (400,), generator=torch.Generator().manual_seed(0))
     summary = pruner.prune(_buffer(tokens))
     assert len(summary.primitives) == 4
-    assert env.full_action_spec["action"].mask.nonzero().squeeze(-1).tolist() == sorted(summary.primitives)
+    assert env.full_action_spec["skill"].mask.nonzero().squeeze(-1).tolist() == sorted(summary.primitives)
 
 
 def test_primitive_transitions_unroll_skill_rollouts():
@@ -363,6 +363,8 @@ def test_primitive_transitions_unroll_skill_rollouts():
     torch.testing.assert_close(prim["next", "position"] - prim["position"], prim["action"])
     torch.testing.assert_close(prim["next", "count"] - prim["count"], torch.ones(prim.shape[0], 1))
     assert {tuple(row) for row in prim["action"].tolist()} == {(0.5, 0.0), (0.0, -0.5)}
+    # Each is labelled with the primitive it executed: the one nearest its action, found without relabelling.
+    assert torch.equal(prim["skill"], lib.nearest_primitive(prim["action"]))
     # Episodes end at the horizon of 7 base steps; the two envs are two trajectories.
     done_counts = prim["next", "count"][prim["next", "done"].squeeze(-1)].squeeze(-1)
     assert bool((done_counts == 7).all())

@@ -75,15 +75,18 @@ def primitive_transitions(
     primitives_key: NestedKey = "primitives",
     observation_keys: list[NestedKey] | None = None,
     done_key: NestedKey = "done",
+    skill_key: NestedKey = "skill",
 ) -> TensorDictBase:
     """Unrolls skill-level transitions (as written by ``SkillPruner``) into the primitive transitions they ran.
 
     ``td`` has batch dims ``(..., T)`` and ``("next", primitives_key)`` of batch ``(..., T, max_length)``
     recorded with ``record_observations=True``. The result has batch ``(M,)``, in time order, with the
     observations before (the skill's start for the first primitive, the previous primitive's outcome after
-    that) and after each primitive, its action, its reward, ``("next", done_key)`` on the last primitive of a
-    skill that ended the episode, and ``("collector", "traj_ids")`` (the input's, or one id per leading row)
-    so that trajectories stay apart.
+    that) and after each primitive, its action, the id of the executed primitive in the library at ``skill_key``
+    (``"skill"``, what :meth:`~torchrl_sileo.RotationWorldModel.fit` reads: no relabelling by
+    :meth:`~torchrl_sileo.SkillLibrary.nearest_primitive` is needed), its reward ``(M, 1)``,
+    ``("next", done_key)`` on the last primitive of a skill that ended the episode, and
+    ``("collector", "traj_ids")`` (the input's, or one id per leading row) so that trajectories stay apart.
 
     Examples:
         >>> import torch
@@ -95,15 +98,15 @@ def primitive_transitions(
         >>> ab = lib.add_composite(a, a, step=0)
         >>> rollout = TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(lib)).rollout(3)
         >>> prim = primitive_transitions(rollout)
-        >>> prim.shape[0] == int(rollout["next", "skill_length"].sum())
-        True
+        >>> prim.shape[0] == int(rollout["next", "skill_length"].sum()), bool((prim["skill"] == a).all())
+        (True, True)
     """
     prim = td.get(("next", primitives_key))
     batch = td.batch_size
     dim = len(batch)
     valid = prim.get("valid")
     if observation_keys is None:
-        observation_keys = [k for k in prim.keys(True, True) if k not in ("action", "reward", "valid")]
+        observation_keys = [k for k in prim.keys(True, True) if k not in ("action", "reward", "valid", "skill")]
     out = TensorDict(batch_size=prim.batch_size, device=prim.device)
     for key in observation_keys:
         after = prim.get(key)
@@ -111,7 +114,11 @@ def primitive_transitions(
         out.set(key, before)
         out.set(("next", key), after)
     out.set("action", prim.get("action"))
-    out.set(("next", "reward"), prim.get("reward"))
+    executed = prim.get("skill", None)
+    if executed is not None:  # records written before the ids were recorded have none
+        out.set(skill_key, executed)
+    reward = prim.get("reward")
+    out.set(("next", "reward"), reward if reward.ndim > valid.ndim else reward.unsqueeze(-1))
     last = valid & ~torch.cat([valid.narrow(dim, 1, valid.shape[dim] - 1), valid.new_zeros(*batch, 1)], dim)
     done = td.get(("next", done_key)).reshape(*batch, 1) & last
     out.set(("next", done_key), done.unsqueeze(-1))

@@ -11,7 +11,7 @@ import logging
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
@@ -43,19 +43,21 @@ def _merge(active: torch.Tensor, old: TensorDictBase, new: TensorDictBase) -> Te
 class SkillPruner(Transform):
     """Turns an env's continuous action into a choice among the skills of a :class:`SkillLibrary`.
 
-    **Action.** The action spec at ``skill_key`` becomes a :class:`~torchrl.data.Categorical` of size
-    ``library.max_skills`` whose mask is the set of active skills, and the mask is also written to the
-    observation at ``mask_key`` at every reset and step. The spec never changes shape when skills are added or
-    retired, only its mask (refreshed at every reset; call :meth:`update_mask` after changing the library
-    between resets). A :class:`~torchrl.envs.SerialEnv` or :class:`~torchrl.envs.ParallelEnv` of transformed
-    envs rebuilds its specs from the workers' metadata without the mask: append torchrl's
-    :class:`~torchrl.envs.transforms.ActionMask` to it so that random actions respect the active skills.
-    An inactive skill index raises a ``ValueError`` at ``step``. Workers of a ``ParallelEnv`` hold copies of
-    the library: call ``library.share_memory()`` before creating it, and the library's in-place updates (adding,
-    retiring, pruning) reach the workers.
-    With ``skill_key == action_key`` (the default) the skill index replaces the base action; otherwise the base
-    action leaves the action spec and is only written into the base env's input, never at the root of the
-    rollout (so it is not moved into the state spec, which would make ``check_env_specs`` expect it at reset).
+    **Action.** The agent writes a skill index at ``skill_key`` (``"skill"``, the key
+    :class:`~torchrl_sileo.RotationWorldModel` and :class:`~torchrl_sileo.DiscreteMPPIPlanner` read by default);
+    the action spec there is a :class:`~torchrl.data.Categorical` of size ``library.max_skills`` whose mask is
+    the set of active skills, and the mask is also written to the observation at ``mask_key`` (``"skill_mask"``,
+    the planner's default mask key) at every reset and step. The base env's action at ``action_key`` leaves the
+    action spec and is only written into the base env's input, never at the root of the rollout (so it is not
+    moved into the state spec, which would make ``check_env_specs`` expect it at reset); with
+    ``skill_key == action_key`` the skill index replaces the base action instead. The spec never changes shape
+    when skills are added or retired, only its mask (refreshed at every reset; call :meth:`update_mask` after
+    changing the library between resets). A :class:`~torchrl.envs.SerialEnv` or
+    :class:`~torchrl.envs.ParallelEnv` of transformed envs rebuilds its specs from the workers' metadata without
+    the mask: append torchrl's :class:`~torchrl.envs.transforms.ActionMask` to it so that random actions respect
+    the active skills. An inactive skill index raises a ``ValueError`` at ``step``. Workers of a ``ParallelEnv``
+    hold copies of the library: call ``library.share_memory()`` before creating it, and the library's in-place
+    updates (adding, retiring, pruning) reach the workers.
 
     **Step.** One step executes the chosen skill's primitive actions in the parent env, one base step each, as
     :class:`~torchrl.envs.transforms.FrameSkipTransform` repeats an action, and stops early on done. In a batch,
@@ -67,10 +69,14 @@ class SkillPruner(Transform):
     planner can discount a skill by ``gamma ** skill_length``.
 
     **Primitive transitions.** ``primitives_key`` holds a ``(*batch, max_length)`` sub-tensordict of the
-    executed primitive actions, their rewards, a ``valid`` mask (the first ``skill_length`` entries) and, with
-    ``record_observations=True``, the observations after each primitive step. Stored in a replay buffer they
-    give the real primitive transitions the world model and TD-MPC2's losses train on (the observation before
-    primitive ``j > 0`` is the one after primitive ``j - 1``).
+    executed primitives: their ids in the library (``"skill"``, ``-1`` past the skill's end), their actions,
+    their rewards, a ``valid`` mask (the first ``skill_length`` entries) and, with ``record_observations=True``,
+    the observations after each primitive step. Stored in a replay buffer they give the real primitive
+    transitions the world model and TD-MPC2's losses train on
+    (:func:`~torchrl_sileo.skills.primitive_transitions` unrolls them, each labelled with the primitive it
+    executed). Like every observation, torchrl's ``step_mdp`` copies the record of a step to the root of the
+    next one, where nothing reads it: pass :meth:`drop_root_record` as a collector's ``postproc`` (or apply it to
+    a rollout) so that a replay buffer stores it once, under ``"next"``.
 
     Place this transform before transforms that act on the base action (e.g. action scaling): the primitive
     steps of a composite go through the transforms in front of it (its parent) but not through those after it.
@@ -81,8 +87,8 @@ class SkillPruner(Transform):
 
     Keyword Args:
         action_key: the base env's (continuous) action. Defaults to ``"action"``.
-        skill_key: where the agent writes the skill index. Defaults to ``action_key``.
-        mask_key: the observation holding the active-skill mask. Defaults to ``"action_mask"``.
+        skill_key: where the agent writes the skill index. Defaults to ``"skill"``.
+        mask_key: the observation holding the active-skill mask. Defaults to ``"skill_mask"``.
         length_key: the observation holding the number of executed primitive steps. Defaults to
             ``"skill_length"``.
         primitives_key: the observation holding the primitive transitions. Defaults to ``"primitives"``.
@@ -100,10 +106,10 @@ class SkillPruner(Transform):
         >>> env = TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(lib))
         >>> check_env_specs(env)
         >>> td = env.reset()
-        >>> td["action"] = torch.tensor(ab)
+        >>> td["skill"] = torch.tensor(ab)
         >>> out = env.step(td)["next"]
-        >>> out["skill_length"], out["primitives", "action"][:, 0]
-        (tensor([2]), tensor([ 0.5000, -0.5000,  0.0000]))
+        >>> out["skill_length"], out["primitives", "action"][:, 0], out["primitives", "skill"]
+        (tensor([2]), tensor([ 0.5000, -0.5000,  0.0000]), tensor([ 0,  1, -1]))
     """
 
     def __init__(
@@ -111,8 +117,8 @@ class SkillPruner(Transform):
         library: SkillLibrary,
         *,
         action_key: NestedKey = "action",
-        skill_key: NestedKey | None = None,
-        mask_key: NestedKey = "action_mask",
+        skill_key: NestedKey = "skill",
+        mask_key: NestedKey = "skill_mask",
         length_key: NestedKey = "skill_length",
         primitives_key: NestedKey = "primitives",
         record_observations: bool = True,
@@ -120,7 +126,6 @@ class SkillPruner(Transform):
     ):
         if not isinstance(library, SkillLibrary):
             raise ValueError(f"library must be a SkillLibrary, got {type(library).__name__}.")
-        skill_key = action_key if skill_key is None else skill_key
         super().__init__(
             in_keys=[], out_keys=[mask_key, length_key], in_keys_inv=[action_key], out_keys_inv=[skill_key]
         )
@@ -170,6 +175,7 @@ class SkillPruner(Transform):
             raise ValueError(f"SkillPruner needs an env with a single reward key, got {reward_keys}.")
         reward = reward_spec[reward_keys[0]]
         primitives = Composite(
+            skill=Unbounded(shape=stack_shape, dtype=torch.long),
             action=Unbounded(
                 shape=(*stack_shape, self.library.action_dim), dtype=self.library.primitive_action.dtype
             ),
@@ -208,22 +214,34 @@ class SkillPruner(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.parent is None:
             raise RuntimeError("SkillPruner executes skills in an env: append it to a TransformedEnv.")
-        skill = tensordict.get(self.skill_key)
-        if skill.is_floating_point():
+        skill = tensordict.get(self.skill_key, None)
+        if skill is None:
+            raise ValueError(
+                f"SkillPruner reads the skill index at skill_key={self.skill_key!r}, but the input has no such "
+                f"key (its keys: {sorted(k for k in tensordict.keys() if k != 'next')}); write the skill there, "
+                "or set skill_key to the key your policy writes."
+            )
+        if skill.is_floating_point() or skill.dtype == torch.bool:
             raise ValueError(
                 f"the skill at {self.skill_key!r} must be an integer index, got dtype {skill.dtype}."
             )
-        skill = self.library.check_ids(skill, repr(self.skill_key))
-        _, first = self.library.primitive_at(skill, 0)
+        library = self.library
+        skill = skill.long()
+        # one host synchronisation for a valid input; the library names the bad ids otherwise
+        inside = (skill >= 0) & (skill < library.max_skills)
+        if not bool((inside & library.active[skill.clamp(0, library.max_skills - 1)]).all()):
+            library.check_ids(skill, repr(self.skill_key))
+        first = library.sequence[skill, 0]
         self._plan = (skill, first)
         if self.skill_key != self.action_key:
             tensordict = tensordict.exclude(self.skill_key)
-        return tensordict.set(self.action_key, first)
+        return tensordict.set(self.action_key, library.primitive_action[first])
 
     def _any_done(self, next_td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
-        done = torch.zeros(batch, dtype=torch.bool, device=next_td.device)
+        done = None
         for key in self.parent.done_keys:
-            done = done | next_td.get(key).reshape(*batch, -1).any(-1)
+            value = next_td.get(key).reshape(*batch, -1).any(-1)
+            done = value if done is None else done | value
         return done
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -231,62 +249,86 @@ class SkillPruner(Transform):
             raise RuntimeError("SkillPruner._step called without the inverse pass that expands the skill.")
         skill, first = self._plan
         self._plan = None
-        lengths = self.library.length[skill]
-        actions = [first]
+        library = self.library
+        lengths = library.length[skill]
         parent = self.parent
         batch = next_tensordict.batch_size
         reward_key = parent.reward_key
-        done = self._any_done(next_tensordict, batch)
-        executed = torch.ones(batch, dtype=torch.long, device=lengths.device)
-        rewards = [next_tensordict.get(reward_key)]
-        observations = [next_tensordict.select(*self._observation_keys)]
+        keys = self._observation_keys
+        ids, rewards = [first], [next_tensordict.get(reward_key)]
+        observations = [[next_tensordict.get(key) for key in keys]]
         valids = [torch.ones(batch, dtype=torch.bool, device=lengths.device)]
-        current = next_tensordict
-        total = rewards[0].clone()
-        root = tensordict.exclude("next")
         steps = int(lengths.max()) if lengths.numel() else 1
-        for j in range(1, steps):
-            active = (lengths > j) & ~done
-            if not bool(active.any()):
-                break
-            inputs = root.clone(False).update(current.exclude(reward_key))
-            _, action = self.library.primitive_at(skill, j)
-            actions.append(action)
-            inputs.set(self.action_key, action)
-            if batch:
-                inputs.set("_step", active)
-            stepped = parent._step(inputs)
-            current = _merge(active, current, stepped) if batch else current.update(stepped)
-            reward = stepped.get(reward_key)
-            reward = torch.where(_expand_like(active, reward), reward, torch.zeros_like(reward))
-            total = total + reward
-            rewards.append(reward)
-            observations.append(current.select(*self._observation_keys))
-            valids.append(active)
-            executed = executed + active.long()
-            done = done | (active & self._any_done(stepped, batch))
-        next_tensordict = current
-        next_tensordict.set(reward_key, total)
-        next_tensordict.set(self.length_key, executed.unsqueeze(-1))
-        next_tensordict.set(self.primitives_key, self._stack(actions, rewards, observations, valids, batch))
-        return self._write_mask(next_tensordict)
+        current = next_tensordict
+        if steps > 1:  # composites: the further primitive steps, each env its own length
+            done = self._any_done(next_tensordict, batch)
+            executed = torch.ones(batch, dtype=torch.long, device=lengths.device)
+            total = rewards[0].clone()
+            root = tensordict.exclude("next")
+            for j in range(1, steps):
+                active = (lengths > j) & ~done
+                if not bool(active.any()):
+                    break
+                inputs = root.clone(False).update(current.exclude(reward_key))
+                primitive, action = library.primitive_at(skill, j)
+                ids.append(primitive)
+                inputs.set(self.action_key, action)
+                if batch:
+                    inputs.set("_step", active)
+                stepped = parent._step(inputs)
+                current = _merge(active, current, stepped) if batch else current.update(stepped)
+                reward = stepped.get(reward_key)
+                reward = torch.where(_expand_like(active, reward), reward, torch.zeros_like(reward))
+                total = total + reward
+                rewards.append(reward)
+                observations.append([current.get(key) for key in keys])
+                valids.append(active)
+                executed = executed + active.long()
+                done = done | (active & self._any_done(stepped, batch))
+            current.set(reward_key, total)
+            length = executed.unsqueeze(-1)
+        else:
+            length = torch.ones(*batch, 1, dtype=torch.long, device=lengths.device)
+        current.set(self.length_key, length)
+        current.set(self.primitives_key, self._record(ids, rewards, observations, valids, batch))
+        return self._write_mask(current)
 
-    def _stack(self, actions, rewards, observations, valids, batch) -> TensorDictBase:
-        dim = len(batch)
-        pad = self.library.max_length - len(valids)
+    def _record(self, ids, rewards, observations, valids, batch) -> TensorDictBase:
+        """The ``(*batch, max_length)`` record of the executed primitives, zero padded (ids ``-1``)."""
+        dim, size, count = len(batch), self.library.max_length, len(valids)
 
-        def padded(t: torch.Tensor) -> torch.Tensor:
-            if not pad:
-                return t
-            return torch.cat([t, t.new_zeros(*t.shape[:dim], pad, *t.shape[dim + 1 :])], dim)
+        def padded(values: list[torch.Tensor], fill: float = 0) -> torch.Tensor:
+            first = values[0]
+            out = first.new_full((*first.shape[:dim], size, *first.shape[dim:]), fill)
+            out.narrow(dim, 0, count).copy_(torch.stack(values, dim) if count > 1 else first.unsqueeze(dim))
+            return out
 
-        out = torch.stack(observations, dim).apply(padded, batch_size=(*batch, self.library.max_length))
-        valid = padded(torch.stack(valids, dim))
-        actions = padded(torch.stack(actions, dim))
-        out.set("action", actions * _expand_like(valid, actions))
-        out.set("reward", padded(torch.stack(rewards, dim)))
-        out.set("valid", valid)
+        valid = padded(valids, False)
+        ids = torch.where(valid, padded(ids), -1)
+        source = {"skill": ids, "action": self.library.primitive_action[ids.clamp_min(0)] * valid.unsqueeze(-1)}
+        source["reward"] = padded(rewards)
+        source["valid"] = valid
+        out = TensorDict(source, batch_size=(*batch, size), device=valid.device)
+        for i, key in enumerate(self._observation_keys):
+            out.set(key, padded([step[i] for step in observations]))
         return out
+
+    def drop_root_record(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``tensordict`` without the root copy of the primitive record that ``step_mdp`` carried over from the
+        previous step (the record stays under ``("next", primitives_key)``): a collector's ``postproc``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl.envs import TransformedEnv
+            >>> from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+            >>> lib = SkillLibrary(7, max_skills=2)
+            >>> _ = lib.add_primitive(torch.zeros(7), step=0)
+            >>> pruner = SkillPruner(lib)
+            >>> rollout = pruner.drop_root_record(TransformedEnv(ContinuousActionVecMockEnv(), pruner).rollout(3))
+            >>> "primitives" in rollout.keys(), ("next", "primitives") in rollout.keys(True)
+            (False, True)
+        """
+        return tensordict.exclude(self.primitives_key)
 
     def _write_mask(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size

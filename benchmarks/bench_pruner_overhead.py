@@ -1,0 +1,62 @@
+"""SkillPruner overhead: an ``env.rollout`` step of a DMControl task with the transform, over the bare env.
+
+Both envs are :func:`~torchrl_sileo.envs.make_dmc_env` (walker-walk by default, ``action_repeat=2``); the
+transformed one gets a :class:`~torchrl_sileo.SkillPruner` over a library of primitive skills only (each skill is
+one base step, so both rollouts make the same number of physics steps). The bare rollout draws random actions
+from the env's spec, the transformed one random skills from the mask; the figure is the time per step,
+best-of-``repeats``, alternating the two so a load from elsewhere hits both alike, on one intra-op thread.
+
+Usage::
+
+    python benchmarks/bench_pruner_overhead.py
+    python benchmarks/bench_pruner_overhead.py --steps 200 --repeats 9 --no-record-observations
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+
+import torch
+from _timing import race
+from torchrl.envs import TransformedEnv
+
+from torchrl_sileo import SkillLibrary, SkillPruner
+from torchrl_sileo.envs import make_dmc_env
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="walker-walk")
+    parser.add_argument("--steps", type=int, default=100, help="env steps per rollout")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--primitives", type=int, default=6)
+    parser.add_argument("--no-record-observations", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    bare = make_dmc_env(args.task, episode_length=10 * args.steps)
+    action_dim = bare.action_spec.shape[-1]
+    generator = torch.Generator().manual_seed(0)
+    library = SkillLibrary(action_dim, max_skills=args.primitives)
+    for _ in range(args.primitives):
+        library.add_primitive(torch.rand(action_dim, generator=generator) * 2 - 1, step=0)
+    pruned = TransformedEnv(
+        make_dmc_env(args.task, episode_length=10 * args.steps),
+        SkillPruner(library, record_observations=not args.no_record_observations),
+    )
+    bare.set_seed(0)
+    pruned.set_seed(0)
+    for env in (bare, pruned):  # warm-up
+        env.rollout(5)
+    ours, base = race(lambda: pruned.rollout(args.steps), lambda: bare.rollout(args.steps), args.repeats)
+    ours_ms, base_ms = 1e3 * ours / args.steps, 1e3 * base / args.steps
+    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread")
+    print(f"{args.task}, {args.steps}-step rollouts, best of {args.repeats}, "
+          f"record_observations={not args.no_record_observations}")  # fmt: skip
+    print(f"bare env.rollout: {base_ms:.3f} ms/step; with SkillPruner: {ours_ms:.3f} ms/step")
+    print(f"SkillPruner / bare = {ours / base:.3f} (overhead {100 * (ours / base - 1):.1f} %)")
+
+
+if __name__ == "__main__":
+    main()
