@@ -98,11 +98,16 @@ def test_serial_trans_env_check():
     # A batched env rebuilds its specs from its workers' metadata and drops the mask: torchrl's ActionMask on
     # top reads the mask the transform writes, as for any masked env.
     assert SerialEnv(2, _mock_env).full_action_spec["skill"].mask is None
-    check_env_specs(TransformedEnv(SerialEnv(2, _mock_env), ActionMask(action_key="skill", mask_key="skill_mask")))
+    check_env_specs(
+        TransformedEnv(SerialEnv(2, _mock_env), ActionMask(action_key="skill", mask_key="skill_mask"))
+    )
 
 
 def test_parallel_trans_env_check():
-    env = TransformedEnv(ParallelEnv(2, _mock_env, mp_start_method="fork"), ActionMask(action_key="skill", mask_key="skill_mask"))
+    env = TransformedEnv(
+        ParallelEnv(2, _mock_env, mp_start_method="fork"),
+        ActionMask(action_key="skill", mask_key="skill_mask"),
+    )
     try:
         check_env_specs(env)
     finally:
@@ -307,7 +312,10 @@ def test_parallel_workers_see_library_changes_through_shared_memory():
     def make_env():
         return TransformedEnv(ContinuousActionVecMockEnv(), SkillPruner(lib))
 
-    env = TransformedEnv(ParallelEnv(2, make_env, mp_start_method="fork"), ActionMask(action_key="skill", mask_key="skill_mask"))
+    env = TransformedEnv(
+        ParallelEnv(2, make_env, mp_start_method="fork"),
+        ActionMask(action_key="skill", mask_key="skill_mask"),
+    )
     try:
         env.reset()
         new = lib.add_primitive(torch.full((DIM,), 0.125), step=1)  # added after the workers started

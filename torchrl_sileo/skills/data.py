@@ -106,7 +106,9 @@ def primitive_transitions(
     dim = len(batch)
     valid = prim.get("valid")
     if observation_keys is None:
-        observation_keys = [k for k in prim.keys(True, True) if k not in ("action", "reward", "valid", "skill")]
+        observation_keys = [
+            k for k in prim.keys(True, True) if k not in ("action", "reward", "valid", "skill")
+        ]
     out = TensorDict(batch_size=prim.batch_size, device=prim.device)
     for key in observation_keys:
         after = prim.get(key)

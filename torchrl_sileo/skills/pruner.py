@@ -305,7 +305,10 @@ class SkillPruner(Transform):
 
         valid = padded(valids, False)
         ids = torch.where(valid, padded(ids), -1)
-        source = {"skill": ids, "action": self.library.primitive_action[ids.clamp_min(0)] * valid.unsqueeze(-1)}
+        source = {
+            "skill": ids,
+            "action": self.library.primitive_action[ids.clamp_min(0)] * valid.unsqueeze(-1),
+        }
         source["reward"] = padded(rewards)
         source["valid"] = valid
         out = TensorDict(source, batch_size=(*batch, size), device=valid.device)
