@@ -232,10 +232,11 @@ class SkillPruner(Transform):
         if not bool((inside & library.active[skill.clamp(0, library.max_skills - 1)]).all()):
             library.check_ids(skill, repr(self.skill_key))
         first = library.sequence[skill, 0]
-        self._plan = (skill, first)
+        action = library.primitive_action[first]
+        self._plan = (skill, first, action)
         if self.skill_key != self.action_key:
             tensordict = tensordict.exclude(self.skill_key)
-        return tensordict.set(self.action_key, library.primitive_action[first])
+        return tensordict.set(self.action_key, action)
 
     def _any_done(self, next_td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
         done = None
@@ -247,7 +248,7 @@ class SkillPruner(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self._plan is None:
             raise RuntimeError("SkillPruner._step called without the inverse pass that expands the skill.")
-        skill, first = self._plan
+        skill, first, first_action = self._plan
         self._plan = None
         library = self.library
         lengths = library.length[skill]
@@ -255,7 +256,7 @@ class SkillPruner(Transform):
         batch = next_tensordict.batch_size
         reward_key = parent.reward_key
         keys = self._observation_keys
-        ids, rewards = [first], [next_tensordict.get(reward_key)]
+        ids, actions, rewards = [first], [first_action], [next_tensordict.get(reward_key)]
         observations = [[next_tensordict.get(key) for key in keys]]
         valids = [torch.ones(batch, dtype=torch.bool, device=lengths.device)]
         steps = int(lengths.max()) if lengths.numel() else 1
@@ -271,7 +272,8 @@ class SkillPruner(Transform):
                     break
                 inputs = root.clone(False).update(current.exclude(reward_key))
                 primitive, action = library.primitive_at(skill, j)
-                ids.append(primitive)
+                ids.append(torch.where(active, primitive, -1))
+                actions.append(action * _expand_like(active, action))
                 inputs.set(self.action_key, action)
                 if batch:
                     inputs.set("_step", active)
@@ -290,31 +292,27 @@ class SkillPruner(Transform):
         else:
             length = torch.ones(*batch, 1, dtype=torch.long, device=lengths.device)
         current.set(self.length_key, length)
-        current.set(self.primitives_key, self._record(ids, rewards, observations, valids, batch))
+        current.set(self.primitives_key, self._record(ids, actions, rewards, observations, valids, batch))
         return self._write_mask(current)
 
-    def _record(self, ids, rewards, observations, valids, batch) -> TensorDictBase:
+    def _record(self, ids, actions, rewards, observations, valids, batch) -> TensorDictBase:
         """The ``(*batch, max_length)`` record of the executed primitives, zero padded (ids ``-1``)."""
         dim, size, count = len(batch), self.library.max_length, len(valids)
 
         def padded(values: list[torch.Tensor], fill: float = 0) -> torch.Tensor:
-            first = values[0]
-            out = first.new_full((*first.shape[:dim], size, *first.shape[dim:]), fill)
-            out.narrow(dim, 0, count).copy_(torch.stack(values, dim) if count > 1 else first.unsqueeze(dim))
-            return out
+            stacked = torch.stack(values, dim) if count > 1 else values[0].unsqueeze(dim)
+            if count == size:
+                return stacked
+            shape = stacked.shape
+            return torch.cat(
+                [stacked, stacked.new_full((*shape[:dim], size - count, *shape[dim + 1 :]), fill)], dim
+            )
 
-        valid = padded(valids, False)
-        ids = torch.where(valid, padded(ids), -1)
-        source = {
-            "skill": ids,
-            "action": self.library.primitive_action[ids.clamp_min(0)] * valid.unsqueeze(-1),
-        }
-        source["reward"] = padded(rewards)
-        source["valid"] = valid
-        out = TensorDict(source, batch_size=(*batch, size), device=valid.device)
+        source = {"skill": padded(ids, -1), "action": padded(actions), "reward": padded(rewards)}
+        source["valid"] = padded(valids, False)
         for i, key in enumerate(self._observation_keys):
-            out.set(key, padded([step[i] for step in observations]))
-        return out
+            source[key] = padded([step[i] for step in observations])
+        return TensorDict(source, batch_size=(*batch, size), device=source["valid"].device)
 
     def drop_root_record(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``tensordict`` without the root copy of the primitive record that ``step_mdp`` carried over from the
