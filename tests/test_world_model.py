@@ -564,3 +564,68 @@ def test_moved_attributes_warn_and_return_the_primitives():
             assert getattr(model, name) is getattr(model.primitives, name)
     with pytest.raises(AttributeError, match="no attribute 'fited'"):
         model.fited  # noqa: B018
+
+
+def test_not_usable_error_says_why_for_each_skill():
+    generator = torch.Generator().manual_seed(21)
+    truth = _planted(4, 2, generator)
+    library = SkillLibrary(1, max_skills=5, max_length=2)
+    a, b, c = (library.add_primitive(torch.tensor([float(i)]), step=0) for i in range(3))
+    ab = library.add_composite(a, b, step=0)
+    model = RotationWorldModel(4, library=library, normalization="none", identity_prior=0.0)
+    assert model.primitives.min_transitions == 8
+    model.observe(_transitions(truth, torch.full((3,), a), generator))  # 3 < d + 1: not unique, and too few
+    model.observe(_transitions(truth, torch.full((7,), b), generator))  # unique, 7 of 8 transitions
+    model.solve()
+    td = TensorDict({"observation": torch.zeros(4, 4), "skill": torch.tensor([a, b, c, ab])}, [4])
+    with pytest.raises(ValueError, match="not usable") as error:
+        model(td)
+    message = str(error.value)
+    assert f"{a}: its rotation is not unique and too few transitions (3 of the 8 needed)" in message
+    assert f"{b}: too few transitions (7 of the 8 needed)" in message
+    assert f"{c}: never fitted" in message
+    assert f"{ab}: composite whose primitive {a}: its rotation is not unique" in message
+
+
+def test_a_missing_key_is_named_as_missing():
+    model = RotationWorldModel(2, max_skills=2, normalization="none")
+    data = TensorDict({"observation": torch.zeros(3, 2), ("next", "observation"): torch.zeros(3, 2)}, [3])
+    for call in (model.fit, model.observe, model):
+        with pytest.raises(ValueError, match="'skill' is missing from the input tensordict"):
+            call(data)
+
+
+def test_fit_fits_a_standardisation_that_was_never_fitted():
+    # fit() on an unfitted standardisation is fit_normalization on the transitions' observations, then fit().
+    generator = torch.Generator().manual_seed(3)
+    truth = _planted(3, 1, generator)
+    data = _transitions(truth, torch.zeros(400, dtype=torch.long), generator)
+    data["observation"] = data["observation"] * 5 + 40
+    data["next", "observation"] = data["next", "observation"] * 5 + 40
+    for normalization in ("fixed", "running"):
+        model = RotationWorldModel(3, max_skills=2, normalization=normalization)
+        model.fit(data[:300])
+        both = torch.cat([data[:300]["observation"], data[:300]["next", "observation"]])
+        torch.testing.assert_close(model.loc, both.mean(0))
+        torch.testing.assert_close(model.scale, both.std(0))
+        explicit = RotationWorldModel(3, max_skills=2, normalization="fixed")
+        explicit.fit_normalization(both)
+        explicit.fit(data[:300])
+        torch.testing.assert_close(model.rotations, explicit.rotations)
+        held = data[300:]
+        error = (model.predict(held["observation"], held["skill"]) - held["next", "observation"]).norm(dim=-1)
+        no_change = (held["observation"] - held["next", "observation"]).norm(dim=-1)
+        assert float(error.mean()) < float(no_change.mean())
+    # a fitted standardisation is kept as it is
+    model.fit_normalization(torch.randn(10, 3, generator=generator))
+    loc = model.loc.clone()
+    model.fit(data)
+    assert torch.equal(model.loc, loc)
+
+
+def test_observe_warns_when_a_fixed_standardisation_was_never_fitted():
+    generator = torch.Generator().manual_seed(4)
+    truth = _planted(3, 1, generator)
+    model = RotationWorldModel(3, max_skills=2, normalization="fixed")
+    with pytest.warns(UserWarning, match="never fitted"):
+        model.observe(_transitions(truth, torch.zeros(10, dtype=torch.long), generator))

@@ -15,6 +15,48 @@ if TYPE_CHECKING:
     from torchrl_sileo.world_model.model import RotationWorldModel
 
 
+def read(tensordict: TensorDictBase, key) -> torch.Tensor:
+    """``tensordict[key]``, or a ``ValueError`` saying that the key is missing (and which keys there are)."""
+    value = tensordict.get(key, None)
+    if value is None:
+        keys = sorted(str(k) for k in tensordict.keys(True, True))
+        raise ValueError(f"{key!r} is missing from the input tensordict (its keys: {keys}).")
+    return value
+
+
+def unusable_reasons(model: RotationWorldModel, skills: torch.Tensor) -> str:
+    """Why each of ``skills`` may not be predicted with: for each primitive it executes, whether it was never
+    fitted, its fit was not unique, or it had too few transitions (how many of how many needed)."""
+    prims, lib = model.primitives, model.library
+    fitted, unique, counts = prims.fitted.tolist(), prims.unique.tolist(), prims.transitions.tolist()
+    planted, needed = prims.planted.tolist(), prims.min_transitions
+
+    def primitive(p: int) -> str | None:
+        if not fitted[p]:
+            return "never fitted"
+        reasons = []
+        if not (unique[p] or prims.allow_non_unique):
+            reasons.append("its rotation is not unique")
+        if not planted[p] and counts[p] < needed:
+            reasons.append(f"too few transitions ({int(counts[p])} of the {needed} needed)")
+        return " and ".join(reasons) or None
+
+    out = []
+    for k in skills.tolist():
+        if lib is not None and not bool(lib.active[k]):
+            out.append(f"{k}: not an active skill of the library")
+            continue
+        steps = [k] if lib is None else [p for p in lib.sequence[k].tolist() if p >= 0]
+        why = [(p, primitive(p)) for p in dict.fromkeys(steps)]
+        why = [(p, w) for p, w in why if w is not None]
+        if steps == [k]:
+            out.append(f"{k}: {why[0][1] if why else 'not usable'}")
+        else:
+            out.append(f"{k}: composite whose " + "; ".join(f"primitive {p} was {w}" if w == "never fitted"
+                                                            else f"primitive {p}: {w}" for p, w in why))  # fmt: skip
+    return "; ".join(out)
+
+
 def check_prediction(
     model: RotationWorldModel, observation: torch.Tensor, skill: torch.Tensor
 ) -> torch.Tensor:
@@ -40,8 +82,9 @@ def check_prediction(
     check_finite_tensor(repr(key.observation), observation)
     if int(skill.min()) < 0 or int(skill.max()) >= count:
         raise ValueError(f"{key.skill!r} must be in [0, {count}), got {skill.unique().tolist()}.")
+    bad = skill[~usable[skill]].unique()
     raise ValueError(
-        f"{key.skill!r} holds skills that are not usable: {skill[~usable[skill]].unique().tolist()}."
+        f"{key.skill!r} holds skills that are not usable: {bad.tolist()} ({unusable_reasons(model, bad)})."
     )
 
 
@@ -80,7 +123,7 @@ def check_transitions(
     """The validated ``(skill, before, after, weights)`` of a batch of primitive transitions, flattened, in the
     model's dtype."""
     key, dim = model.tensor_keys, model.observation_dim
-    before, after = tensordict.get(key.observation), tensordict.get(key.next_observation)
+    before, after = read(tensordict, key.observation), read(tensordict, key.next_observation)
     for name, value in ((key.observation, before), (key.next_observation, after)):
         check_finite_tensor(repr(name), value)
         if value.ndim == 0 or value.shape[-1] != dim:
@@ -90,7 +133,7 @@ def check_transitions(
             f"{key.next_observation!r} must have the shape of {key.observation!r} {tuple(before.shape)}, "
             f"got {tuple(after.shape)}."
         )
-    skill = check_skill(model, tensordict.get(key.skill), before.shape[:-1]).reshape(-1)
+    skill = check_skill(model, read(tensordict, key.skill), before.shape[:-1]).reshape(-1)
     check_primitives(model, skill, repr(key.skill))
     reference = model.rotations
     if weights is not None:

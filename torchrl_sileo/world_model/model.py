@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -19,6 +21,8 @@ from torchrl_sileo.world_model.composites import CompositeSkills, skill_slots
 from torchrl_sileo.world_model.primitives import PrimitiveRotations
 
 __all__ = ["RotationWorldModel"]
+
+logger = logging.getLogger(__name__)
 
 
 class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
@@ -232,6 +236,11 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         """The inverse of :meth:`embed`."""
         return self.embedding.unembed(points)
 
+    def _never_standardised(self) -> bool:
+        """Whether the standardisation is still the identity it starts as: no statistics, no loaded values."""
+        z = self.embedding
+        return not bool((z.stat_count > 0) | (z.loc != 0).any() | (z.scale != 1).any())
+
     def fit_normalization(self, observations: torch.Tensor) -> None:
         """Fit the embedding's standardisation to ``observations`` (:meth:`SphereEmbedding.fit`)."""
         self.embedding.fit(observations)
@@ -281,11 +290,11 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write the prediction (and the trajectory, when its key is set) for the observation and skill."""
         key = self.tensor_keys
-        observation = tensordict.get(key.observation)
-        skill = tensordict.get(key.skill)
         if self.validate_inputs:
+            observation, skill = inputs.read(tensordict, key.observation), inputs.read(tensordict, key.skill)
             skill = self.check_inputs(observation, skill)
         else:
+            observation, skill = tensordict.get(key.observation), tensordict.get(key.skill)
             skill = skill.reshape(observation.shape[:-1])
         if key.trajectory is None:
             tensordict.set(key.next_observation, self.predict(observation, skill))
@@ -310,6 +319,12 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         skill, x, x_next, weights = inputs.check_transitions(self, tensordict, weights)
         if skill.numel() == 0:
             return
+        if self.embedding.normalization == "fixed" and self._never_standardised():
+            warnings.warn(
+                "RotationWorldModel.observe: normalization='fixed' was never fitted, so the standardisation is the "
+                "identity; call fit_normalization(observations) first, or use normalization='running' or 'none'.",
+                stacklevel=2,
+            )
         self.embedding.update(torch.cat([x, x_next]))
         self.primitives.add(skill, self.embed(x), self.embed(x_next), weights)
         self.primitives.solve_due()
@@ -327,9 +342,17 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         ``skills`` (default: those the transitions are labelled with) forget their statistics first. With
         ``sphere_map`` the transitions are embedded with that map instead of the model's (the walker "two
         projections" ablation: rotations built under one map, updated online under the other). The running
-        normalisation is not updated. ``weights`` are optional non-negative weights of the transitions.
+        normalisation is not updated, except that a standardisation never fitted nor updated (``"running"`` or
+        ``"fixed"`` before any :meth:`fit_normalization` or :meth:`observe`) is first fitted to the observations
+        of these transitions, before and after, so that the rotations are never solved under an identity
+        standardisation by accident. ``weights`` are optional non-negative weights of the transitions.
         """
         skill, x, x_next, weights, skills = inputs.check_fit(self, tensordict, skills, sphere_map, weights)
+        if self.embedding.normalization != "none" and self._never_standardised():
+            logger.info(
+                "RotationWorldModel.fit: fitting the unfitted standardisation to %d transitions", len(x)
+            )
+            self.embedding.fit(torch.cat([x, x_next]))
         self.primitives.reset(skills)
         embed = self.embedding.embed
         self.primitives.add(
