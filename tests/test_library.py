@@ -126,7 +126,7 @@ def test_constructor_validation():
     with pytest.raises(ValueError, match="action_dim"):
         SkillLibrary(0)
     with pytest.raises(ValueError, match="max_length"):
-        SkillLibrary(2, max_length=1)
+        SkillLibrary(2, max_length=0)
     with pytest.raises(ValueError, match="decay"):
         SkillLibrary(2, decay=0.0)
 
@@ -185,3 +185,12 @@ def test_nearest_primitive_refuses_non_finite_actions():
     lib, _ = _lib()
     with pytest.raises(ValueError, match="non-finite"):
         lib.nearest_primitive(torch.tensor([float("nan"), 0.0]))
+
+
+def test_a_primitive_only_library_needs_no_room_for_composites():
+    lib = SkillLibrary(2, max_skills=3, max_length=1)
+    a = lib.add_primitive(torch.tensor([1.0, 0.0]), step=0)
+    b = lib.add_primitive(torch.tensor([0.0, 1.0]), step=0)
+    assert lib.sequence.shape == (3, 1) and lib.length[[a, b]].tolist() == [1, 1]
+    with pytest.raises(ValueError, match="exceeds max_length=1"):
+        lib.add_composite(a, b, step=0)

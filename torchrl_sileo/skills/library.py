@@ -61,7 +61,7 @@ class SkillLibrary(nn.Module):
 
     Keyword Args:
         max_skills: capacity of the library. Defaults to 512 (the paper's limit).
-        max_length: the longest composite, in primitive steps. Defaults to 8.
+        max_length: the longest composite, in primitive steps; 1 for a library of primitives only. Defaults to 8.
         decay: default factor by which the occurrence counts decay at each :meth:`record`. Defaults to 0.99.
 
     Examples:
@@ -92,7 +92,7 @@ class SkillLibrary(nn.Module):
         super().__init__()
         self.action_dim = check_integer("action_dim", action_dim)
         self.max_skills = check_integer("max_skills", max_skills)
-        self.max_length = check_integer("max_length", max_length, minimum=2)
+        self.max_length = check_integer("max_length", max_length, minimum=1)
         self.decay = check_probability("decay", decay, allow_zero=False)
         n = max_skills
         self.register_buffer("primitive_action", torch.zeros(n, action_dim))
