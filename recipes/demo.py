@@ -6,8 +6,8 @@
    episodes it predicts 1 to ``horizon_steps`` steps ahead, open loop, against predicting no change and a
    per-primitive least-squares affine map (a more flexible model, the paper's assumption tested: actions are
    near-rotations). Composite skills of two primitives are predicted by the product of their rotations.
-2. **A planner that uses the model.** A reward model fitted to the same transitions (ridge regression on the
-   next observation) and the rotations drive the :class:`~torchrl_sileo.DiscreteMPPIPlanner` in the real
+2. **A planner that uses the model.** A reward model fitted to the same transitions (a
+   :class:`~torchrl_sileo.QuadraticRewardModel`: ridge regression on the next observation) and the rotations drive the :class:`~torchrl_sileo.DiscreteMPPIPlanner` in the real
    environment; its return is compared, on the same episodes, with the same skills chosen uniformly at random
    and with random continuous actions.
    The planner then acts for ``online_episodes`` more episodes, its rotations and reward model refitted with
@@ -38,7 +38,6 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
@@ -47,13 +46,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from torchrl_sileo import (  # noqa: E402
     DiscreteMPPIPlanner,
+    QuadraticRewardModel,
     RotationWorldModel,
     SkillLibrary,
     SkillPruner,
+    UniformSkillPlanner,
     prediction_error,
 )
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
-from torchrl_sileo.planners import UniformSkillPlanner  # noqa: E402
 from torchrl_sileo.plotting import plot_demo  # noqa: E402
 from torchrl_sileo.skills import primitive_transitions  # noqa: E402
 
@@ -114,13 +114,10 @@ def run_episodes(env, policy, seed: int, steps: int) -> TensorDict:
         return env.rollout(steps, policy, break_when_any_done=True)
 
 
-def transitions(rollout: TensorDict, library: SkillLibrary) -> TensorDict:
+def transitions(rollout: TensorDict) -> TensorDict:
     """The primitive transitions of a skill rollout (observation, next observation, reward, done), each
-    labelled with the primitive it executed."""
-    prim = primitive_transitions(rollout)
-    return prim.set("skill", library.nearest_primitive(prim["action"])).set(
-        ("next", "reward"), prim["next", "reward"].reshape(-1, 1)
-    )
+    labelled at ``"skill"`` with the primitive it executed."""
+    return primitive_transitions(rollout)
 
 
 def fit_affine(x: torch.Tensor, y: torch.Tensor, skill: torch.Tensor, k: int) -> torch.Tensor:
@@ -128,17 +125,6 @@ def fit_affine(x: torch.Tensor, y: torch.Tensor, skill: torch.Tensor, k: int) ->
     ones = torch.ones_like(x[:, :1])
     return torch.stack([torch.linalg.lstsq(torch.cat([x, ones], 1)[skill == a], y[skill == a]).solution
                         for a in range(k)])  # fmt: skip
-
-
-def features(x: torch.Tensor) -> torch.Tensor:
-    return torch.cat([x, x * x, torch.ones_like(x[..., :1])], -1)
-
-
-def fit_reward(data: TensorDict, ridge: float = 1e-2) -> torch.Tensor:
-    """Ridge regression of the reward on features of the next observation: the planner's reward model."""
-    f = features(data["next", "observation"].double())
-    r = data["next", "reward"].double().reshape(-1, 1)
-    return torch.linalg.solve(f.mT @ f + ridge * f.shape[0] * torch.eye(f.shape[-1], dtype=f.dtype), f.mT @ r)
 
 
 def planted_check(cfg: DemoConfig, generator: torch.Generator) -> tuple[float, float]:
@@ -179,7 +165,7 @@ def main(cfg: DemoConfig) -> None:
     env.close()
     train = rollout[: -cfg.held_out_episodes]
     test = rollout[-cfg.held_out_episodes :]
-    train_data = transitions(train, library)
+    train_data = transitions(train)
     model = RotationWorldModel(
         24, library=library, normalization="fixed", min_transitions=cfg.min_transitions
     )
@@ -203,7 +189,7 @@ def main(cfg: DemoConfig) -> None:
             -2
         ) * z.scale + z.loc
 
-    held = test.select("observation", ("next", "observation"), ("next", "done")).set("skill", test["action"])
+    held = test.select("observation", "skill", ("next", "observation"), ("next", "done"))
     errors = {"rotation": [], "no change": [], "affine": []}
     for h in range(1, cfg.horizon_steps + 1):
         errors["rotation"].append(float(prediction_error(model, held, h)))
@@ -212,20 +198,11 @@ def main(cfg: DemoConfig) -> None:
     composite = _composite_errors(model, held, pairs, composites)
 
     # 2. plan with the rotations and a reward model fitted on the same transitions, against random skills
-    weights = fit_reward(train_data)
-    reward = TensorDictModule(lambda x: (features(x.double()) @ weights).to(x.dtype), in_keys=[("next", "observation")],
-                              out_keys=[("next", "reward")])  # fmt: skip
-    test_data = transitions(test, library)
-    r = test_data["next", "reward"].double().reshape(-1)
-    r2 = 1 - float(
-        ((features(test_data["next", "observation"].double()) @ weights).reshape(-1) - r).pow(2).mean()
-        / r.var()
-    )
+    reward = QuadraticRewardModel(24).fit(train_data)
+    r2 = float(reward.r_squared(transitions(test)))
     planner = DiscreteMPPIPlanner(model, reward, horizon=3, num_samples=cfg.planner_samples, num_elites=8,
                                   iterations=cfg.planner_iterations)  # fmt: skip
-    planner.set_keys(skill="action")
     uniform = UniformSkillPlanner(model)
-    uniform.set_keys(skill="action")
     eval_seed = cfg.seed + 1000
     returns = {}
     for name, policy in tqdm((("planner", planner), ("random skills", uniform)), desc="evaluating"):
@@ -246,11 +223,11 @@ def main(cfg: DemoConfig) -> None:
     for episode in tqdm(range(cfg.online_episodes), desc="online episodes"):
         rollout = run_episodes(env, planner, eval_seed + 100 + episode, cfg.episode_length)
         online.append(float(rollout["next", "reward"].sum()))
-        new = transitions(rollout, library)
+        new = transitions(rollout)
         model.observe(new.select("observation", "skill", ("next", "observation")))
         model.solve()
         data = torch.cat([data, new.select(*data.keys(True, True))])
-        weights.copy_(fit_reward(data))
+        reward.fit(data)
     env.close()
     if online:
         returns["planner, refitted online"] = torch.tensor(online)

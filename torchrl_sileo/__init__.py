@@ -33,7 +33,8 @@ from torchrl_sileo.geometry import (
 )
 from torchrl_sileo.imagination import SkillDynamics, SkillModule, imagine_step, prediction_error, rollout
 from torchrl_sileo.objectives import GeodesicLoss
-from torchrl_sileo.planners import DiscreteMPPIPlanner
+from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
+from torchrl_sileo.reward_model import QuadraticRewardModel
 from torchrl_sileo.skills import (
     KMedoidsResult,
     PruningConfig,
@@ -65,6 +66,7 @@ __all__ = [
     "ImaginedSkillEnv",
     "KMedoidsResult",
     "PruningConfig",
+    "QuadraticRewardModel",
     "PruningSummary",
     "RotationAccumulator",
     "RotationWorldModel",
@@ -81,6 +83,7 @@ __all__ = [
     "SkillValue",
     "SphereEmbedding",
     "TdMpc2Agent",
+    "UniformSkillPlanner",
     "chordal_distance",
     "compose",
     "estimate_basis_change",
