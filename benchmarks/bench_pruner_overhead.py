@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import argparse
 import platform
+import statistics
+import time
 
 import torch
-from _timing import race
 from torchrl.envs import TransformedEnv
 
 from torchrl_sileo import SkillLibrary, SkillPruner
@@ -29,9 +30,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="walker-walk")
     parser.add_argument("--steps", type=int, default=100, help="env steps per rollout")
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=21)
     parser.add_argument("--primitives", type=int, default=6)
     parser.add_argument("--no-record-observations", action="store_true")
+    parser.add_argument("--clock", choices=("process", "wall"), default="process")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -49,13 +51,23 @@ def main() -> None:
     pruned.set_seed(0)
     for env in (bare, pruned):  # warm-up
         env.rollout(5)
-    ours, base = race(lambda: pruned.rollout(args.steps), lambda: bare.rollout(args.steps), args.repeats)
+    clock = time.process_time if args.clock == "process" else time.perf_counter
+    times: dict[str, list[float]] = {"pruned": [], "bare": []}
+    for _ in range(args.repeats):  # alternating, so that a load from elsewhere hits both alike
+        for name, env in (("pruned", pruned), ("bare", bare)):
+            start = clock()
+            env.rollout(args.steps)
+            times[name].append(clock() - start)
+    ours, base = min(times["pruned"]), min(times["bare"])
+    paired = statistics.median(p / b for p, b in zip(times["pruned"], times["bare"], strict=True))
     ours_ms, base_ms = 1e3 * ours / args.steps, 1e3 * base / args.steps
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread")
+    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
+          f"{args.clock} time")  # fmt: skip
     print(f"{args.task}, {args.steps}-step rollouts, best of {args.repeats}, "
           f"record_observations={not args.no_record_observations}")  # fmt: skip
     print(f"bare env.rollout: {base_ms:.3f} ms/step; with SkillPruner: {ours_ms:.3f} ms/step")
-    print(f"SkillPruner / bare = {ours / base:.3f} (overhead {100 * (ours / base - 1):.1f} %)")
+    print(f"SkillPruner / bare = {ours / base:.3f} (overhead {100 * (ours / base - 1):.1f} %), best of each")
+    print(f"median of the {args.repeats} paired ratios = {paired:.3f}")
 
 
 if __name__ == "__main__":

@@ -183,6 +183,7 @@ class SkillPruner(Transform):
             valid=Categorical(2, shape=stack_shape, dtype=torch.bool),
             shape=stack_shape,
             device=device,
+            step_mdp_static=True,  # step_mdp carries the record over as one entry, without walking its leaves
         )
         if self.record_observations:
             self._observation_keys = [
@@ -234,8 +235,12 @@ class SkillPruner(Transform):
         first = library.sequence[skill, 0]
         action = library.primitive_action[first]
         self._plan = (skill, first, action)
+        # torchrl's inverse pass hands over a shallow copy: dropping keys here leaves the caller's data as it was.
+        # The base env needs neither the skill nor the previous step's record (the other transforms' inverse
+        # passes would copy the record again).
         if self.skill_key != self.action_key:
-            tensordict = tensordict.exclude(self.skill_key)
+            tensordict.pop(self.skill_key)
+        tensordict.pop(self.primitives_key, None)
         return tensordict.set(self.action_key, action)
 
     def _any_done(self, next_td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
