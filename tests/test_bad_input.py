@@ -206,6 +206,18 @@ WORLD_MODEL = {
         "observations must hold at least 2",
     ),
     "solve out of range": (lambda m: m.solve([5]), r"skills must be in \[0, 3\)"),
+    "observe missing skill": (
+        lambda m: m.observe(_transitions().exclude("skill")),
+        "'skill' is missing from the input tensordict",
+    ),
+    "fit missing next observation": (
+        lambda m: m.fit(_transitions().exclude(("next", "observation"))),
+        r"\('next', 'observation'\) is missing from the input tensordict",
+    ),
+    "forward missing skill": (
+        lambda m: m(TensorDict({"observation": torch.zeros(2, 4)}, [2])),
+        "'skill' is missing from the input tensordict",
+    ),
 }
 
 
@@ -397,6 +409,39 @@ def test_pruning_config_and_pruner():
             PruningConfig(**kwargs)
     with pytest.raises(ValueError, match="library must be a SkillLibrary"):
         SkillPruner(object())
+
+
+REWARD_MODEL = {
+    "fit missing reward": (
+        lambda m: m.fit(TensorDict({("next", "observation"): torch.zeros(3, 2)}, [3])),
+        r"\('next', 'reward'\) is missing",
+    ),
+    "fit wrong size": (
+        lambda m: m.fit(
+            TensorDict(
+                {("next", "observation"): torch.zeros(3, 5), ("next", "reward"): torch.zeros(3, 1)}, [3]
+            )
+        ),
+        r"\('next', 'observation'\) must be a floating tensor of shape \(\.\.\., 2\)",
+    ),
+    "fit non-finite": (
+        lambda m: m.fit(
+            TensorDict(
+                {("next", "observation"): torch.zeros(3, 2), ("next", "reward"): torch.full((3, 1), NAN)}, [3]
+            )
+        ),
+        r"\('next', 'reward'\) holds 3 non-finite",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(REWARD_MODEL))
+def test_reward_model(case):
+    from torchrl_sileo import QuadraticRewardModel
+
+    model = QuadraticRewardModel(2)
+    call, match = REWARD_MODEL[case]
+    _check(model, lambda: call(model), match)
 
 
 # ------------------------------------------------------------------------------------------------ transfer

@@ -1,12 +1,15 @@
 """`make demo` (recipes/demo.py) at a reduced size: it runs, prints its table and draws its figure, and its claims
 that are claims hold (the rotation model beats "no change" in the planted rotation world)."""
 
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# the recipe imports this checkout's package, whichever checkout an editable install points to
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
 
 
 def test_demo_runs_small_prints_its_table_and_draws_its_figure(tmp_path):
@@ -14,7 +17,7 @@ def test_demo_runs_small_prints_its_table_and_draws_its_figure(tmp_path):
         [sys.executable, str(ROOT / "recipes" / "demo.py"), "episodes=3", "held_out_episodes=1",
          "episode_length=40", "horizon_steps=2", "eval_episodes=2", "online_episodes=1", "planner_samples=16",
          "planner_iterations=1", "curve_episode_length=20", "min_transitions=4", f"hydra.run.dir={tmp_path}"],
-        capture_output=True, text=True, timeout=300, check=True,
+        capture_output=True, text=True, timeout=300, check=True, env=ENV,
     )  # fmt: skip
     text = out.stdout
     planted = re.search(r"held-out 1-step error, rotation ([0-9.]+) vs no change ([0-9.]+)", text)
@@ -46,6 +49,6 @@ def test_demo_refuses_bad_settings(tmp_path):
     result = subprocess.run(
         [sys.executable, str(ROOT / "recipes" / "demo.py"), "held_out_episodes=5", "episodes=3",
          f"hydra.run.dir={tmp_path}"],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True, text=True, timeout=120, env=ENV,
     )  # fmt: skip
     assert result.returncode != 0 and "held_out_episodes must lie in (0, episodes=3), got 5" in result.stderr
