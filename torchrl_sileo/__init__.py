@@ -39,7 +39,8 @@ from torchrl_sileo.latent import (
     LearnedSphereEmbedding,
 )
 from torchrl_sileo.objectives import GeodesicLoss
-from torchrl_sileo.planners import DiscreteMPPIPlanner
+from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
+from torchrl_sileo.reward_model import QuadraticRewardModel
 from torchrl_sileo.skills import (
     KMedoidsResult,
     PruningConfig,
@@ -75,6 +76,7 @@ __all__ = [
     "LatentRotationLoss",
     "LearnedSphereEmbedding",
     "PruningConfig",
+    "QuadraticRewardModel",
     "PruningSummary",
     "RotationAccumulator",
     "RotationWorldModel",
@@ -92,6 +94,7 @@ __all__ = [
     "SphereEmbedding",
     "SphereScaleChoice",
     "TdMpc2Agent",
+    "UniformSkillPlanner",
     "choose_sphere_scale",
     "chordal_distance",
     "compose",

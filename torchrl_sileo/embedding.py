@@ -109,6 +109,12 @@ class SphereEmbedding(nn.Module):
         self._cache.clear()
 
     @property
+    def standardised(self) -> bool:
+        """Whether the standardisation was ever set: statistics gathered, or fitted or loaded values (a
+        never-fitted one is the identity)."""
+        return bool((self.stat_count > 0) | (self.loc != 0).any() | (self.scale != 1).any())
+
+    @property
     def sphere_dim(self) -> int:
         """n = d + 1, the size of the points."""
         return self.observation_dim + 1

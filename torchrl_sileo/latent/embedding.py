@@ -127,6 +127,11 @@ class LearnedSphereEmbedding(nn.Module):
         return f"observation_dim={self.observation_dim}, sphere_dim={self.sphere_dim}"
 
     @property
+    def standardised(self) -> bool:
+        """Whether the standardisation was ever set (:meth:`fit`, or loaded values): else it is the identity."""
+        return bool((self.loc != 0).any() | (self.scale != 1).any())
+
+    @property
     def has_decoder(self) -> bool:
         """Whether observations can be decoded (:meth:`unembed`)."""
         return self.decoder is not None
