@@ -219,6 +219,14 @@ class SphereEmbedding(nn.Module):
         zero = torch.zeros_like(self.stat_mean)
         self._commit(*self._merge(x, torch.zeros_like(self.stat_count), zero, zero))
 
+    def fit_if_unset(self, observations: torch.Tensor) -> bool:
+        """:meth:`fit` to ``observations`` when the standardisation was never set (and there is one); returns
+        whether it fitted."""
+        if self.normalization == "none" or self.standardised:
+            return False
+        self.fit(observations)
+        return True
+
     def update(self, observations: torch.Tensor) -> None:
         """Add ``observations`` to the running statistics (``normalization="running"`` only; otherwise a no-op)."""
         if self.normalization != "running":

@@ -178,6 +178,11 @@ class LearnedSphereEmbedding(nn.Module):
         self.loc.copy_(x.mean(0))
         self.scale.copy_(x.std(0).clamp_min(1e-4))
 
+    def fit_if_unset(self, observations: torch.Tensor) -> bool:
+        """Never fits (returns ``False``): the standardisation of a learned map is set by :meth:`fit` before its
+        training, and moving it afterwards would change the map the encoder learned."""
+        return False
+
     def update(self, observations: torch.Tensor) -> None:
         """A no-op: the standardisation of a learned embedding stays as :meth:`fit` set it."""
 

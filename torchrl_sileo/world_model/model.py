@@ -361,14 +361,14 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         normalisation is not updated, except that a standardisation never fitted nor updated (``"running"`` or
         ``"fixed"`` before any :meth:`fit_normalization` or :meth:`observe`) is first fitted to the observations
         of these transitions, before and after, so that the rotations are never solved under an identity
-        standardisation by accident. ``weights`` are optional non-negative weights of the transitions.
+        standardisation by accident (a learned embedding's standardisation belongs to its training and is never
+        moved here). ``weights`` are optional non-negative weights of the transitions.
         """
         skill, x, x_next, weights, skills = inputs.check_fit(self, tensordict, skills, sphere_map, weights)
-        if self.embedding.normalization != "none" and not self.embedding.standardised:
+        if self.embedding.fit_if_unset(torch.cat([x, x_next])):
             logger.info(
-                "RotationWorldModel.fit: fitting the unfitted standardisation to %d transitions", len(x)
+                "RotationWorldModel.fit: fitted the unfitted standardisation to %d transitions", len(x)
             )
-            self.embedding.fit(torch.cat([x, x_next]))
         self.primitives.reset(skills)
         embed = (
             self.embedding.embed
