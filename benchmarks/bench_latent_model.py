@@ -47,9 +47,9 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
+from _primitive_runs import NUM_PRIMITIVES, collect_primitive_runs
 from bench_model_quality import AffinePredictor, MLPPredictor, Normaliser, Split, machine, no_change
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from torchrl_sileo import RotationWorldModel
 from torchrl_sileo.latent import (
@@ -62,7 +62,7 @@ from torchrl_sileo.latent import (
 HERE = Path(__file__).resolve().parent
 TASKS = ("walker-walk", "humanoid-walk", "dog-run")
 REGIMES = {"spread": 1, "confined": 25}  # agent steps each primitive is held
-NUM_PRIMITIVES, EPISODES, TRAIN_EPISODES, STEPS = 8, 12, 10, 250
+EPISODES, TRAIN_EPISODES, STEPS = 12, 10, 250
 K_MAX, BATCH = 5, 256
 
 
@@ -70,38 +70,12 @@ K_MAX, BATCH = 5, 256
 def collect(
     task: str, regime: str, seed: int, cache: Path, episodes: int, steps: int, variant: int = 0
 ) -> dict:
-    """Roll out the fixed random primitives of ``seed`` (cached): obs, next obs ``(E, T, d)``, skills ``(E, T)``,
-    rewards ``(E, T)`` and the primitives' actions; ``variant`` draws other episodes with the same primitives."""
-    path = cache / f"{task}_{regime}_e{episodes}_t{steps}_s{seed}_v{variant}.pt"
-    if path.exists():
-        return torch.load(path)
-    from torchrl_sileo.envs import make_dmc_env
-
-    env = make_dmc_env(task, episode_length=steps)
-    env.set_seed(seed + 1000 * variant)
-    g = torch.Generator().manual_seed(seed)
-    primitives = torch.rand(NUM_PRIMITIVES, env.action_spec.shape[-1], generator=g) * 2 - 1
-    hold = REGIMES[regime]
-    g = torch.Generator().manual_seed(seed + 1000 * variant + 1)
-    draws = torch.randint(NUM_PRIMITIVES, (episodes, -(-steps // hold)), generator=g)
-    skills = draws.repeat_interleave(hold, 1)[:, :steps]
-    d = env.observation_spec["observation"].shape[-1]
-    obs, nxt = torch.zeros(episodes, steps, d), torch.zeros(episodes, steps, d)
-    reward = torch.zeros(episodes, steps)
-    for e in tqdm(range(episodes), desc=f"collect {task} {regime} seed {seed}", leave=False):
-        td = env.reset()
-        for t in range(steps):
-            td["action"] = primitives[skills[e, t]].to(env.action_spec.dtype)
-            obs[e, t] = td["observation"]
-            td = env.step(td)
-            nxt[e, t] = td["next", "observation"]
-            reward[e, t] = td["next", "reward"].reshape(())
-            td = env.step_mdp(td)
-    env.close()
-    data = {"obs": obs, "nxt": nxt, "skill": skills, "reward": reward, "primitives": primitives}
-    cache.mkdir(parents=True, exist_ok=True)
-    torch.save(data, path)
-    return data
+    """The fixed random primitives of ``seed`` rolled out in ``regime`` (cached); ``variant`` draws other episodes
+    with the same primitives."""
+    return collect_primitive_runs(
+        task, REGIMES[regime], episodes=episodes, steps=steps, primitive_seed=seed, env_seed=seed + 1000 * variant,
+        schedule_seed=seed + 1000 * variant + 1, path=cache / f"{task}_{regime}_e{episodes}_t{steps}_s{seed}_v{variant}.pt",
+    )  # fmt: skip
 
 
 def splits(data: dict, train_episodes: int) -> tuple[Split, Split, torch.Tensor, torch.Tensor]:

@@ -39,7 +39,8 @@ import torch  # noqa: E402
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from bench_model_quality import CACHE, NUM_PRIMITIVES, Normaliser, Split, library_predictor, machine  # noqa: E402
+from _primitive_runs import NUM_PRIMITIVES, collect_primitive_runs  # noqa: E402
+from bench_model_quality import CACHE, Normaliser, Split, library_predictor, machine  # noqa: E402
 
 from torchrl_sileo import RotationWorldModel  # noqa: E402
 from torchrl_sileo.world_model import choose_sphere_scale, default_sphere_scales  # noqa: E402
@@ -52,32 +53,10 @@ HORIZONS = (1, 3, 5)
 
 def collect(task: str, hold: int, seed: int, episodes: int = EPISODES, steps: int = STEPS) -> dict:
     """Roll out the fixed random primitives, each held for ``hold`` steps (cached under ``benchmarks/.cache``)."""
-    path = CACHE / f"sphere_scale_{task}_h{hold}_e{episodes}_t{steps}_s{seed}.pt"
-    if path.exists():
-        return torch.load(path)
-    from torchrl_sileo.envs import make_dmc_env
-
-    env = make_dmc_env(task, episode_length=steps)
-    env.set_seed(seed + 100 * hold)
-    g = torch.Generator().manual_seed(seed)
-    primitives = torch.rand(NUM_PRIMITIVES, env.action_spec.shape[-1], generator=g) * 2 - 1
-    d = env.observation_spec["observation"].shape[-1]
-    obs, nxt = torch.zeros(episodes, steps, d), torch.zeros(episodes, steps, d)
-    draws = torch.randint(NUM_PRIMITIVES, (episodes, -(-steps // hold)), generator=g)
-    skill = draws.repeat_interleave(hold, dim=1)[:, :steps]
-    for e in range(episodes):
-        td = env.reset()
-        for t in range(steps):
-            td["action"] = primitives[skill[e, t]].to(env.action_spec.dtype)
-            obs[e, t] = td["observation"]
-            td = env.step(td)
-            nxt[e, t] = td["next", "observation"]
-            td = env.step_mdp(td)
-    env.close()
-    data = {"obs": obs, "nxt": nxt, "skill": skill}
-    CACHE.mkdir(parents=True, exist_ok=True)
-    torch.save(data, path)
-    return data
+    return collect_primitive_runs(
+        task, hold, episodes=episodes, steps=steps, primitive_seed=seed, env_seed=seed + 100 * hold,
+        schedule_seed=None, path=CACHE / f"sphere_scale_{task}_h{hold}_e{episodes}_t{steps}_s{seed}.pt",
+    )  # fmt: skip
 
 
 def planted(seed: int, episodes: int = 4, steps: int = 40, d: int = 5) -> dict:

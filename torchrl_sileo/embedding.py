@@ -110,8 +110,8 @@ class SphereEmbedding(nn.Module):
 
     @property
     def standardised(self) -> bool:
-        """Whether the standardisation was ever set: statistics gathered, or fitted or loaded values (a
-        never-fitted one is the identity)."""
+        """Whether the standardisation was ever set (statistics gathered, or values fitted or loaded); one never
+        set is the identity."""
         return bool((self.stat_count > 0) | (self.loc != 0).any() | (self.scale != 1).any())
 
     @property

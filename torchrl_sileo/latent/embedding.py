@@ -128,7 +128,7 @@ class LearnedSphereEmbedding(nn.Module):
 
     @property
     def standardised(self) -> bool:
-        """Whether the standardisation was ever set (:meth:`fit`, or loaded values): else it is the identity."""
+        """Whether the standardisation was ever set (by :meth:`fit` or loaded values); else it is the identity."""
         return bool((self.loc != 0).any() | (self.scale != 1).any())
 
     @property
