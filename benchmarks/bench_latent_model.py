@@ -287,13 +287,28 @@ def transfer(seed: int, args, cache: Path) -> dict:
     out = {"seed": seed}
     for other in ("run", "walk, other episodes"):
         for space in ("latent", "observation sphere"):
-            with torch.no_grad():
-                result = match_skill_sets(sets[other][space], sets["walk"][space], shared)
-            out[f"walk vs {other}, {space}"] = {
-                "mean": float(result.mean), "std": float(result.std), "residual": float(result.basis.residual),
-                "self_pairs": float((result.pairs[:, 0] == result.pairs[:, 1]).double().mean()),
-            }  # fmt: skip
+            row = {"rank": [span_rank(sets[name][space].dynamics, shared) for name in (other, "walk")]}
+            try:
+                with torch.no_grad():
+                    result = match_skill_sets(sets[other][space], sets["walk"][space], shared)
+            except ValueError as error:  # a basis change that the shared observations do not determine
+                row["error"] = str(error)
+            else:
+                row.update(
+                    mean=float(result.mean),
+                    std=float(result.std),
+                    residual=float(result.basis.residual),
+                    self_pairs=float((result.pairs[:, 0] == result.pairs[:, 1]).double().mean()),
+                )
+            out[f"walk vs {other}, {space}"] = row
     return out
+
+
+def span_rank(model: RotationWorldModel, observations: torch.Tensor, tol: float = 1e-3) -> int:
+    """How many dimensions the embedded observations span: singular values above ``tol`` times the largest."""
+    with torch.no_grad():
+        values = torch.linalg.svdvals(model.embed(observations).double())
+    return int((values > tol * values[0]).sum())
 
 
 # ---------------------------------------------------------------------------------------------- report
@@ -362,24 +377,33 @@ def plot(results: list[dict], path: Path) -> None:
 
 def transfer_table(transfers: list[dict]) -> list[str]:
     names = [name for name in transfers[0] if name != "seed"] if transfers else []
-    lines = ["| pair, space | task distance (mean of matched geodesic distances) | basis residual (rad) | primitives matched to themselves |",
-             "|---|---|---|---|"]  # fmt: skip
+    lines = ["| pair, space | points of the sphere spanned (of n), per seed | task distance (mean of matched geodesic distances) | basis residual (rad) | primitives matched to themselves |",
+             "|---|---|---|---|---|"]  # fmt: skip
     for name in names:
         rows = [t[name] for t in transfers]
+        ranks = "; ".join(" / ".join(map(str, r["rank"])) for r in rows)
+        done = [r for r in rows if "error" not in r]
+        if not done:
+            lines.append(f"| {name} | {ranks} | not determined: the basis change is not unique | - | - |")
+            continue
         lines.append(
-            f"| {name} | {mean_std([r['mean'] for r in rows])} | {mean_std([r['residual'] for r in rows])} | "
-            f"{mean_std([r['self_pairs'] for r in rows])} |"
+            f"| {name} | {ranks} | {mean_std([r['mean'] for r in done])} | {mean_std([r['residual'] for r in done])} | "
+            f"{mean_std([r['self_pairs'] for r in done])} |"
         )
     return lines
 
 
-def report(results: list[dict], transfers: list[dict], args, path: Path) -> None:
-    command = "python benchmarks/bench_latent_model.py " + " ".join(
-        f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}"
+def command_line(args) -> str:
+    """The command of this run, repository-relative, with every setting that changes a result."""
+    return "python benchmarks/bench_latent_model.py " + " ".join(
+        f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}".rstrip()
         for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds),
                      ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden))
-    )  # fmt: skip
+    ) + ("" if args.out == HERE / "latent_model" else f" --out {args.out.resolve().relative_to(HERE.parent)}")  # fmt: skip
+
+
+def report(results: list[dict], transfers: list[dict], args, commands: list[str], path: Path) -> None:
     seconds = [
         r["rows"][n]["seconds"]
         for r in results
@@ -390,7 +414,10 @@ def report(results: list[dict], transfers: list[dict], args, path: Path) -> None
     lines = [
         "# Rotations over a learned latent space: held-out prediction",
         "",
-        f"Command: `{command}`",
+        "Commands (runs made one after another or side by side, each keeping its results; the report merges "
+        "them with `--merge`):",
+        "",
+        *[f"- `{command}`" for command in commands],
         "",
         f"Machine: {machine()}.",
         "",
@@ -485,9 +512,12 @@ def main() -> None:
             more = json.loads(other.read_text())
             if more.get("settings") != settings:
                 raise SystemExit(f"error: {other} holds results of other settings ({more.get('settings')})")
-            saved["prediction"] += [r for r in more["prediction"] if r not in saved["prediction"]]
-            saved["transfer"] += [t for t in more["transfer"] if t not in saved["transfer"]]
+            for key in ("prediction", "transfer", "commands"):
+                saved.setdefault(key, [])
+                saved[key] += [r for r in more.get(key, []) if r not in saved[key]]
         results, transfers = saved["prediction"], saved["transfer"]
+        commands = saved.setdefault("commands", [])
+        computed = len(results) + len(transfers)
         for task in args.tasks:
             for regime in args.regimes:
                 for seed in args.seeds:
@@ -507,13 +537,23 @@ def main() -> None:
                 continue
             transfers.append(transfer(seed, args, cache))
             for name, row in transfers[-1].items():
-                if name != "seed":
+                if name == "seed":
+                    continue
+                if "error" in row:
+                    print(
+                        f"transfer seed {seed} | {name}: points spanning {row['rank']} dimensions, {row['error']}"
+                    )
+                else:
                     print(f"transfer seed {seed} | {name}: distance {row['mean']:.3f} +- {row['std']:.3f}, "
                           f"{row['self_pairs']:.0%} of primitives matched to themselves")  # fmt: skip
+
             if not args.quick:
                 store.write_text(json.dumps(saved, indent=1))
+        if len(results) + len(transfers) > computed and command_line(args) not in commands:
+            commands.append(command_line(args))
         if not args.quick:
-            report(results, transfers, args, args.out.with_suffix(".md"))
+            store.write_text(json.dumps(saved, indent=1))
+            report(results, transfers, args, saved["commands"], args.out.with_suffix(".md"))
             plot(results, args.out.with_suffix(".png"))
 
 

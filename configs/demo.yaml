@@ -20,3 +20,5 @@ num_threads: 1
 curve: benchmarks/fidelity/walker-walk-1M-seed1
 curve_episode_length: 500
 min_transitions: null
+latent_steps: 400
+latent_sphere_dim: 64

@@ -14,6 +14,8 @@ planner_samples: 16
 planner_iterations: 1
 curve_episode_length: 20
 min_transitions: 4
+latent_steps: 3
+latent_sphere_dim: 8
 
 hydra:
   run:

@@ -5,7 +5,9 @@
    primitive (Wahba's problem, the library's defaults) on all but ``held_out_episodes`` of them. On the held-out
    episodes it predicts 1 to ``horizon_steps`` steps ahead, open loop, against predicting no change and a
    per-primitive least-squares affine map (a more flexible model, the paper's assumption tested: actions are
-   near-rotations). Composite skills of two primitives are predicted by the product of their rotations.
+   near-rotations), and against rotations over a learned sphere (``latent_steps`` Adam steps of an encoder,
+   a decoder and generators ``exp(G_k)``, :mod:`torchrl_sileo.latent`). Composite skills of two primitives are
+   predicted by the product of their rotations.
 2. **A planner that uses the model.** A reward model fitted to the same transitions (a
    :class:`~torchrl_sileo.QuadraticRewardModel`: ridge regression on the next observation) and the rotations drive the :class:`~torchrl_sileo.DiscreteMPPIPlanner` in the real
    environment; its return is compared, on the same episodes, with the same skills chosen uniformly at random
@@ -55,6 +57,12 @@ from torchrl_sileo import (  # noqa: E402
     prediction_error,
 )
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
+from torchrl_sileo.latent import (  # noqa: E402
+    GeneratorRotations,
+    LatentModelTrainer,
+    LatentRotationLoss,
+    LearnedSphereEmbedding,
+)
 from torchrl_sileo.plotting import plot_demo  # noqa: E402
 from torchrl_sileo.skills import primitive_transitions  # noqa: E402
 
@@ -75,6 +83,8 @@ class DemoConfig:
     planner_samples: int = 64
     planner_iterations: int = 3
     min_transitions: int | None = None  # the rotations' usability rule (None: the library's 2 d)
+    latent_steps: int = 400  # Adam steps of the rotations over a learned sphere (0: no latent row)
+    latent_sphere_dim: int = 64  # size of the learned sphere's points
     curve: str = "benchmarks/fidelity/walker-walk-1M-seed1"
     curve_episode_length: int = 500
     num_threads: int = 1
@@ -97,6 +107,10 @@ def validate(cfg: DemoConfig) -> None:
         )
     if cfg.online_episodes < 0:
         raise ValueError(f"online_episodes must be >= 0, got {cfg.online_episodes}.")
+    if cfg.latent_steps < 0:
+        raise ValueError(f"latent_steps must be >= 0, got {cfg.latent_steps}.")
+    if cfg.latent_sphere_dim < 2:
+        raise ValueError(f"latent_sphere_dim must be >= 2, got {cfg.latent_sphere_dim}.")
 
 
 def skill_env(cfg: DemoConfig, library: SkillLibrary, episodes: int, primer=None):
@@ -126,6 +140,28 @@ def fit_affine(x: torch.Tensor, y: torch.Tensor, skill: torch.Tensor, k: int) ->
     ones = torch.ones_like(x[:, :1])
     return torch.stack([torch.linalg.lstsq(torch.cat([x, ones], 1)[skill == a], y[skill == a]).solution
                         for a in range(k)])  # fmt: skip
+
+
+def fit_latent(cfg: DemoConfig, train: TensorDict, generator: torch.Generator) -> RotationWorldModel:
+    """Rotations over a learned sphere, ``exp(G_k)`` trained end to end with the encoder and decoder on slices of
+    5 consecutive steps of the training episodes (:mod:`torchrl_sileo.latent`)."""
+    horizon = min(5, train.shape[1])
+    keys = ("observation", "skill", ("next", "observation"))
+    slices = torch.stack(
+        [train[:, t : t + horizon].select(*keys) for t in range(train.shape[1] - horizon + 1)], 1
+    )
+    slices = slices.reshape(-1, horizon)
+    n, k = cfg.latent_sphere_dim, cfg.num_primitives
+    model = RotationWorldModel(
+        24, k, embedding=LearnedSphereEmbedding(24, n), primitives=GeneratorRotations(k, n)
+    )
+    model.embedding.fit(slices["observation"])
+    LatentModelTrainer(LatentRotationLoss(model)).train(
+        lambda: slices[torch.randint(len(slices), (256,), generator=generator)],
+        cfg.latent_steps,
+        progress=True,
+    )
+    return model
 
 
 def planted_check(cfg: DemoConfig, generator: torch.Generator) -> tuple[float, float]:
@@ -197,6 +233,11 @@ def main(cfg: DemoConfig) -> None:
         errors["no change"].append(float(prediction_error(model, held, h, baseline=True)))
         errors["affine"].append(_affine_error(affine_step, held, h))
     composite = _composite_errors(model, held, pairs, composites)
+    if cfg.latent_steps:
+        latent = fit_latent(cfg, train, generator)
+        errors["latent rotation"] = [
+            float(prediction_error(latent, held, h)) for h in range(1, cfg.horizon_steps + 1)
+        ]
 
     # 2. plan with the rotations and a reward model fitted on the same transitions, against random skills
     reward = QuadraticRewardModel(24).fit(train_data)
@@ -314,6 +355,17 @@ def _table(cfg, planted, errors, composite, r2, returns, curve, random_level) ->
         f"{'steps ahead':<28}" + "".join(f"{h:>8}" for h in range(1, cfg.horizon_steps + 1)),
         f"{'rotation (one per skill)':<28}" + "".join(f"{v:>8.3f}" for v in ratio),
         f"{'affine (one per skill)':<28}" + "".join(f"{v:>8.3f}" for v in affine),
+        *(
+            [
+                f"{'latent rotation (learned)':<28}"
+                + "".join(
+                    f"{r / n:>8.3f}"
+                    for r, n in zip(errors["latent rotation"], errors["no change"], strict=True)
+                )
+            ]
+            if "latent rotation" in errors
+            else []
+        ),  # fmt: skip
         "",
         "2-step windows that executed a composite's primitives (mean L2 error):",
         "  " + ", ".join(f"{k} {v:.3f}" for k, v in composite.items()),

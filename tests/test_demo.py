@@ -27,12 +27,16 @@ def test_demo_runs_small_prints_its_table_and_draws_its_figure(tmp_path):
     rows = {
         m.group(1).strip(): [float(v) for v in m.group(2).split()]
         for m in re.finditer(
-            r"^(rotation \(one per skill\)|affine \(one per skill\))\s+([0-9. ]+)$", text, re.M
+            r"^(rotation \(one per skill\)|affine \(one per skill\)|latent rotation \(learned\))\s+([0-9. ]+)$",
+            text,
+            re.M,
         )
     }
-    assert set(rows) == {"rotation (one per skill)", "affine (one per skill)"} and all(
-        len(v) == 2 for v in rows.values()
-    )
+    assert set(rows) == {
+        "rotation (one per skill)",
+        "affine (one per skill)",
+        "latent rotation (learned)",
+    } and all(len(v) == 2 for v in rows.values())
     composite = re.search(r"composite \(product\) ([0-9.]+), primitives chained ([0-9.]+)", text)
     # a composite's rotation is its primitives' product: it predicts what they predict chained
     assert composite and abs(float(composite.group(1)) - float(composite.group(2))) < 1e-3 * float(
