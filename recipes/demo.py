@@ -233,8 +233,10 @@ def main(cfg: DemoConfig) -> None:
         errors["no change"].append(float(prediction_error(model, held, h, baseline=True)))
         errors["affine"].append(_affine_error(affine_step, held, h))
     composite = _composite_errors(model, held, pairs, composites)
-    if cfg.latent_steps:
-        latent = fit_latent(cfg, train, generator)
+    if cfg.latent_steps:  # its own random draws: the rest of the demo runs as without it
+        with torch.random.fork_rng():
+            torch.manual_seed(cfg.seed)
+            latent = fit_latent(cfg, train, torch.Generator().manual_seed(cfg.seed))
         errors["latent rotation"] = [
             float(prediction_error(latent, held, h)) for h in range(1, cfg.horizon_steps + 1)
         ]

@@ -128,10 +128,16 @@ def estimate_basis_change(reference_points: torch.Tensor, current_points: torch.
     num, n = reference_points.shape
     rotation, unique = wahba(reference_points, current_points, return_unique=True)
     if not bool(unique):
-        raise ValueError(
-            f"the basis change is not unique: {num} observations in general position are too few for a "
-            f"rotation of S^{n - 1} (at least {n - 1} are needed)."
+        values = torch.linalg.svdvals((current_points.mT @ reference_points).double())
+        rank = int((values > n * torch.finfo(reference_points.dtype).eps * values[0]).sum())
+        why = (
+            f"{num} observations are too few: they span rank {rank} of the {n} dimensions (at least {n - 1} are "
+            "needed)"
+            if rank < n - 1
+            else "the best orthogonal map between the two embeddings is a reflection, and the rotation nearest to "
+            "it is not unique (the two weakest directions of the points' correlation are equally strong)"
         )
+        raise ValueError(f"the basis change is not unique: {why}.")
     return BasisChange(rotation, _mean_angle(reference_points @ rotation.mT, current_points))
 
 
