@@ -463,6 +463,12 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         "",
         *transfer_table(transfers),
         "",
+        "A task distance is *not determined* where the points span at least n - 1 of the sphere's dimensions but "
+        "Wahba's optimum over SO(n) is not unique: the best orthogonal map between the two embeddings is then a "
+        "reflection, and the rotation nearest to it is ambiguous. Two independently trained encoders may well be "
+        "related by a reflection; section 3.3 allows the basis change to be any I in O(n) (I R I^T stays a "
+        "rotation), while `estimate_basis_change` looks in SO(n).",
+        "",
     ]
     path.write_text("\n".join(lines))
 
