@@ -11,6 +11,25 @@ from tqdm.auto import tqdm
 NUM_PRIMITIVES = 8
 
 
+def roll_out(env, primitives: torch.Tensor, skill: torch.Tensor, desc: str) -> tuple[torch.Tensor, ...]:
+    """Episodes of ``env`` executing ``primitives[skill[e, t]]`` at step ``t`` of episode ``e``: observations and
+    next observations ``(E, T, d)`` and rewards ``(E, T)``."""
+    episodes, steps = skill.shape
+    d = env.observation_spec["observation"].shape[-1]
+    obs, nxt = torch.zeros(episodes, steps, d), torch.zeros(episodes, steps, d)
+    reward = torch.zeros(episodes, steps)
+    for e in tqdm(range(episodes), desc=desc, leave=False):
+        td = env.reset()
+        for t in range(steps):
+            td["action"] = primitives[skill[e, t]].to(env.action_spec.dtype)
+            obs[e, t] = td["observation"]
+            td = env.step(td)
+            nxt[e, t] = td["next", "observation"]
+            reward[e, t] = td["next", "reward"].reshape(())
+            td = env.step_mdp(td)
+    return obs, nxt, reward
+
+
 def collect_primitive_runs(
     task: str,
     hold: int,
@@ -42,18 +61,7 @@ def collect_primitive_runs(
         g = torch.Generator().manual_seed(schedule_seed)
     draws = torch.randint(NUM_PRIMITIVES, (episodes, -(-steps // hold)), generator=g)
     skill = draws.repeat_interleave(hold, dim=1)[:, :steps]
-    d = env.observation_spec["observation"].shape[-1]
-    obs, nxt = torch.zeros(episodes, steps, d), torch.zeros(episodes, steps, d)
-    reward = torch.zeros(episodes, steps)
-    for e in tqdm(range(episodes), desc=f"collect {task}, hold {hold}, seed {primitive_seed}", leave=False):
-        td = env.reset()
-        for t in range(steps):
-            td["action"] = primitives[skill[e, t]].to(env.action_spec.dtype)
-            obs[e, t] = td["observation"]
-            td = env.step(td)
-            nxt[e, t] = td["next", "observation"]
-            reward[e, t] = td["next", "reward"].reshape(())
-            td = env.step_mdp(td)
+    obs, nxt, reward = roll_out(env, primitives, skill, f"collect {task}, hold {hold}, seed {primitive_seed}")
     env.close()
     data = {"obs": obs, "nxt": nxt, "skill": skill, "reward": reward, "primitives": primitives}
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -61,6 +61,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
 
 import torch  # noqa: E402
+from _primitive_runs import roll_out  # noqa: E402
 from _quick import parse_args, quick_dir  # noqa: E402
 from _timing import race  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
@@ -168,20 +169,9 @@ def collect_fixed(task: str, regime: str, episodes: int, steps: int, seed: int) 
     action_dim = env.action_spec.shape[-1]
     g = torch.Generator().manual_seed(seed)
     primitives = torch.rand(NUM_PRIMITIVES, action_dim, generator=g) * 2 - 1
-    d = env.observation_spec["observation"].shape[-1]
-    obs = torch.zeros(episodes, steps, d)
-    nxt = torch.zeros(episodes, steps, d)
-    skills = torch.zeros(episodes, steps, dtype=torch.long)
     schedule_g = torch.Generator().manual_seed(seed + (1 if regime == "random" else 2))
-    for e in tqdm(range(episodes), desc=f"collect {task} {regime}", leave=False):
-        skills[e] = _skill_schedule(regime, steps, schedule_g)
-        td = env.reset()
-        for t in range(steps):
-            td["action"] = primitives[skills[e, t]].to(env.action_spec.dtype)
-            obs[e, t] = td["observation"]
-            td = env.step(td)
-            nxt[e, t] = td["next", "observation"]
-            td = env.step_mdp(td)
+    skills = torch.stack([_skill_schedule(regime, steps, schedule_g) for _ in range(episodes)])
+    obs, nxt, _ = roll_out(env, primitives, skills, f"collect {task} {regime}")
     env.close()
     data = {"obs": obs, "nxt": nxt, "skill": skills, "primitives": primitives}
     CACHE.mkdir(parents=True, exist_ok=True)

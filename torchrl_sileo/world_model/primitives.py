@@ -133,7 +133,7 @@ class PrimitiveRotations(nn.Module):
         Raises:
             ValueError: naming ``name``, for non-integer indices or indices out of ``[0, K)``.
         """
-        index = torch.as_tensor(indices, device=self.rotations.device)
+        index = torch.as_tensor(indices, device=self.fitted.device)  # a buffer: no rotation is computed
         if index.dtype.is_floating_point or index.dtype == torch.bool:
             raise ValueError(f"{name} must hold integer skill indices, got dtype {index.dtype}.")
         index = index.reshape(-1).long()
