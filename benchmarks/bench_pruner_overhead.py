@@ -10,6 +10,7 @@ Usage::
 
     python benchmarks/bench_pruner_overhead.py
     python benchmarks/bench_pruner_overhead.py --steps 200 --repeats 9 --no-record-observations
+    python benchmarks/bench_pruner_overhead.py --quick    # 10-step rollouts, 2 repeats: seconds
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import statistics
 import time
 
 import torch
+from _quick import parse_args
 from torchrl.envs import TransformedEnv
 
 from torchrl_sileo import SkillLibrary, SkillPruner
@@ -34,7 +36,7 @@ def main() -> None:
     parser.add_argument("--primitives", type=int, default=6)
     parser.add_argument("--no-record-observations", action="store_true")
     parser.add_argument("--clock", choices=("process", "wall"), default="process")
-    args = parser.parse_args()
+    args = parse_args(parser, {"steps": 10, "repeats": 2})
     torch.set_num_threads(1)
 
     bare = make_dmc_env(args.task, episode_length=10 * args.steps)

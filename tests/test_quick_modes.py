@@ -49,6 +49,7 @@ FIGURES = {
                          rf"heads informative: DiscreteMPPIPlanner .* speed-up +{NUMBER}x"],
     "bench_pruning.py": [rf"^prune \+ RotationWorldModel\(223, 512\): {NUMBER} s \({NUMBER} of the 30 s budget\)",
                          rf"^prune, no world model: {NUMBER} s", rf"max_skills= 64: .* \(x{NUMBER} vs 64 slots\)"],
+    "bench_pruner_overhead.py": [rf"^SkillPruner / bare = {NUMBER} \(overhead {NUMBER} %\), best of each$"],
     "bench_replay_sampling.py": [rf"sampled {NUMBER}x as often as uniform when stored every step"],
     "bench_scaling.py": [rf"^\|  24 \|  64 \| .* \| +{NUMBER}x \|$", r"^plot: .*scaling\.png$"],
     "bench_sphere_scale.py": [rf"^\| planted linear flows, quick \| \*\*scale chosen from data\*\* \| {NUMBER} \| {NUMBER} \| {NUMBER} \|"],
