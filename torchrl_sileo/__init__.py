@@ -37,6 +37,7 @@ from torchrl_sileo.latent import (
     LatentModelTrainer,
     LatentRotationLoss,
     LearnedSphereEmbedding,
+    SimplexSphere,
 )
 from torchrl_sileo.objectives import GeodesicLoss
 from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
@@ -81,6 +82,7 @@ __all__ = [
     "RotationAccumulator",
     "RotationWorldModel",
     "SileoAgent",
+    "SimplexSphere",
     "SkillLibrary",
     "SkillPolicy",
     "SkillPruner",

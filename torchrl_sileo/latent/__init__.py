@@ -4,7 +4,8 @@
 * :class:`GeneratorRotations`: rotations ``exp(G_k)`` learned by gradient (the closed-form learner is
   :class:`~torchrl_sileo.world_model.PrimitiveRotations`, the paper's Wahba fit);
 * :class:`LatentRotationLoss`: multi-step latent consistency, decoded prediction and reconstruction;
-* :class:`LatentModelTrainer`: the optimisation, with the closed-form refits between gradient steps.
+* :class:`LatentModelTrainer`: the optimisation, with the closed-form refits between gradient steps;
+* :class:`SimplexSphere`: TD-MPC2's SimNorm latent as a sphere, for rotations on TD-MPC2's own latent.
 
 A :class:`~torchrl_sileo.RotationWorldModel` built with ``embedding=LearnedSphereEmbedding(...)`` (and
 optionally ``primitives=GeneratorRotations(...)``) predicts with them; composites stay exact products of their
@@ -16,6 +17,7 @@ from __future__ import annotations
 from torchrl_sileo.latent.embedding import LearnedSphereEmbedding, SphereProjection
 from torchrl_sileo.latent.generators import GeneratorRotations, rotation_log
 from torchrl_sileo.latent.loss import LatentRotationLoss
+from torchrl_sileo.latent.simplex import SimplexSphere
 from torchrl_sileo.latent.trainer import LatentModelTrainer
 
 __all__ = [
@@ -23,6 +25,7 @@ __all__ = [
     "LatentModelTrainer",
     "LatentRotationLoss",
     "LearnedSphereEmbedding",
+    "SimplexSphere",
     "SphereProjection",
     "rotation_log",
 ]

@@ -174,10 +174,12 @@ def check_embedding(embedding, observation_dim: int, **sphere_options) -> None:
     sphere option beside it (the embedding owns its map)."""
     from torchrl_sileo.embedding import SphereEmbedding
     from torchrl_sileo.latent.embedding import LearnedSphereEmbedding
+    from torchrl_sileo.latent.simplex import SimplexSphere
 
-    if not isinstance(embedding, SphereEmbedding | LearnedSphereEmbedding):
+    if not isinstance(embedding, SphereEmbedding | LearnedSphereEmbedding | SimplexSphere):
         raise ValueError(
-            f"embedding must be a SphereEmbedding or a LearnedSphereEmbedding, got {type(embedding).__name__}."
+            "embedding must be a SphereEmbedding, a LearnedSphereEmbedding or a SimplexSphere, got "
+            f"{type(embedding).__name__}."
         )
     if embedding.observation_dim != observation_dim:
         raise ValueError(
