@@ -91,6 +91,13 @@ class SkillsConfig(PruningConfig):
         10  # every this-many-th episode is held out of the rotations (honest metrics; 0: none)
     )
     continuous_envs: int = 0  # boosted agent: envs that keep TD-MPC2's continuous planner (paper 4.2: 2 of 4)
+    # rotations on TD-MPC2's latent (agent.dynamics_space=latent): learned by gradient over a shared basis of
+    # generators, or by the closed form per skill (wahba)
+    latent_learner: str = "generators"  # generators | wahba
+    num_generators: int = 32  # size of the generators' basis shared by every skill
+    rotation_coef: float = 1.0  # weight of the rotation consistency (generators)
+    rotation_lr: float = 1e-3  # Adam learning rate of the generators (the encoder's: lr * enc_lr_scale)
+    shape_encoder: bool = True  # the rotation consistency also trains TD-MPC2's encoder
 
     @property
     def pruning(self) -> PruningConfig:
@@ -129,6 +136,9 @@ class AgentConfig:
     # ours, not in the official config: True plans the envs of a batch at once, runs only the two sampled
     # Q-functions of the value rules and uses a one-exp Mish (same algorithm); False is torchrl's TD-MPC2 as is.
     optimized: bool = True
+    # ours, sileo agents only: where the skills' rotations act, the observation sphere (the paper's main path) or
+    # TD-MPC2's own latent (its SimNorm groups made a sphere; the heads read the rotated latent directly)
+    dynamics_space: str = "observation"  # observation | latent
     skills: SkillsConfig = field(default_factory=SkillsConfig)  # ours: SILEO's skills (sileo agents only)
 
 
@@ -211,7 +221,14 @@ def validate(cfg: TrainConfig) -> None:
           "null or a string of 1 to 128 characters (wandb's limit)")  # fmt: skip
     check("task.episode_length", cfg.task.episode_length, cfg.task.episode_length > cfg.agent.horizon,
           f"> agent.horizon ({cfg.agent.horizon})")  # fmt: skip
-    if cfg.agent.name.startswith("sileo"):
+    from torchrl_sileo.agents.sileo import DYNAMICS_SPACES  # here: the agents package imports this module
+
+    check("agent.dynamics_space", cfg.agent.dynamics_space, cfg.agent.dynamics_space in DYNAMICS_SPACES,
+          f"one of {DYNAMICS_SPACES}")  # fmt: skip
+    sileo = cfg.agent.name.startswith("sileo")
+    check("agent.dynamics_space", cfg.agent.dynamics_space, sileo or cfg.agent.dynamics_space == "observation",
+          "'observation' for a TD-MPC2 agent (skill rotations belong to the sileo agents)")  # fmt: skip
+    if sileo:
         _validate_skills(cfg, check)
 
 
@@ -260,6 +277,17 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
           "'auto', null (sqrt(d)) or a positive finite number")  # fmt: skip
     check("agent.skills.continuous_envs", sk.continuous_envs, 0 <= sk.continuous_envs < cfg.num_envs,
           f"in [0, num_envs = {cfg.num_envs})")  # fmt: skip
+    from torchrl_sileo.agents.sileo import LATENT_LEARNERS
+
+    check("agent.skills.latent_learner", sk.latent_learner, sk.latent_learner in LATENT_LEARNERS,
+          f"one of {LATENT_LEARNERS}")  # fmt: skip
+    check("agent.skills.num_generators", sk.num_generators,
+          isinstance(sk.num_generators, int) and sk.num_generators > 0, "a positive integer")  # fmt: skip
+    check("agent.skills.rotation_coef", sk.rotation_coef, sk.rotation_coef >= 0, ">= 0")
+    check("agent.skills.rotation_lr", sk.rotation_lr, sk.rotation_lr > 0, "> 0")
+    if cfg.agent.dynamics_space == "latent":
+        check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map is None,
+              "null with agent.dynamics_space=latent (the sphere of TD-MPC2's latent is fixed)")  # fmt: skip
 
 
 def _get(cfg: Any, dotted: str) -> Any:

@@ -75,4 +75,7 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         seed_steps=seed_steps(cfg), fit_seed_phase=sk.fit_seed_phase, holdout_every=sk.holdout_every,
         continuous_envs=continuous, horizon=a.horizon, num_samples=a.num_samples, num_elites=a.num_elites,
         iterations=a.iterations, temperature=a.temperature, discount=discount, seed=cfg.seed,
+        dynamics_space=a.dynamics_space, latent_dim=cfg.model.latent_dim, simnorm_dim=cfg.model.simnorm_dim,
+        latent_learner=sk.latent_learner, num_generators=sk.num_generators, rotation_coef=sk.rotation_coef,
+        rotation_lr=sk.rotation_lr, shape_encoder=sk.shape_encoder,
     )  # fmt: skip

@@ -25,6 +25,24 @@ pruning -> skill library -> rotation dynamics -> skill planner -> environment.
    reports their 1- and 5-step prediction error against "no change", with freshly solved rotations, on the
    skill-phase steps of the skill planner (not those of the boosted agent's continuous envs).
 
+**Dynamics space.** With ``dynamics_space="observation"`` (default, the paper's main path) the rotations act
+on the sphere-embedded observations as above. With ``"latent"`` they act on TD-MPC2's own encoder latent, made a
+sphere by :class:`~torchrl_sileo.latent.SimplexSphere` (the square roots of its SimNorm simplices, whole-vector
+rotations, the groups renormalised): the policy encodes the observation once per skill plan, and TD-MPC2's
+reward head and Q ensemble read the rotated latents directly (no encoding per imagined step). Two learners:
+
+* ``latent_learner="generators"`` (default): rotations ``exp(G_k)`` over a basis of ``num_generators``
+  generators shared by every skill (:class:`~torchrl_sileo.latent.GeneratorRotations`), trained after each
+  TD-MPC2 update by a second optimiser step on the same ``[B, H]`` slices: the rho^t-weighted multi-step
+  rotation consistency of :class:`~torchrl_sileo.latent.LatentRotationLoss` (``rotation_coef``), each
+  transition labelled by its nearest primitive (Algorithm 1's EXTRACT), the held-out episodes left out. With
+  ``shape_encoder`` the term also trains TD-MPC2's encoder, so that it learns a latent in which skills are
+  rotations. A pruning warm-starts its new primitives from the closed-form fit on the encoded pruning buffer and
+  keeps the learned ones.
+* ``latent_learner="wahba"``: the paper's closed form per skill on latent pairs; the statistics are rebuilt from
+  the re-encoded pruning buffer at each pruning (the encoder moves in between) and updated online from the
+  encoded executed transitions.
+
 Variants: ``continuous_envs`` (the paper's boosted agent plans some envs with TD-MPC2's continuous planner, their
 actions recast to the nearest skill for the rotation updates); ``composites=False`` (in ``pruning``: no composite
 skills); ``prune_sphere_map`` different from ``sphere_map`` (the walker "two projections" ablation: a pruning's
@@ -41,18 +59,24 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_sileo._validation import check_integer, check_real
+from torchrl_sileo._validation import check_integer, check_one_of, check_real
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent
 from torchrl_sileo.imagination import prediction_error
+from torchrl_sileo.latent import GeneratorRotations, LatentRotationLoss, SimplexSphere
 from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
 from torchrl_sileo.skills.data import recent_transitions
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, prune_skills
 from torchrl_sileo.world_model import RotationWorldModel, SphereScaleChoice, choose_sphere_scale
 
-__all__ = ["SileoAgent"]
+__all__ = ["DYNAMICS_SPACES", "LATENT_LEARNERS", "SileoAgent"]
+
+#: where the skills' rotations act: the sphere-embedded observation (the paper's main path) or TD-MPC2's latent
+DYNAMICS_SPACES = ("observation", "latent")
+#: how rotations on TD-MPC2's latent are learned: by gradient over shared generators, or the closed form per skill
+LATENT_LEARNERS = ("generators", "wahba")
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +116,16 @@ class SileoAgent:
         continuous_envs: boolean mask of the envs that keep TD-MPC2's continuous planner (boosted agent).
         horizon, num_samples, num_elites, iterations, temperature, discount: the skill planner's settings.
         seed: seed of the clustering.
+        dynamics_space: one of :data:`DYNAMICS_SPACES` (see "Dynamics space" above). Defaults to
+            ``"observation"``; the sphere options (``sphere_map``, ``sphere_scale``, ``prune_sphere_map``) are
+            those of the observation space and ignored with ``"latent"``.
+        latent_dim, simnorm_dim: the size of TD-MPC2's latent and of its SimNorm groups (``"latent"`` only).
+        latent_learner: one of :data:`LATENT_LEARNERS`. Defaults to ``"generators"``.
+        num_generators: size of the generators' shared basis. Defaults to 32.
+        rotation_coef, rotation_lr: weight and Adam learning rate of the rotation-consistency step (the
+            encoder's learning rate is TD-MPC2's ``lr * enc_lr_scale``, read off its optimiser). Defaults to 1 and
+            1e-3.
+        shape_encoder: whether the rotation consistency also trains TD-MPC2's encoder. Defaults to ``True``.
 
     Examples:
         >>> import torch
@@ -136,6 +170,14 @@ class SileoAgent:
         temperature: float = 0.5,
         discount: float = 0.99,
         seed: int = 0,
+        dynamics_space: str = "observation",
+        latent_dim: int | None = None,
+        simnorm_dim: int = 8,
+        latent_learner: str = "generators",
+        num_generators: int = 32,
+        rotation_coef: float = 1.0,
+        rotation_lr: float = 1e-3,
+        shape_encoder: bool = True,
     ) -> None:
         self.pretrain_steps = check_integer("pretrain_steps", pretrain_steps)
         self.prune_every = check_integer("prune_every", prune_every, minimum=0)
@@ -164,23 +206,69 @@ class SileoAgent:
             tdmpc2.loss.policy_prior,
             tdmpc2.loss.q_ensemble,
         )
+        self.dynamics_space = check_one_of("dynamics_space", dynamics_space, DYNAMICS_SPACES)
+        self.latent_learner = check_one_of("latent_learner", latent_learner, LATENT_LEARNERS)
+        latent = self.dynamics_space == "latent"
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
-        self.dynamics = RotationWorldModel(
-            observation_dim, library=self.library, sphere_map=sphere_map, normalization="fixed",
-            sphere_scale=None if sphere_scale == "auto" else sphere_scale, resolve_every=resolve_every, forgetting=forgetting, identity_prior=identity_prior,
-            min_transitions=min_transitions,
-        )  # fmt: skip
+        if latent:
+            if latent_dim is None:
+                raise ValueError("dynamics_space='latent' needs latent_dim, the size of TD-MPC2's latent.")
+            embedding = SimplexSphere(latent_dim, simnorm_dim)
+            primitives = None
+            if self.latent_learner == "generators":
+                primitives = GeneratorRotations(
+                    max_skills, latent_dim, num_generators=check_integer("num_generators", num_generators),
+                    identity_prior=identity_prior, forgetting=forgetting,
+                    min_transitions=1 if min_transitions is None else min_transitions,
+                )  # fmt: skip
+            self.dynamics = RotationWorldModel(
+                latent_dim, library=self.library, embedding=embedding, primitives=primitives,
+                resolve_every=resolve_every, forgetting=forgetting, identity_prior=identity_prior,
+                min_transitions=min_transitions,
+            )  # fmt: skip
+            # the planner's state is TD-MPC2's latent, which the policy writes under the encoder's key
+            self.dynamics.set_keys(
+                observation=latent_model.encoder.out_keys[0], next_observation=("next", "latent")
+            )
+        else:
+            self.dynamics = RotationWorldModel(
+                observation_dim, library=self.library, sphere_map=sphere_map, normalization="fixed",
+                sphere_scale=None if sphere_scale == "auto" else sphere_scale, resolve_every=resolve_every,
+                forgetting=forgetting, identity_prior=identity_prior, min_transitions=min_transitions,
+            )  # fmt: skip
         # composites are scored step by step: the dynamics writes the observation after each primitive step
         self.dynamics.set_keys(trajectory=("next", "skill_trajectory"))
-        self.skill_reward = SkillReward(latent_model, self.library, q_ensemble, discount=discount)
-        self.skill_value = SkillValue(latent_model, prior, q_ensemble)
+        self.skill_reward = SkillReward(
+            latent_model, self.library, q_ensemble, discount=discount, encoded=latent
+        )
+        self.skill_value = SkillValue(latent_model, prior, q_ensemble, encoded=latent)
+        # the pruning ranks composites by the value of the buffer's observations
+        self.observation_value = SkillValue(latent_model, prior, q_ensemble) if latent else self.skill_value
+        if latent:
+            for head in (self.skill_reward, self.skill_value):
+                head.set_keys(observation=self.dynamics.tensor_keys.observation)
+        self.rotation_loss, self.rotation_optimizer = None, None
+        if latent and self.latent_learner == "generators":
+            encoder = latent_model.encoder.module
+            self.rotation_coef = check_real("rotation_coef", rotation_coef, minimum=0.0)
+            self.rotation_loss = LatentRotationLoss(
+                self.dynamics, encoder=encoder, rho=tdmpc2.loss.rho, consistency_coef=self.rotation_coef
+            )
+            groups = [{"params": list(self.dynamics.primitives.parameters())}]
+            if shape_encoder:
+                encoder_lr = tdmpc2.stepper.optimizer_model.param_groups[0]["lr"]
+                groups.append({"params": list(encoder.parameters()), "lr": encoder_lr})
+            self.rotation_optimizer = torch.optim.Adam(
+                groups, lr=check_real("rotation_lr", rotation_lr, minimum=0.0, open_minimum=True)
+            )
         self.skill_planner = DiscreteMPPIPlanner(
             self.dynamics, self.skill_reward, self.skill_value, horizon=horizon, discount=discount,
             num_samples=num_samples, num_elites=num_elites, iterations=iterations, temperature=temperature,
         )  # fmt: skip
         self.policy = SkillPolicy(
-            tdmpc2.planner, self.skill_planner, self.library, continuous_envs=continuous_envs
-        )
+            tdmpc2.planner, self.skill_planner, self.library, continuous_envs=continuous_envs,
+            encoder=latent_model.encoder if latent else None,
+        )  # fmt: skip
         self.last_prune = 0
         self.last_summary: PruningSummary | None = None
 
@@ -202,8 +290,40 @@ class SileoAgent:
 
     # ----------------------------------------------------------------------------------------- learning
     def update(self, batch: TensorDictBase) -> TensorDictBase:
-        """One TD-MPC2 update on real primitive transitions."""
-        return self.tdmpc2.update(batch)
+        """One TD-MPC2 update on real primitive transitions; with rotations learned by gradient on TD-MPC2's
+        latent (and skills), then one rotation-consistency step on the same slices (``loss_rotation``)."""
+        out = self.tdmpc2.update(batch)
+        if self.rotation_loss is not None and bool(self.policy.skills_enabled):
+            out.set("loss_rotation", self._rotation_step(batch))
+        return out
+
+    def _rotation_step(self, batch: TensorDictBase) -> torch.Tensor:
+        """The rotation consistency on ``[B, H]`` slices, each step labelled by its action's nearest primitive;
+        the held-out episodes' slices are masked out. Returns the detached loss."""
+        labels = self.library.nearest_primitive(batch.get("action"))
+        mask = ~self.held_out(batch) & self.dynamics.primitive_usable[labels]
+        td = TensorDict(
+            {"observation": batch.get("observation"), "skill": labels, "mask": mask,
+             ("next", "observation"): batch.get(("next", "observation"))},
+            batch_size=batch.batch_size,
+        )  # fmt: skip
+        loss = self.rotation_loss(td).get("loss_consistency")
+        self.rotation_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [p for group in self.rotation_optimizer.param_groups for p in group["params"]]
+        torch.nn.utils.clip_grad_norm_(params, self.tdmpc2.grad_clip_norm)
+        self.rotation_optimizer.step()
+        self.rotation_optimizer.zero_grad(set_to_none=True)
+        return loss.detach()
+
+    def _encoded(self, transitions: TensorDictBase) -> TensorDictBase:
+        """Transitions under the dynamics' keys: TD-MPC2's latents of the observations in the latent space
+        (encoded without gradient by the current encoder), the observations themselves otherwise."""
+        x, x_next = transitions.get("observation"), transitions.get(("next", "observation"))
+        if self.dynamics_space == "latent":
+            with torch.no_grad():
+                x, x_next = self.observation_value.encode(x), self.observation_value.encode(x_next)
+        return self.dynamics.transitions_batch(x, transitions.get("skill"), x_next)
 
     def held_out(self, data: TensorDictBase) -> torch.Tensor:
         """Which transitions of ``data`` the rotations never observe: those of every ``holdout_every``-th episode,
@@ -228,13 +348,10 @@ class SileoAgent:
         primitive = flat.get("primitive")
         executed = primitive >= 0
         observe = executed & ~self.held_out(flat)
-        if bool(observe.any()):
+        if bool(observe.any()) and self.rotation_loss is None:  # gradient-learned rotations train in update()
             sel = flat[observe]
-            self.dynamics.observe(
-                self.dynamics.transitions_batch(
-                    sel.get("observation"), sel.get("primitive"), sel.get(("next", "observation"))
-                )
-            )
+            self.dynamics.observe(self._encoded(sel.select("observation", ("next", "observation")).set(
+                "skill", sel.get("primitive"))))  # fmt: skip
         self.library.record(flat.get("skill")[flat.get("skill_start") & executed])
         if self.prune_every and step - self.last_prune >= self.prune_every:
             protected = flat.get("skill")[flat.get("skill") >= 0]
@@ -264,30 +381,33 @@ class SileoAgent:
             envs = data.batch_size[:-1].numel()
             seed_columns = max(0, (self.seed_steps - (_written(buffer) - data.numel())) // envs)
             data = data[..., seed_columns:]
-        observations = data.get("observation").reshape(-1, self.dynamics.observation_dim)
+        observations = data.get("observation").reshape(-1, data.get("observation").shape[-1])
         shift = float("nan")
-        if not first and self.refit:
+        latent = self.dynamics_space == "latent"
+        if not first and self.refit and not latent:
             # how far the data has moved from the normalisation it replaces: median |z| / sqrt(d)
             old = self.dynamics.embedding
             shift = (
                 float(((observations - old.loc) / old.scale).norm(dim=-1).median())
                 / observations.shape[-1] ** 0.5
             )
-        if first or self.refit:
+        if (first or self.refit) and not latent:
             self.dynamics.fit_normalization(observations)
         generator = torch.Generator().manual_seed(self.seed + step)
         with torch.no_grad():
             summary = prune_skills(
-                self.library, data, policy=self._policy_actions if first else None, value=self.skill_value,
+                self.library, data, policy=self._policy_actions if first else None, value=self.observation_value,
                 config=self.pruning, step=step, protected=protected, generator=generator,
             )  # fmt: skip
             # the held-out episodes are never fitted; with refit, every live primitive with transitions in the
-            # buffer is refitted under the new normalisation, else only the new primitives are
+            # buffer is refitted under the new normalisation (or the moved encoder), else only the new primitives
+            # are; rotations learned by gradient are kept, and only new primitives get the closed-form warm start
             fitted = ~self.held_out(data.reshape(-1))
             transitions, episode = summary.transitions[fitted], _episodes(data.reshape(-1))[fitted]
             labelled = transitions.get("skill").unique()
             new = torch.tensor(summary.primitives, dtype=torch.long)
-            skills = labelled[torch.isin(labelled, self.library.live_primitives() if self.refit else new)]
+            refitted = self.refit and self.rotation_loss is None
+            skills = labelled[torch.isin(labelled, self.library.live_primitives() if refitted else new)]
             if skills.numel():
                 chosen = torch.isin(transitions.get("skill"), skills)
                 self._fit_rotations(transitions[chosen], skills, episode[chosen], choose=first or self.refit)
@@ -317,14 +437,20 @@ class SileoAgent:
         )  # fmt: skip
         return {**summary.as_dict(), "pruning/not_usable": float(len(not_usable)),
                 "pruning/normalization_shift": shift,
-                "pruning/sphere_scale": self.dynamics.embedding.sphere_scale}  # fmt: skip
+                "pruning/sphere_scale": float("nan") if latent else self.dynamics.embedding.sphere_scale}  # fmt: skip
 
     def _fit_rotations(
         self, transitions: TensorDictBase, skills: torch.Tensor, episode: torch.Tensor, *, choose: bool
     ) -> None:
-        """Fit the rotations of ``skills`` from their labelled ``transitions``; with ``sphere_scale="auto"`` and
-        ``choose``, choose the sphere scale from them first (3 folds by episode, or contiguous folds in time
+        """Fit the rotations of ``skills`` from their labelled ``transitions`` (encoded on TD-MPC2's latent, or
+        on the observation sphere); with ``sphere_scale="auto"`` and ``choose``, choose the sphere scale from them
+        first (3 folds by episode, or contiguous folds in time
         order while the buffer holds fewer than 3 episodes; the scale is kept with fewer than 3 transitions)."""
+        if self.dynamics_space == "latent":
+            self.dynamics.fit(self._encoded(transitions), skills)
+            if self.rotation_loss is not None:
+                self.dynamics.primitives.mark_learned(skills)  # usable at once, then trained by gradient
+            return
         folds = 3
         if choose and self.sphere_scale == "auto" and transitions.numel() >= folds:
             by_episode = int(episode.unique().numel()) >= folds
@@ -340,7 +466,7 @@ class SileoAgent:
         skill planner must beat (shares the library, the dynamics and TD-MPC2's continuous planner)."""
         policy = SkillPolicy(
             self.tdmpc2.planner, UniformSkillPlanner(self.dynamics, horizon=self.skill_planner.horizon),
-            self.library, continuous_envs=self.policy.continuous_envs,
+            self.library, continuous_envs=self.policy.continuous_envs, encoder=self.policy.encoder,
         )  # fmt: skip
         policy.load_own_state_dict(self.policy.own_state_dict())
         return policy
@@ -349,7 +475,8 @@ class SileoAgent:
     def metrics(self, buffer=None) -> dict[str, float]:
         """Skills, composites, occurrence entropy, seconds per skill plan and the rotations' held-out error.
 
-        ``skills/model_error_{1,5}_step`` is the mean L2 error (observation units) of open-loop predictions on the
+        ``skills/model_error_{1,5}_step`` is the mean L2 error (observation units, or TD-MPC2's latent under the
+        current encoder with ``dynamics_space="latent"``) of open-loop predictions on the
         held-out episodes' skill-phase steps among the buffer's last 20 000 transitions (windows that stay in one
         episode and in the skill planner's steps, with usable skills), with freshly solved rotations;
         ``..._vs_no_change`` divides it by predicting no change on the same windows. nan when no window fits.
@@ -367,7 +494,8 @@ class SileoAgent:
             )
         if buffer is None or not bool(policy.skills_enabled) or not self.holdout_every:
             return out
-        self.dynamics.solve()
+        if self.rotation_loss is None:  # rotations learned by gradient are what they are
+            self.dynamics.solve()
         data = recent_transitions(buffer, 20_000)
         primitive, usable = data.get("primitive"), self.dynamics.usable_mask
         valid = (primitive >= 0) & ~data.get("continuous") & self.held_out(data)
@@ -375,8 +503,11 @@ class SileoAgent:
         if not bool(valid.any()):
             return out
         spare = usable.nonzero()[0, 0]  # a usable index for the steps no window predicts with
-        trajectory = data.select("observation", ("next", "observation"), ("next", "done"))
-        trajectory.set("skill", torch.where(valid, primitive, spare))
+        trajectory = self._encoded(
+            data.select("observation", ("next", "observation")).set(
+                "skill", torch.where(valid, primitive, spare)
+            )
+        ).set(("next", "done"), data.get(("next", "done")))
         for k in (1, 5):
             error = float(prediction_error(self.dynamics, trajectory, k, valid=valid))
             base = float(prediction_error(self.dynamics, trajectory, k, valid=valid, baseline=True))
@@ -386,14 +517,18 @@ class SileoAgent:
 
     # ------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        """Everything learned, each network once: TD-MPC2, the library, the dynamics and the policy's own state."""
-        return {
+        """Everything learned, each network once: TD-MPC2, the library, the dynamics, the policy's own state and
+        the rotation optimiser (rotations learned by gradient)."""
+        state = {
             "tdmpc2": self.tdmpc2.state_dict(),
             "library": self.library.state_dict(),
             "dynamics": self.dynamics.state_dict(),
             "policy": self.policy.own_state_dict(),
             "last_prune": self.last_prune,
         }
+        if self.rotation_optimizer is not None:
+            state["rotation_optimizer"] = self.rotation_optimizer.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         """Restore :meth:`state_dict`."""
@@ -402,6 +537,8 @@ class SileoAgent:
         self.dynamics.load_state_dict(state["dynamics"])
         self.policy.load_own_state_dict(state["policy"])
         self.last_prune = state["last_prune"]
+        if self.rotation_optimizer is not None:
+            self.rotation_optimizer.load_state_dict(state["rotation_optimizer"])
 
 
 def _written(buffer) -> int:

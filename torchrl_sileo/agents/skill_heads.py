@@ -2,6 +2,8 @@
 
 The :class:`~torchrl_sileo.DiscreteMPPIPlanner` imagines skills with the rotation dynamics in observation
 space; these modules encode the imagined observations with TD-MPC2's encoder and score them with its heads.
+With ``encoded=True`` the imagined states are TD-MPC2 latents already (rotations on TD-MPC2's own latent, the
+SILEO agent's ``dynamics_space="latent"``): the heads read them as they are, with no encoding per imagined step.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ class _Encodes:
     """The :class:`~torchrl_sileo.planners.TakesLatent` side of the heads: TD-MPC2's encoder, shared."""
 
     world_model: TensorDictModuleBase
+    encoded: bool
 
     @property
     def latent_encoder(self) -> torch.nn.Module:
@@ -43,8 +46,8 @@ class _Encodes:
         return self.world_model.encoder
 
     def encode(self, observation: torch.Tensor) -> torch.Tensor:
-        """TD-MPC2's latent of ``observation`` ``(..., d)``."""
-        return _encode(self.world_model, observation)
+        """TD-MPC2's latent of ``observation`` ``(..., d)``; the input itself when it is one (``encoded``)."""
+        return observation if self.encoded else _encode(self.world_model, observation)
 
 
 class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
@@ -65,6 +68,8 @@ class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
 
     Keyword Args:
         discount: the per-primitive-step discount.
+        encoded: the observations (and the trajectory) are TD-MPC2 latents already, read as they are. Defaults
+            to ``False``.
 
     Keys (``set_keys``): ``observation``, ``skill``, ``trajectory`` (read; the dynamics' trajectory key, default
     ``("next", "skill_trajectory")``), ``latent`` (read when present: the encoding of ``observation``, which is
@@ -86,9 +91,11 @@ class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
         q_ensemble: TdMpc2QEnsemble,
         *,
         discount: float = 0.99,
+        encoded: bool = False,
     ) -> None:
         super().__init__()
         self.discount = check_probability("discount", discount, allow_zero=False)
+        self.encoded = bool(encoded)
         self.world_model = world_model
         self.library = library
         self.support = (q_ensemble.vmin, q_ensemble.vmax, q_ensemble.num_bins)
@@ -147,6 +154,7 @@ class SkillValue(_Encodes, AcceptsKeys, TensorDictModuleBase):
 
     Keyword Args:
         sample_action: use the prior's sampled action instead of its mean. Defaults to ``False``.
+        encoded: the observations are TD-MPC2 latents already, read as they are. Defaults to ``False``.
 
     In eval mode only the two drawn Q-functions are evaluated (the same draw, ``torch.randperm(num_q)[:2]``, as
     torchrl's :meth:`~torchrl.modules.TdMpc2QEnsemble.reduce`, and the same value); in training mode, where the
@@ -169,8 +177,10 @@ class SkillValue(_Encodes, AcceptsKeys, TensorDictModuleBase):
         q_ensemble: TdMpc2QEnsemble,
         *,
         sample_action: bool = False,
+        encoded: bool = False,
     ) -> None:
         super().__init__()
+        self.encoded = bool(encoded)
         self.world_model = world_model
         self.policy_prior = policy_prior
         self.q_ensemble = q_ensemble

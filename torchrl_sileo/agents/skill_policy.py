@@ -43,6 +43,9 @@ class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
 
     Keyword Args:
         continuous_envs: boolean ``(num_envs,)`` mask of the environments that keep the continuous planner.
+        encoder: optional TensorDict module run (without gradient) on the environments about to plan a skill,
+            before the skill planner: TD-MPC2's encoder when the skills' dynamics acts on its latent (it writes
+            the latent the planner reads). Defaults to ``None``.
     """
 
     @dataclasses.dataclass
@@ -68,9 +71,11 @@ class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
         library: SkillLibrary,
         *,
         continuous_envs: torch.Tensor | None = None,
+        encoder: TensorDictModuleBase | None = None,
     ) -> None:
         super().__init__()
         self.continuous_planner = continuous_planner
+        self.encoder = encoder
         self.skill_planner = skill_planner
         self.library = library
         envs = torch.zeros(1, dtype=torch.bool) if continuous_envs is None else continuous_envs.to(torch.bool)
@@ -159,6 +164,9 @@ class SkillPolicy(AcceptsKeys, TensorDictModuleBase):
         if bool(need.any()):
             tic = time.perf_counter()
             sub = td[need]
+            if self.encoder is not None:
+                with torch.no_grad():
+                    self.encoder(sub)
             self.skill_planner(sub)
             current[need] = sub.get(self.skill_planner.tensor_keys.skill).reshape(-1)
             position[need] = 0

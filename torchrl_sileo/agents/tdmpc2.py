@@ -198,6 +198,7 @@ class TdMpc2Agent:
         optimizer_actor = torch.optim.Adam(policy_prior.parameters(), lr=lr, eps=1e-5)
         self.stepper = TdMpc2OptimizationStepper(self.loss, optimizer_model, optimizer_actor, target_tau=tau)
         # The stepper reads its gradient clip from the trainer it is registered with.
+        self.grad_clip_norm = float(grad_clip_norm)
         self._host = SimpleNamespace(
             loss_module=self.loss, clip_grad_norm=True, clip_norm=float(grad_clip_norm)
         )

@@ -109,12 +109,20 @@ class GeneratorRotations(PrimitiveRotations):
     def extra_repr(self) -> str:
         return super().extra_repr() + f", num_generators={self.num_generators}"
 
-    def skew(self) -> torch.Tensor:
-        """``(K, n, n)``: the generators ``G_k`` (skew-symmetric)."""
+    def skew(self, slots: torch.Tensor | None = None) -> torch.Tensor:
+        """``(K, n, n)``: the generators ``G_k`` (skew-symmetric); ``(S, n, n)`` for ``slots`` ``(S,)`` only."""
         if self.num_generators is None:
-            return self.generators - self.generators.mT
-        basis = self.basis - self.basis.mT
-        return torch.einsum("ki,inm->knm", self.coefficients, basis)
+            a = self.generators if slots is None else self.generators[slots]
+            return a - a.mT
+        coefficients = self.coefficients if slots is None else self.coefficients[slots]
+        return torch.einsum("ki,inm->knm", coefficients, self.basis - self.basis.mT)
+
+    def rotations_of(self, slots: torch.Tensor) -> torch.Tensor:
+        """``(S, n, n)``: ``exp(G_k)`` for ``slots`` ``(S,)`` alone, differentiable (one matrix exponential per
+        slot asked for, not per slot of the model: what a loss over a few skills needs)."""
+        if not torch.is_grad_enabled():
+            return self.rotations[slots]
+        return torch.linalg.matrix_exp(self.skew(slots))
 
     @property
     def rotations(self) -> torch.Tensor:  # type: ignore[override]

@@ -36,11 +36,20 @@ class LatentRotationLoss(LossModule):
     Reference: SILEO paper, sections 1 and 5; TD-MPC2 (Hansen et al., ICLR 2024) for the latent consistency;
     the Homomorphism Autoencoder (Keurti et al., ICML 2023) for rotations ``exp(G)`` trained with a decoder.
 
+    With ``encoder`` (a network from observations to the model's inputs: TD-MPC2's encoder for a model on
+    TD-MPC2's latent, whose embedding is a :class:`~torchrl_sileo.latent.SimplexSphere`), the points are
+    ``p(encoder(x))``; the encoder receives the consistency's gradient (it learns a latent in which skills are
+    rotations) and the targets are its encodings without gradient. There is no decoder then, so only
+    ``loss_consistency`` is non-zero. With a ``mask`` entry in the input (``[B, H]`` bool), the open-loop rollout
+    of a slice stops at its first masked step: a step counts while every step before it, and itself, is valid,
+    and each step's error is averaged over the slices still rolling (masked steps may hold any skill index).
+
     Args:
         model: a :class:`~torchrl_sileo.RotationWorldModel` whose embedding is a
-            :class:`~torchrl_sileo.latent.LearnedSphereEmbedding`.
+            :class:`~torchrl_sileo.latent.LearnedSphereEmbedding` (or any embedding, with ``encoder``).
 
     Keyword Args:
+        encoder: optional module from observations ``(..., d)`` to the model's observations (see above).
         rho: weight decay over the horizon, in ``(0, 1]``. Defaults to 0.5 (TD-MPC2's).
         consistency_coef: weight of the latent consistency. Defaults to 1.
         prediction_coef: weight of the decoded prediction. Defaults to 1.
@@ -73,11 +82,13 @@ class LatentRotationLoss(LossModule):
             observation (NestedKey): the observations ``[B, H, d]``. Defaults to ``"observation"``.
             skill (NestedKey): the executed primitive slots ``[B, H]``. Defaults to ``"skill"``.
             next_observation (NestedKey): the observations after each step. Defaults to ``("next", "observation")``.
+            mask (NestedKey): optional valid steps ``[B, H]`` (see above). Defaults to ``"mask"``.
         """
 
         observation: NestedKey = "observation"
         skill: NestedKey = "skill"
         next_observation: NestedKey = ("next", "observation")
+        mask: NestedKey = "mask"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -86,19 +97,23 @@ class LatentRotationLoss(LossModule):
         self,
         model,
         *,
+        encoder: torch.nn.Module | None = None,
         rho: float = 0.5,
         consistency_coef: float = 1.0,
         prediction_coef: float = 1.0,
         reconstruction_coef: float = 1.0,
     ) -> None:
         embedding = getattr(model, "embedding", None)
-        if not isinstance(embedding, LearnedSphereEmbedding):
+        if embedding is None or (encoder is None and not isinstance(embedding, LearnedSphereEmbedding)):
             raise ValueError(
-                "model must be a RotationWorldModel built with embedding=LearnedSphereEmbedding(...), got an "
-                f"embedding of type {type(embedding).__name__}."
+                "model must be a RotationWorldModel built with embedding=LearnedSphereEmbedding(...), or the loss "
+                f"needs an encoder; got an embedding of type {type(embedding).__name__} and no encoder."
             )
+        if encoder is not None and not isinstance(encoder, torch.nn.Module):
+            raise ValueError(f"encoder must be a torch.nn.Module or None, got {type(encoder).__name__}.")
         super().__init__()
         self.model = model
+        self.encoder = encoder
         self.rho = check_real("rho", rho, minimum=0.0, maximum=1.0, open_minimum=True)
         self.consistency_coef = check_real("consistency_coef", consistency_coef, minimum=0.0)
         self.prediction_coef = check_real("prediction_coef", prediction_coef, minimum=0.0)
@@ -116,7 +131,9 @@ class LatentRotationLoss(LossModule):
     def out_keys(self) -> list[str]:
         return ["loss_consistency", "loss_prediction", "loss_reconstruction"]
 
-    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _inputs(
+        self, tensordict: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         keys, d = self.tensor_keys, self.model.observation_dim
         values = []
         for name in ("observation", "skill", "next_observation"):
@@ -129,6 +146,7 @@ class LatentRotationLoss(LossModule):
                 )
             values.append(value)
         x, skill, x_next = values
+        d = x.shape[-1] if self.encoder is not None else d  # the encoder's input size is its own
         if tensordict.batch_dims != 2 or x.shape != (*tensordict.batch_size, d) or x_next.shape != x.shape:
             raise ValueError(
                 f"the input must be slices [B, H] of observations (B, H, {d}) and next observations of the same "
@@ -138,30 +156,49 @@ class LatentRotationLoss(LossModule):
         if skill.dtype.is_floating_point or skill.dtype == torch.bool:
             raise ValueError(f"{keys.skill!r} must hold integer skill indices, got dtype {skill.dtype}.")
         skill = skill.reshape(tensordict.batch_size).long()
+        mask = tensordict.get(keys.mask, None)
+        if mask is not None:
+            if mask.dtype != torch.bool or mask.numel() != skill.numel():
+                raise ValueError(
+                    f"{keys.mask!r} must be a bool mask of the batch size {tuple(tensordict.batch_size)}, got "
+                    f"dtype {mask.dtype} and shape {tuple(mask.shape)}."
+                )
+            mask = mask.reshape(skill.shape).cumprod(-1).bool()  # a slice stops at its first invalid step
         num_slots = self.model.primitives.num_slots
-        if not bool(((skill >= 0) & (skill < num_slots)).all()):
+        inside = (skill >= 0) & (skill < num_slots)
+        if not bool((inside if mask is None else inside | ~mask).all()):
             raise ValueError(f"{keys.skill!r} must hold primitive slots in [0, {num_slots}).")
-        return x, skill, x_next
+        return x, skill if mask is None else skill.masked_fill(~mask, 0), x_next, mask
+
+    def _embed(self, observation: torch.Tensor) -> torch.Tensor:
+        """The points of the observations: ``p(x)``, or ``p(encoder(x))`` with an encoder."""
+        if self.encoder is not None:
+            observation = self.encoder(observation)
+        return self.model.embedding.embed(observation)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Return ``loss_consistency``, ``loss_prediction`` and ``loss_reconstruction`` (0 without a decoder)."""
-        x, skill, x_next = self._inputs(tensordict)
-        embedding: LearnedSphereEmbedding = self.model.embedding
+        x, skill, x_next, mask = self._inputs(tensordict)
+        embedding = self.model.embedding
         horizon = x.shape[1]
-        # one batched product per step, each rotation read once (differentiable, unlike the model's fastest path)
-        transposed = self.model.primitives.rotations.mT
+        # one batched product per step over the rotations of the skills in the batch, each computed once
+        # (differentiable, unlike the model's fastest path)
+        used, index = skill.unique(return_inverse=True)
+        transposed = self.model.primitives.rotations_of(used).mT
         with torch.no_grad():
-            targets = embedding.embed(x_next)
-        z = embedding.embed(x[:, 0])
+            targets = self._embed(x_next)
+        z = self._embed(x[:, 0])
         consistency = prediction = z.new_zeros(())
-        decode = embedding.has_decoder
+        decode = getattr(embedding, "has_decoder", False) and self.encoder is None
         target_obs = embedding.standardise(x_next) if decode else None
         for t in range(horizon):
-            z = rotate_points(z, skill[:, t], transposed, "padded")
+            z = rotate_points(z, index[:, t], transposed, "padded")
             weight = self.rho**t
-            consistency = consistency + weight * (z - targets[:, t]).pow(2).sum(-1).mean()
+            rolling = None if mask is None else mask[:, t]
+            consistency = consistency + weight * _mean((z - targets[:, t]).pow(2).sum(-1), rolling)
             if decode:
-                prediction = prediction + weight * (embedding.decode(z) - target_obs[:, t]).pow(2).mean()
+                error = (embedding.decode(z) - target_obs[:, t]).pow(2).mean(-1)
+                prediction = prediction + weight * _mean(error, rolling)
         reconstruction = z.new_zeros(())
         if decode:
             every = torch.cat([x, x_next[:, -1:]], 1)
@@ -176,3 +213,11 @@ class LatentRotationLoss(LossModule):
             },
             batch_size=[],
         )
+
+
+def _mean(error: torch.Tensor, rolling: torch.Tensor | None) -> torch.Tensor:
+    """The mean of per-slice errors ``(B,)``, over the slices still rolling when a mask is given."""
+    if rolling is None:
+        return error.mean()
+    weight = rolling.to(error.dtype)
+    return (error * weight).sum() / weight.sum().clamp_min(1)

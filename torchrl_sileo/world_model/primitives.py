@@ -116,6 +116,10 @@ class PrimitiveRotations(nn.Module):
         """Set the rotations of ``slots`` ``(S,)`` to ``rotations`` ``(S, n, n)``."""
         self.rotations[slots] = rotations
 
+    def rotations_of(self, slots: torch.Tensor) -> torch.Tensor:
+        """``(S, n, n)``: the rotations of ``slots`` ``(S,)`` alone (a gradient learner computes only those)."""
+        return self.rotations[slots]
+
     @property
     def forgetting(self) -> float:
         """The statistics' decay factor per transition (the accumulator's)."""
