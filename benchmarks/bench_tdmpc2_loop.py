@@ -17,7 +17,9 @@ iterations, 1 env), from their components: one agent step is a plan plus an upda
 both), so env steps per CPU second = action repeat (2) / (plan + update), environment stepping left out (the same
 for both). The skill planner plans over 64 primitive skills (a plan per agent step: composites would plan less
 often) with the agent's own heads, zero-initialised as built and "informative" (their zero layers re-drawn,
-``bench_planner.py``). ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
+``bench_planner.py``), with the rotations on the observation sphere (``sileo``) and on TD-MPC2's latent
+(``sileo-latent``: generators over the shared basis, the plan's one encoding included; the heads read the rotated
+latents), against our TD-MPC2 planner and torchrl's ``TdMpc2Planner``. ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
 and CPU seconds of this process; inductor compiles in worker processes) and its plans after that.
 """
 
@@ -107,40 +109,60 @@ def bench_components(task: str, size: str, envs: int, reps: int) -> dict[str, fl
 
 
 def bench_sileo(task: str, size: str, reps: int) -> list[dict[str, float]]:
-    """CPU seconds per plan of the SILEO agent's skill planner and of our TD-MPC2 planner, and per update."""
+    """CPU seconds per plan of the SILEO agent's skill planner (rotations on the observation sphere, then on
+    TD-MPC2's latent: one encoding per plan included), of our TD-MPC2 planner and of torchrl's
+    ``TdMpc2Planner``, and per update."""
     from bench_planner import _informative
 
     from torchrl_sileo.agents.sileo import SileoAgent
     from torchrl_sileo.skills import PruningConfig
 
     obs_dim, act_dim = TASKS[task]
+    latent_dim = SIZES[size]["latent_dim"]
+    torchrl_planner = _agent(task, size, False).planner
     rows = []
-    for heads in ("zero", "informative"):
-        tdmpc2 = _agent(task, size, True)
-        agent = SileoAgent(tdmpc2, obs_dim, act_dim, pretrain_steps=1, max_skills=64,
-                           pruning=PruningConfig(num_primitives=16))  # fmt: skip
-        g = torch.Generator().manual_seed(0)
-        for action in torch.rand(64, act_dim, generator=g) * 2 - 1:
-            agent.library.add_primitive(action, step=0)
-        agent.dynamics.fit_normalization(torch.randn(1024, obs_dim, generator=g))
-        for k in range(64):
-            skew = torch.randn(obs_dim + 1, obs_dim + 1, generator=g)
-            agent.dynamics.set_rotation(k, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
-        if heads == "informative":
-            _informative(tdmpc2.loss.world_model.reward_head, tdmpc2.loss.q_ensemble, generator=g)
-        td, batch = _plan_input(task, 1), _update_batch(task)
-        times: dict[str, list[float]] = {"sileo": [], "tdmpc2": [], "update": []}
-        with set_exploration_type(ExplorationType.RANDOM):
-            for rep in range(reps + 1):
-                plans = {"sileo": lambda: agent.skill_planner(td.clone()), "tdmpc2": lambda: tdmpc2.planner(td.clone()),  # noqa: B023 (called inside the loop)
-                         "update": lambda: tdmpc2.update(batch)}  # fmt: skip  # noqa: B023 (called inside the loop)
-                for key, fn in plans.items():
-                    elapsed = _timed(fn)
-                    if rep:
-                        times[key].append(elapsed)
-        r = {k: statistics.median(v) for k, v in times.items()}
-        r["heads"] = heads
-        rows.append(r)
+    for space in ("observation", "latent"):
+        for heads in ("zero", "informative"):
+            tdmpc2 = _agent(task, size, True)
+            agent = SileoAgent(tdmpc2, obs_dim, act_dim, pretrain_steps=1, max_skills=64,
+                               pruning=PruningConfig(num_primitives=16), dynamics_space=space,
+                               latent_dim=latent_dim)  # fmt: skip
+            g = torch.Generator().manual_seed(0)
+            for action in torch.rand(64, act_dim, generator=g) * 2 - 1:
+                agent.library.add_primitive(action, step=0)
+            if space == "observation":
+                agent.dynamics.fit_normalization(torch.randn(1024, obs_dim, generator=g))
+                for k in range(64):
+                    skew = torch.randn(obs_dim + 1, obs_dim + 1, generator=g)
+                    agent.dynamics.set_rotation(k, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
+            else:  # generators over the shared basis, as the agent learns them
+                with torch.no_grad():
+                    agent.dynamics.primitives.coefficients.normal_(0, 0.5, generator=g)
+                agent.dynamics.primitives.mark_learned(list(range(64)))
+            if heads == "informative":
+                _informative(tdmpc2.loss.world_model.reward_head, tdmpc2.loss.q_ensemble, generator=g)
+            encoder = agent.policy.encoder  # TD-MPC2's encoder with the latent dynamics, else None
+
+            def skill_plan(td: TensorDict, agent=agent, encoder=encoder) -> TensorDict:
+                if encoder is not None:
+                    with torch.no_grad():
+                        encoder(td)
+                return agent.skill_planner(td)
+
+            td, batch = _plan_input(task, 1), _update_batch(task)
+            times: dict[str, list[float]] = {"sileo": [], "tdmpc2": [], "torchrl": [], "update": []}
+            with set_exploration_type(ExplorationType.RANDOM):
+                for rep in range(reps + 1):
+                    plans = {"sileo": lambda: skill_plan(td.clone()), "tdmpc2": lambda: tdmpc2.planner(td.clone()),  # noqa: B023 (called inside the loop)
+                             "torchrl": lambda: torchrl_planner(td.clone()),  # noqa: B023 (called inside the loop)
+                             "update": lambda: tdmpc2.update(batch)}  # fmt: skip  # noqa: B023 (called inside the loop)
+                    for key, fn in plans.items():
+                        elapsed = _timed(fn)
+                        if rep:
+                            times[key].append(elapsed)
+            r = {k: statistics.median(v) for k, v in times.items()}
+            r["heads"], r["space"] = heads, space
+            rows.append(r)
     return rows
 
 
@@ -255,10 +277,11 @@ def main() -> None:
             for size in args.sizes:
                 for r in bench_sileo(task, size, args.reps):
                     sileo, tdmpc2 = 2 / (r["sileo"] + r["update"]), 2 / (r["tdmpc2"] + r["update"])
-                    log.info("sileo %s %s heads %-11s: plan s SILEO %.3f TD-MPC2 %.3f (%.2fx), update %.3f; "
-                             "env steps/CPU-s SILEO %.2f TD-MPC2 %.2f: %.2fx", task, size, r["heads"], r["sileo"],
-                             r["tdmpc2"], r["tdmpc2"] / r["sileo"], r["update"], sileo, tdmpc2,
-                             sileo / tdmpc2)  # fmt: skip
+                    name = "sileo" if r["space"] == "observation" else "sileo-latent"
+                    log.info("%s %s %s heads %-11s: plan s SILEO %.3f TD-MPC2 %.3f (%.2fx), torchrl TdMpc2Planner "
+                             "%.3f (%.2fx), update %.3f; env steps/CPU-s SILEO %.2f TD-MPC2 %.2f: %.2fx", name, task,
+                             size, r["heads"], r["sileo"], r["tdmpc2"], r["tdmpc2"] / r["sileo"], r["torchrl"],
+                             r["torchrl"] / r["sileo"], r["update"], sileo, tdmpc2, sileo / tdmpc2)  # fmt: skip
     if args.compile:
         for task in args.tasks:
             for size in args.sizes:

@@ -48,10 +48,13 @@ def _flat(state: dict, prefix: str = "") -> dict:
 
 
 def _assert_same_agent(a: dict, b: dict) -> None:
-    """Every entry of two agents' state_dicts is equal (tensors bit for bit)."""
+    """Every entry of two agents' state_dicts is equal (tensors bit for bit), but the wall-clock seconds that the
+    skill policy has spent planning."""
     a, b = _flat(a), _flat(b)
     assert a.keys() == b.keys()
     for key, value in a.items():
+        if key.endswith("planning_time"):
+            continue
         same = torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key]
         assert same, key
 
@@ -97,6 +100,10 @@ KILLED = {  # overrides, steps, the step of the kill, updates, the first and the
                         None),
     "sileo-between-prunings": (["agent=sileo", "agent.skills.pretrain_steps=40", "agent.skills.prune_every=20",
                                 "agent.skills.num_primitives=3"], 80, 65, 80, (50, 70)),
+    # the same on TD-MPC2's latent, with the rotations learned by gradient (their optimiser resumes too)
+    "sileo-latent-between-prunings": (["agent=sileo", "agent.dynamics_space=latent", "agent.skills.pretrain_steps=40",
+                                       "agent.skills.prune_every=20", "agent.skills.num_primitives=3",
+                                       "agent.skills.min_transitions=2"], 80, 65, 80, (50, 70)),
 }  # fmt: skip
 
 

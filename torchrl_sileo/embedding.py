@@ -168,6 +168,10 @@ class SphereEmbedding(nn.Module):
         denom = torch.where(last > 0, north, 1 - last).clamp_min_(POLE_EPS)
         return torch.addcmul(loc, head / denom, out_scale)
 
+    def draw(self, noise: torch.Tensor) -> torch.Tensor:
+        """A typical observation from standard normal ``noise`` ``(..., d)``: ``loc + scale * noise``."""
+        return torch.addcmul(self.loc.to(noise), self.scale.to(noise), noise)
+
     # ------------------------------------------------------------------ statistics
     def _rows(self, observations: torch.Tensor, name: str, minimum: int) -> torch.Tensor:
         check_finite_tensor(name, observations)

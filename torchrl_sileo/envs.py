@@ -194,8 +194,9 @@ class ImaginedSkillEnv(ModelBasedEnvBase):
     :class:`~torchrl.data.Categorical` over the skills, masked by the dynamics' ``usable_mask`` at every reset
     and step.
 
-    :meth:`reset` takes the start observation from its ``tensordict`` argument; without one it draws
-    ``loc + scale * N(0, 1)`` from the dynamics' normalisation (standard normal without one).
+    :meth:`reset` takes the start observation from its ``tensordict`` argument; without one it draws a typical
+    one from ``N(0, 1)`` noise through the dynamics' embedding (``embedding.draw``: ``loc + scale * noise`` for an
+    observation sphere, a point of SimNorm's simplices for TD-MPC2's latent; the noise itself without one).
 
     Args:
         dynamics: the skill dynamics model.
@@ -284,9 +285,7 @@ class ImaginedSkillEnv(ModelBasedEnvBase):
         if observation is None:
             noise = torch.randn(*self.batch_size, self.observation_dim, device=self.device)
             embedding = getattr(self.dynamics, "embedding", None)
-            observation = (
-                noise if embedding is None else embedding.loc.to(noise) + embedding.scale.to(noise) * noise
-            )
+            observation = noise if embedding is None else embedding.draw(noise)
         elif observation.shape[-1] != self.observation_dim:
             raise ValueError(
                 f"{self.observation_key!r} must have shape (..., {self.observation_dim}), got {tuple(observation.shape)}."

@@ -34,7 +34,8 @@ reward head and Q ensemble read the rotated latents directly (no encoding per im
 * ``latent_learner="generators"`` (default): rotations ``exp(G_k)`` over a basis of ``num_generators``
   generators shared by every skill (:class:`~torchrl_sileo.latent.GeneratorRotations`), trained after each
   TD-MPC2 update by a second optimiser step on the same ``[B, H]`` slices: the rho^t-weighted multi-step
-  rotation consistency of :class:`~torchrl_sileo.latent.LatentRotationLoss` (``rotation_coef``), each
+  rotation consistency of :class:`~torchrl_sileo.latent.LatentRotationLoss` (``rotation_coef``: on the sphere
+  and on the read-out latent), each
   transition labelled by its nearest primitive (Algorithm 1's EXTRACT), the held-out episodes left out. With
   ``shape_encoder`` the term also trains TD-MPC2's encoder, so that it learns a latent in which skills are
   rotations. A pruning warm-starts its new primitives from the closed-form fit on the encoded pruning buffer and
@@ -252,8 +253,9 @@ class SileoAgent:
             encoder = latent_model.encoder.module
             self.rotation_coef = check_real("rotation_coef", rotation_coef, minimum=0.0)
             self.rotation_loss = LatentRotationLoss(
-                self.dynamics, encoder=encoder, rho=tdmpc2.loss.rho, consistency_coef=self.rotation_coef
-            )
+                self.dynamics, encoder=encoder, rho=tdmpc2.loss.rho, consistency_coef=self.rotation_coef,
+                prediction_coef=self.rotation_coef,
+            )  # fmt: skip
             groups = [{"params": list(self.dynamics.primitives.parameters())}]
             if shape_encoder:
                 encoder_lr = tdmpc2.stepper.optimizer_model.param_groups[0]["lr"]
@@ -307,7 +309,8 @@ class SileoAgent:
              ("next", "observation"): batch.get(("next", "observation"))},
             batch_size=batch.batch_size,
         )  # fmt: skip
-        loss = self.rotation_loss(td).get("loss_consistency")
+        out = self.rotation_loss(td)
+        loss = out.get("loss_consistency") + out.get("loss_prediction")
         self.rotation_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for group in self.rotation_optimizer.param_groups for p in group["params"]]

@@ -166,17 +166,24 @@ class OnlineTrainer:
     def _make_collector(self) -> Collector:
         """The collector of the training envs, from the current step on (random actions until ``seed_steps``).
 
-        It calls the policy once when it is built, which draws random numbers. A run builds it at step 0; a
-        resumed run builds it again, so there it must not move the random state.
+        It calls the policy once when it is built, which draws random numbers (and may plan: a skill policy
+        counts its plans). A run builds it at step 0; a resumed run builds it again, so there it must move neither
+        the random state nor the policy's own state.
         """
         cfg = self.cfg
         device = torch.device(cfg.device)
         cuda = [device.index or 0] if device.type == "cuda" else []
+        policy = self.agent.policy
+        own = getattr(policy, "own_state_dict", None)
+        state = own() if own is not None and self.step > 0 else None
         with torch.random.fork_rng(devices=cuda, enabled=self.step > 0):
-            return Collector(
-                self.env, self.agent.policy, frames_per_batch=cfg.num_envs, total_frames=-1, trust_policy=True,
+            collector = Collector(
+                self.env, policy, frames_per_batch=cfg.num_envs, total_frames=-1, trust_policy=True,
                 init_random_frames=max(0, self.seed_steps - self.step), exploration_type=ExplorationType.RANDOM,
             )  # fmt: skip
+        if state is not None:
+            policy.load_own_state_dict(state)
+        return collector
 
     def _collect_and_learn(self, collector: Collector) -> None:
         cfg = self.cfg

@@ -161,6 +161,10 @@ class LearnedSphereEmbedding(nn.Module):
         """Observations ``(..., d)`` decoded from points ``(..., n)`` (:meth:`decode`, then un-standardised)."""
         return torch.addcmul(self.loc, self.decode(points), self.scale)
 
+    def draw(self, noise: torch.Tensor) -> torch.Tensor:
+        """A typical observation from standard normal ``noise`` ``(..., d)``: ``loc + scale * noise``."""
+        return torch.addcmul(self.loc.to(noise), self.scale.to(noise), noise)
+
     def fit(self, observations: torch.Tensor) -> None:
         """Set the standardisation to the mean and standard deviation of ``observations`` ``(..., d)``.
 

@@ -126,13 +126,24 @@ class GeneratorRotations(PrimitiveRotations):
 
     @property
     def rotations(self) -> torch.Tensor:  # type: ignore[override]
-        """``(K, n, n)``: ``exp(G_k)``; differentiable under gradients, else cached until a parameter changes."""
+        """``(K, n, n)``: ``exp(G_k)``; differentiable under gradients, else cached until a parameter changes.
+
+        Without gradients only the slots with a non-zero generator pay a matrix exponential: the others are
+        exactly the identity (an agent's library has far fewer primitives than slots)."""
         if torch.is_grad_enabled():
             return torch.linalg.matrix_exp(self.skew())
         key = tuple((id(p), p._version) for p in self.parameters())
         if self._cached is None or self._cached[0] != key:
-            self._cached = (key, torch.linalg.matrix_exp(self.skew()))
+            self._cached = (key, self._exponentials())
         return self._cached[1]
+
+    def _exponentials(self) -> torch.Tensor:
+        """``exp(G_k)`` of every slot, the identity where ``G_k = 0``."""
+        a = self.generators if self.num_generators is None else self.coefficients
+        moved = a.detach().flatten(1).ne(0).any(-1).nonzero().flatten()
+        identity = torch.eye(self.sphere_dim, dtype=a.dtype, device=a.device)
+        out = identity.expand(self.num_slots, -1, -1).clone()
+        return out.index_put((moved,), torch.linalg.matrix_exp(self.skew(moved)))
 
     @torch.no_grad()
     def _write_rotations(self, slots: torch.Tensor, rotations: torch.Tensor) -> None:

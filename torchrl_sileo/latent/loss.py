@@ -38,9 +38,12 @@ class LatentRotationLoss(LossModule):
 
     With ``encoder`` (a network from observations to the model's inputs: TD-MPC2's encoder for a model on
     TD-MPC2's latent, whose embedding is a :class:`~torchrl_sileo.latent.SimplexSphere`), the points are
-    ``p(encoder(x))``; the encoder receives the consistency's gradient (it learns a latent in which skills are
-    rotations) and the targets are its encodings without gradient. There is no decoder then, so only
-    ``loss_consistency`` is non-zero. With a ``mask`` entry in the input (``[B, H]`` bool), the open-loop rollout
+    ``p(encoder(x))``; the encoder receives the gradients (it learns a latent in which skills are rotations) and
+    the targets are its encodings without gradient. The prediction is then read out by the embedding's inverse,
+    ``|p^-1(z_(t+1)) - sg(encoder(x_(t+1)))|^2`` (on TD-MPC2's latent: the renormalised simplices, TD-MPC2's own
+    consistency), and there is no reconstruction. On :class:`~torchrl_sileo.latent.SimplexSphere` the two terms
+    differ: the read-out forgets signs and group norms, so the consistency on the sphere is what makes a chain of
+    skills agree with their composite (a product of rotations, read out once). With a ``mask`` entry in the input (``[B, H]`` bool), the open-loop rollout
     of a slice stops at its first masked step: a step counts while every step before it, and itself, is valid,
     and each step's error is averaged over the slices still rolling (masked steps may hold any skill index).
 
@@ -189,18 +192,24 @@ class LatentRotationLoss(LossModule):
             targets = self._embed(x_next)
         z = self._embed(x[:, 0])
         consistency = prediction = z.new_zeros(())
-        decode = getattr(embedding, "has_decoder", False) and self.encoder is None
-        target_obs = embedding.standardise(x_next) if decode else None
+        if self.encoder is not None:  # the model's own observations, read out by the embedding's inverse
+            read = embedding.unembed
+            with torch.no_grad():
+                target_obs = self.encoder(x_next)
+        else:
+            read = embedding.decode if embedding.has_decoder else None
+            target_obs = embedding.standardise(x_next) if embedding.has_decoder else None
+        decode = read is not None
         for t in range(horizon):
             z = rotate_points(z, index[:, t], transposed, "padded")
             weight = self.rho**t
             rolling = None if mask is None else mask[:, t]
             consistency = consistency + weight * _mean((z - targets[:, t]).pow(2).sum(-1), rolling)
             if decode:
-                error = (embedding.decode(z) - target_obs[:, t]).pow(2).mean(-1)
+                error = (read(z) - target_obs[:, t]).pow(2).mean(-1)
                 prediction = prediction + weight * _mean(error, rolling)
         reconstruction = z.new_zeros(())
-        if decode:
+        if decode and self.encoder is None:
             every = torch.cat([x, x_next[:, -1:]], 1)
             reconstruction = (
                 (embedding.decode(embedding.embed(every)) - embedding.standardise(every)).pow(2).mean()

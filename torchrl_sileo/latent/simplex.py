@@ -74,6 +74,10 @@ class SimplexSphere(nn.Module):
         squares = (points * points).unflatten(-1, (self.groups, self.simnorm_dim))
         return (squares / squares.sum(-1, keepdim=True).clamp_min(1e-12)).flatten(-2)
 
+    def draw(self, noise: torch.Tensor) -> torch.Tensor:
+        """A latent of SimNorm's product of simplices from standard normal ``noise`` ``(..., L)``."""
+        return self.unembed(noise)
+
     def fit(self, observations: torch.Tensor) -> None:
         """A no-op: the map has nothing to fit."""
 

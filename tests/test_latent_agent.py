@@ -1,0 +1,241 @@
+"""Skill rotations on TD-MPC2's own latent: the SimNorm sphere, the rotation consistency, the agent end to end."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
+
+from tests.test_sileo_agent import _sileo_run, _tiny_agent
+from tests.test_train_recipe import _compose, _rows
+from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel, SimplexSphere
+from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
+from torchrl_sileo.agents.trainer import OnlineTrainer
+from torchrl_sileo.geometry import random_rotation
+from torchrl_sileo.latent import GeneratorRotations, LatentRotationLoss
+
+
+def _simnorm(*shape: int, groups: int = 2, size: int = 8, generator=None) -> torch.Tensor:
+    return torch.randn(*shape, groups, size, generator=generator).mul(2).softmax(-1).flatten(-2)
+
+
+def test_simplex_sphere_is_exact_and_a_permutation_is_a_rotation_of_the_simplices():
+    sphere = SimplexSphere(16, simnorm_dim=8)
+    z = _simnorm(64, generator=torch.Generator().manual_seed(0))
+    u = sphere.embed(z)
+    torch.testing.assert_close(u.norm(dim=-1), torch.ones(64))
+    torch.testing.assert_close(sphere.unembed(u), z)
+    # an even permutation inside a group (a 3-cycle: a rotation, det +1) maps simplices to simplices
+    perm = torch.tensor([1, 2, 0, *range(3, 16)])
+    rotation = torch.eye(16)[perm]
+    assert torch.det(rotation) == pytest.approx(1.0)
+    model = RotationWorldModel(16, 1, embedding=sphere)
+    model.set_rotation(0, rotation)
+    torch.testing.assert_close(model.predict(z, torch.zeros(64, dtype=torch.long)), z[:, perm])
+    # any rotation lands back on the simplices
+    moved = sphere.unembed(u @ random_rotation(16, generator=torch.Generator().manual_seed(1)).T)
+    torch.testing.assert_close(moved.unflatten(-1, (2, 8)).sum(-1), torch.ones(64, 2))
+    assert bool((moved >= 0).all())
+
+
+def test_simplex_sphere_rejects_sizes_simnorm_cannot_split():
+    with pytest.raises(ValueError, match=r"latent_dim \(12\) must be a multiple of simnorm_dim \(8\)"):
+        SimplexSphere(12, simnorm_dim=8)
+    with pytest.raises(ValueError, match="latent_dim"):
+        SimplexSphere(1, simnorm_dim=1)
+
+
+def test_the_consistency_through_an_encoder_recovers_planted_rotations_of_simnorm_latents():
+    # the "observations" are SimNorm latents and the encoder is the identity; the planted rotations turn each
+    # group within itself by small angles, and the latents stay near the simplices' centres, so the rotated points
+    # stay in the positive orthant: every skill is exactly a rotation of the sphere (checked below)
+    g = torch.Generator().manual_seed(0)
+    sphere = SimplexSphere(16, simnorm_dim=8)
+    truth = RotationWorldModel(16, 2, embedding=sphere)
+    for k in range(2):
+        blocks = torch.block_diag(*(0.05 * _skew(8, g) for _ in range(2)))
+        truth.set_rotation(k, torch.linalg.matrix_exp(blocks))
+    learner = RotationWorldModel(16, 2, embedding=sphere, primitives=GeneratorRotations(2, 16))
+    loss = LatentRotationLoss(learner, encoder=torch.nn.Identity())
+    optimizer = torch.optim.Adam(learner.primitives.parameters(), lr=0.01)
+
+    def slices(n: int):
+        x = [torch.randn(n, 2, 8, generator=g).mul(0.1).softmax(-1).flatten(-2)]
+        skill = torch.randint(0, 2, (n, 3), generator=g)
+        for t in range(3):
+            rotated = torch.einsum("bij,bj->bi", truth.rotations[skill[:, t]], sphere.embed(x[-1]))
+            assert bool((rotated > 0).all())  # exactly representable: no sign folded by the read-out
+            x.append(sphere.unembed(rotated))
+        x = torch.stack(x, 1)
+        return TensorDict(
+            {"observation": x[:, :-1], "skill": skill, ("next", "observation"): x[:, 1:]}, [n, 3]
+        )
+
+    for _ in range(300):
+        out = loss(slices(64))
+        optimizer.zero_grad()
+        (out["loss_consistency"] + out["loss_prediction"]).backward()
+        optimizer.step()
+    assert out["loss_reconstruction"] == 0  # nothing to reconstruct through an encoder
+    held_out = slices(256)
+    x, skill, target = (
+        held_out["observation"][:, 0],
+        held_out["skill"][:, 0],
+        held_out["next", "observation"][:, 0],
+    )
+    with torch.no_grad():
+        error = (learner.predict(x, skill) - target).pow(2).sum(-1).mean()
+    assert error < 1e-2 * (x - target).pow(2).sum(-1).mean()
+
+
+def _skew(n: int, generator) -> torch.Tensor:
+    a = torch.randn(n, n, generator=generator)
+    return a - a.T
+
+
+def test_a_mask_stops_a_slice_at_its_first_invalid_step():
+    g = torch.Generator().manual_seed(1)
+    sphere = SimplexSphere(8, simnorm_dim=4)
+    model = RotationWorldModel(8, 2, embedding=sphere, primitives=GeneratorRotations(2, 8))
+    with torch.no_grad():
+        model.primitives.generators.copy_(0.2 * torch.randn(2, 8, 8, generator=g))
+    loss = LatentRotationLoss(model, encoder=torch.nn.Identity(), rho=0.5)
+    x = _simnorm(4, 3, groups=2, size=4, generator=g)
+    x_next = _simnorm(4, 3, groups=2, size=4, generator=g)
+    skill = torch.tensor([[0, 1, 0], [1, 1, 1], [0, -1, 0], [1, 0, 1]])
+    mask = torch.tensor([[True, True, True], [True, False, True], [True, False, True], [False, True, True]])
+    td = TensorDict({"observation": x, "skill": skill, ("next", "observation"): x_next, "mask": mask}, [4, 3])
+    # by hand: slice 0 rolls 3 steps, slices 1 and 2 one step, slice 3 none
+    rolling = {0: [0, 1, 2], 1: [0], 2: [0], 3: []}
+    with torch.no_grad():
+        per_step = [[] for _ in range(3)]
+        for b, steps in rolling.items():
+            z = sphere.embed(x[b, 0])
+            for t in steps:
+                z = model.rotations[skill[b, t]] @ z
+                per_step[t].append((z - sphere.embed(x_next[b, t])).pow(2).sum())
+        expected = sum(0.5**t * torch.stack(e).mean() for t, e in enumerate(per_step)) / 3
+        torch.testing.assert_close(loss(td)["loss_consistency"], expected)
+    with pytest.raises(ValueError, match="'mask' must be a bool mask"):
+        loss(td.set("mask", mask.long()))
+
+
+def test_heads_read_latents_as_they_are_and_score_what_they_score_on_observations():
+    agent = _tiny_agent(dynamics_space="latent", latent_dim=16)
+    world_model, q = agent.tdmpc2.loss.world_model, agent.tdmpc2.loss.q_ensemble
+    lib = agent.library
+    a = lib.add_primitive(torch.tensor([0.5, -0.5]), step=0)
+    x = torch.randn(6, 5)
+    z = SkillReward(world_model, lib, q).encode(x)
+    skill = torch.full((6,), a)
+    on_obs = SkillReward(world_model, lib, q)(TensorDict({"observation": x, "skill": skill}, [6]))
+    on_latent = agent.skill_reward(TensorDict({"latent": z, "skill": skill}, [6]))
+    torch.testing.assert_close(on_latent["next", "reward"], on_obs["next", "reward"])
+    value = SkillValue(world_model, agent.tdmpc2.loss.policy_prior, q).eval()
+    agent.skill_value.eval()
+    torch.manual_seed(0)
+    v_obs = value(TensorDict({"observation": x}, [6]))["state_value"]
+    torch.manual_seed(0)
+    v_latent = agent.skill_value(TensorDict({"latent": z}, [6]))["state_value"]
+    torch.testing.assert_close(v_latent, v_obs)
+
+
+def _latent_agent_with_skills(**kwargs):
+    agent = _tiny_agent(dynamics_space="latent", latent_dim=16, holdout_every=0, **kwargs)
+    g = torch.Generator().manual_seed(0)
+    for action in (torch.tensor([0.5, -0.5]), torch.tensor([-0.5, 0.5])):
+        k = agent.library.add_primitive(action, step=0)
+        if agent.rotation_loss is None:
+            agent.dynamics.set_rotation(k, random_rotation(16, generator=g))
+        else:
+            agent.dynamics.primitives.mark_learned([k])
+    agent.policy.skills_enabled.fill_(True)
+    return agent
+
+
+def test_one_skill_plan_encodes_the_observation_once_and_never_an_imagined_latent():
+    agent = _latent_agent_with_skills(latent_learner="wahba")
+    encoder = agent.tdmpc2.loss.world_model.encoder.module
+    calls = []
+    handle = encoder.register_forward_hook(lambda module, args, out: calls.append(args[0].shape))
+    td = TensorDict(
+        {"observation": torch.randn(3, 5), "is_init": torch.ones(3, 1, dtype=torch.bool),
+         "_tdmpc2_prev_mean": torch.zeros(3, 3, 2), "_sileo_prev_logits": torch.zeros(3, 3, 16),
+         "_sileo_current_skill": torch.full((3, 1), -1), "_sileo_skill_position": torch.zeros(3, 1, dtype=torch.long)},
+        batch_size=[3],
+    )  # fmt: skip
+    try:
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            agent.policy(td)
+    finally:
+        handle.remove()
+    assert calls == [torch.Size([3, 5])]  # the policy's one encoding of the three observations
+    assert int(agent.policy.plans) == 1 and bool((td["skill"] >= 0).all()) and bool(td["skill_start"].all())
+
+
+@pytest.mark.parametrize("shape_encoder", [True, False])
+def test_the_rotation_step_trains_the_generators_and_the_encoder_when_asked(shape_encoder):
+    agent = _latent_agent_with_skills(shape_encoder=shape_encoder)
+    encoder = agent.tdmpc2.loss.world_model.encoder.module
+    before = [p.detach().clone() for p in encoder.parameters()]
+    coefficients = agent.dynamics.primitives.coefficients.detach().clone()
+    g = torch.Generator().manual_seed(2)
+    batch = TensorDict(
+        {"observation": torch.randn(8, 3, 5, generator=g), ("next", "observation"): torch.randn(8, 3, 5, generator=g),
+         "action": agent.library.primitive_action[torch.randint(0, 2, (8, 3), generator=g)],
+         "episode": torch.zeros(8, 3, dtype=torch.long)}, [8, 3],
+    )  # fmt: skip
+    loss = agent._rotation_step(batch)
+    assert torch.isfinite(loss) and loss > 0
+    assert not torch.equal(agent.dynamics.primitives.coefficients, coefficients)
+    moved = any(not torch.equal(p, q) for p, q in zip(encoder.parameters(), before, strict=True))
+    assert moved == shape_encoder
+
+
+def test_the_imagined_env_over_latents_passes_torchrl_spec_checks():
+    agent = _latent_agent_with_skills(latent_learner="wahba")
+    env = ImaginedSkillEnv(agent.dynamics, agent.skill_reward, batch_size=[2])
+    check_env_specs(env)
+    rollout = env.rollout(3)
+    latent = rollout["next", "latent"]
+    torch.testing.assert_close(latent.unflatten(-1, (2, 8)).sum(-1), torch.ones(2, 3, 2))
+    assert bool(agent.dynamics.usable_mask[rollout["skill"]].all())
+
+
+@pytest.mark.parametrize("learner", ["generators", "wahba"])
+def test_a_latent_agent_trains_prunes_and_plans(learner, tmp_path):
+    cfg = _sileo_run(tmp_path, "sileo", "walker-walk", "agent.dynamics_space=latent",
+                     f"agent.skills.latent_learner={learner}", "agent.skills.min_transitions=2",
+                     "logger=csv", "logger.log_every=4")  # fmt: skip
+    trainer = OnlineTrainer(cfg)
+    trainer.train()
+    agent = trainer.agent
+    assert agent.dynamics_space == "latent" and agent.dynamics.observation_dim == cfg.model.latent_dim
+    assert bool(agent.policy.skills_enabled) and int(agent.policy.plans) > 0
+    agent.dynamics.verify()
+    logged = list((tmp_path / "logs").glob("*/scalars/train/loss_rotation.csv"))
+    assert bool(logged) == (learner == "generators")
+    if logged:  # the rotation consistency was logged, finite, after the first pruning
+        rows = [line.split(",") for line in logged[0].read_text().splitlines()]
+        assert rows and all(int(step) >= 32 and float(value) >= 0 for step, value in rows)
+    assert _rows(tmp_path / "eval.csv")
+
+
+def test_bad_latent_settings_fail_at_start(tmp_path):
+    fast = ["budget=tiny", f"run_dir={tmp_path}", "agent.skills.pretrain_steps=40"]
+    with pytest.raises(ValueError, match=r"^agent.dynamics_space must be one of \('observation', 'latent'\)"):
+        OnlineTrainer(_compose("agent=sileo", *fast, "agent.dynamics_space=cube"))
+    with pytest.raises(ValueError, match=r"^agent.dynamics_space must be 'observation' for a TD-MPC2 agent"):
+        OnlineTrainer(_compose("agent=tdmpc2", *fast, "agent.dynamics_space=latent"))
+    with pytest.raises(ValueError, match=r"^agent.skills.latent_learner must be one of"):
+        OnlineTrainer(
+            _compose("agent=sileo", *fast, "agent.dynamics_space=latent", "agent.skills.latent_learner=x")
+        )
+    with pytest.raises(
+        ValueError, match=r"^agent.skills.prune_sphere_map must be null with agent.dynamics_space"
+    ):
+        OnlineTrainer(_compose("agent=sileo_two_projections", *fast, "agent.dynamics_space=latent"))
+    with pytest.raises(ValueError, match=r"^model.latent_dim must be a multiple of model.simnorm_dim"):
+        OnlineTrainer(_compose("agent=sileo", *fast, "agent.dynamics_space=latent", "model.latent_dim=20"))
+    assert not (tmp_path / "checkpoint").exists()
