@@ -88,13 +88,17 @@ def _saved_step(run_dir: Path) -> int:
 
 
 # Two envs (a ParallelEnv: the random states come from the worker processes; episodes end every 20 agent
-# steps, so the updates start there, when the buffer receives its first episodes: 10 + 20 updates), and SILEO
+# steps, so the updates start there, when the buffer receives its first episodes: 10 + 20 updates), TD-MPC2
+# with the rotation dynamics in one env (its first episode ends at 10: 10 + 30 updates; the Cayley basis is
+# recomputed from the restored parameters, so the resumed planner plans as the uninterrupted one), and SILEO
 # killed after the checkpoint that follows its first pruning, before its second. That pruning is due at 40, but
 # the buffer then holds only the first episode, all in the seed phase (30 steps): it comes at 50, when the second
 # episode ends; the next at 70.
 KILLED = {  # overrides, steps, the step of the kill, updates, the first and the last pruning
     "tdmpc2-two-envs": (["agent=tdmpc2", "num_envs=2", "task.episode_length=10", "seed_steps=10"], 40, 30, 30,
                         None),
+    "tdmpc2-rotation": (["agent=tdmpc2", "agent.dynamics=rotation", "task.episode_length=10", "seed_steps=10"],
+                        40, 30, 40, None),
     "sileo-between-prunings": (["agent=sileo", "agent.skills.pretrain_steps=40", "agent.skills.prune_every=20",
                                 "agent.skills.num_primitives=3"], 80, 65, 80, (50, 70)),
 }  # fmt: skip

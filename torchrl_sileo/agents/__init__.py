@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from torchrl_sileo.agents.fast_mish import FastMish
 from torchrl_sileo.agents.replay import ReplayStore
+from torchrl_sileo.agents.rotation_dynamics import ActionRotationDynamics, with_rotation_dynamics
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
@@ -12,6 +13,7 @@ from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
 
 __all__ = [
+    "ActionRotationDynamics",
     "BatchedTdMpc2Planner",
     "FastMish",
     "ReplayStore",
@@ -23,4 +25,5 @@ __all__ = [
     "TdMpc2Agent",
     "make_tdmpc2_modules",
     "tdmpc2_discount",
+    "with_rotation_dynamics",
 ]

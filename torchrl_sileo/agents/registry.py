@@ -38,13 +38,13 @@ def make_agent(cfg: TrainConfig, observation_dim: int, action_dim: int, discount
 
 @register_agent("tdmpc2")
 def build_tdmpc2(cfg: TrainConfig, observation_dim: int, action_dim: int, discount: float) -> TdMpc2Agent:
-    """TD-MPC2 with the config's model and agent settings."""
+    """TD-MPC2 with the config's model and agent settings (``agent.dynamics``: its MLP or the rotation dynamics)."""
     m, a = cfg.model, cfg.agent
     modules = make_tdmpc2_modules(
         observation_dim=observation_dim, action_dim=action_dim, latent_dim=m.latent_dim, enc_dim=m.enc_dim,
         num_enc_layers=m.num_enc_layers, mlp_dim=m.mlp_dim, num_q=m.num_q, simnorm_dim=m.simnorm_dim,
         num_bins=m.num_bins, vmin=m.vmin, vmax=m.vmax, dropout=m.dropout, log_std_min=m.log_std_min,
-        log_std_max=m.log_std_max, fast_mish=a.optimized, device=cfg.device,
+        log_std_max=m.log_std_max, fast_mish=a.optimized, dynamics=a.dynamics, device=cfg.device,
     )  # fmt: skip
     return TdMpc2Agent(
         *modules, horizon=a.horizon, discount=discount, num_samples=a.num_samples, num_elites=a.num_elites,

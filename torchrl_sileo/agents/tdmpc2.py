@@ -12,10 +12,14 @@ from torchrl.modules import TdMpc2Planner, TdMpc2QEnsemble
 from torchrl.objectives import TdMpc2Loss
 from torchrl.trainers.algorithms.tdmpc2 import TdMpc2OptimizationStepper
 
-from torchrl_sileo._validation import check_integer, check_real
+from torchrl_sileo._validation import check_integer, check_one_of, check_real
 from torchrl_sileo.agents.fast_mish import use_fast_mish
+from torchrl_sileo.agents.rotation_dynamics import ActionRotationDynamics, with_rotation_dynamics
 from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
+
+#: the dynamics of :func:`make_tdmpc2_modules`: TD-MPC2's MLP, or the latent rotated by the action
+DYNAMICS = ("mlp", "rotation")
 
 
 def tdmpc2_discount(episode_length: int, denom: float = 5, low: float = 0.95, high: float = 0.995) -> float:
@@ -45,17 +49,23 @@ def make_tdmpc2_modules(
     log_std_min: float = -10.0,
     log_std_max: float = 2.0,
     fast_mish: bool = True,
+    dynamics: str = "mlp",
     device: torch.device | str | None = None,
 ) -> tuple[TensorDictModuleBase, TensorDictModuleBase, TdMpc2QEnsemble]:
     """Build TD-MPC2's world model, policy prior and Q ensemble with torchrl's factories.
 
     ``num_enc_layers`` follows the official config: the encoder has ``max(num_enc_layers - 1, 1)`` hidden
     layers of width ``enc_dim``. ``fast_mish`` swaps torchrl's ``nn.Mish`` activations for :class:`FastMish`
-    (same function, one exponential).
+    (same function, one exponential). ``dynamics`` is ``"mlp"`` (TD-MPC2's, the published agent) or
+    ``"rotation"`` (:class:`~torchrl_sileo.agents.ActionRotationDynamics` on the same keys: the latent rotated
+    by the action; ``latent_dim`` must then be even).
 
     >>> wm, pi, qs = make_tdmpc2_modules(observation_dim=24, action_dim=6, latent_dim=128, mlp_dim=384, num_q=2)
     >>> qs.num_q, wm.encoder.out_keys
     (2, ['latent'])
+    >>> wm = make_tdmpc2_modules(observation_dim=24, action_dim=6, latent_dim=128, dynamics="rotation")[0]
+    >>> type(wm.dynamics.module).__name__, wm.dynamics.out_keys
+    ('ActionRotationDynamics', [('next', 'latent')])
     """
     # Imported here: torchrl's config package registers hydra ConfigStore nodes as a side effect of import.
     from torchrl.trainers.algorithms.configs import (
@@ -67,6 +77,7 @@ def make_tdmpc2_modules(
     for name, value in (("observation_dim", observation_dim), ("action_dim", action_dim),
                         ("num_enc_layers", num_enc_layers), ("num_q", num_q)):  # fmt: skip
         check_integer(name, value)
+    check_one_of("dynamics", dynamics, DYNAMICS)
     world_model = instantiate(
         TdMpc2WorldModelConfig(
             observation_dim=observation_dim,
@@ -103,6 +114,9 @@ def make_tdmpc2_modules(
             device=device,
         )  # fmt: skip
     )
+    if dynamics == "rotation":
+        rotation = ActionRotationDynamics(latent_dim, action_dim, simnorm_dim=simnorm_dim, device=device)
+        world_model = with_rotation_dynamics(world_model, rotation)
     if fast_mish:
         for module in (world_model, policy, q_ensemble._q_template, q_ensemble._target_q_template):
             use_fast_mish(module)
