@@ -33,6 +33,8 @@ NUMBER = r"-?[0-9.]+(?:e[-+][0-9]+)?"
 
 # The figure line(s) of each benchmark's quick run: its ratio against a baseline measured in the same run.
 FIGURES = {
+    "bench_action_rotations.py": [rf"^cost 1M block: {NUMBER} ms per plan, {NUMBER}x the MLP$",
+                                  rf"^fit latent 16 rotation field block: held-out MSE / no change {NUMBER}$"],
     "bench_clustering.py": [rf"full  : ours {NUMBER} s \(matrix included\), loss ratio {NUMBER}, time ratio {NUMBER}",
                             rf"sample: ours {NUMBER} s, loss ratio {NUMBER}, time ratio {NUMBER}",
                             rf"subset / fasterpam's {NUMBER}"],

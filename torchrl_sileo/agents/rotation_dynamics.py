@@ -17,14 +17,17 @@ and ``R(a) R(a') = R(a + a') R(0)``: the actions act as a representation of thei
 rotation ``R(0)`` of the bias. ``Q`` is the Cayley transform ``(I - A)^-1 (I + A)`` of a skew-symmetric
 ``A = P - P^T``; without gradients (the planner's search) it is computed once per value of ``P``.
 
-Why this parameterisation: ``benchmarks/action_rotations.md`` (``benchmarks/bench_action_rotations.py``) timed
-five families at the planner's shape (batch 512, 6 iterations x horizon 3, one thread) against TD-MPC2's dynamics
-MLP and fitted each to the same synthetic transitions. The fixed-plane rotations cost about 0.3x the MLP at the
-1M size (latent 128) and 0.9x at 5M (latent 512); a matrix exponential per sample costs tens to hundreds of
-times the MLP, a Cayley solve per sample about 10x, and the Taylor exp-times-vector several times the MLP. On a
-non-commuting teacher rotation field the generic families fit better (the fixed planes make every ``R(a)``
-commute), but none of them is affordable inside the planner, and only the fixed planes give the exact products
-that SILEO's skill sequences need.
+Why this parameterisation (``benchmarks/action_rotations.md``, from ``benchmarks/bench_action_rotations.py``):
+at the planner's shape (batch 512, 6 iterations x horizon 3, forward only, one thread) the fixed planes cost
+0.19x TD-MPC2's dynamics MLP at the 1M size (latent 128) and 0.30x at 5M (latent 512); recomputing ``Q`` at every
+call would make that 0.30x and 1.12x, hence the cache. A matrix exponential per sample costs 84x and 1114x the
+MLP, a Cayley solve per sample 14x and 130x, the Taylor exp-times-vector 1.45x and 7.4x, a product of 8
+Householder reflections 0.26x and 0.22x. Fitted for 300 Adam steps to the same synthetic transitions (held-out
+MSE over no change's, 3 seeds), the fixed planes beat the MLP on a random rotation field (0.25 against 0.27 at
+latent 32, 0.25 against 0.71 at 128) and match the best on a residual MLP field (0.53 against 0.52 at 32, the
+best at 128), and beat the Householder product on both. They lose to the generator families (exp, Cayley,
+Taylor: 0.04-0.06) on the rotation field, which does not commute while every ``R(a)`` here does: that is the
+price of the exact sequence products, which only this family has in closed form, and of a cost below the MLP's.
 """
 
 from __future__ import annotations
