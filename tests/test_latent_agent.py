@@ -239,3 +239,36 @@ def test_bad_latent_settings_fail_at_start(tmp_path):
     with pytest.raises(ValueError, match=r"^model.latent_dim must be a multiple of model.simnorm_dim"):
         OnlineTrainer(_compose("agent=sileo", *fast, "agent.dynamics_space=latent", "model.latent_dim=20"))
     assert not (tmp_path / "checkpoint").exists()
+
+
+def test_the_reward_through_identity_rotations_is_the_reward_of_no_change():
+    # identity rotations of TD-MPC2's latent predict no change: their reward errors k steps ahead equal the
+    # no-change ones exactly, and TD-MPC2's MLP is scored on the same held-out windows
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    agent = _latent_agent_with_skills(latent_learner="wahba")
+    agent.holdout_every = 2
+    for k in (0, 1):
+        agent.dynamics.set_rotation(k, torch.eye(16))
+    g = torch.Generator().manual_seed(3)
+    last = [m for m in agent.tdmpc2.loss.world_model.reward_head.modules() if isinstance(m, torch.nn.Linear)][
+        -1
+    ]
+    with torch.no_grad():  # TD-MPC2 zero-initialises the reward head's last layer: make it tell latents apart
+        last.weight.normal_(0, 1, generator=g)
+    n = 40  # 4 episodes of 10 steps; episodes 1 and 3 are held out
+    primitive = torch.randint(0, 2, (n,), generator=g)
+    data = TensorDict(
+        {"observation": torch.randn(n, 5, generator=g), "action": agent.library.primitive_action[primitive],
+         "primitive": primitive, "continuous": torch.zeros(n, dtype=torch.bool), "episode": torch.arange(n) // 10,
+         ("next", "observation"): torch.randn(n, 5, generator=g), ("next", "reward"): torch.rand(n, 1, generator=g),
+         ("next", "done"): (torch.arange(n) % 10 == 9)[:, None]}, [n],
+    )  # fmt: skip
+    buffer = ReplayBuffer(storage=LazyTensorStorage(n))
+    buffer.extend(data)
+    metrics = agent.metrics(buffer)
+    for k in (1, 2, 3):
+        rotation, still, mlp = (
+            metrics[f"skills/reward_error_{k}_step{s}"] for s in ("", "_no_change", "_mlp")
+        )
+        assert rotation == pytest.approx(still, rel=1e-5) and mlp >= 0 and mlp != rotation

@@ -483,6 +483,8 @@ class SileoAgent:
         held-out episodes' skill-phase steps among the buffer's last 20 000 transitions (windows that stay in one
         episode and in the skill planner's steps, with usable skills), with freshly solved rotations;
         ``..._vs_no_change`` divides it by predicting no change on the same windows. nan when no window fits.
+        ``skills/reward_error_{1,2,3}_step`` (and ``_mlp``, ``_no_change``) score the reward predicted through
+        TD-MPC2's heads on the same episodes (:meth:`_reward_errors`).
         """
         lib, policy = self.library, self.policy
         out = {
@@ -516,6 +518,49 @@ class SileoAgent:
             base = float(prediction_error(self.dynamics, trajectory, k, valid=valid, baseline=True))
             out[f"skills/model_error_{k}_step"] = error
             out[f"skills/model_error_{k}_step_vs_no_change"] = error / base if base > 0 else float("nan")
+        out.update(self._reward_errors(data, trajectory, valid))
+        return out
+
+    @torch.no_grad()
+    def _reward_errors(self, data: TensorDictBase, trajectory: TensorDictBase, valid: torch.Tensor) -> dict:
+        """Mean absolute error of the reward ``k = 1, 2, 3`` steps ahead through TD-MPC2's reward head, on the
+        held-out windows of :meth:`metrics`: the latent ``k`` steps on is imagined from the window's first
+        observation by the skills' rotations (``skills/reward_error_{k}_step``), by TD-MPC2's own dynamics MLP
+        with the actions executed (``..._mlp``) or left unchanged (``..._no_change``), then scored with the action
+        executed at that step against the reward observed."""
+        world_model = self.tdmpc2.loss.world_model
+        encode, reward = self.observation_value.encode, self.skill_reward._reward
+        trajectory, valid = trajectory.reshape(-1, trajectory.shape[-1]), valid.reshape(-1, valid.shape[-1])
+        data = data.reshape(-1, data.shape[-1])
+        done = data.get(("next", "done")).reshape(valid.shape)
+        keys, out = self.dynamics.tensor_keys, {}
+        for k in (1, 2, 3):
+            starts = valid.shape[-1] - k
+            if starts <= 0:
+                continue
+            keep = torch.ones_like(valid[:, :starts])
+            for j in range(k + 1):  # the k imagined steps and the scored one: executed, held out, one episode
+                keep &= valid[:, j : j + starts]
+            for j in range(k):
+                keep &= ~done[:, j : j + starts]
+            rows, cols = keep.nonzero(as_tuple=True)
+            if not rows.numel():
+                continue
+            state = trajectory.get(keys.observation)[rows, cols]
+            for j in range(k):
+                state = self.dynamics.predict(state, trajectory.get(keys.skill)[rows, cols + j])
+            latents = {
+                "": state if self.dynamics_space == "latent" else encode(state),
+                "_no_change": encode(data.get("observation")[rows, cols]),
+            }
+            z = latents["_no_change"]
+            for j in range(k):
+                z = world_model.dynamics.module(z, data.get("action")[rows, cols + j])
+            latents["_mlp"] = z
+            action, target = data.get("action")[rows, cols + k], data.get(("next", "reward"))[rows, cols + k]
+            for name, latent in latents.items():
+                error = (reward(latent, action) - target.reshape(-1, 1)).abs().mean()
+                out[f"skills/reward_error_{k}_step{name}"] = float(error)
         return out
 
     # ------------------------------------------------------------------------------------- checkpoints
