@@ -5,7 +5,9 @@ then SimNorm); a skill whose dynamics is a rotation predicts it with one mat-vec
 :class:`~torchrl_sileo.RotationWorldModel` picks for the shape (``rotate_points``, ``"auto"``). Both are timed on
 one batch of 512 latents (the planner's sample count) on one thread, at the 1M model's latent size (128) and the
 5M model's (512), with K skills, best of ``--repeats`` alternated runs; the figure is the MLP's time divided by
-the rotation's, measured in the same run.
+the rotation's, measured in the same run. The last columns time the SILEO agent's whole step on TD-MPC2's latent
+(``agent.dynamics_space=latent``): the SimNorm groups to the sphere (square roots), the rotation, and back
+(squares, each group renormalised), :class:`~torchrl_sileo.latent.SimplexSphere`.
 
 Usage::
 
@@ -25,6 +27,7 @@ from bench_model_quality import machine
 from torchrl_sileo.agents.tdmpc2 import make_tdmpc2_modules
 from torchrl_sileo.geometry import random_rotation
 from torchrl_sileo.geometry.products import product_path, rotate_points
+from torchrl_sileo.latent import SimplexSphere
 
 SIZES = {"1M": {"latent_dim": 128, "mlp_dim": 384}, "5M": {"latent_dim": 512, "mlp_dim": 512}}
 ACTION_DIM = 6  # walker
@@ -33,6 +36,17 @@ ACTION_DIM = 6  # walker
 def time_step(net, z, action, skill, transposed, repeats: int) -> tuple[float, float]:
     """Best-of-``repeats`` seconds of one MLP step and of one rotation step on the same batch."""
     return race(lambda: net(z, action), lambda: rotate_points(z, skill, transposed), repeats)
+
+
+def time_simnorm_step(net, latent, action, skill, transposed, sphere, repeats: int) -> float:
+    """Best-of-``repeats`` seconds of the agent's whole step on TD-MPC2's latent: the SimNorm sphere map, the
+    rotation and back (:class:`~torchrl_sileo.latent.SimplexSphere`), raced against the MLP again."""
+    _, seconds = race(
+        lambda: net(latent, action),
+        lambda: sphere.unembed(rotate_points(sphere.embed(latent), skill, transposed)),
+        repeats,
+    )
+    return seconds
 
 
 def main() -> None:
@@ -52,23 +66,28 @@ def main() -> None:
     g = torch.Generator().manual_seed(0)
     print(f"machine: {machine()}")
     print(
-        "| model | latent | skills K | rotation path | dynamics MLP (ms) | rotation (ms) | MLP / rotation |"
+        "| model | latent | skills K | rotation path | dynamics MLP (ms) | rotation (ms) | MLP / rotation "
+        "| with the SimNorm sphere maps (ms) | MLP / that |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for size, dims in sizes.items():
         world_model, _, _ = make_tdmpc2_modules(observation_dim=24, action_dim=ACTION_DIM, num_q=2, **dims)
         net = world_model.dynamics.module  # MLP([z, a]) with SimNorm, as TdMpc2Planner calls it
         n = dims["latent_dim"]
         z = torch.nn.functional.normalize(torch.randn(args.batch, n, generator=g), dim=-1)
+        sphere = SimplexSphere(n)
+        latent = sphere.unembed(z)  # a batch of SimNorm latents
         action = torch.rand(args.batch, ACTION_DIM, generator=g) * 2 - 1
         for k in args.skills:
             transposed = random_rotation(n, (k,), generator=g).mT.contiguous()
             skill = torch.randint(k, (args.batch,), generator=g)
             with torch.no_grad():
                 mlp, rotation = time_step(net, z, action, skill, transposed, args.repeats)
+                simnorm = time_simnorm_step(net, latent, action, skill, transposed, sphere, args.repeats)
             path = product_path(args.batch, k, n)
             print(
-                f"| {size} | {n} | {k} | {path} | {mlp * 1e3:.3f} | {rotation * 1e3:.3f} | {mlp / rotation:.2f} |"
+                f"| {size} | {n} | {k} | {path} | {mlp * 1e3:.3f} | {rotation * 1e3:.3f} | {mlp / rotation:.2f} "
+                f"| {simnorm * 1e3:.3f} | {mlp / simnorm:.2f} |"
             )
 
 

@@ -44,7 +44,7 @@ FIGURES = {
     "bench_latent_model.py": [rf"^walker-walk spread seed 1 \| latent, generators: held-out MSE / no change at k=1..5( {NUMBER}){{5}}$",
                               rf"^walker-walk spread seed 1 \| latent, Wahba: held-out MSE / no change at k=1..5( {NUMBER}){{5}}$",
                               rf"^transfer seed 1 \| walk vs run, latent: distance {NUMBER} \+- {NUMBER}"],
-    "bench_latent_speed.py": [rf"^\| tiny \| 16 \| 4 \| dense \| {NUMBER} \| {NUMBER} \| {NUMBER} \|$"],
+    "bench_latent_speed.py": [rf"^\| tiny \| 16 \| 4 \| dense \| {NUMBER} \| {NUMBER} \| {NUMBER} \| {NUMBER} \| {NUMBER} \|$"],
     "bench_model_quality.py": [r"^## walker-walk, random$", r"^## walker-walk, agent \(seed 1\)$",
                                rf"^\| rotation, defaults .* \| \*\*{NUMBER}\*\* \|", rf"^\| MLP .* \| \*\*{NUMBER}\*\* \|"],
     "bench_planner.py": [rf"heads zero: DiscreteMPPIPlanner .* speed-up +{NUMBER}x",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from torchrl_sileo.agents import (
+    ActionRotationDynamics,
     BatchedTdMpc2Planner,
     SileoAgent,
     SkillPolicy,
@@ -10,6 +11,7 @@ from torchrl_sileo.agents import (
     SkillValue,
     TdMpc2Agent,
     make_tdmpc2_modules,
+    with_rotation_dynamics,
 )
 from torchrl_sileo.embedding import SphereEmbedding
 from torchrl_sileo.envs import ImaginedSkillEnv
@@ -65,6 +67,7 @@ from torchrl_sileo.world_model import RotationWorldModel, SphereScaleChoice, cho
 __version__ = "0.1.0"
 
 __all__ = [
+    "ActionRotationDynamics",
     "BasisChange",
     "BatchedTdMpc2Planner",
     "DiscreteMPPIPlanner",
@@ -124,4 +127,5 @@ __all__ = [
     "task_distance",
     "to_sphere",
     "wahba",
+    "with_rotation_dynamics",
 ]
