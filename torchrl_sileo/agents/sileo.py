@@ -497,6 +497,9 @@ class SileoAgent:
             out[f"skills/model_error_{k}_step"] = out[f"skills/model_error_{k}_step_vs_no_change"] = float(
                 "nan"
             )
+        for k in (1, 2, 3):  # the same columns at every evaluation: nan until a held-out window fits
+            for name in ("", "_no_change", "_mlp"):
+                out[f"skills/reward_error_{k}_step{name}"] = float("nan")
         if buffer is None or not bool(policy.skills_enabled) or not self.holdout_every:
             return out
         if self.rotation_loss is None:  # rotations learned by gradient are what they are
