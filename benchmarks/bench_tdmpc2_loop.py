@@ -10,6 +10,7 @@ torchrl / ours (loop: env steps per CPU second).
     python benchmarks/bench_tdmpc2_loop.py                    # walker and dog, 1M and 5M, short
     python benchmarks/bench_tdmpc2_loop.py --reps 5 --loop-steps 40 --envs 1 4
     python benchmarks/bench_tdmpc2_loop.py --tasks walker-walk --sizes 1M --loop-steps 0 --sileo --compile
+    python benchmarks/bench_tdmpc2_loop.py --tasks walker-walk --sizes 1M 5M --loop-steps 0 --rotation --reps 5
     python benchmarks/bench_tdmpc2_loop.py --quick     # walker 1M, 64 samples, batch 32, one rep, --sileo
 
 ``--sileo`` adds the SILEO agent against our TD-MPC2 agent at the same settings (same networks, 512 samples, 6
@@ -19,7 +20,8 @@ for both). The skill planner plans over 64 primitive skills (a plan per agent st
 often) with the agent's own heads, zero-initialised as built and "informative" (their zero layers re-drawn,
 ``bench_planner.py``), with the rotations on the observation sphere (``sileo``) and on TD-MPC2's latent
 (``sileo-latent``: generators over the shared basis, the plan's one encoding included; the heads read the rotated
-latents), against our TD-MPC2 planner and torchrl's ``TdMpc2Planner``. ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
+latents), against our TD-MPC2 planner and torchrl's ``TdMpc2Planner``. ``--rotation`` times one plan of our TD-MPC2 planner with ``ActionRotationDynamics``
+(``agent.dynamics=rotation``) against the same planner with the dynamics MLP. ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
 and CPU seconds of this process; inductor compiles in worker processes) and its plans after that.
 """
 
@@ -54,11 +56,13 @@ SEARCH = {"num_samples": 512, "num_elites": 64, "num_pi_trajs": 24, "batch_size"
 log = logging.getLogger("bench")
 
 
-def _agent(task: str, size: str, optimized: bool, compile: bool = False) -> TdMpc2Agent:
+def _agent(
+    task: str, size: str, optimized: bool, compile: bool = False, dynamics: str = "mlp"
+) -> TdMpc2Agent:
     obs_dim, act_dim = TASKS[task]
     torch.manual_seed(0)
     modules = make_tdmpc2_modules(
-        observation_dim=obs_dim, action_dim=act_dim, fast_mish=optimized, **SIZES[size]
+        observation_dim=obs_dim, action_dim=act_dim, fast_mish=optimized, dynamics=dynamics, **SIZES[size]
     )
     search = {k: v for k, v in SEARCH.items() if k != "batch_size"}
     return TdMpc2Agent(*modules, optimized=optimized, compile=compile, **search)
@@ -166,6 +170,21 @@ def bench_sileo(task: str, size: str, reps: int) -> list[dict[str, float]]:
     return rows
 
 
+def bench_rotation(task: str, size: str, reps: int) -> dict[str, float]:
+    """CPU seconds per plan of our TD-MPC2 planner with its dynamics MLP and with ``ActionRotationDynamics``
+    (``agent.dynamics=rotation``), the same heads otherwise, alternating."""
+    agents = {side: _agent(task, size, True, dynamics=side) for side in ("mlp", "rotation")}
+    td = _plan_input(task, 1)
+    times: dict[str, list[float]] = {side: [] for side in agents}
+    with set_exploration_type(ExplorationType.RANDOM):
+        for rep in range(reps + 1):
+            for side, agent in agents.items():
+                elapsed = _timed(lambda agent=agent: agent.planner(td.clone()))
+                if rep:
+                    times[side].append(elapsed)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def bench_compile(task: str, size: str, reps: int) -> dict[str, float]:
     """The first plan of a compiled agent (wall and CPU s), then median CPU s per plan, eager and compiled."""
     eager, compiled = _agent(task, size, True), _agent(task, size, True, compile=True)
@@ -251,10 +270,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--sileo", action="store_true", help="the SILEO agent's step against TD-MPC2's")
     parser.add_argument("--compile", action="store_true", help="time TdMpc2Agent(compile=True)")
+    parser.add_argument(
+        "--rotation", action="store_true", help="a plan with rotation dynamics against the dynamics MLP"
+    )
     parser.add_argument("--samples", type=int, default=512, help="planner samples (elites 1/8, policy 3/64)")
     parser.add_argument("--batch-size", type=int, default=256, help="update batch")
     quick = {"tasks": ["walker-walk"], "sizes": ["1M"], "reps": 1, "loop_steps": 2, "loop_seed_steps": 4,
-             "sileo": True, "samples": 64, "batch_size": 32, "threads": 1}  # fmt: skip
+             "sileo": True, "rotation": True, "samples": 64, "batch_size": 32, "threads": 1}  # fmt: skip
     args = parse_args(parser, quick)
     SEARCH.update(num_samples=args.samples, num_elites=args.samples // 8, num_pi_trajs=3 * args.samples // 64,
                   batch_size=args.batch_size)  # fmt: skip
@@ -282,6 +304,12 @@ def main() -> None:
                              "%.3f (%.2fx), update %.3f; env steps/CPU-s SILEO %.2f TD-MPC2 %.2f: %.2fx", name, task,
                              size, r["heads"], r["sileo"], r["tdmpc2"], r["tdmpc2"] / r["sileo"], r["torchrl"],
                              r["torchrl"] / r["sileo"], r["update"], sileo, tdmpc2, sileo / tdmpc2)  # fmt: skip
+    if args.rotation:
+        for task in args.tasks:
+            for size in args.sizes:
+                r = bench_rotation(task, size, args.reps)
+                log.info("rotation dynamics %s %s: plan CPU s MLP %.3f rotation %.3f: %.2fx", task, size, r["mlp"],
+                         r["rotation"], r["mlp"] / r["rotation"])  # fmt: skip
     if args.compile:
         for task in args.tasks:
             for size in args.sizes:

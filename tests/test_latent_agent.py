@@ -12,6 +12,7 @@ from tests.test_train_recipe import _compose, _rows
 from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel, SimplexSphere
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.trainer import OnlineTrainer
+from torchrl_sileo.config import validate
 from torchrl_sileo.geometry import random_rotation
 from torchrl_sileo.latent import GeneratorRotations, LatentRotationLoss
 
@@ -222,23 +223,21 @@ def test_a_latent_agent_trains_prunes_and_plans(learner, tmp_path):
     assert _rows(tmp_path / "eval.csv")
 
 
-def test_bad_latent_settings_fail_at_start(tmp_path):
-    fast = ["budget=tiny", f"run_dir={tmp_path}", "agent.skills.pretrain_steps=40"]
-    with pytest.raises(ValueError, match=r"^agent.dynamics_space must be one of \('observation', 'latent'\)"):
-        OnlineTrainer(_compose("agent=sileo", *fast, "agent.dynamics_space=cube"))
-    with pytest.raises(ValueError, match=r"^agent.dynamics_space must be 'observation' for a TD-MPC2 agent"):
-        OnlineTrainer(_compose("agent=tdmpc2", *fast, "agent.dynamics_space=latent"))
-    with pytest.raises(ValueError, match=r"^agent.skills.latent_learner must be one of"):
-        OnlineTrainer(
-            _compose("agent=sileo", *fast, "agent.dynamics_space=latent", "agent.skills.latent_learner=x")
-        )
-    with pytest.raises(
-        ValueError, match=r"^agent.skills.prune_sphere_map must be null with agent.dynamics_space"
-    ):
-        OnlineTrainer(_compose("agent=sileo_two_projections", *fast, "agent.dynamics_space=latent"))
-    with pytest.raises(ValueError, match=r"^model.latent_dim must be a multiple of model.simnorm_dim"):
-        OnlineTrainer(_compose("agent=sileo", *fast, "agent.dynamics_space=latent", "model.latent_dim=20"))
-    assert not (tmp_path / "checkpoint").exists()
+def test_bad_latent_settings_fail_at_start():
+    fast = ["budget=tiny", "agent.skills.pretrain_steps=40"]
+    bad = {  # overrides: the start of the error, which names the key
+        ("agent=sileo", "agent.dynamics_space=cube"): r"^agent.dynamics_space must be one of \('observation', 'latent'\)",
+        ("agent=tdmpc2", "agent.dynamics_space=latent"): r"^agent.dynamics_space must be 'observation' for a TD-MPC2",
+        ("agent=sileo", "agent.dynamics_space=latent", "agent.skills.latent_learner=x"):
+            r"^agent.skills.latent_learner must be one of",
+        ("agent=sileo_two_projections", "agent.dynamics_space=latent"):
+            r"^agent.skills.prune_sphere_map must be null with agent.dynamics_space",
+        ("agent=sileo", "agent.dynamics_space=latent", "model.latent_dim=20"):
+            r"^model.latent_dim must be a multiple of model.simnorm_dim",
+    }  # fmt: skip
+    for overrides, message in bad.items():
+        with pytest.raises(ValueError, match=message):
+            validate(_compose(*overrides, *fast))  # what OnlineTrainer runs first, before any env or file
 
 
 def test_the_reward_through_identity_rotations_is_the_reward_of_no_change():

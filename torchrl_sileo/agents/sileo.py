@@ -530,7 +530,9 @@ class SileoAgent:
         held-out windows of :meth:`metrics`: the latent ``k`` steps on is imagined from the window's first
         observation by the skills' rotations (``skills/reward_error_{k}_step``), by TD-MPC2's own dynamics MLP
         with the actions executed (``..._mlp``) or left unchanged (``..._no_change``), then scored with the action
-        executed at that step against the reward observed."""
+        executed at that step against the reward observed (none without actions and rewards in ``data``)."""
+        if data.get("action", None) is None or data.get(("next", "reward"), None) is None:
+            return {}  # nothing to score: the errors stay nan
         world_model = self.tdmpc2.loss.world_model
         encode, reward = self.observation_value.encode, self.skill_reward._reward
         trajectory, valid = trajectory.reshape(-1, trajectory.shape[-1]), valid.reshape(-1, valid.shape[-1])
