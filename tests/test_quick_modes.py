@@ -54,6 +54,8 @@ FIGURES = {
     "bench_pruner_overhead.py": [rf"^SkillPruner / bare = {NUMBER} \(overhead {NUMBER} %\), best of each$"],
     "bench_replay_sampling.py": [rf"sampled {NUMBER}x as often as uniform when stored every step"],
     "bench_scaling.py": [rf"^\|  24 \|  64 \| .* \| +{NUMBER}x \|$", r"^plot: .*scaling\.png$"],
+    "bench_simnorm_sphere.py": [rf"^\| walker-walk spread \| whole vector \(SimplexSphere\) \| {NUMBER} \| {NUMBER} \|$",
+                                rf"^\| walker-walk spread \| blocks SO\(8\)\^G \| {NUMBER} \| {NUMBER} \|$"],
     "bench_sphere_scale.py": [rf"^\| planted linear flows, quick \| \*\*scale chosen from data\*\* \| {NUMBER} \| {NUMBER} \| {NUMBER} \|"],
     "bench_skill_planner.py": [rf"^\| pooled \| — \| {NUMBER} ± {NUMBER} \|", r"^\* Returns: the planner scores"],
     "bench_tdmpc2_loop.py": [rf"^walker-walk  1M +1 \| .* {NUMBER}x \| .* {NUMBER}x$",
