@@ -28,6 +28,14 @@ Diagnostics (the agent's planner, policy a), to explain the comparison:
   rotations), ``imagination.prediction_error`` with the executed primitives, against no change, and what that
   error does to the value the planner reads: ``|V(x_hat_{t+k}) - V(x_{t+k})|`` against the value part's spread.
 
+``--dynamics-space latent`` runs the same study with the skill rotations on TD-MPC2's encoder latent
+(``agent.dynamics_space=latent`` added to the train overrides; the policies encode the observation once per plan and
+the heads read the latents): its runs, artefacts and report are kept apart from the observation-space study's
+(``walker-walk-latent-seed<N>``, ``benchmarks/planner_study/latent/seed<N>/``, ``benchmarks/skill_planner_latent.md``),
+and its report sets its returns beside the committed observation-space ones, episode by episode (the same env
+seeds). The diagnostics read the planner's state (the latent there), encode the real observations with
+TD-MPC2's current encoder and measure the k-step error in latent units.
+
 Runs live in ``benchmarks/.cache/planner_study/walker-walk-seed<N>`` (gitignored): a run is started when its
 folder holds no checkpoint, resumed when it holds one short of the budget, and reused once it reached the budget;
 their ``eval.csv`` and ``skills.csv`` are copied to ``benchmarks/planner_study/seed<N>/`` with the per-episode
@@ -38,6 +46,7 @@ returns (``returns.csv``). ``--quick`` trains a run of seconds (``budget=tiny``'
     PYTHONPATH=$PWD MUJOCO_GL=egl WANDB_MODE=offline python benchmarks/bench_skill_planner.py
     python benchmarks/bench_skill_planner.py --seeds 7      # one seed, trained here first
     python benchmarks/bench_skill_planner.py --quick        # smoke run, seconds (the tests run it)
+    python benchmarks/bench_skill_planner.py --dynamics-space latent --big-episodes 0   # rotations on the latent
 """
 
 from __future__ import annotations
@@ -89,6 +98,7 @@ TRAIN_OVERRIDES = [
 ]  # fmt: skip
 STEPS = 3000
 POLICIES = ("planner", "planner 256x4", "uniform skills", "random actions")
+SPACES = ("observation", "latent")  # agent.dynamics_space of the study's agents
 
 
 # --quick: budget=tiny's networks (in place of budget=demo), a run of seconds that still prunes (at 32, every 16)
@@ -103,26 +113,32 @@ QUICK_OVERRIDES = [
 ]  # fmt: skip
 
 
-def run_dir(seed: int, quick: bool = False, task: str = TASK) -> Path:
-    """The run's folder: under ``benchmarks/.cache/planner_study``, or a fresh temporary folder with ``quick``."""
-    return (quick_dir() if quick else CACHE) / f"{task}-seed{seed}"
+def run_dir(seed: int, quick: bool = False, task: str = TASK, space: str = "observation") -> Path:
+    """The run's folder: under ``benchmarks/.cache/planner_study``, or a fresh temporary folder with ``quick``;
+    ``<task>-seed<N>`` for the observation-space agent, ``<task>-latent-seed<N>`` for the latent one."""
+    name = f"{task}-seed{seed}" if space == "observation" else f"{task}-{space}-seed{seed}"
+    return (quick_dir() if quick else CACHE) / name
 
 
-def train_command(seed: int, quick: bool = False, task: str = TASK) -> list[str]:
+def train_command(seed: int, quick: bool = False, task: str = TASK, space: str = "observation") -> list[str]:
     """The train recipe's command line of a run (also the agent regime of ``bench_model_quality.py``): it resumes
     the run when its folder holds a checkpoint, and starts it otherwise (the trainer refuses ``resume=true``
-    without one)."""
-    d = run_dir(seed, quick, task)
+    without one). ``space="latent"`` adds ``agent.dynamics_space=latent``."""
+    if space not in SPACES:
+        raise ValueError(f"space must be one of {SPACES}, got {space!r}.")
+    d = run_dir(seed, quick, task, space)
     overrides = (
         [o.replace("budget=demo", "budget=tiny") for o in TRAIN_OVERRIDES] if quick else TRAIN_OVERRIDES
     )
+    if space != "observation":
+        overrides = [*overrides, f"agent.dynamics_space={space}"]
     return ["recipes/train.py", f"task={task}", *overrides, *(QUICK_OVERRIDES if quick else []), f"seed={seed}",
             f"resume={str(has_checkpoint(d)).lower()}", f"run_dir={d}", f"hydra.run.dir={d}"]  # fmt: skip
 
 
-def ensure_run(seed: int, quick: bool, task: str = TASK) -> Path:
+def ensure_run(seed: int, quick: bool, task: str = TASK, space: str = "observation") -> Path:
     """The trained run of ``seed``: reused when its checkpoint reached the budget, else started or resumed."""
-    command = train_command(seed, quick, task)
+    command = train_command(seed, quick, task, space)
     d = Path(command[-2].split("=", 1)[1])
     state = d / "checkpoint" / "state.pt"
     steps = QUICK_STEPS if quick else STEPS
@@ -142,7 +158,11 @@ def big_search_policy(agent) -> SkillPolicy:
         temperature=p.temperature, uniform_weight=p.uniform_weight, **BIG_SEARCH,
     )  # fmt: skip
     policy = SkillPolicy(
-        agent.tdmpc2.planner, planner, agent.library, continuous_envs=agent.policy.continuous_envs
+        agent.tdmpc2.planner,
+        planner,
+        agent.library,
+        continuous_envs=agent.policy.continuous_envs,
+        encoder=agent.policy.encoder,
     )
     policy.load_own_state_dict(agent.policy.own_state_dict())
     return policy
@@ -172,7 +192,8 @@ class DecisionRecorder:
     def __call__(self, module, args, output) -> None:
         agent, td = self.agent, output
         dynamics = agent.dynamics
-        observation, chosen = td.get("observation"), td.get("skill").reshape(-1)
+        # the planner's state: the observation, or the latent the policy's encoder wrote (dynamics_space=latent)
+        observation, chosen = td.get(dynamics.tensor_keys.observation), td.get("skill").reshape(-1)
         batch, d = observation.shape
         skills = dynamics.usable_mask.nonzero().squeeze(-1)
         count = skills.numel()
@@ -209,9 +230,7 @@ class DecisionRecorder:
             )
             reward_part += planner.discount**elapsed * reward
             elapsed += durations[:, h]
-        value = (
-            agent.skill_value(TensorDict({"observation": state}, [batch * n])).get("state_value").reshape(-1)
-        )
+        value = value_of(agent, state)
         value_part = (planner.discount**elapsed * value).reshape(batch, n)
         reward_part = reward_part.reshape(batch, n)
         total = reward_part + value_part
@@ -219,10 +238,13 @@ class DecisionRecorder:
                   reward_part_mean=reward_part.mean(-1), value_part_mean=value_part.mean(-1))  # fmt: skip
 
 
-def value_of(agent, observation: torch.Tensor) -> torch.Tensor:
-    flat = observation.reshape(-1, observation.shape[-1])
-    out = agent.skill_value(TensorDict({"observation": flat}, [flat.shape[0]])).get("state_value")
-    return out.reshape(observation.shape[:-1])
+def value_of(agent, state: torch.Tensor) -> torch.Tensor:
+    """The planner's terminal value (``agent.skill_value``) at states ``(..., d)`` of the dynamics: observations,
+    or TD-MPC2's latents with ``dynamics_space="latent"``."""
+    flat = state.reshape(-1, state.shape[-1])
+    key = agent.dynamics.tensor_keys.observation
+    out = agent.skill_value(TensorDict({key: flat}, [flat.shape[0]])).get("state_value")
+    return out.reshape(state.shape[:-1])
 
 
 def _planning_mode(planner: DiscreteMPPIPlanner):
@@ -247,18 +269,23 @@ def rollout_diagnostics(agent, rollout) -> dict[str, float]:
         out["reward_std"] = float(real.std())
         primitive = rollout.get("primitive")
         valid = (primitive >= 0) & ~rollout.get("continuous")
-        trajectory = rollout.select("observation", ("next", "observation"), ("next", "done"))
         spare = agent.dynamics.usable_mask.nonzero()[0, 0]
         usable = agent.dynamics.usable_mask[primitive.clamp_min(0)]
         valid &= usable
-        trajectory.set("skill", torch.where(valid, primitive, spare))
+        # under the dynamics' keys: TD-MPC2's latents (current encoder) with dynamics_space=latent
+        trajectory = agent._encoded(
+            rollout.select("observation", ("next", "observation")).set(
+                "skill", torch.where(valid, primitive, spare)
+            )
+        ).set(("next", "done"), rollout.get(("next", "done")))
+        keys = agent.dynamics.tensor_keys
         for k in (1, 3):
             err = float(prediction_error(agent.dynamics, trajectory, k, valid=valid))
             base = float(prediction_error(agent.dynamics, trajectory, k, valid=valid, baseline=True))
             out[f"model_error_{k}"] = err
             out[f"model_error_{k}_vs_no_change"] = err / base
-        # value at the k-step predicted observation vs at the real one (open loop with the executed primitives)
-        nxt = rollout.get(("next", "observation"))
+        # value at the k-step predicted state vs at the real one (open loop with the executed primitives)
+        obs, nxt = trajectory.get(keys.observation), trajectory.get(keys.next_observation)
         steps = obs.shape[1]
         for k in (1, 3):
             starts = steps - k + 1
@@ -267,7 +294,7 @@ def rollout_diagnostics(agent, rollout) -> dict[str, float]:
                 ok &= valid[:, j : j + starts]
             x = obs[:, :starts]
             for j in range(k):
-                x = agent.dynamics.predict(x, trajectory.get("skill")[:, j : j + starts])
+                x = agent.dynamics.predict(x, trajectory.get(keys.skill)[:, j : j + starts])
             target = nxt[:, k - 1 : k - 1 + starts]
             gap = (value_of(agent, x) - value_of(agent, target)).abs()[ok]
             change = (value_of(agent, obs[:, :starts]) - value_of(agent, target)).abs()[ok]
@@ -277,8 +304,22 @@ def rollout_diagnostics(agent, rollout) -> dict[str, float]:
     return out
 
 
-def evaluate_seed(seed: int, episodes: int, big_episodes: int, quick: bool) -> dict:
-    d = ensure_run(seed, quick)
+def out_dir(seed: int, space: str = "observation") -> Path:
+    """Where a seed's small artefacts are committed: ``planner_study/seed<N>`` (observation space) or
+    ``planner_study/<space>/seed<N>``."""
+    return OUT / f"seed{seed}" if space == "observation" else OUT / space / f"seed{seed}"
+
+
+def report_path(space: str = "observation") -> Path:
+    """The study's report: ``skill_planner.md`` (observation space) or ``skill_planner_<space>.md``."""
+    return HERE / ("skill_planner.md" if space == "observation" else f"skill_planner_{space}.md")
+
+
+def evaluate_seed(
+    seed: int, episodes: int, big_episodes: int, quick: bool, space: str = "observation"
+) -> dict:
+    """Train (or reuse) the run of ``seed`` and evaluate its four policies on the same episodes (cached)."""
+    d = ensure_run(seed, quick, space=space)
     cached = CACHE / f"eval_{d.name}_e{episodes}_b{big_episodes}.pt"
     step = torch.load(d / "checkpoint" / "state.pt", weights_only=False, mmap=True)["step"]
     if not quick and cached.exists():
@@ -304,8 +345,10 @@ def evaluate_seed(seed: int, episodes: int, big_episodes: int, quick: bool) -> d
         "uniform skills": agent.uniform_skill_policy(),
         "random actions": RandomPolicy(env.action_spec),
     }
+    if agent.dynamics_space != space:
+        raise RuntimeError(f"{d}: its agent's dynamics_space is {agent.dynamics_space!r}, not {space!r}")
     result = {"returns": {}, "decisions": {}, "seconds": {}, "diagnostics": {}, "run_dir": str(d), "step": step,
-              "episodes": {}}  # fmt: skip
+              "episodes": {}, "space": space}  # fmt: skip
     first_obs = None
     for name, policy in policies.items():
         if policy is None:  # --big-episodes 0: the 256x4 planner is not evaluated
@@ -350,7 +393,7 @@ def evaluate_seed(seed: int, episodes: int, big_episodes: int, quick: bool) -> d
     trainer.env.close()
     trainer.eval_env.close()
     if not quick:
-        dest = OUT / f"seed{seed}"
+        dest = out_dir(seed, space)
         dest.mkdir(parents=True, exist_ok=True)
         for name in ("eval.csv", "skills.csv"):
             if (d / name).exists():
@@ -397,26 +440,142 @@ def machine() -> str:
             f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1/5/15 min) at the end")  # fmt: skip
 
 
-def report(results: dict[int, dict], args, elapsed: float, machine_line: str) -> str:
+def observation_returns(seeds) -> dict[int, dict[str, torch.Tensor]]:
+    """The committed per-episode returns of the observation-space study (``planner_study/seed<N>/returns.csv``)
+    of those ``seeds`` that have them: policy -> ``(episodes,)``, the policies it evaluated."""
+    out = {}
+    for seed in seeds:
+        path = out_dir(seed) / "returns.csv"
+        if not path.exists():
+            continue
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
+        out[seed] = {
+            p: torch.tensor([float(r[p]) for r in rows if r.get(p)], dtype=torch.float64)
+            for p in POLICIES
+            if any(r.get(p) for r in rows)
+        }
+    return out
+
+
+def against_observation(results: dict[int, dict], seeds: list[int], committed: dict[int, dict]) -> list[str]:
+    """The latent agent's returns beside the committed observation-space agent's on the same episodes (the same
+    env seeds), with the paired comparison of the two planners and the issue's two planning goals."""
+    lines = ["## Latent rotations against the observation-space agent (the same seeds and episodes)", ""]
+    have = [s for s in seeds if s in committed]
+    if not have:
+        return lines + [
+            "No committed observation-space returns (`benchmarks/planner_study/seed<N>/returns.csv`) for these "
+            "seeds"
+            + (" (a quick run reads nothing of the repository)" if not committed else "")
+            + ": no comparison."
+        ]
+    lines += [
+        "The observation-space numbers are the committed ones of `benchmarks/skill_planner.md` "
+        "(`benchmarks/planner_study/seed<N>/returns.csv`), its agents trained with the same overrides "
+        "but `agent.dynamics_space=latent`, evaluated on the same env seeds (`seed + 10000`) and the same `torch.manual_seed(seed)` "
+        "before each policy: episode i is the same initial state in both studies.",
+        "",
+        "| seed | planner: latent | planner: observation | uniform: latent | uniform: observation | random actions: "
+        "latent | random actions: observation | latent planner wins vs observation planner (sign test p) "
+        "| latent − observation planner (mean ± std) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    none = torch.zeros(0)
+    pooled: dict[str, list[torch.Tensor]] = {}
+
+    def row(name, lat: dict, obs: dict) -> str:
+        a, b = lat["planner"], obs.get("planner", none)
+        n = min(a.numel(), b.numel())
+        w, l_ = int((a[:n] > b[:n]).sum()), int((a[:n] < b[:n]).sum())
+        return (f"| {name} | {ms(a)} | {ms(b)} | {ms(lat['uniform skills'])} | {ms(obs.get('uniform skills', none))} "
+                f"| {ms(lat['random actions'])} | {ms(obs.get('random actions', none))} "
+                f"| {w} / {n} (p = {sign_test(w, l_):.2f}) | {ms(a[:n] - b[:n])} |")  # fmt: skip
+
+    for s in have:
+        lat, obs = results[s]["returns"], committed[s]
+        lines.append(row(s, lat, obs))
+        for p in ("planner", "uniform skills", "random actions"):
+            pooled.setdefault(f"latent {p}", []).append(lat[p])
+            pooled.setdefault(f"observation {p}", []).append(obs.get(p, none))
+    cat = {k: torch.cat(v) for k, v in pooled.items()}
+    lat = {p: cat[f"latent {p}"] for p in ("planner", "uniform skills", "random actions")}
+    obs = {p: cat[f"observation {p}"] for p in ("planner", "uniform skills", "random actions")}
+    lines.append(row("pooled", lat, obs))
+    a, b = lat["random actions"], obs["random actions"]
+    same = a.numel() == b.numel() and bool(torch.allclose(a, b, atol=0.01))
+    lines += [
+        "",
+        "Check of the same episodes: the random-action policy's returns, which depend on the env seed and torch's "
+        "seed alone, "
+        + ("agree episode by episode between the two studies (to the CSV's 0.01)" if same else
+           f"do NOT agree episode by episode (max |difference| {float((a - b).abs().max()) if a.numel() == b.numel() else float('nan'):.2f})")
+        + ".",
+    ]  # fmt: skip
+    u = torch.cat([results[s]["returns"]["uniform skills"] for s in seeds])
+    pl = torch.cat([results[s]["returns"]["planner"] for s in seeds])
+    w, l_ = int((pl > u).sum()), int((pl < u).sum())
+    p_uniform = sign_test(w, l_)
+    n = min(lat["planner"].numel(), obs["planner"].numel())
+    wo, lo = (
+        int((lat["planner"][:n] > obs["planner"][:n]).sum()),
+        int((lat["planner"][:n] < obs["planner"][:n]).sum()),
+    )
+    p_obs = sign_test(wo, lo)
+    met = w >= 24 and pl.numel() == 30 and p_uniform < 0.01
+    lines += [
+        "",
+        "Goals (the issue's planning goal):",
+        "",
+        f"* beats uniform usable skills in at least 24 of 30 paired episodes, sign test p < 0.01: "
+        f"{w} / {pl.numel()} (p = {p_uniform:.3g}): **{'met' if met else 'not met'}**"
+        + ("" if pl.numel() == 30 else f" (only {pl.numel()} episodes were played, not 30)") + ".",
+        f"* beats the observation-space agent on the same seeds: latent planner {float(lat['planner'].mean()):.1f} "
+        f"against {float(obs['planner'].mean()):.1f} (mean over {n} episodes), {wo} / {n} paired wins "
+        f"(p = {p_obs:.3g}): **{'higher in mean' if float(lat['planner'].mean()) > float(obs['planner'].mean()) else 'not higher in mean'}"
+        f"{', and significantly (p < 0.05)' if p_obs < 0.05 and wo > lo else ', not significantly (p >= 0.05)' if wo > lo else ''}**.",
+    ]  # fmt: skip
+    return lines
+
+
+def report(
+    results: dict[int, dict],
+    args,
+    elapsed: float,
+    machine_line: str,
+    committed: dict[int, dict] | None = None,
+) -> str:
+    """The study's markdown report; ``committed``: the observation-space returns a latent study is set beside."""
     seeds = sorted(results)
+    space = getattr(args, "dynamics_space", "observation")
+    latent = space == "latent"
+    big = (
+        f"a copy searching 256 samples x 4 iterations (32 elites; on the first {args.big_episodes} episodes of "
+        f"seeds {', '.join(map(str, getattr(args, 'big_seeds', None) or seeds))}: CPU time)"
+        if args.big_episodes
+        else "(not a copy searching 256 samples x 4 iterations: `--big-episodes 0`, for CPU time)"
+    )
     lines = [
-        "# Skill planner vs uniformly random skills (walker-walk, CPU-small budget)",
+        "# Skill planner vs uniformly random skills (walker-walk, CPU-small budget"
+        + (", skill rotations on TD-MPC2's latent)" if latent else ")"),
         "",
         "What: does SILEO's discrete MPPI skill planner use its model (rotations + TD-MPC2's reward head and Q "
-        f"ensemble)? For {len(seeds)} seeds, a SILEO agent trained at `configs/transfer.yaml`'s walker budget is "
-        f"evaluated on the same {args.episodes} episodes (env seeds `seed + 10000`, deterministic exploration) by "
-        "its planner, a copy searching 256 samples x 4 iterations (32 elites; on the first "
-        f"{args.big_episodes} episodes of seeds {', '.join(map(str, getattr(args, 'big_seeds', None) or seeds))}: "
-        "CPU time), uniformly random usable skills "
+        f"ensemble)? For {len(seeds)} seeds, a SILEO agent trained at `configs/transfer.yaml`'s walker budget"
+        + (" with `agent.dynamics_space=latent` (the rotations act on TD-MPC2's encoder latent, the heads read "
+           "the rotated latents)" if latent else "")
+        + f" is evaluated on the same {args.episodes} episodes (env seeds `seed + 10000`, deterministic "
+        f"exploration) by its planner, {big}, uniformly random usable skills "
         "(`agent.uniform_skill_policy()`) and random continuous actions. Episodes of 250 agent steps (action "
         "repeat 2). See the docstring of `benchmarks/bench_skill_planner.py`.",
         "",
         "Commands:",
         "",
         f"* training, per seed N (reused when present): `PYTHONPATH=$PWD WANDB_MODE=offline MUJOCO_GL=egl python "
-        f"{' '.join(train_command(0)).replace(str(ROOT) + '/', '').replace('seed=0', 'seed=N').replace('seed0', 'seedN')}`",
+        f"{' '.join(train_command(0, space=space)).replace(str(ROOT) + '/', '').replace('seed=0', 'seed=N').replace('seed0', 'seedN')}`",
         "* evaluation and this report: `PYTHONPATH=$PWD WANDB_MODE=offline MUJOCO_GL=egl python "
         "benchmarks/bench_skill_planner.py"
+        + (f" --dynamics-space {space}" if latent else "")
+        + (f" --seeds {' '.join(map(str, seeds))}" if list(seeds) != list(SEEDS) else "")
         + (f" --big-episodes {args.big_episodes}" if args.big_episodes != EPISODES else "")
         + (f" --big-seeds {' '.join(map(str, args.big_seeds))}" if getattr(args, "big_seeds", None) else "")
         + "` (each seed's evaluation is cached in `benchmarks/.cache/planner_study/` and reused; its seconds below)",
@@ -460,7 +619,8 @@ def report(results: dict[int, dict], args, elapsed: float, machine_line: str) ->
         "## Does the chosen skill follow the model?",
         "",
         "At each skill decision: the share whose skill has the best predicted immediate reward (`SkillReward` at the "
-        "real observation) among the usable skills, and the chosen skill's mean rank by that reward (1 = best; "
+        + ("real observation's latent, as the planner reads it" if latent else "real observation")
+        + ") among the usable skills, and the chosen skill's mean rank by that reward (1 = best; "
         "chance = (K+1)/2, K the usable skills).",
         "",
         "| seed | policy | decisions | best immediate reward | mean rank | chance rank | primitives chosen |",
@@ -488,7 +648,9 @@ def report(results: dict[int, dict], args, elapsed: float, machine_line: str) ->
         "Immediate reward across the usable skills at the decision states (std, max − min) against the reward "
         "head's error on the real transitions; the score's two parts over 256 uniformly drawn 3-skill sequences "
         "per decision (std across the sequences, then averaged over decisions; means in parentheses); the rotation "
-        "model's k-step error / no change on these episodes (executed primitives, never observed by the rotations) "
+        "model's k-step error / no change on these episodes (executed primitives, never observed by the rotations"
+        + ("; in TD-MPC2's latent under the current encoder" if latent else "")
+        + ") "
         "and the error it induces in the value the planner reads, `|V(x̂_t+k) − V(x_t+k)|`, against how much the "
         "value changes over those k steps in reality, `|V(x_t) − V(x_t+k)|`.",
         "",
@@ -508,6 +670,8 @@ def report(results: dict[int, dict], args, elapsed: float, machine_line: str) ->
             f"| {dg['value_error_1']:.3f} / {dg['value_error_3']:.3f} | {dg['value_change_1']:.3f} / {dg['value_change_3']:.3f} |"
         )
     lines += ["", *reading(results, seeds)]
+    if latent:
+        lines += ["", *against_observation(results, seeds, committed or {})]
     lines += ["", "Seconds per evaluation (the episodes as one batch of envs, this busy machine): " + "; ".join(
         f"seed {s}: " + ", ".join(f"{p} {t:.0f}" for p, t in results[s]["seconds"].items()) for s in seeds) + "."]  # fmt: skip
     lines += ["", "Agent's own held-out model error after the first pruning (`skills.csv`, agent step 3000): " + "; ".join(
@@ -528,12 +692,15 @@ def reading(results: dict[int, dict], seeds: list[int]) -> list[str]:
     }
     r_std, v_std = float(dec["reward_part_std"].mean()), float(dec["value_part_std"].mean())
     pl, un = (torch.cat([results[s]["returns"][p] for s in seeds]) for p in ("planner", "uniform skills"))
+    m1 = dg["model_error_1_vs_no_change"]
+    against = "worse than" if m1 >= 1 else "barely better than" if m1 > 0.9 else "better than"
+    state = "latent" if results[seeds[0]].get("space", "observation") == "latent" else "observation"
     return [
         "Reading (computed from the tables; seeds pooled):",
         "",
         f"* Returns: the planner scores {float(pl.mean()):.1f} against {float(un.mean()):.1f} for uniform skills "
         f"(paired difference {float((pl - un).mean()):+.1f} ± {float((pl - un).std()):.1f} over {pl.numel()} episodes).",
-        f"* The choice follows the reward head only loosely: the planner's skill is the best by predicted immediate "
+        f"* The choice against the reward head: the planner's skill is the best by predicted immediate "
         f"reward in {100 * float(dec['best'].mean()):.0f} % of decisions (uniform skills: {100 * float(uni['best'].mean()):.0f} %, "
         f"chance {100 * float((1 / dec['usable']).mean()):.0f} %), mean rank {float(dec['rank'].mean()):.2f} against "
         f"{float(uni['rank'].mean()):.2f} for uniform skills and chance {float(((dec['usable'] + 1) / 2).mean()):.2f}.",
@@ -544,8 +711,8 @@ def reading(results: dict[int, dict], seeds: list[int]) -> list[str]:
         f"per-step reward's std is {dg['reward_std']:.3f}).",
         f"* The value term {'dominates' if v_std > r_std else 'does not dominate'} the score: over uniformly drawn 3-skill sequences its std is {v_std:.3f} against "
         f"{r_std:.3f} for the discounted rewards ({100 * v_std**2 / (v_std**2 + r_std**2):.0f} % of the variance if "
-        "independent), and it is read at the rotation model's predicted observation.",
-        f"* That prediction is barely better than no change in the agent's own states ({dg['model_error_1_vs_no_change']:.3f} "
+        f"independent), and it is read at the rotation model's predicted {state}.",
+        f"* That prediction is {against} no change in the agent's own states ({dg['model_error_1_vs_no_change']:.3f} "
         f"of no change at one step, {dg['model_error_3_vs_no_change']:.3f} at three), and the value error it induces "
         f"({dg['value_error_1']:.3f} at one step, {dg['value_error_3']:.3f} at three) is "
         f"{'as large as or larger than' if dg['value_error_3'] >= 0.8 * dg['value_change_3'] else 'smaller than'} the "
@@ -574,30 +741,39 @@ def main() -> None:
                         help="episodes (the first of the same ones) of the 256x4 planner, the costliest policy")  # fmt: skip
     parser.add_argument("--big-seeds", nargs="*", type=int, default=None,
                         help="seeds on which the 256x4 planner is evaluated (default: all)")  # fmt: skip
+    parser.add_argument("--dynamics-space", choices=SPACES, default="observation",
+                        help="where the agents' skill rotations act (agent.dynamics_space); latent: its own runs, "
+                             "artefacts (planner_study/latent/) and report (skill_planner_latent.md)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
     args = parse_args(parser, {"seeds": [1], "episodes": 2, "big_episodes": 1})
     torch.set_num_threads(1)
-    dump = CACHE / "results.pt"
+    space = args.dynamics_space
+    dump = CACHE / ("results.pt" if space == "observation" else f"results_{space}.pt")
     if args.report_only:
         saved = torch.load(dump, weights_only=False)
-        (HERE / "skill_planner.md").write_text(
-            report(saved["results"], saved["args"], saved["elapsed"], saved["machine"])
-        )
+        report_path(space).write_text(
+            report(saved["results"], saved["args"], saved["elapsed"], saved["machine"],
+                   observation_returns(saved["results"]))
+        )  # fmt: skip
         return
     started = time.perf_counter()
     big_seeds = args.seeds if args.big_seeds is None else args.big_seeds
     results = {
-        seed: evaluate_seed(seed, args.episodes, args.big_episodes if seed in big_seeds else 0, args.quick)
+        seed: evaluate_seed(
+            seed, args.episodes, args.big_episodes if seed in big_seeds else 0, args.quick, space=space
+        )
         for seed in args.seeds
     }
     elapsed = time.perf_counter() - started
-    text = report(results, args, elapsed, machine())
+    # a quick run reads nothing of the repository: no committed observation-space returns to compare with
+    committed = {} if args.quick else observation_returns(results)
+    text = report(results, args, elapsed, machine(), committed)
     print(text)
     if args.quick:
         return
     CACHE.mkdir(parents=True, exist_ok=True)
     torch.save({"results": results, "args": args, "elapsed": elapsed, "machine": machine()}, dump)
-    (HERE / "skill_planner.md").write_text(text)
+    report_path(space).write_text(text)
 
 
 if __name__ == "__main__":

@@ -124,6 +124,18 @@ def test_benchmark_quick_mode_prints_its_figure(script):
     assert _repository_files() == before  # no committed artefact, nothing under benchmarks/.cache
 
 
+@pytest.mark.slow
+def test_skill_planner_quick_mode_with_latent_rotations():
+    """``FIGURES`` runs each script once with ``--quick`` alone: the skill planner's latent path
+    (``--dynamics-space latent``: rotations on TD-MPC2's latent, every diagnostic on the latents) runs here."""
+    before = _repository_files()
+    result = _run(["benchmarks/bench_skill_planner.py", "--quick", "--dynamics-space", "latent"])
+    _check(result, [*FIGURES["bench_skill_planner.py"], r"skill rotations on TD-MPC2's latent\)$",
+                    rf"^\| 1 \| {NUMBER} / {NUMBER} \| {NUMBER} \({NUMBER}\) \|",
+                    r"^No committed observation-space returns .* no comparison\.$"])  # fmt: skip
+    assert _repository_files() == before
+
+
 def test_fidelity_official_without_the_checkout_says_how_to_get_it():
     env = {k: v for k, v in ENV.items() if k != "TDMPC2_OFFICIAL"}
     result = _run(["benchmarks/fidelity_official.py", "--quick"], env=env)
