@@ -473,7 +473,7 @@ def against_observation(results: dict[int, dict], seeds: list[int], committed: d
     lines += [
         "The observation-space numbers are the committed ones of `benchmarks/skill_planner.md` "
         "(`benchmarks/planner_study/seed<N>/returns.csv`), its agents trained with the same overrides "
-        "but `agent.dynamics_space=latent`, evaluated on the same env seeds (`seed + 10000`) and the same `torch.manual_seed(seed)` "
+        "without `agent.dynamics_space=latent`, evaluated on the same env seeds (`seed + 10000`) and the same `torch.manual_seed(seed)` "
         "before each policy: episode i is the same initial state in both studies.",
         "",
         "| seed | planner: latent | planner: observation | uniform: latent | uniform: observation | random actions: "
@@ -528,10 +528,10 @@ def against_observation(results: dict[int, dict], seeds: list[int], committed: d
         "Goals (the issue's planning goal):",
         "",
         f"* beats uniform usable skills in at least 24 of 30 paired episodes, sign test p < 0.01: "
-        f"{w} / {pl.numel()} (p = {p_uniform:.3g}): **{'met' if met else 'not met'}**"
+        f"{w} / {pl.numel()} wins, {l_} losses (p = {p_uniform:.3g}): **{'met' if met else 'not met'}**"
         + ("" if pl.numel() == 30 else f" (only {pl.numel()} episodes were played, not 30)") + ".",
         f"* beats the observation-space agent on the same seeds: latent planner {float(lat['planner'].mean()):.1f} "
-        f"against {float(obs['planner'].mean()):.1f} (mean over {n} episodes), {wo} / {n} paired wins "
+        f"against {float(obs['planner'].mean()):.1f} (mean over {n} episodes), {wo} / {n} paired wins, {lo} losses "
         f"(p = {p_obs:.3g}): **{'higher in mean' if float(lat['planner'].mean()) > float(obs['planner'].mean()) else 'not higher in mean'}"
         f"{', and significantly (p < 0.05)' if p_obs < 0.05 and wo > lo else ', not significantly (p >= 0.05)' if wo > lo else ''}**.",
     ]  # fmt: skip
@@ -550,10 +550,10 @@ def report(
     space = getattr(args, "dynamics_space", "observation")
     latent = space == "latent"
     big = (
-        f"a copy searching 256 samples x 4 iterations (32 elites; on the first {args.big_episodes} episodes of "
+        f", a copy searching 256 samples x 4 iterations (32 elites; on the first {args.big_episodes} episodes of "
         f"seeds {', '.join(map(str, getattr(args, 'big_seeds', None) or seeds))}: CPU time)"
         if args.big_episodes
-        else "(not a copy searching 256 samples x 4 iterations: `--big-episodes 0`, for CPU time)"
+        else " (the copy searching 256 samples x 4 iterations is left out: `--big-episodes 0`, for CPU time)"
     )
     lines = [
         "# Skill planner vs uniformly random skills (walker-walk, CPU-small budget"
@@ -564,7 +564,7 @@ def report(
         + (" with `agent.dynamics_space=latent` (the rotations act on TD-MPC2's encoder latent, the heads read "
            "the rotated latents)" if latent else "")
         + f" is evaluated on the same {args.episodes} episodes (env seeds `seed + 10000`, deterministic "
-        f"exploration) by its planner, {big}, uniformly random usable skills "
+        f"exploration) by its planner{big}, uniformly random usable skills "
         "(`agent.uniform_skill_policy()`) and random continuous actions. Episodes of 250 agent steps (action "
         "repeat 2). See the docstring of `benchmarks/bench_skill_planner.py`.",
         "",
