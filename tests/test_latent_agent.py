@@ -147,7 +147,7 @@ def _latent_agent_with_skills(**kwargs):
     g = torch.Generator().manual_seed(0)
     for action in (torch.tensor([0.5, -0.5]), torch.tensor([-0.5, 0.5])):
         k = agent.library.add_primitive(action, step=0)
-        if agent.rotation_loss is None:
+        if agent.rotation_step is None:
             agent.dynamics.set_rotation(k, random_rotation(16, generator=g))
         else:
             agent.dynamics.primitives.mark_learned([k])
@@ -187,7 +187,7 @@ def test_the_rotation_step_trains_the_generators_and_the_encoder_when_asked(shap
          "action": agent.library.primitive_action[torch.randint(0, 2, (8, 3), generator=g)],
          "episode": torch.zeros(8, 3, dtype=torch.long)}, [8, 3],
     )  # fmt: skip
-    loss = agent._rotation_step(batch)
+    loss = agent.rotation_step(batch, agent.held_out(batch))
     assert torch.isfinite(loss) and loss > 0
     assert not torch.equal(agent.dynamics.primitives.coefficients, coefficients)
     moved = any(not torch.equal(p, q) for p, q in zip(encoder.parameters(), before, strict=True))

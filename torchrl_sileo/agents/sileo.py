@@ -33,7 +33,8 @@ reward head and Q ensemble read the rotated latents directly (no encoding per im
 
 * ``latent_learner="generators"`` (default): rotations ``exp(G_k)`` over a basis of ``num_generators``
   generators shared by every skill (:class:`~torchrl_sileo.latent.GeneratorRotations`), trained after each
-  TD-MPC2 update by a second optimiser step on the same ``[B, H]`` slices: the rho^t-weighted multi-step
+  TD-MPC2 update by a second optimiser step on the same ``[B, H]`` slices
+  (:class:`~torchrl_sileo.agents.rotation_step.RotationConsistencyStep`): the rho^t-weighted multi-step
   rotation consistency of :class:`~torchrl_sileo.latent.LatentRotationLoss` (``rotation_coef``: on the sphere
   and on the read-out latent), each
   transition labelled by its nearest primitive (Algorithm 1's EXTRACT), the held-out episodes left out. With
@@ -61,11 +62,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_sileo._validation import check_integer, check_one_of, check_real
+from torchrl_sileo.agents.rotation_step import RotationConsistencyStep
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent
 from torchrl_sileo.imagination import prediction_error
-from torchrl_sileo.latent import GeneratorRotations, LatentRotationLoss, SimplexSphere
+from torchrl_sileo.latent import GeneratorRotations, SimplexSphere
 from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
 from torchrl_sileo.skills.data import recent_transitions
 from torchrl_sileo.skills.library import SkillLibrary
@@ -248,21 +250,14 @@ class SileoAgent:
         if latent:
             for head in (self.skill_reward, self.skill_value):
                 head.set_keys(observation=self.dynamics.tensor_keys.observation)
-        self.rotation_loss, self.rotation_optimizer = None, None
+        self.rotation_step: RotationConsistencyStep | None = None
         if latent and self.latent_learner == "generators":
             encoder = latent_model.encoder.module
-            self.rotation_coef = check_real("rotation_coef", rotation_coef, minimum=0.0)
-            self.rotation_loss = LatentRotationLoss(
-                self.dynamics, encoder=encoder, rho=tdmpc2.loss.rho, consistency_coef=self.rotation_coef,
-                prediction_coef=self.rotation_coef,
+            self.rotation_step = RotationConsistencyStep(
+                self.dynamics, self.library, encoder, rho=tdmpc2.loss.rho, coef=rotation_coef, lr=rotation_lr,
+                encoder_lr=tdmpc2.stepper.optimizer_model.param_groups[0]["lr"] if shape_encoder else None,
+                grad_clip_norm=tdmpc2.grad_clip_norm,
             )  # fmt: skip
-            groups = [{"params": list(self.dynamics.primitives.parameters())}]
-            if shape_encoder:
-                encoder_lr = tdmpc2.stepper.optimizer_model.param_groups[0]["lr"]
-                groups.append({"params": list(encoder.parameters()), "lr": encoder_lr})
-            self.rotation_optimizer = torch.optim.Adam(
-                groups, lr=check_real("rotation_lr", rotation_lr, minimum=0.0, open_minimum=True)
-            )
         self.skill_planner = DiscreteMPPIPlanner(
             self.dynamics, self.skill_reward, self.skill_value, horizon=horizon, discount=discount,
             num_samples=num_samples, num_elites=num_elites, iterations=iterations, temperature=temperature,
@@ -295,29 +290,9 @@ class SileoAgent:
         """One TD-MPC2 update on real primitive transitions; with rotations learned by gradient on TD-MPC2's
         latent (and skills), then one rotation-consistency step on the same slices (``loss_rotation``)."""
         out = self.tdmpc2.update(batch)
-        if self.rotation_loss is not None and bool(self.policy.skills_enabled):
-            out.set("loss_rotation", self._rotation_step(batch))
+        if self.rotation_step is not None and bool(self.policy.skills_enabled):
+            out.set("loss_rotation", self.rotation_step(batch, self.held_out(batch)))
         return out
-
-    def _rotation_step(self, batch: TensorDictBase) -> torch.Tensor:
-        """The rotation consistency on ``[B, H]`` slices, each step labelled by its action's nearest primitive;
-        the held-out episodes' slices are masked out. Returns the detached loss."""
-        labels = self.library.nearest_primitive(batch.get("action"))
-        mask = ~self.held_out(batch) & self.dynamics.primitive_usable[labels]
-        td = TensorDict(
-            {"observation": batch.get("observation"), "skill": labels, "mask": mask,
-             ("next", "observation"): batch.get(("next", "observation"))},
-            batch_size=batch.batch_size,
-        )  # fmt: skip
-        out = self.rotation_loss(td)
-        loss = out.get("loss_consistency") + out.get("loss_prediction")
-        self.rotation_optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        params = [p for group in self.rotation_optimizer.param_groups for p in group["params"]]
-        torch.nn.utils.clip_grad_norm_(params, self.tdmpc2.grad_clip_norm)
-        self.rotation_optimizer.step()
-        self.rotation_optimizer.zero_grad(set_to_none=True)
-        return loss.detach()
 
     def _encoded(self, transitions: TensorDictBase) -> TensorDictBase:
         """Transitions under the dynamics' keys: TD-MPC2's latents of the observations in the latent space
@@ -351,7 +326,7 @@ class SileoAgent:
         primitive = flat.get("primitive")
         executed = primitive >= 0
         observe = executed & ~self.held_out(flat)
-        if bool(observe.any()) and self.rotation_loss is None:  # gradient-learned rotations train in update()
+        if bool(observe.any()) and self.rotation_step is None:  # gradient-learned rotations train in update()
             sel = flat[observe]
             self.dynamics.observe(self._encoded(sel.select("observation", ("next", "observation")).set(
                 "skill", sel.get("primitive"))))  # fmt: skip
@@ -409,7 +384,7 @@ class SileoAgent:
             transitions, episode = summary.transitions[fitted], _episodes(data.reshape(-1))[fitted]
             labelled = transitions.get("skill").unique()
             new = torch.tensor(summary.primitives, dtype=torch.long)
-            refitted = self.refit and self.rotation_loss is None
+            refitted = self.refit and self.rotation_step is None
             skills = labelled[torch.isin(labelled, self.library.live_primitives() if refitted else new)]
             if skills.numel():
                 chosen = torch.isin(transitions.get("skill"), skills)
@@ -451,7 +426,7 @@ class SileoAgent:
         order while the buffer holds fewer than 3 episodes; the scale is kept with fewer than 3 transitions)."""
         if self.dynamics_space == "latent":
             self.dynamics.fit(self._encoded(transitions), skills)
-            if self.rotation_loss is not None:
+            if self.rotation_step is not None:
                 self.dynamics.primitives.mark_learned(skills)  # usable at once, then trained by gradient
             return
         folds = 3
@@ -502,7 +477,7 @@ class SileoAgent:
                 out[f"skills/reward_error_{k}_step{name}"] = float("nan")
         if buffer is None or not bool(policy.skills_enabled) or not self.holdout_every:
             return out
-        if self.rotation_loss is None:  # rotations learned by gradient are what they are
+        if self.rotation_step is None:  # rotations learned by gradient are what they are
             self.dynamics.solve()
         data = recent_transitions(buffer, 20_000)
         primitive, usable = data.get("primitive"), self.dynamics.usable_mask
@@ -579,8 +554,8 @@ class SileoAgent:
             "policy": self.policy.own_state_dict(),
             "last_prune": self.last_prune,
         }
-        if self.rotation_optimizer is not None:
-            state["rotation_optimizer"] = self.rotation_optimizer.state_dict()
+        if self.rotation_step is not None:
+            state["rotation_optimizer"] = self.rotation_step.state_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -590,8 +565,8 @@ class SileoAgent:
         self.dynamics.load_state_dict(state["dynamics"])
         self.policy.load_own_state_dict(state["policy"])
         self.last_prune = state["last_prune"]
-        if self.rotation_optimizer is not None:
-            self.rotation_optimizer.load_state_dict(state["rotation_optimizer"])
+        if self.rotation_step is not None:
+            self.rotation_step.load_state_dict(state["rotation_optimizer"])
 
 
 def _written(buffer) -> int:
