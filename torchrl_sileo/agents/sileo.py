@@ -76,9 +76,9 @@ from torchrl_sileo.world_model import RotationWorldModel, SphereScaleChoice, cho
 
 __all__ = ["DYNAMICS_SPACES", "LATENT_LEARNERS", "SileoAgent"]
 
-#: where the skills' rotations act: the sphere-embedded observation (the paper's main path) or TD-MPC2's latent
+#: Where the skills' rotations act, the sphere-embedded observation (the paper's main path) or TD-MPC2's latent.
 DYNAMICS_SPACES = ("observation", "latent")
-#: how rotations on TD-MPC2's latent are learned: by gradient over shared generators, or the closed form per skill
+#: How rotations on TD-MPC2's latent are learned, by gradient over shared generators or in closed form per skill.
 LATENT_LEARNERS = ("generators", "wahba")
 
 log = logging.getLogger(__name__)

@@ -46,7 +46,7 @@ class SimplexSphere(nn.Module):
         (True, True)
     """
 
-    #: the map is fixed: no standardisation to fit, and nothing to standardise
+    #: The map is fixed, with no standardisation to fit and nothing to standardise.
     normalization = "none"
     standardised = True
 
