@@ -10,6 +10,10 @@ Examples:
     step,skills/primitives
     0,4.0
     10,5.0
+    >>> append_csv(path, {"step": 20, "skills/composites": 1.0})
+    Traceback (most recent call last):
+    ...
+    ValueError: ... has the columns ['step', 'skills/primitives'], but the row to append has ['step', 'skills/composites']: a run writes the same columns at every row.
 """
 
 from __future__ import annotations
@@ -43,8 +47,21 @@ EVAL_COLUMNS = ["step", "reward", "seed", "agent_step", "reward_std", "wall_time
 
 
 def append_csv(path: Path, row: dict[str, object]) -> None:
-    """Append ``row`` to a CSV file, writing the header (its keys) first when the file is new."""
+    """Append ``row`` to a CSV file, writing the header (its keys) first when the file is new.
+
+    Raises:
+        ValueError: when the file's header names other columns than ``row`` (a row under the wrong header would
+            be read as other columns); nothing is written then.
+    """
     new = not path.exists()
+    if not new:
+        with path.open(newline="") as f:
+            header = next(csv.reader(f), [])
+        if header != list(row):
+            raise ValueError(
+                f"{path} has the columns {header}, but the row to append has {list(row)}: a run writes the same "
+                "columns at every row."
+            )
     with path.open("a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(row))
         if new:

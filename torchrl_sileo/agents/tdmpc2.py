@@ -214,7 +214,7 @@ class TdMpc2Agent:
         # The stepper reads its gradient clip from the trainer it is registered with.
         self.grad_clip_norm = float(grad_clip_norm)
         self._host = SimpleNamespace(
-            loss_module=self.loss, clip_grad_norm=True, clip_norm=float(grad_clip_norm)
+            loss_module=self.loss, clip_grad_norm=True, clip_norm=self.grad_clip_norm
         )
 
     @property
