@@ -257,6 +257,11 @@ TRANSFER_SETS = (
 )
 
 
+# Two independently trained encoders may differ by a reflection: section 3.3's basis change in O(n) between the
+# latents. The observation-space models embed observations alike (the identity, or a rotation between fits).
+BASIS = {"latent": "orthogonal", "observation sphere": "estimate"}
+
+
 def transfer(seed: int, args, cache: Path) -> dict:
     """Section 3.3 between learned latents: walk vs run against the walk vs walk control (other episodes).
 
@@ -264,7 +269,7 @@ def transfer(seed: int, args, cache: Path) -> dict:
     starts from its own initialisation: the right matching pairs each primitive with itself. walker-walk and
     walker-run share the body and differ only in the reward, so under fixed primitives their skills are the same
     and walk vs run must come out as close as the control. The basis change is estimated from the held-out
-    observations of all three sets."""
+    observations of all three sets, in O(n) between latents."""
     from torchrl_sileo import SkillLibrary
     from torchrl_sileo.transfer import SkillSet, match_skill_sets
 
@@ -290,7 +295,9 @@ def transfer(seed: int, args, cache: Path) -> dict:
             row = {"rank": [span_rank(sets[name][space].dynamics, shared) for name in (other, "walk")]}
             try:
                 with torch.no_grad():
-                    result = match_skill_sets(sets[other][space], sets["walk"][space], shared)
+                    result = match_skill_sets(
+                        sets[other][space], sets["walk"][space], shared, basis=BASIS[space]
+                    )
             except ValueError as error:  # a basis change that the shared observations do not determine
                 row["error"] = str(error)
             else:
@@ -455,7 +462,10 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         "walker-walk against walker-run, and against walker-walk on other episodes (the control), with the same 8 "
         "primitives (spread regime) and other episodes each, each set with its own latent model (generators, its "
         "own initialisation) and its own observation-space rotations. The basis change between two latents is "
-        "estimated by Wahba from the held-out observations of the three sets; the skills are matched by "
+        "estimated in O(n) (orthogonal Procrustes, `match_skill_sets(basis='orthogonal')`: two independently "
+        "trained encoders may differ by a reflection, and section 3.3 allows any I in O(n), I R I^T staying a "
+        "rotation) from the held-out observations of the three sets, between the observation spheres by Wahba "
+        "in SO(n); the skills are matched by "
         "Gale-Shapley on the geodesic distance, and the right matching pairs each primitive with itself. walker-walk "
         "and walker-run share the body and differ only in the reward, so under fixed primitives their skills are "
         "the same: walk vs run must come out as close as the control. "
@@ -463,11 +473,8 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         "",
         *transfer_table(transfers),
         "",
-        "A task distance is *not determined* where the points span at least n - 1 of the sphere's dimensions but "
-        "Wahba's optimum over SO(n) is not unique: the best orthogonal map between the two embeddings is then a "
-        "reflection, and the rotation nearest to it is ambiguous. Two independently trained encoders may well be "
-        "related by a reflection; section 3.3 allows the basis change to be any I in O(n) (I R I^T stays a "
-        "rotation), while `estimate_basis_change` looks in SO(n).",
+        "A task distance is *not determined* where the shared observations do not fix the basis change (they "
+        "span fewer than the n dimensions that O(n) needs).",
         "",
     ]
     path.write_text("\n".join(lines))

@@ -81,7 +81,7 @@ class TransferConfig:
     seed: int = 1  # seed of the runs trained here and of the evaluation episodes
     method: str = "gale_shapley"  # gale_shapley (the paper's) | optimal
     substitute: str = "both"  # both | actions | rotations (see torchrl_sileo.transfer.substitute_skills)
-    basis: str = "estimate"  # estimate (Wahba on both embeddings) | identity (the rotations as they are)
+    basis: str = "estimate"  # estimate (Wahba on both embeddings) | orthogonal (the same in O(n)) | identity
     eval_episodes: int = 10  # episodes of each evaluation, uncoupled and coupled
     basis_observations: int = 4096  # observations (half from each buffer) for the basis change
     continue_steps: int = (

@@ -504,3 +504,5 @@ def test_transfer():
         _check(current.library, call, match)
     points = torch.nn.functional.normalize(torch.randn(2, 5, dtype=torch.float64), dim=-1)
     _check(None, lambda: estimate_basis_change(points, points), "the basis change is not unique")
+    _check(None, lambda: estimate_basis_change(points, points, group="SE"), "group must be one of")
+    _check(None, lambda: estimate_basis_change(points, points * NAN, group="O"), "non-finite")

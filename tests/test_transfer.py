@@ -73,6 +73,57 @@ def test_basis_change_recovers_a_planted_rotation_and_rejects_too_few_points():
         estimate_basis_change(points[0], points[0])
 
 
+def test_basis_change_in_o_n_recovers_a_planted_reflection_as_scipy_does():
+    import scipy.linalg
+
+    g = _generator(3)
+    mirror = random_rotation(D + 1, generator=g, dtype=torch.float64)
+    mirror[:, 0] = -mirror[:, 0]  # det -1: no rotation maps the points
+    points = torch.nn.functional.normalize(torch.randn(40, D + 1, generator=g, dtype=torch.float64), dim=-1)
+    change = estimate_basis_change(points, points @ mirror.T, group="O")
+    torch.testing.assert_close(change.rotation, mirror)
+    assert float(change.residual) < 1e-6
+    rotation_only = estimate_basis_change(points, points @ mirror.T)  # SO(n): the best rotation is worse
+    assert float(torch.linalg.det(rotation_only.rotation)) > 0 and float(rotation_only.residual) > 0.05
+    # against scipy's orthogonal Procrustes (which solves points @ R ~ target) on noisy points
+    noisy = torch.nn.functional.normalize(
+        points @ mirror.T + 0.05 * torch.randn(40, D + 1, generator=g), dim=-1
+    )
+    reference, _ = scipy.linalg.orthogonal_procrustes(points.numpy(), noisy.numpy())
+    change = estimate_basis_change(points, noisy, group="O")
+    torch.testing.assert_close(change.rotation, torch.from_numpy(reference).T)
+    # O(n) needs n points in general position, one more than SO(n)
+    estimate_basis_change(points[:D], (points @ mirror.T)[:D])
+    with pytest.raises(ValueError, match=f"too few.*at least {D + 1} are needed in O"):
+        estimate_basis_change(points[:D], (points @ mirror.T)[:D], group="O")
+    with pytest.raises(ValueError, match="group must be one of"):
+        estimate_basis_change(points, points, group="SE")
+
+
+def test_matching_across_a_planted_reflection_needs_the_orthogonal_basis():
+    g = _generator(4)
+    rotations = random_rotation(D + 1, (5,), generator=g, dtype=torch.float64)
+    mirror = torch.eye(D + 1, dtype=torch.float64)
+    mirror[0, 0] = -1.0
+    perm = torch.tensor([2, 4, 0, 1, 3])
+    current = _skill_set(rotations)
+    # the reference's embedding is the current one reflected: its rotations are I R I^T, rotations still
+    reference = _skill_set(mirror @ rotations[perm] @ mirror.T, None, _RotatedEmbedding, mirror)
+    assert bool((torch.linalg.det(reference.dynamics.rotations[:5]) > 0).all())
+    observations = torch.randn(64, D, generator=g, dtype=torch.float64)
+    transfer = match_skill_sets(current, reference, observations, basis="orthogonal")
+    torch.testing.assert_close(transfer.basis.rotation, mirror.T)
+    assert transfer.pairs[:, 1].tolist() == torch.argsort(perm).tolist()
+    assert float(transfer.mean) < 1e-5
+    # within SO(n) the same skills look apart: the best rotation leaves the reflection as residual
+    rotation_only = match_skill_sets(current, reference, observations)
+    assert float(rotation_only.basis.residual) > 0.05 and float(rotation_only.mean) > 0.1
+    # substituting through a reflection keeps rotations: each current skill gets its own back
+    current.dynamics.rotations[:5] = torch.eye(D + 1, dtype=torch.float64)
+    substitute_skills(current, reference, transfer, substitute="rotations")
+    torch.testing.assert_close(current.dynamics.rotations[:5], rotations)
+
+
 def test_matching_across_a_planted_basis_recovers_the_permutation():
     g = _generator(1)
     rotations = random_rotation(D + 1, (5,), generator=g, dtype=torch.float64)

@@ -4,9 +4,11 @@ Two agents that learned skills on two tasks (a *reference* task and the *current
 acting on their own embedding of observations on the sphere, ``p_ref(o)`` and ``p_cur(o)``. Section 3.3
 compares them in three steps, each a function here:
 
-1. :func:`estimate_basis_change` approximates one embedding by the other: the rotation ``I`` with
-   ``I p_ref(o) ~ p_cur(o)`` over shared observations (Wahba's problem again). Agents that embed observations
-   the same way (same normalisation and sphere map) get the identity.
+1. :func:`estimate_basis_change` approximates one embedding by the other: the orthogonal map ``I`` with
+   ``I p_ref(o) ~ p_cur(o)`` over shared observations (Wahba's problem again), a rotation by default and any
+   element of O(n) on request, as section 3.3 allows: two independently learned encoders may differ by a
+   reflection, and ``I R I^T`` is a rotation either way. Agents that embed observations the same way (same
+   normalisation and sphere map) get the identity.
 2. :func:`match_skill_sets` expresses the reference rotations in the current basis, ``I R I^T``, matches them to
    the current ones by Gale–Shapley on the geodesic distance (or the optimal assignment), and reports the task
    distance as mean ± std of the matched distances (Table 1's "action distance").
@@ -30,6 +32,7 @@ from typing import NamedTuple, Protocol
 import torch
 
 from torchrl_sileo.geometry import match_skills, wahba
+from torchrl_sileo.geometry._checks import check_finite
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.world_model import RotationWorldModel
 
@@ -43,7 +46,8 @@ __all__ = [
 ]
 
 _SUBSTITUTE = ("both", "actions", "rotations")
-_BASES = ("estimate", "identity")
+_BASES = ("estimate", "orthogonal", "identity")
+_GROUPS = ("SO", "O")
 
 
 class HasSkills(Protocol):
@@ -69,8 +73,9 @@ class SkillSet(NamedTuple):
 
 
 class BasisChange(NamedTuple):
-    """``rotation``: ``I`` in SO(n) with ``I p_ref(o) ~ p_cur(o)``; ``residual``: the mean angle (radians)
-    left between ``I p_ref(o)`` and ``p_cur(o)`` over the observations used (0 for the same embedding)."""
+    """``rotation``: ``I`` in SO(n) (or O(n), see :func:`estimate_basis_change`) with ``I p_ref(o) ~ p_cur(o)``;
+    ``residual``: the mean angle (radians) left between ``I p_ref(o)`` and ``p_cur(o)`` over the observations
+    used (0 for the same embedding)."""
 
     rotation: torch.Tensor
     residual: torch.Tensor
@@ -92,20 +97,30 @@ class SkillTransfer(NamedTuple):
     dimension: int
 
 
-def estimate_basis_change(reference_points: torch.Tensor, current_points: torch.Tensor) -> BasisChange:
-    """The rotation that best maps one embedding of observations onto another (paper, 3.3 and A.4).
+def estimate_basis_change(
+    reference_points: torch.Tensor, current_points: torch.Tensor, *, group: str = "SO"
+) -> BasisChange:
+    """The orthogonal map that best maps one embedding of observations onto another (paper, 3.3 and A.4).
 
     Args:
         reference_points: ``(N, n)`` unit vectors, the reference agent's embedding ``p_ref(o_i)``.
         current_points: ``(N, n)`` unit vectors, the current agent's embedding ``p_cur(o_i)`` of the same
             observations.
 
+    Keyword Args:
+        group: ``"SO"`` (default): ``I`` is a rotation, Wahba's problem, unique from ``n - 1`` points in general
+            position. ``"O"``: ``I`` is any orthogonal map, the orthogonal Procrustes problem (as
+            :func:`scipy.linalg.orthogonal_procrustes`), unique from ``n`` points; section 3.3 asks for
+            ``I`` in O(n), and two independently learned encoders may well differ by a reflection, where the
+            rotation nearest to the best map is ambiguous. ``I R I^T`` is a rotation in both cases.
+
     Returns:
         A :class:`BasisChange`.
 
     Raises:
-        ValueError: on mismatched shapes, non-finite values, or points that do not determine a unique rotation
-            (fewer than ``n - 1`` in general position).
+        ValueError: on mismatched shapes, non-finite values, an unknown ``group``, or points that do not determine
+            a unique map (fewer than ``n - 1`` in general position for SO(n), ``n`` for O(n); or, in SO(n), a best
+            orthogonal map that is a reflection with an ambiguous nearest rotation).
 
     Examples:
         >>> import torch
@@ -116,6 +131,10 @@ def estimate_basis_change(reference_points: torch.Tensor, current_points: torch.
         >>> change = estimate_basis_change(points, points @ basis.T)
         >>> torch.allclose(change.rotation, basis), float(change.residual) < 1e-6
         (True, True)
+        >>> mirror = torch.diag(torch.tensor([-1.0, 1, 1, 1, 1], dtype=torch.float64))  # a reflection
+        >>> change = estimate_basis_change(points, points @ mirror.T, group="O")
+        >>> torch.allclose(change.rotation, mirror), float(change.residual) < 1e-6
+        (True, True)
     """
     for name, points in (("reference_points", reference_points), ("current_points", current_points)):
         if points.ndim != 2:
@@ -125,20 +144,40 @@ def estimate_basis_change(reference_points: torch.Tensor, current_points: torch.
             f"reference_points and current_points must have the same shape, got "
             f"{tuple(reference_points.shape)} and {tuple(current_points.shape)}."
         )
+    if group not in _GROUPS:
+        raise ValueError(f"group must be one of {list(_GROUPS)}, got {group!r}.")
     num, n = reference_points.shape
-    rotation, unique = wahba(reference_points, current_points, return_unique=True)
+    if group == "O":
+        rotation, unique = _procrustes(reference_points, current_points)
+    else:
+        rotation, unique = wahba(reference_points, current_points, return_unique=True)
     if not bool(unique):
         values = torch.linalg.svdvals((current_points.mT @ reference_points).double())
         rank = int((values > n * torch.finfo(reference_points.dtype).eps * values[0]).sum())
+        needed = n if group == "O" else n - 1
         why = (
-            f"{num} observations are too few: they span rank {rank} of the {n} dimensions (at least {n - 1} are "
-            "needed)"
-            if rank < n - 1
+            f"{num} observations are too few: they span rank {rank} of the {n} dimensions (at least {needed} are "
+            f"needed in {group}({n}))"
+            if rank < needed
             else "the best orthogonal map between the two embeddings is a reflection, and the rotation nearest to "
-            "it is not unique (the two weakest directions of the points' correlation are equally strong)"
+            "it is not unique (the two weakest directions of the points' correlation are equally strong); "
+            "group='O' looks for the orthogonal map itself"
         )
         raise ValueError(f"the basis change is not unique: {why}.")
     return BasisChange(rotation, _mean_angle(reference_points @ rotation.mT, current_points))
+
+
+def _procrustes(
+    reference_points: torch.Tensor, current_points: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The orthogonal ``I`` minimising ``sum_i |I ref_i - cur_i|^2``: ``U V^T`` from the SVD of ``cur^T ref``,
+    unique where that matrix has full rank."""
+    check_finite(reference_points, "reference_points")
+    check_finite(current_points, "current_points")
+    profile = current_points.mT @ reference_points
+    u, s, vh = torch.linalg.svd(profile)
+    unique = s[-1] > profile.shape[-1] * torch.finfo(profile.dtype).eps * s[0]
+    return u @ vh, unique
 
 
 def _conjugate(basis: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
@@ -186,8 +225,10 @@ def match_skill_sets(
 
     Keyword Args:
         method: ``"gale_shapley"`` (the paper's) or ``"optimal"``.
-        basis: ``"estimate"`` (default: :func:`estimate_basis_change` on ``observations``; the identity when
-            the two embed observations the same way) or ``"identity"`` (compare the rotations as they are: exact
+        basis: ``"estimate"`` (default: :func:`estimate_basis_change` on ``observations``, a rotation; the
+            identity when the two embed observations the same way), ``"orthogonal"`` (the same in O(n),
+            ``group="O"``: for two independently learned embeddings, which may differ by a reflection) or
+            ``"identity"`` (compare the rotations as they are: exact
             for equal embeddings, and otherwise the approximation that both agents' observation spaces are one;
             with ``observations`` the residual tells how far apart the embeddings are).
 
@@ -228,8 +269,8 @@ def match_skill_sets(
             raise ValueError("observations must be finite, got nan or inf values.")
         points = ref.embed(observations).to(cur.rotations), cur.embed(observations)
     eye = torch.eye(cur.sphere_dim, dtype=cur.rotations.dtype, device=cur.rotations.device)
-    if basis == "estimate" and points is not None:
-        change = estimate_basis_change(*points)
+    if basis != "identity" and points is not None:
+        change = estimate_basis_change(*points, group="O" if basis == "orthogonal" else "SO")
     elif basis == "identity" or cur.embedding.same_as(ref.embedding):
         residual = _mean_angle(*points) if points is not None else eye.new_zeros(())
         change = BasisChange(eye, residual)
