@@ -38,6 +38,8 @@ FIGURES = {
     "bench_clustering.py": [rf"full  : ours {NUMBER} s \(matrix included\), loss ratio {NUMBER}, time ratio {NUMBER}",
                             rf"sample: ours {NUMBER} s, loss ratio {NUMBER}, time ratio {NUMBER}",
                             rf"subset / fasterpam's {NUMBER}"],
+    "bench_dynamics_report.py": [rf"^mlp dynamics, agent step \d+: latent MSE / no change at k=1..3( {NUMBER}){{3}}; reward error",
+                                 rf"^rotation dynamics, agent step \d+: latent MSE / no change at k=1..3( {NUMBER}){{3}}; reward"],
     "bench_geometry.py": [rf"^solve .* ratio {NUMBER} \(goal <= 1.3\)", rf"^accumulate .* fraction {NUMBER}",
                           rf"^det .*SO\(224\).* cost ratio {NUMBER}", rf"^pairwise .* speed-up {NUMBER}x",
                           rf"^task .* \(distance {NUMBER} \+- {NUMBER}\)"],
