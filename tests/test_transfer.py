@@ -94,10 +94,27 @@ def test_basis_change_in_o_n_recovers_a_planted_reflection_as_scipy_does():
     torch.testing.assert_close(change.rotation, torch.from_numpy(reference).T)
     # O(n) needs n points in general position, one more than SO(n)
     estimate_basis_change(points[:D], (points @ mirror.T)[:D])
-    with pytest.raises(ValueError, match=f"too few.*at least {D + 1} are needed in O"):
+    with pytest.raises(ValueError, match=rf"rank {D} of {D + 1} \(at least {D + 1} is needed in O"):
         estimate_basis_change(points[:D], (points @ mirror.T)[:D], group="O")
     with pytest.raises(ValueError, match="group must be one of"):
         estimate_basis_change(points, points, group="SE")
+
+
+def test_basis_change_keeps_directions_that_the_embeddings_use_weakly():
+    # float32 points that use 3 of their 7 directions 3000x more weakly, as a learned encoder may: their
+    # correlation there is about 1e-7 of the largest, below float32's resolution but not float64's
+    g = _generator(5)
+    mirror = random_rotation(D + 1, generator=g, dtype=torch.float64)
+    mirror[:, 0] = -mirror[:, 0]
+    scale = torch.tensor([1.0] * (D - 2) + [3e-4] * 3, dtype=torch.float64)
+    points = torch.nn.functional.normalize(
+        torch.randn(400, D + 1, generator=g, dtype=torch.float64) * scale, dim=-1
+    )
+    values = torch.linalg.svdvals((points.float().mT @ points.float()).double())
+    assert float(values[-1] / values[0]) < (D + 1) * torch.finfo(torch.float32).eps  # float32 would refuse
+    change = estimate_basis_change(points.float(), (points @ mirror.T).float(), group="O")
+    assert change.rotation.dtype == torch.float32
+    torch.testing.assert_close(change.rotation.double(), mirror, atol=1e-3, rtol=0)
 
 
 def test_matching_across_a_planted_reflection_needs_the_orthogonal_basis():

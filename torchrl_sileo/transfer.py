@@ -119,8 +119,9 @@ def estimate_basis_change(
 
     Raises:
         ValueError: on mismatched shapes, non-finite values, an unknown ``group``, or points that do not determine
-            a unique map (fewer than ``n - 1`` in general position for SO(n), ``n`` for O(n); or, in SO(n), a best
-            orthogonal map that is a reflection with an ambiguous nearest rotation).
+            a unique map (a correlation of rank below ``n - 1`` for SO(n), ``n`` for O(n), as with too few points
+            in general position; or, in SO(n), a best orthogonal map that is a reflection with an ambiguous nearest
+            rotation). The map is computed in float64 and returned in the points' dtype.
 
     Examples:
         >>> import torch
@@ -147,23 +148,28 @@ def estimate_basis_change(
     if group not in _GROUPS:
         raise ValueError(f"group must be one of {list(_GROUPS)}, got {group!r}.")
     num, n = reference_points.shape
+    # In float64: directions that an embedding uses only weakly (a learned encoder's) correlate at products of
+    # small singular values, which a float32 correlation would round away.
+    ref, cur = reference_points.double(), current_points.double()
     if group == "O":
-        rotation, unique = _procrustes(reference_points, current_points)
+        rotation, unique = _procrustes(ref, cur)
     else:
-        rotation, unique = wahba(reference_points, current_points, return_unique=True)
+        rotation, unique = wahba(ref, cur, return_unique=True)
     if not bool(unique):
-        values = torch.linalg.svdvals((current_points.mT @ reference_points).double())
-        rank = int((values > n * torch.finfo(reference_points.dtype).eps * values[0]).sum())
+        values = torch.linalg.svdvals(cur.mT @ ref)
+        rank = int((values > n * torch.finfo(ref.dtype).eps * values[0]).sum())
         needed = n if group == "O" else n - 1
         why = (
-            f"{num} observations are too few: they span rank {rank} of the {n} dimensions (at least {needed} are "
-            f"needed in {group}({n}))"
+            f"the correlation of the two embeddings over the {num} observations has rank {rank} of {n} (at "
+            f"least {needed} is needed in {group}({n})): too few observations in general position, or "
+            "embeddings that do not share enough directions"
             if rank < needed
             else "the best orthogonal map between the two embeddings is a reflection, and the rotation nearest to "
             "it is not unique (the two weakest directions of the points' correlation are equally strong); "
             "group='O' looks for the orthogonal map itself"
         )
         raise ValueError(f"the basis change is not unique: {why}.")
+    rotation = rotation.to(reference_points.dtype)
     return BasisChange(rotation, _mean_angle(reference_points @ rotation.mT, current_points))
 
 
