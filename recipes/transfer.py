@@ -50,8 +50,9 @@ from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns, has_ch
 from torchrl_sileo.config import TrainConfig, register_configs  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
 from torchrl_sileo.geometry import random_rotation, task_distance  # noqa: E402
+from torchrl_sileo.geometry.matching import METHODS  # noqa: E402
 from torchrl_sileo.plotting import TransferPanel, plot_transfer  # noqa: E402
-from torchrl_sileo.transfer import match_skill_sets, substitute_skills  # noqa: E402
+from torchrl_sileo.transfer import BASES, SUBSTITUTES, match_skill_sets, substitute_skills  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -249,9 +250,8 @@ def markdown_table(rows: list[dict[str, object]]) -> str:
 @hydra.main(config_path=CONFIG_DIR, config_name="transfer", version_base="1.3")
 def main(cfg: TransferConfig) -> None:
     cfg = OmegaConf.to_object(cfg)
-    for name, value, allowed in (("method", cfg.method, ("gale_shapley", "optimal")),
-                                 ("substitute", cfg.substitute, ("both", "actions", "rotations")),
-                                 ("basis", cfg.basis, ("estimate", "identity"))):  # fmt: skip
+    for name, value, allowed in (("method", cfg.method, METHODS), ("substitute", cfg.substitute, SUBSTITUTES),
+                                 ("basis", cfg.basis, BASES)):  # fmt: skip
         if value not in allowed:
             raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}.")
     if not cfg.pairs:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -9,7 +11,7 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 
 from tests.test_sileo_agent import _sileo_run, _tiny_agent
 from tests.test_train_recipe import _compose, _rows
-from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel, SimplexSphere
+from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel, SimplexSphere, match_skill_sets
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.config import validate
@@ -271,3 +273,33 @@ def test_the_reward_through_identity_rotations_is_the_reward_of_no_change():
             metrics[f"skills/reward_error_{k}_step{s}"] for s in ("", "_no_change", "_mlp")
         )
         assert rotation == pytest.approx(still, rel=1e-5) and mlp >= 0 and mlp != rotation
+
+
+class _Permute(torch.nn.Module):
+    def __init__(self, perm: torch.Tensor) -> None:
+        super().__init__()
+        self.perm = perm
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        return latent[..., self.perm]
+
+
+def test_transfer_between_latent_agents_recovers_a_reflection_of_the_latent():
+    # the reference agent's encoder writes the current one's latent with two coordinates of a SimNorm group
+    # swapped: on the SimNorm sphere that is a reflection P, and the reference's skills are P R P^T
+    current = _latent_agent_with_skills(latent_learner="wahba")
+    reference = copy.deepcopy(current)
+    perm = torch.tensor([1, 0, *range(2, 16)])
+    mirror = torch.eye(16)[perm]
+    encoder = reference.tdmpc2.loss.world_model.encoder
+    encoder.module = torch.nn.Sequential(encoder.module, _Permute(perm))
+    ids = current.library.primitive_ids()
+    reference.dynamics.rotations[ids] = mirror @ current.dynamics.rotations[ids] @ mirror.T
+    observations = torch.randn(256, 5, generator=torch.Generator().manual_seed(0))
+    transfer = match_skill_sets(current, reference, observations, basis="orthogonal")
+    torch.testing.assert_close(transfer.basis.rotation, mirror.T, atol=1e-5, rtol=0)
+    assert transfer.pairs.tolist() == [[int(k), int(k)] for k in ids]
+    assert float(transfer.mean) < 1e-3
+    # the two encoders are never taken for the same map: without observations there is no basis change
+    with pytest.raises(ValueError, match="observations are needed"):
+        match_skill_sets(current, reference)

@@ -45,13 +45,18 @@ __all__ = [
     "substitute_skills",
 ]
 
-_SUBSTITUTE = ("both", "actions", "rotations")
-_BASES = ("estimate", "orthogonal", "identity")
+SUBSTITUTES = ("both", "actions", "rotations")  #: what substitute_skills may replace
+BASES = ("estimate", "orthogonal", "identity")  #: the basis changes match_skill_sets knows
 _GROUPS = ("SO", "O")
 
 
 class HasSkills(Protocol):
-    """A skill set: a dynamics model and a library whose slots agree (:class:`SkillSet`, ``SileoAgent``)."""
+    """A skill set: a dynamics model and a library whose slots agree (:class:`SkillSet`, ``SileoAgent``).
+
+    A skill set whose rotations act on a learned latent of the observations (``SileoAgent`` with
+    ``dynamics_space="latent"``) also has an ``observation_encoder`` (observations to the dynamics' states); the
+    transfer then embeds observations through it.
+    """
 
     dynamics: RotationWorldModel
     library: SkillLibrary
@@ -225,9 +230,10 @@ def match_skill_sets(
     Args:
         current: the current task's skill set (an object with ``dynamics`` and ``library``).
         reference: the reference task's skill set.
-        observations: ``(N, d)`` observations embedded by both to estimate the basis change (for instance
-            from both replay buffers). ``None`` is allowed only when the two embed observations the same way;
-            the basis change is then the identity.
+        observations: ``(N, d)`` env observations embedded by both to estimate the basis change (for instance
+            from both replay buffers), through each set's ``observation_encoder`` where it has one. ``None`` is
+            allowed only when the two embed observations the same way (never assumed of two encoders); the
+            basis change is then the identity.
 
     Keyword Args:
         method: ``"gale_shapley"`` (the paper's) or ``"optimal"``.
@@ -263,27 +269,33 @@ def match_skill_sets(
             f"the two skill sets act on observations of different sizes ({cur.observation_dim} and "
             f"{ref.observation_dim}); a transfer needs the same observation space."
         )
-    if basis not in _BASES:
-        raise ValueError(f"basis must be one of {list(_BASES)}, got {basis!r}.")
+    if basis not in BASES:
+        raise ValueError(f"basis must be one of {list(BASES)}, got {basis!r}.")
+    encoders = [getattr(skills, "observation_encoder", None) for skills in (current, reference)]
     points = None
     if observations is not None:
-        if observations.ndim != 2 or observations.shape[-1] != cur.observation_dim:
+        if observations.ndim != 2 or (encoders[0] is None and observations.shape[-1] != cur.observation_dim):
             raise ValueError(
                 f"observations must have shape (N, {cur.observation_dim}), got {tuple(observations.shape)}."
             )
         if not bool(torch.isfinite(observations).all()):
             raise ValueError("observations must be finite, got nan or inf values.")
-        points = ref.embed(observations).to(cur.rotations), cur.embed(observations)
+        cur_points, ref_points = (
+            skills.dynamics.embed(observations if encode is None else encode(observations))
+            for skills, encode in zip((current, reference), encoders, strict=True)
+        )
+        points = ref_points.to(cur.rotations), cur_points
     eye = torch.eye(cur.sphere_dim, dtype=cur.rotations.dtype, device=cur.rotations.device)
+    same = cur.embedding.same_as(ref.embedding) and encoders == [None, None]
     if basis != "identity" and points is not None:
         change = estimate_basis_change(*points, group="O" if basis == "orthogonal" else "SO")
-    elif basis == "identity" or cur.embedding.same_as(ref.embedding):
+    elif basis == "identity" or same:
         residual = _mean_angle(*points) if points is not None else eye.new_zeros(())
         change = BasisChange(eye, residual)
     else:
         raise ValueError(
             "observations are needed to estimate the basis change: the two skill sets embed observations "
-            "differently (normalisation or sphere map); or pass basis='identity'."
+            "differently (normalisation, sphere map or encoder); or pass basis='identity'."
         )
     current_ids = _usable_primitives(current, "current")
     reference_ids = _usable_primitives(reference, "reference")
@@ -328,8 +340,8 @@ def substitute_skills(
         >>> current.library.primitive_action[:2].tolist()
         [[1.0, 1.0], [1.0, 1.0]]
     """
-    if substitute not in _SUBSTITUTE:
-        raise ValueError(f"substitute must be one of {list(_SUBSTITUTE)}, got {substitute!r}.")
+    if substitute not in SUBSTITUTES:
+        raise ValueError(f"substitute must be one of {list(SUBSTITUTES)}, got {substitute!r}.")
     cur, ref = current.dynamics, reference.dynamics
     pairs = transfer.pairs
     if pairs.ndim != 2 or pairs.shape[-1] != 2 or pairs.numel() == 0:

@@ -56,6 +56,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import warnings
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -294,13 +295,22 @@ class SileoAgent:
             out.set("loss_rotation", self.rotation_step(batch, self.held_out(batch)))
         return out
 
+    @property
+    def observation_encoder(self) -> Callable[[torch.Tensor], torch.Tensor] | None:
+        """What maps env observations ``(..., d)`` to the states the skill rotations act on: TD-MPC2's encoder
+        (without gradient, as it is now) in the latent space; ``None`` in the observation space, where the
+        rotations act on the observations themselves. :func:`~torchrl_sileo.match_skill_sets` reads it."""
+        if self.dynamics_space != "latent":
+            return None
+        return torch.no_grad()(self.observation_value.encode)
+
     def _encoded(self, transitions: TensorDictBase) -> TensorDictBase:
         """Transitions under the dynamics' keys: TD-MPC2's latents of the observations in the latent space
-        (encoded without gradient by the current encoder), the observations themselves otherwise."""
+        (:attr:`observation_encoder`), the observations themselves otherwise."""
         x, x_next = transitions.get("observation"), transitions.get(("next", "observation"))
-        if self.dynamics_space == "latent":
-            with torch.no_grad():
-                x, x_next = self.observation_value.encode(x), self.observation_value.encode(x_next)
+        encode = self.observation_encoder
+        if encode is not None:
+            x, x_next = encode(x), encode(x_next)
         return self.dynamics.transitions_batch(x, transitions.get("skill"), x_next)
 
     def held_out(self, data: TensorDictBase) -> torch.Tensor:

@@ -18,7 +18,7 @@ from torchrl_sileo.geometry.distances import pairwise_geodesic_distance
 
 __all__ = ["SkillMatching", "match_skills", "task_distance"]
 
-_METHODS = ("gale_shapley", "optimal")
+METHODS = ("gale_shapley", "optimal")  #: the matchings match_skills knows
 
 
 class SkillMatching(NamedTuple):
@@ -87,8 +87,8 @@ def match_skills(
         >>> match_skills(a, a[perm]).pairs[:, 1].tolist()   # a[i] sits at position perm^-1[i] in b
         [1, 3, 0, 2]
     """
-    if method not in _METHODS:
-        raise ValueError(f"Unknown matching method {method!r}; choose one of {list(_METHODS)}.")
+    if method not in METHODS:
+        raise ValueError(f"Unknown matching method {method!r}; choose one of {list(METHODS)}.")
     dist = pairwise_geodesic_distance(set_a, set_b)
     m, k = dist.shape
     if m == 0 or k == 0:
