@@ -10,6 +10,7 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 from tests.test_sileo_agent import _sileo_run, _tiny_agent
 from tests.test_train_recipe import _compose, _rows
 from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel, SimplexSphere
+from torchrl_sileo.agents.rotation_step import RotationConsistencyStep
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.config import validate
@@ -194,6 +195,53 @@ def test_the_rotation_step_trains_the_generators_and_the_encoder_when_asked(shap
     assert moved == shape_encoder
 
 
+def test_the_label_tolerance_keeps_only_executed_primitives_and_skips_an_empty_batch():
+    # with label_tolerance, the step equals the untolerant step with the inexact actions held out: same loss, same
+    # parameters after it; a batch of continuous actions only makes no step at all (Adam's state untouched)
+    import copy
+
+    g = torch.Generator().manual_seed(4)
+    agent = _latent_agent_with_skills()
+    assert agent.rotation_step.label_tolerance == 1e-5  # the agent's default
+    encoder = agent.tdmpc2.loss.world_model.encoder.module
+    base = copy.deepcopy((agent.dynamics, agent.library, encoder))
+
+    def step_of(tolerance):
+        dynamics, library, enc = copy.deepcopy(base)
+        return RotationConsistencyStep(dynamics, library, enc, label_tolerance=tolerance), dynamics
+
+    action = agent.library.primitive_action[torch.randint(0, 2, (8, 3), generator=g)].clone()
+    off = torch.rand(8, 3, generator=g) < 0.5
+    off[0, 0] = False  # at least one slice starts with an executed primitive
+    action[off] += 0.1 * torch.randn(int(off.sum()), 2, generator=g).sign()  # near a primitive, not it
+    batch = TensorDict(
+        {"observation": torch.randn(8, 3, 5, generator=g), ("next", "observation"): torch.randn(8, 3, 5, generator=g),
+         "action": action}, [8, 3],
+    )  # fmt: skip
+    none_held = torch.zeros(8, 3, dtype=torch.bool)
+    tolerant, tolerant_dynamics = step_of(1e-5)
+    masked, masked_dynamics = step_of(None)
+    torch.testing.assert_close(tolerant(batch, none_held), masked(batch, off))
+    for p, q in zip(
+        tolerant_dynamics.primitives.parameters(), masked_dynamics.primitives.parameters(), strict=True
+    ):
+        torch.testing.assert_close(p, q)
+    # every action continuous: zero loss, nothing moves, Adam's state as it was
+    idle, idle_dynamics = step_of(1e-5)
+    before = [p.detach().clone() for p in idle_dynamics.primitives.parameters()]
+    state = copy.deepcopy(idle.state_dict())
+    batch.set("action", batch.get("action") + 0.05)  # off every primitive (they are +-0.5, the offsets +-0.1)
+    assert float(idle(batch, none_held)) == 0.0
+    assert all(torch.equal(p, q) for p, q in zip(idle_dynamics.primitives.parameters(), before, strict=True))
+    after = idle.state_dict()
+    assert after["state"].keys() == state["state"].keys()
+    for key, moments in state["state"].items():
+        for name, value in moments.items():
+            torch.testing.assert_close(after["state"][key][name], value)
+    with pytest.raises(ValueError, match="label_tolerance"):
+        RotationConsistencyStep(agent.dynamics, agent.library, encoder, label_tolerance=-1.0)
+
+
 def test_the_imagined_env_over_latents_passes_torchrl_spec_checks():
     agent = _latent_agent_with_skills(latent_learner="wahba")
     env = ImaginedSkillEnv(agent.dynamics, agent.skill_reward, batch_size=[2])
@@ -234,6 +282,8 @@ def test_bad_latent_settings_fail_at_start():
             r"^agent.skills.prune_sphere_map must be null with agent.dynamics_space",
         ("agent=sileo", "agent.dynamics_space=latent", "model.latent_dim=20"):
             r"^model.latent_dim must be a multiple of model.simnorm_dim",
+        ("agent=sileo", "agent.dynamics_space=latent", "agent.skills.rotation_label_tolerance=-1"):
+            r"^agent.skills.rotation_label_tolerance must be null or a finite number >= 0",
     }  # fmt: skip
     for overrides, message in bad.items():
         with pytest.raises(ValueError, match=message):

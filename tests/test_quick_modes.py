@@ -41,6 +41,8 @@ FIGURES = {
     "bench_geometry.py": [rf"^solve .* ratio {NUMBER} \(goal <= 1.3\)", rf"^accumulate .* fraction {NUMBER}",
                           rf"^det .*SO\(224\).* cost ratio {NUMBER}", rf"^pairwise .* speed-up {NUMBER}x",
                           rf"^task .* \(distance {NUMBER} \+- {NUMBER}\)"],
+    "bench_latent_agent_model.py": [rf"^\(a\) agent's rotations, as trained: held-out latent error / no change at k=1..5( {NUMBER}){{5}}$",
+                                    rf"^\(e\) TD-MPC2's dynamics MLP, executed actions: held-out latent error / no change at k=1..5( {NUMBER}){{5}}$"],
     "bench_latent_model.py": [rf"^walker-walk spread seed 1 \| latent, generators: held-out MSE / no change at k=1..5( {NUMBER}){{5}}$",
                               rf"^walker-walk spread seed 1 \| latent, Wahba: held-out MSE / no change at k=1..5( {NUMBER}){{5}}$",
                               rf"^transfer seed 1 \| walk vs run, latent: distance {NUMBER} \+- {NUMBER}"],
@@ -68,6 +70,7 @@ FIGURES = {
 }  # fmt: skip
 # The costliest quick runs (CPU seconds on the 2-core CI machine, most of it two or three Python start-ups).
 SLOW = {
+    "bench_latent_agent_model.py",
     "bench_model_quality.py",
     "bench_skill_planner.py",
     "bench_pruning.py",

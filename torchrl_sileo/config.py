@@ -98,6 +98,9 @@ class SkillsConfig(PruningConfig):
     rotation_coef: float = 1.0  # weight of the rotation consistency (generators)
     rotation_lr: float = 1e-3  # Adam learning rate of the generators (the encoder's: lr * enc_lr_scale)
     shape_encoder: bool = True  # the rotation consistency also trains TD-MPC2's encoder
+    # the rotation consistency keeps only transitions whose action is within this of a primitive's (null: every
+    # transition, labelled by its nearest primitive; benchmarks/latent_agent/)
+    rotation_label_tolerance: float | None = 1e-5
 
     @property
     def pruning(self) -> PruningConfig:
@@ -293,6 +296,10 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
           isinstance(sk.num_generators, int) and sk.num_generators > 0, "a positive integer")  # fmt: skip
     check("agent.skills.rotation_coef", sk.rotation_coef, sk.rotation_coef >= 0, ">= 0")
     check("agent.skills.rotation_lr", sk.rotation_lr, sk.rotation_lr > 0, "> 0")
+    tol = sk.rotation_label_tolerance
+    check("agent.skills.rotation_label_tolerance", tol,
+          tol is None or (isinstance(tol, (int, float)) and not isinstance(tol, bool) and math.isfinite(tol)
+                          and tol >= 0), "null or a finite number >= 0")  # fmt: skip
     if cfg.agent.dynamics_space == "latent":
         check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map is None,
               "null with agent.dynamics_space=latent (the sphere of TD-MPC2's latent is fixed)")  # fmt: skip

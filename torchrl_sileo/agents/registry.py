@@ -78,4 +78,5 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         dynamics_space=a.dynamics_space, latent_dim=cfg.model.latent_dim, simnorm_dim=cfg.model.simnorm_dim,
         latent_learner=sk.latent_learner, num_generators=sk.num_generators, rotation_coef=sk.rotation_coef,
         rotation_lr=sk.rotation_lr, shape_encoder=sk.shape_encoder,
+        rotation_label_tolerance=sk.rotation_label_tolerance,
     )  # fmt: skip

@@ -17,7 +17,11 @@ class RotationConsistencyStep:
     """One Adam step of the rotation consistency on TD-MPC2's ``[B, H]`` slices (SILEO agent, latent space).
 
     Each step of a slice is labelled by the library's primitive nearest to its action (Algorithm 1's EXTRACT);
-    the slices are rolled out by those primitives' rotations from the encoded first observation and compared with
+    with ``label_tolerance`` only the steps whose action equals that primitive's (largest absolute difference at
+    most the tolerance: a primitive the skill planner executed) keep their label, and the others are masked: the
+    seed phase's random actions and TD-MPC2's continuous ones are not executions of their nearest primitive
+    (``benchmarks/latent_agent/``: on the walker budget they are half of the buffer, their median gap to the
+    nearest primitive twice the spacing of the primitives). The slices are rolled out by those primitives' rotations from the encoded first observation and compared with
     the encoded next observations (:class:`~torchrl_sileo.latent.LatentRotationLoss` through ``encoder``: on the
     sphere and on the read-out latent, TD-MPC2's ``rho^t`` weights). Steps that are held out or whose primitive is
     not usable are masked. The optimiser holds the rotations' parameters and, with ``encoder_lr``, the encoder's:
@@ -36,6 +40,9 @@ class RotationConsistencyStep:
         lr: Adam learning rate of the rotations.
         encoder_lr: Adam learning rate of the encoder; ``None`` leaves the encoder out.
         grad_clip_norm: gradient-norm clip.
+        label_tolerance: keep only the steps whose action is within this (largest absolute difference) of its
+            nearest primitive's; ``None`` (default) labels every step by its nearest primitive. A batch with no
+            step left makes no optimiser step (and returns a zero loss).
 
     Examples:
         >>> import torch
@@ -67,8 +74,12 @@ class RotationConsistencyStep:
         lr: float = 1e-3,
         encoder_lr: float | None = None,
         grad_clip_norm: float = 20.0,
+        label_tolerance: float | None = None,
     ) -> None:
         coef = check_real("rotation_coef", coef, minimum=0.0)
+        if label_tolerance is not None:
+            label_tolerance = check_real("label_tolerance", label_tolerance, minimum=0.0)
+        self.label_tolerance = label_tolerance
         self.dynamics, self.library = dynamics, library
         self.loss = LatentRotationLoss(
             dynamics, encoder=encoder, rho=rho, consistency_coef=coef, prediction_coef=coef
@@ -83,9 +94,16 @@ class RotationConsistencyStep:
 
     def __call__(self, batch: TensorDictBase, held_out: torch.Tensor) -> torch.Tensor:
         """One step on the slices of ``batch`` (``observation``, ``action``, ``("next", "observation")``), the
-        ``held_out`` steps masked; returns the detached loss."""
-        labels = self.library.nearest_primitive(batch.get("action"))
+        ``held_out`` steps masked (and, with ``label_tolerance``, the steps that executed no primitive); returns
+        the detached loss."""
+        action = batch.get("action")
+        labels = self.library.nearest_primitive(action)
         mask = ~held_out & self.dynamics.primitive_usable[labels]
+        if self.label_tolerance is not None:
+            primitive = self.library.primitive_action[labels].to(action)
+            mask &= (action - primitive).abs().amax(-1) <= self.label_tolerance
+            if not bool(mask.any()):  # nothing to learn from: no step, so that Adam's moments do not move
+                return action.new_zeros(())
         td = TensorDict(
             {"observation": batch.get("observation"), "skill": labels, "mask": mask,
              ("next", "observation"): batch.get(("next", "observation"))},

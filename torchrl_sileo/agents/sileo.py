@@ -37,7 +37,8 @@ reward head and Q ensemble read the rotated latents directly (no encoding per im
   (:class:`~torchrl_sileo.agents.rotation_step.RotationConsistencyStep`): the rho^t-weighted multi-step
   rotation consistency of :class:`~torchrl_sileo.latent.LatentRotationLoss` (``rotation_coef``: on the sphere
   and on the read-out latent), each
-  transition labelled by its nearest primitive (Algorithm 1's EXTRACT), the held-out episodes left out. With
+  transition labelled by its nearest primitive (Algorithm 1's EXTRACT), the held-out episodes left out, and
+  (``rotation_label_tolerance``, default 1e-5) only the transitions whose action is a primitive's kept. With
   ``shape_encoder`` the term also trains TD-MPC2's encoder, so that it learns a latent in which skills are
   rotations. A pruning warm-starts its new primitives from the closed-form fit on the encoded pruning buffer and
   keeps the learned ones.
@@ -129,6 +130,10 @@ class SileoAgent:
             encoder's learning rate is TD-MPC2's ``lr * enc_lr_scale``, read off its optimiser). Defaults to 1 and
             1e-3.
         shape_encoder: whether the rotation consistency also trains TD-MPC2's encoder. Defaults to ``True``.
+        rotation_label_tolerance: the rotation-consistency step keeps only the transitions whose action is within
+            this (largest absolute difference) of its nearest primitive's, the executed primitives; ``None``
+            labels every transition of TD-MPC2's batch by its nearest primitive, the seed phase's and TD-MPC2's
+            continuous actions included. Defaults to 1e-5.
 
     Examples:
         >>> import torch
@@ -181,6 +186,7 @@ class SileoAgent:
         rotation_coef: float = 1.0,
         rotation_lr: float = 1e-3,
         shape_encoder: bool = True,
+        rotation_label_tolerance: float | None = 1e-5,
     ) -> None:
         self.pretrain_steps = check_integer("pretrain_steps", pretrain_steps)
         self.prune_every = check_integer("prune_every", prune_every, minimum=0)
@@ -256,7 +262,7 @@ class SileoAgent:
             self.rotation_step = RotationConsistencyStep(
                 self.dynamics, self.library, encoder, rho=tdmpc2.loss.rho, coef=rotation_coef, lr=rotation_lr,
                 encoder_lr=tdmpc2.stepper.optimizer_model.param_groups[0]["lr"] if shape_encoder else None,
-                grad_clip_norm=tdmpc2.grad_clip_norm,
+                grad_clip_norm=tdmpc2.grad_clip_norm, label_tolerance=rotation_label_tolerance,
             )  # fmt: skip
         self.skill_planner = DiscreteMPPIPlanner(
             self.dynamics, self.skill_reward, self.skill_value, horizon=horizon, discount=discount,
