@@ -40,6 +40,30 @@ def _merge(active: torch.Tensor, old: TensorDictBase, new: TensorDictBase) -> Te
     return out
 
 
+class _SkillCategorical(Categorical):
+    """The skill spec: a :class:`~torchrl.data.Categorical` whose random draw over its mask takes fewer tensor
+    operations, with the same values from the same random state.
+
+    ``Categorical.rand`` draws from a mask with ``torch.multinomial(mask.float(), 1)``, which for one sample is
+    the argmax of the weights divided by as many ``Exp(1)`` draws (torch's own algorithm, done here without
+    the checks of the weights, that a mask cannot fail but for a row without any active skill: an error here
+    too). The result is uniform over the active skills of each row.
+    """
+
+    def rand(self, shape: torch.Size | None = None) -> torch.Tensor:
+        mask = self.mask
+        if mask is None:
+            return super().rand(shape)
+        if shape:
+            mask = mask.expand(*shape, *mask.shape)
+        best, out = (mask / torch.empty(mask.shape, device=mask.device).exponential_()).max(-1)
+        if not bool(best.all()):
+            raise RuntimeError(
+                "cannot draw a random skill: no skill is active (the spec's mask is all False)."
+            )
+        return out.to(self.dtype)
+
+
 class SkillPruner(Transform):
     """Turns an env's continuous action into a choice among the skills of a :class:`SkillLibrary`.
 
@@ -137,8 +161,13 @@ class SkillPruner(Transform):
         self.primitives_key = primitives_key
         self.record_observations = record_observations
         self.pruning = PruningConfig() if pruning is None else pruning
-        self._plan: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._plan: tuple[torch.Tensor, torch.Tensor, torch.Tensor, int] | None = None
         self._observation_keys: list[NestedKey] = []
+        self._reward_key: NestedKey = "reward"
+        # the inverse pass's input keys that the base env does not read: the skill (unless the action replaces it)
+        # and the record carried over from the previous step
+        self._dropped = [primitives_key] if skill_key == action_key else [skill_key, primitives_key]
+        self._cache: dict[Any, torch.Tensor] = {}  # constants of the step: positions, padding
 
     # ----------------------------------------------------------------- specs
     def transform_input_spec(self, input_spec: Composite) -> Composite:
@@ -156,7 +185,7 @@ class SkillPruner(Transform):
                 f"the library's action_dim is {self.library.action_dim}."
             )
         mask = self.library.active.to(base.device).expand(*batch, self.library.max_skills).clone()
-        skill_spec = Categorical(self.library.max_skills, shape=batch, device=base.device, mask=mask)
+        skill_spec = _SkillCategorical(self.library.max_skills, shape=batch, device=base.device, mask=mask)
         if self.skill_key != self.action_key:
             del action_spec[self.action_key]
         action_spec[self.skill_key] = skill_spec
@@ -173,7 +202,8 @@ class SkillPruner(Transform):
         reward_keys = list(reward_spec.keys(True, True))
         if len(reward_keys) != 1:
             raise ValueError(f"SkillPruner needs an env with a single reward key, got {reward_keys}.")
-        reward = reward_spec[reward_keys[0]]
+        self._reward_key = reward_keys[0]
+        reward = reward_spec[self._reward_key]
         primitives = Composite(
             skill=Unbounded(shape=stack_shape, dtype=torch.long),
             action=Unbounded(
@@ -228,20 +258,20 @@ class SkillPruner(Transform):
             )
         library = self.library
         skill = skill.long()
-        # one host synchronisation for a valid input; the library names the bad ids otherwise
-        inside = (skill >= 0) & (skill < library.max_skills)
-        if not bool((inside & library.active[skill.clamp(0, library.max_skills - 1)]).all()):
+        # the check and the longest skill from host lists, not a few small tensor operations (on a GPU, three
+        # small copies); the library names the bad ids
+        ids, active, lengths = skill.reshape(-1).tolist(), library.active.tolist(), library.length.tolist()
+        if not all(0 <= i < library.max_skills and active[i] for i in ids):
             library.check_ids(skill, repr(self.skill_key))
-        first = library.sequence[skill, 0]
-        action = library.primitive_action[first]
-        self._plan = (skill, first, action)
-        # torchrl's inverse pass hands over a shallow copy: dropping keys here leaves the caller's data as it was.
-        # The base env needs neither the skill nor the previous step's record (the other transforms' inverse
-        # passes would copy the record again).
-        if self.skill_key != self.action_key:
-            tensordict.pop(self.skill_key)
-        tensordict.pop(self.primitives_key, None)
-        return tensordict.set(self.action_key, action)
+        steps = max((lengths[i] for i in ids), default=1)
+        sequence = library.sequence[skill]
+        # a primitive is its own first step
+        action = library.primitive_action[skill if steps == 1 else sequence[..., 0]]
+        # a plain attribute, past nn.Module.__setattr__ (this runs at every step)
+        self.__dict__["_plan"] = (skill, sequence, action, steps)
+        # torchrl's inverse pass hands over a shallow copy, and this one leaves out what the base env needs not:
+        # the skill and the previous step's record (the other transforms' inverse passes would copy it again)
+        return tensordict.exclude(*self._dropped).set(self.action_key, action)
 
     def _any_done(self, next_td: TensorDictBase, batch: torch.Size) -> torch.Tensor:
         done = None
@@ -251,22 +281,20 @@ class SkillPruner(Transform):
         return done
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        if self._plan is None:
+        plan = self._plan
+        if plan is None:
             raise RuntimeError("SkillPruner._step called without the inverse pass that expands the skill.")
-        skill, first, first_action = self._plan
-        self._plan = None
-        library = self.library
-        lengths = library.length[skill]
-        parent = self.parent
+        self.__dict__["_plan"] = None
+        skill, sequence, first_action, steps = plan
         batch = next_tensordict.batch_size
-        reward_key = parent.reward_key
+        reward_key = self._reward_key
         keys = self._observation_keys
-        ids, actions, rewards = [first], [first_action], [next_tensordict.get(reward_key)]
+        actions, rewards = [first_action], [next_tensordict.get(reward_key)]
         observations = [[next_tensordict.get(key) for key in keys]]
-        valids = [torch.ones(batch, dtype=torch.bool, device=lengths.device)]
-        steps = int(lengths.max()) if lengths.numel() else 1
         current = next_tensordict
         if steps > 1:  # composites: the further primitive steps, each env its own length
+            library, parent = self.library, self.parent
+            lengths = library.length[skill]
             done = self._any_done(next_tensordict, batch)
             executed = torch.ones(batch, dtype=torch.long, device=lengths.device)
             total = rewards[0].clone()
@@ -276,8 +304,7 @@ class SkillPruner(Transform):
                 if not bool(active.any()):
                     break
                 inputs = root.clone(False).update(current.exclude(reward_key))
-                primitive, action = library.primitive_at(skill, j)
-                ids.append(torch.where(active, primitive, -1))
+                _, action = library.primitive_at(skill, j)
                 actions.append(action * _expand_like(active, action))
                 inputs.set(self.action_key, action)
                 if batch:
@@ -289,35 +316,54 @@ class SkillPruner(Transform):
                 total = total + reward
                 rewards.append(reward)
                 observations.append([current.get(key) for key in keys])
-                valids.append(active)
                 executed = executed + active.long()
                 done = done | (active & self._any_done(stepped, batch))
             current.set(reward_key, total)
             length = executed.unsqueeze(-1)
-        else:
-            length = torch.ones(*batch, 1, dtype=torch.long, device=lengths.device)
+            valid = self._positions(length.device) < length
+            ids = torch.where(valid, sequence, -1)  # -1 past the primitives executed
+        else:  # primitive skills, one step each: the sequences are the ids executed
+            length = torch.ones(*batch, 1, dtype=torch.long, device=sequence.device)
+            valid = sequence >= 0
+            ids = sequence
         current.set(self.length_key, length)
-        current.set(self.primitives_key, self._record(ids, actions, rewards, observations, valids, batch))
+        current.set(self.primitives_key, self._record(ids, valid, actions, rewards, observations))
         return self._write_mask(current)
 
-    def _record(self, ids, actions, rewards, observations, valids, batch) -> TensorDictBase:
-        """The ``(*batch, max_length)`` record of the executed primitives, zero padded (ids ``-1``)."""
-        dim, size, count = len(batch), self.library.max_length, len(valids)
+    def _record(
+        self,
+        ids: torch.Tensor,
+        valid: torch.Tensor,
+        actions: list[torch.Tensor],
+        rewards: list[torch.Tensor],
+        observations: list[list[torch.Tensor]],
+    ) -> TensorDictBase:
+        """The ``(*batch, max_length)`` record of the executed primitives (``ids``, ``-1`` past the ``valid``
+        entries) from the actions, rewards and observations of each executed step, zero padded."""
+        dim, pad = valid.ndim - 1, valid.shape[-1] - len(actions)
 
-        def padded(values: list[torch.Tensor], fill: float = 0) -> torch.Tensor:
-            stacked = torch.stack(values, dim) if count > 1 else values[0].unsqueeze(dim)
-            if count == size:
-                return stacked
-            shape = stacked.shape
-            return torch.cat(
-                [stacked, stacked.new_full((*shape[:dim], size - count, *shape[dim + 1 :]), fill)], dim
-            )
+        def padded(values: list[torch.Tensor]) -> torch.Tensor:
+            return torch.stack(values + [self._zeros(values[0])] * pad, dim)
 
-        source = {"skill": padded(ids, -1), "action": padded(actions), "reward": padded(rewards)}
-        source["valid"] = padded(valids, False)
+        source = {"skill": ids, "action": padded(actions), "reward": padded(rewards), "valid": valid}
         for i, key in enumerate(self._observation_keys):
             source[key] = padded([step[i] for step in observations])
-        return TensorDict(source, batch_size=(*batch, size), device=source["valid"].device)
+        return TensorDict(source, batch_size=valid.shape, device=valid.device)
+
+    def _positions(self, device: torch.device) -> torch.Tensor:
+        """``arange(max_length)`` on ``device``, made once."""
+        positions = self._cache.get(device)
+        if positions is None:
+            positions = self._cache[device] = torch.arange(self.library.max_length, device=device)
+        return positions
+
+    def _zeros(self, like: torch.Tensor) -> torch.Tensor:
+        """Zeros shaped as ``like`` (the padding of the record past the executed steps), made once per shape."""
+        key = (like.shape, like.dtype, like.device)
+        zeros = self._cache.get(key)
+        if zeros is None:
+            zeros = self._cache[key] = torch.zeros_like(like)
+        return zeros
 
     def drop_root_record(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``tensordict`` without the root copy of the primitive record that ``step_mdp`` carried over from the
@@ -338,11 +384,11 @@ class SkillPruner(Transform):
 
     def _write_mask(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        mask = self.library.active.to(tensordict.device).expand(*batch, self.library.max_skills).clone()
+        mask = self.library.active.repeat(*batch, 1).to(tensordict.device)  # a copy
         return tensordict.set(self.mask_key, mask)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        self._plan = None
+        self.__dict__["_plan"] = None
         self.update_mask()
         batch = tensordict_reset.batch_size
         tensordict_reset.set(
