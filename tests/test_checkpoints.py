@@ -105,7 +105,8 @@ KILLED = {  # overrides, steps, the step of the kill, updates, the first and the
     "sileo-between-prunings": (["agent=sileo", "agent.skills.pretrain_steps=40", "agent.skills.prune_every=20",
                                 "agent.skills.num_primitives=3"], 80, 65, 80, (50, 70)),
     # the same on TD-MPC2's latent, with the rotations learned by gradient (their optimiser resumes too)
-    "sileo-latent-between-prunings": (["agent=sileo", "agent.dynamics_space=latent", "agent.skills.pretrain_steps=40",
+    "sileo-latent-between-prunings": (["agent=sileo", "agent.dynamics_space=latent", "agent.skills.latent_learner=generators",
+                                       "agent.skills.pretrain_steps=40",
                                        "agent.skills.prune_every=20", "agent.skills.num_primitives=3",
                                        "agent.skills.min_transitions=2"], 80, 65, 80, (50, 70)),
 }  # fmt: skip

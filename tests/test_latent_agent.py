@@ -180,7 +180,7 @@ def test_one_skill_plan_encodes_the_observation_once_and_never_an_imagined_laten
 
 @pytest.mark.parametrize("shape_encoder", [True, False])
 def test_the_rotation_step_trains_the_generators_and_the_encoder_when_asked(shape_encoder):
-    agent = _latent_agent_with_skills(shape_encoder=shape_encoder)
+    agent = _latent_agent_with_skills(latent_learner="generators", shape_encoder=shape_encoder)
     encoder = agent.tdmpc2.loss.world_model.encoder.module
     before = [p.detach().clone() for p in encoder.parameters()]
     coefficients = agent.dynamics.primitives.coefficients.detach().clone()
@@ -200,10 +200,8 @@ def test_the_rotation_step_trains_the_generators_and_the_encoder_when_asked(shap
 def test_the_label_tolerance_keeps_only_executed_primitives_and_skips_an_empty_batch():
     # with label_tolerance, the step equals the untolerant step with the inexact actions held out: same loss, same
     # parameters after it; a batch of continuous actions only makes no step at all (Adam's state untouched)
-    import copy
-
     g = torch.Generator().manual_seed(4)
-    agent = _latent_agent_with_skills()
+    agent = _latent_agent_with_skills(latent_learner="generators")
     assert agent.rotation_step.label_tolerance == 1e-5  # the agent's default
     encoder = agent.tdmpc2.loss.world_model.encoder.module
     base = copy.deepcopy((agent.dynamics, agent.library, encoder))

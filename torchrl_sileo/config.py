@@ -93,7 +93,7 @@ class SkillsConfig(PruningConfig):
     continuous_envs: int = 0  # boosted agent: envs that keep TD-MPC2's continuous planner (paper 4.2: 2 of 4)
     # rotations on TD-MPC2's latent (agent.dynamics_space=latent): learned by gradient over a shared basis of
     # generators, or by the closed form per skill (wahba)
-    latent_learner: str = "generators"  # generators | wahba
+    latent_learner: str = "wahba"  # wahba (closed form per skill) | generators (a shared basis, by gradient)
     num_generators: int = 32  # size of the generators' basis shared by every skill
     rotation_coef: float = 1.0  # weight of the rotation consistency (generators)
     rotation_lr: float = 1e-3  # Adam learning rate of the generators (the encoder's: lr * enc_lr_scale)

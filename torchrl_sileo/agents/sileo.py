@@ -31,7 +31,7 @@ sphere by :class:`~torchrl_sileo.latent.SimplexSphere` (the square roots of its 
 rotations, the groups renormalised): the policy encodes the observation once per skill plan, and TD-MPC2's
 reward head and Q ensemble read the rotated latents directly (no encoding per imagined step). Two learners:
 
-* ``latent_learner="generators"`` (default): rotations ``exp(G_k)`` over a basis of ``num_generators``
+* ``latent_learner="generators"``: rotations ``exp(G_k)`` over a basis of ``num_generators``
   generators shared by every skill (:class:`~torchrl_sileo.latent.GeneratorRotations`), trained after each
   TD-MPC2 update by a second optimiser step on the same ``[B, H]`` slices
   (:class:`~torchrl_sileo.agents.rotation_step.RotationConsistencyStep`): the rho^t-weighted multi-step
@@ -42,9 +42,11 @@ reward head and Q ensemble read the rotated latents directly (no encoding per im
   ``shape_encoder`` the term also trains TD-MPC2's encoder, so that it learns a latent in which skills are
   rotations. A pruning warm-starts its new primitives from the closed-form fit on the encoded pruning buffer and
   keeps the learned ones.
-* ``latent_learner="wahba"``: the paper's closed form per skill on latent pairs; the statistics are rebuilt from
-  the re-encoded pruning buffer at each pruning (the encoder moves in between) and updated online from the
-  encoded executed transitions.
+* ``latent_learner="wahba"`` (default): the paper's closed form per skill on latent pairs; the statistics are
+  rebuilt from the re-encoded pruning buffer at each pruning (the encoder moves in between) and updated online
+  from the encoded executed transitions. The default because it learns at the agent's budgets where the
+  generators do not (``benchmarks/RESULTS.md``: at the walker transfer budget its held-out latent error is 0.76
+  of no change's at one step, the generators' 1.08).
 
 Variants: ``continuous_envs`` (the paper's boosted agent plans some envs with TD-MPC2's continuous planner, their
 actions recast to the nearest skill for the rotation updates); ``composites=False`` (in ``pruning``: no composite
@@ -125,7 +127,7 @@ class SileoAgent:
             ``"observation"``; the sphere options (``sphere_map``, ``sphere_scale``, ``prune_sphere_map``) are
             those of the observation space and ignored with ``"latent"``.
         latent_dim, simnorm_dim: the size of TD-MPC2's latent and of its SimNorm groups (``"latent"`` only).
-        latent_learner: one of :data:`LATENT_LEARNERS`. Defaults to ``"generators"``.
+        latent_learner: one of :data:`LATENT_LEARNERS`. Defaults to ``"wahba"``.
         num_generators: size of the generators' shared basis. Defaults to 32.
         rotation_coef, rotation_lr: weight and Adam learning rate of the rotation-consistency step (the
             encoder's learning rate is TD-MPC2's ``lr * enc_lr_scale``, read off its optimiser). Defaults to 1 and
@@ -182,7 +184,7 @@ class SileoAgent:
         dynamics_space: str = "observation",
         latent_dim: int | None = None,
         simnorm_dim: int = 8,
-        latent_learner: str = "generators",
+        latent_learner: str = "wahba",
         num_generators: int = 32,
         rotation_coef: float = 1.0,
         rotation_lr: float = 1e-3,
