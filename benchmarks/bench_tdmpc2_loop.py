@@ -130,7 +130,7 @@ def bench_sileo(task: str, size: str, reps: int) -> list[dict[str, float]]:
             tdmpc2 = _agent(task, size, True)
             agent = SileoAgent(tdmpc2, obs_dim, act_dim, pretrain_steps=1, max_skills=64,
                                pruning=PruningConfig(num_primitives=16), dynamics_space=space,
-                               latent_dim=latent_dim)  # fmt: skip
+                               latent_dim=latent_dim, latent_learner="generators")  # fmt: skip
             g = torch.Generator().manual_seed(0)
             for action in torch.rand(64, act_dim, generator=g) * 2 - 1:
                 agent.library.add_primitive(action, step=0)
