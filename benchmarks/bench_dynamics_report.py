@@ -114,7 +114,8 @@ def report(runs: list[dict], args, path: Path) -> None:
         "",
         f"Machine: {machine()}.",
         "",
-        f"Data: {args.episodes} deterministic episodes played by each agent's own planner, pooled "
+        f"Data: {args.episodes} deterministic episode{'s' * (args.episodes > 1)} played by each agent's own planner, "
+        "pooled "
         f"({sum(r['episodes'] for r in runs)} episodes, none in any replay buffer); every model scored on all of "
         "them, from every step of an episode that leaves k steps.",
         "",
