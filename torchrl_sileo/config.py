@@ -261,6 +261,11 @@ def _validate_device(name: str, check) -> None:
         check("device", name, torch.backends.mps.is_available(), "an available device (torch finds no mps)")
 
 
+def _finite_number(value: Any) -> bool:
+    """Whether a config value is a finite real number (an int or a float, not a bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def _validate_skills(cfg: TrainConfig, check) -> None:
     sk = cfg.agent.skills
     for name in ("num_primitives", "max_skills", "pretrain_steps", "prune_buffer_size", "resolve_every"):
@@ -282,9 +287,8 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
     check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map in (None, *maps),
           f"null or one of {maps}")  # fmt: skip
     scale = sk.sphere_scale
-    number = isinstance(scale, (int, float)) and not isinstance(scale, bool)
     check("agent.skills.sphere_scale", scale,
-          scale is None or scale == "auto" or (number and math.isfinite(scale) and scale > 0),
+          scale is None or scale == "auto" or (_finite_number(scale) and scale > 0),
           "'auto', null (sqrt(d)) or a positive finite number")  # fmt: skip
     check("agent.skills.continuous_envs", sk.continuous_envs, 0 <= sk.continuous_envs < cfg.num_envs,
           f"in [0, num_envs = {cfg.num_envs})")  # fmt: skip
@@ -298,8 +302,7 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
     check("agent.skills.rotation_lr", sk.rotation_lr, sk.rotation_lr > 0, "> 0")
     tol = sk.rotation_label_tolerance
     check("agent.skills.rotation_label_tolerance", tol,
-          tol is None or (isinstance(tol, (int, float)) and not isinstance(tol, bool) and math.isfinite(tol)
-                          and tol >= 0), "null or a finite number >= 0")  # fmt: skip
+          tol is None or (_finite_number(tol) and tol >= 0), "null or a finite number >= 0")  # fmt: skip
     if cfg.agent.dynamics_space == "latent":
         check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map is None,
               "null with agent.dynamics_space=latent (the sphere of TD-MPC2's latent is fixed)")  # fmt: skip
