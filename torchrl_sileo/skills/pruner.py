@@ -383,9 +383,10 @@ class SkillPruner(Transform):
         return tensordict.exclude(self.primitives_key)
 
     def _write_mask(self, tensordict: TensorDictBase) -> TensorDictBase:
-        batch = tensordict.batch_size
-        mask = self.library.active.repeat(*batch, 1).to(tensordict.device)  # a copy
-        return tensordict.set(self.mask_key, mask)
+        active, device = self.library.active, tensordict.device
+        # a copy; clone and expand cost a fraction of repeat and of a move to the same device
+        mask = (active.expand(*tensordict.batch_size, -1) if tensordict.batch_size else active).clone()
+        return tensordict.set(self.mask_key, mask if device is None or mask.device == device else mask.to(device))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         self.__dict__["_plan"] = None
