@@ -134,6 +134,8 @@ def test_a_killed_and_resumed_run_equals_an_uninterrupted_one(name, tmp_path, mo
     assert (
         resumed.step == saved and resumed.replay.pending is None
     )  # at an episode boundary: nothing held back
+    # restored but not yet written to: the rows after the checkpoint are still there (a reader loses nothing)
+    assert [r for r in _rows(tmp_path / "killed" / "eval.csv") if int(r["agent_step"]) >= saved] == after
     if prunings:
         assert resumed.agent.last_prune == prunings[0]
     resumed.train()

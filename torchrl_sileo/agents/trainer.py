@@ -60,8 +60,10 @@ class OnlineTrainer:
     ``checkpoint_every`` agent steps plus one episode. The last one is written at the run's last step.
 
     **Resume.** ``resume=True`` requires a checkpoint (:class:`CheckpointError` otherwise, naming the directory),
-    verifies every file against its manifest, cuts ``eval.csv``, ``skills.csv`` and the csv logger's files back to
-    their size at the checkpoint (rows written after it are produced again), and restores everything. The
+    verifies every file against its manifest and restores everything; before the resumed trainer first writes
+    (:meth:`train`, :meth:`evaluate`, :meth:`save`) it cuts ``eval.csv``, ``skills.csv`` and the csv logger's
+    files back to their size at the checkpoint (rows written after it are produced again), so a trainer restored
+    only to be read (:meth:`from_checkpoint`, as the factoring and transfer recipes do) leaves them as they are. The
     continued run then equals an uninterrupted one (same rows, same agent), a finished run resumed does nothing.
     ``resume=False`` refuses a ``run_dir`` that already holds a run's outputs.
 
@@ -112,6 +114,7 @@ class OnlineTrainer:
         self.at_boundary = True  # every training env's episode has just ended (or none has begun)
         self.checkpoint_due = False  # a checkpoint waits for the next episode boundary
         self._saved = None  # (step, updates, eval_step) of the last checkpoint written or loaded
+        self._untrimmed = None  # the csv sizes of a loaded checkpoint, until this trainer first writes
         if state:
             self._load(state)
         self.logger = outputs.make_logger(cfg, self.run_dir)
@@ -135,6 +138,7 @@ class OnlineTrainer:
         that step, or an evaluation); a finished run only reports.
         """
         cfg = self.cfg
+        self._trim_outputs()
         self._session_start, self._start_step = time.perf_counter(), self.step
         self._wall_before = self.wall_time
         self._timings = {"collect": 0.0, "update": 0.0}
@@ -273,6 +277,7 @@ class OnlineTrainer:
     def evaluate(self) -> float:
         """Run ``eval_episodes`` episodes with the deterministic planner; append the mean return to eval.csv."""
         cfg = self.cfg
+        self._trim_outputs()
         env_step = self.step * cfg.task.action_repeat
         returns, rollout = evaluate_returns(self.eval_env, self.agent.policy, cfg.task.episode_length)
         returns = returns.cpu().numpy()
@@ -295,6 +300,7 @@ class OnlineTrainer:
     # --- checkpoints ----------------------------------------------------------------------------------------
     def save(self) -> None:
         """Write ``checkpoint/`` (:func:`~torchrl_sileo.agents.checkpoints.write_checkpoint`)."""
+        self._trim_outputs()
         state = {
             "agent": self.agent.state_dict(),
             "step": self.step,
@@ -320,6 +326,13 @@ class OnlineTrainer:
         self.checkpoint_due = state["checkpoint_due"]
         self._saved = (self.step, self.updates, self.eval_step)
 
+    def _trim_outputs(self) -> None:
+        """Cut the csv outputs back to the loaded checkpoint, once, before this trainer first writes (trains,
+        evaluates or saves): a trainer restored only to be read leaves the run's files as they are."""
+        if self._untrimmed is not None:
+            checkpoints.trim_outputs(self.run_dir, self._untrimmed)
+            self._untrimmed = None
+
     def _load(self, state: dict) -> None:
         self.agent.load_state_dict(state["agent"])
         if state["transitions"]:
@@ -344,7 +357,7 @@ class OnlineTrainer:
                 self.step, state["config"]["steps"], self.cfg.steps,
             )  # fmt: skip
             self.replay.flush()  # the episodes cut there end there: what was held back of them is stored
-        checkpoints.trim_outputs(self.run_dir, state["outputs"])
+        self._untrimmed = state["outputs"]
         log.info("resumed from %s at agent step %d (%d updates)", self.ckpt_dir, self.step, self.updates)
 
     def _log(self, metrics: dict[str, float]) -> None:
