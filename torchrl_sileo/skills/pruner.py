@@ -386,7 +386,9 @@ class SkillPruner(Transform):
         active, device = self.library.active, tensordict.device
         # a copy; clone and expand cost a fraction of repeat and of a move to the same device
         mask = (active.expand(*tensordict.batch_size, -1) if tensordict.batch_size else active).clone()
-        return tensordict.set(self.mask_key, mask if device is None or mask.device == device else mask.to(device))
+        return tensordict.set(
+            self.mask_key, mask if device is None or mask.device == device else mask.to(device)
+        )
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         self.__dict__["_plan"] = None
