@@ -418,6 +418,7 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         if "seconds" in r["rows"][n] and n.startswith("latent")
     ]
     mlp_seconds = [r["rows"][n]["seconds"] for r in results for n in r["rows"] if n.startswith("MLP")]
+    figure = path.with_suffix(".png").name
     lines = [
         "# Rotations over a learned latent space: held-out prediction",
         "",
@@ -455,28 +456,31 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         "",
         *table(results, "latent"),
         "",
-        f"Figure: [`latent_model.png`](latent_model.png), k = 1..{K_MAX}.",
-        "",
-        "## Transfer across learned latents (section 3.3)",
-        "",
-        "walker-walk against walker-run, and against walker-walk on other episodes (the control), with the same 8 "
-        "primitives (spread regime) and other episodes each, each set with its own latent model (generators, its "
-        "own initialisation) and its own observation-space rotations. The basis change between two latents is "
-        "estimated in O(n) (orthogonal Procrustes, `match_skill_sets(basis='orthogonal')`: two independently "
-        "trained encoders may differ by a reflection, and section 3.3 allows any I in O(n), I R I^T staying a "
-        "rotation) from the held-out observations of the three sets, between the observation spheres by Wahba "
-        "in SO(n); the skills are matched by "
-        "Gale-Shapley on the geodesic distance, and the right matching pairs each primitive with itself. walker-walk "
-        "and walker-run share the body and differ only in the reward, so under fixed primitives their skills are "
-        "the same: walk vs run must come out as close as the control. "
-        f"Mean±std over {len(transfers)} seeds ({', '.join(str(t['seed']) for t in transfers)}):",
-        "",
-        *transfer_table(transfers),
-        "",
-        "A task distance is *not determined* where the shared observations do not fix the basis change (they "
-        "span fewer than the n dimensions that O(n) needs).",
+        f"Figure: [`{figure}`]({figure}), k = 1..{K_MAX}.",
         "",
     ]
+    if transfers:  # none when the run measured only prediction
+        lines += [
+            "## Transfer across learned latents (section 3.3)",
+            "",
+            "walker-walk against walker-run, and against walker-walk on other episodes (the control), with the same 8 "
+            "primitives (spread regime) and other episodes each, each set with its own latent model (generators, its "
+            "own initialisation) and its own observation-space rotations. The basis change between two latents is "
+            "estimated in O(n) (orthogonal Procrustes, `match_skill_sets(basis='orthogonal')`: two independently "
+            "trained encoders may differ by a reflection, and section 3.3 allows any I in O(n), I R I^T staying a "
+            "rotation) from the held-out observations of the three sets, between the observation spheres by Wahba "
+            "in SO(n); the skills are matched by "
+            "Gale-Shapley on the geodesic distance, and the right matching pairs each primitive with itself. walker-walk "
+            "and walker-run share the body and differ only in the reward, so under fixed primitives their skills are "
+            "the same: walk vs run must come out as close as the control. "
+            f"Mean±std over {len(transfers)} seeds ({', '.join(str(t['seed']) for t in transfers)}):",
+            "",
+            *transfer_table(transfers),
+            "",
+            "A task distance is *not determined* where the shared observations do not fix the basis change (they "
+            "span fewer than the n dimensions that O(n) needs).",
+            "",
+        ]
     path.write_text("\n".join(lines))
 
 
