@@ -14,7 +14,9 @@ the latent ``k = 1..5`` steps ahead over that of predicting no change, for:
     ``--lrs``), from the agent's trained parameters, each transition labelled by its nearest primitive (as the
     agent does) or only the exactly-labelled ones kept; and per-slot generators warm-started from Wahba;
 (d) the closed form per skill (Wahba) on the frozen latents with the agent's identity prior (and a weaker one),
-    and projected onto the agent's basis of generators (the warm start a pruning gives a new primitive);
+    and projected onto the agent's basis of generators (the warm start a pruning gives a new primitive); and in
+    a subspace of size r shared by every skill (``--subspace``, :class:`~torchrl_sileo.SubspaceRotations` fitted
+    to the training points, the agent's ``agent.skills.subspace_dim``);
 (e) TD-MPC2's own dynamics MLP of that agent on the same windows, with the executed actions.
 
 With ``--snapshot`` (earlier checkpoint folders of the same run), the encoder drift: how far the earlier encoder's
@@ -49,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _quick import parse_args, quick_dir  # noqa: E402
 
-from torchrl_sileo import RotationWorldModel, SimplexSphere  # noqa: E402
+from torchrl_sileo import RotationWorldModel, SimplexSphere, SubspaceRotations  # noqa: E402
 from torchrl_sileo.agents.rotation_step import RotationConsistencyStep  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer  # noqa: E402
 from torchrl_sileo.latent import GeneratorRotations  # noqa: E402
@@ -155,15 +157,30 @@ def rotation_advance(dynamics: RotationWorldModel, labels: torch.Tensor):
 
 
 # ----------------------------------------------------------------------------------------- offline fits
-def wahba(agent, d: Data, fit_mask: torch.Tensor, labels: torch.Tensor, prior: float) -> RotationWorldModel:
-    """Per-skill closed form on the frozen latents of the ``fit_mask`` transitions, labelled ``labels``."""
+def wahba(
+    agent,
+    d: Data,
+    fit_mask: torch.Tensor,
+    labels: torch.Tensor,
+    prior: float,
+    subspace_dim: int | None = None,
+) -> RotationWorldModel:
+    """Per-skill closed form on the frozen latents of the ``fit_mask`` transitions, labelled ``labels``; with
+    ``subspace_dim``, in one subspace of that size shared by every skill, fitted to the same transitions."""
     sphere = agent.dynamics.embedding
+    n, slots = sphere.sphere_dim, agent.library.max_skills
+    primitives = None
+    if subspace_dim is not None:
+        primitives = SubspaceRotations(slots, n, subspace_dim, identity_prior=prior, min_transitions=1)
     model = RotationWorldModel(
-        sphere.sphere_dim, agent.library.max_skills, embedding=SimplexSphere(sphere.sphere_dim, sphere.simnorm_dim),
-        identity_prior=prior, min_transitions=1,
+        n, slots, embedding=SimplexSphere(n, sphere.simnorm_dim), primitives=primitives, identity_prior=prior,
+        min_transitions=1,
     )  # fmt: skip
     skills = labels[fit_mask].unique()
-    model.fit(model.transitions_batch(d.z[fit_mask], labels[fit_mask], d.z_next[fit_mask]), skills)
+    transitions = model.transitions_batch(d.z[fit_mask], labels[fit_mask], d.z_next[fit_mask])
+    if subspace_dim is not None:
+        model.fit_subspace(transitions)
+    model.fit(transitions, skills)
     return model
 
 
@@ -247,12 +264,17 @@ def main(argv: list[str] | None = None) -> None:
         default=[1e-5, 1e-3],
         help="learning rates of per-slot generators warm-started from Wahba",
     )
+    parser.add_argument(
+        "--subspace", type=int, nargs="*", default=[16, 32], help="sizes of a shared subspace"
+    )
     parser.add_argument("--batch", type=int, default=32, help="slices per offline step (the agent's batch)")
     parser.add_argument("--tolerance", type=float, default=1e-5, help="an action equal to its primitive's")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "latent_agent" / "diagnosis.md")
     args = parse_args(
-        parser, {"train_steps": 20, "lrs": [1e-2], "nearest_lrs": [1e-2], "per_slot_lrs": [1e-2]}, argv
+        parser,
+        {"train_steps": 20, "lrs": [1e-2], "nearest_lrs": [1e-2], "per_slot_lrs": [1e-2], "subspace": [4]},
+        argv,
     )
     torch.set_num_threads(1)
     scratch = Path(tempfile.mkdtemp(prefix="sileo-latent-diag-"))
@@ -339,6 +361,12 @@ def main(argv: list[str] | None = None) -> None:
     w_nearest = wahba(agent, d, train, nearest, agent.dynamics.primitives.identity_prior)
     rows.append(("(d) Wahba per skill, all nearest labels, agent's prior",
                  kstep_ratios(d, valid, rotation_advance(w_nearest, labels)), on_training(w_nearest)))  # fmt: skip
+    for r in args.subspace:
+        w_sub = wahba(
+            agent, d, exact_train, nearest, agent.dynamics.primitives.identity_prior, subspace_dim=r
+        )
+        rows.append((f"(d) Wahba in a subspace of {r} shared by every skill, exact labels, agent's prior",
+                     kstep_ratios(d, valid, rotation_advance(w_sub, labels)), on_training(w_sub)))  # fmt: skip
     w_agent = wahba(agent, d, exact_train, nearest, agent.dynamics.primitives.identity_prior)
     projected = copy.deepcopy(dyn)
     slots = w_agent.primitives.fitted.nonzero().flatten()

@@ -7,7 +7,11 @@ one batch of 512 latents (the planner's sample count) on one thread, at the 1M m
 5M model's (512), with K skills, best of ``--repeats`` alternated runs; the figure is the MLP's time divided by
 the rotation's, measured in the same run. The last columns time the SILEO agent's whole step on TD-MPC2's latent
 (``agent.dynamics_space=latent``): the SimNorm groups to the sphere (square roots), the rotation, and back
-(squares, each group renormalised), :class:`~torchrl_sileo.latent.SimplexSphere`.
+(squares, each group renormalised), :class:`~torchrl_sileo.latent.SimplexSphere`. The last pairs of columns
+time the same whole step when every skill turns one shared subspace of size r (``--subspace``, the SILEO
+agent's ``agent.skills.subspace_dim``): :meth:`~torchrl_sileo.RotationWorldModel.predict` of a model whose
+primitives are a :class:`~torchrl_sileo.SubspaceRotations`, ``y + U (Q_k - I) U^T y`` (``2 n r + r^2``
+multiply-adds per sample instead of ``n^2``).
 
 Usage::
 
@@ -19,11 +23,13 @@ from __future__ import annotations
 
 import argparse
 import os
+from functools import partial
 
 import torch
 from _timing import race
 from bench_model_quality import machine
 
+from torchrl_sileo import RotationWorldModel, SubspaceRotations
 from torchrl_sileo.agents.tdmpc2 import make_tdmpc2_modules
 from torchrl_sileo.geometry import random_rotation
 from torchrl_sileo.geometry.products import product_path, rotate_points
@@ -49,6 +55,17 @@ def time_simnorm_step(net, latent, action, skill, transposed, sphere, repeats: i
     return seconds
 
 
+def subspace_model(n: int, k: int, r: int, generator: torch.Generator) -> RotationWorldModel:
+    """A model of ``k`` random rotations of one random ``r``-dimensional subspace of TD-MPC2's latent sphere."""
+    primitives = SubspaceRotations(k, n, r)
+    primitives.fit_basis(torch.randn(4 * r, n, generator=generator))
+    model = RotationWorldModel(n, k, embedding=SimplexSphere(n), primitives=primitives, validate_inputs=False)
+    u, eye = primitives.subspace, torch.eye(r)
+    for slot, q in enumerate(random_rotation(r, (k,), generator=generator)):
+        model.set_rotation(slot, torch.eye(n) + u @ (q - eye) @ u.T)
+    return model
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -56,20 +73,24 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=512)
     parser.add_argument("--skills", nargs="*", type=int, default=[24, 64])
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument(
+        "--subspace", nargs="*", type=int, default=[16, 32], help="sizes r of a shared subspace"
+    )
     parser.add_argument("--quick", action="store_true", help="tiny sizes, a smoke run")
     args = parser.parse_args()
     torch.set_num_threads(1)
     sizes = SIZES
     if args.quick:
         sizes = {"tiny": {"latent_dim": 16, "mlp_dim": 16}}
-        args.batch, args.skills, args.repeats = 32, [4], 2
+        args.batch, args.skills, args.repeats, args.subspace = 32, [4], 2, [4]
     g = torch.Generator().manual_seed(0)
     print(f"machine: {machine()}")
+    subspace = "".join(f" subspace r = {r}, with the maps (ms) | MLP / that |" for r in args.subspace)
     print(
         "| model | latent | skills K | rotation path | dynamics MLP (ms) | rotation (ms) | MLP / rotation "
-        "| with the SimNorm sphere maps (ms) | MLP / that |"
+        f"| with the SimNorm sphere maps (ms) | MLP / that |{subspace}"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|" + "---|---|" * len(args.subspace))
     for size, dims in sizes.items():
         world_model, _, _ = make_tdmpc2_modules(observation_dim=24, action_dim=ACTION_DIM, num_q=2, **dims)
         net = world_model.dynamics.module  # MLP([z, a]) with SimNorm, as TdMpc2Planner calls it
@@ -84,10 +105,17 @@ def main() -> None:
             with torch.no_grad():
                 mlp, rotation = time_step(net, z, action, skill, transposed, args.repeats)
                 simnorm = time_simnorm_step(net, latent, action, skill, transposed, sphere, args.repeats)
+                cells = ""
+                for r in args.subspace:
+                    model = subspace_model(n, k, r, g)
+                    mlp_again, seconds = race(
+                        partial(net, latent, action), partial(model.predict, latent, skill), args.repeats
+                    )
+                    cells += f" {seconds * 1e3:.3f} | {mlp_again / seconds:.2f} |"
             path = product_path(args.batch, k, n)
             print(
                 f"| {size} | {n} | {k} | {path} | {mlp * 1e3:.3f} | {rotation * 1e3:.3f} | {mlp / rotation:.2f} "
-                f"| {simnorm * 1e3:.3f} | {mlp / simnorm:.2f} |"
+                f"| {simnorm * 1e3:.3f} | {mlp / simnorm:.2f} |{cells}"
             )
 
 

@@ -112,10 +112,10 @@ def bench_components(task: str, size: str, envs: int, reps: int) -> dict[str, fl
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def bench_sileo(task: str, size: str, reps: int) -> list[dict[str, float]]:
+def bench_sileo(task: str, size: str, reps: int, subspace: tuple[int, ...] = ()) -> list[dict[str, float]]:
     """CPU seconds per plan of the SILEO agent's skill planner (rotations on the observation sphere, then on
-    TD-MPC2's latent: one encoding per plan included), of our TD-MPC2 planner and of torchrl's
-    ``TdMpc2Planner``, and per update."""
+    TD-MPC2's latent: one encoding per plan included; then in shared subspaces of the sizes ``subspace`` of the
+    latent), of our TD-MPC2 planner and of torchrl's ``TdMpc2Planner``, and per update."""
     from bench_planner import _informative
 
     from torchrl_sileo.agents.sileo import SileoAgent
@@ -125,12 +125,13 @@ def bench_sileo(task: str, size: str, reps: int) -> list[dict[str, float]]:
     latent_dim = SIZES[size]["latent_dim"]
     torchrl_planner = _agent(task, size, False).planner
     rows = []
-    for space in ("observation", "latent"):
+    for space, r in [("observation", None), ("latent", None), *(("latent", r) for r in subspace)]:
         for heads in ("zero", "informative"):
             tdmpc2 = _agent(task, size, True)
             agent = SileoAgent(tdmpc2, obs_dim, act_dim, pretrain_steps=1, max_skills=64,
                                pruning=PruningConfig(num_primitives=16), dynamics_space=space,
-                               latent_dim=latent_dim, latent_learner="generators")  # fmt: skip
+                               latent_dim=latent_dim, latent_learner="generators" if r is None else "wahba",
+                               subspace_dim=r)  # fmt: skip
             g = torch.Generator().manual_seed(0)
             for action in torch.rand(64, act_dim, generator=g) * 2 - 1:
                 agent.library.add_primitive(action, step=0)
@@ -139,6 +140,13 @@ def bench_sileo(task: str, size: str, reps: int) -> list[dict[str, float]]:
                 for k in range(64):
                     skew = torch.randn(obs_dim + 1, obs_dim + 1, generator=g)
                     agent.dynamics.set_rotation(k, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
+            elif r is not None:  # small rotations of one random subspace
+                agent.dynamics.primitives.fit_basis(torch.randn(4 * r, latent_dim, generator=g))
+                u = agent.dynamics.primitives.subspace
+                for k in range(64):
+                    skew = torch.randn(r, r, generator=g)
+                    small = torch.linalg.matrix_exp(0.05 * (skew - skew.T))
+                    agent.dynamics.set_rotation(k, torch.eye(latent_dim) + u @ (small - torch.eye(r)) @ u.T)
             else:  # generators over the shared basis, as the agent learns them
                 with torch.no_grad():
                     agent.dynamics.primitives.coefficients.normal_(0, 0.5, generator=g)
@@ -164,9 +172,9 @@ def bench_sileo(task: str, size: str, reps: int) -> list[dict[str, float]]:
                         elapsed = _timed(fn)
                         if rep:
                             times[key].append(elapsed)
-            r = {k: statistics.median(v) for k, v in times.items()}
-            r["heads"], r["space"] = heads, space
-            rows.append(r)
+            row: dict = {k: statistics.median(v) for k, v in times.items()}
+            row["heads"], row["space"] = heads, space if r is None else f"latent-subspace{r}"
+            rows.append(row)
     return rows
 
 
@@ -269,6 +277,13 @@ def main() -> None:
     parser.add_argument("--loop-seed-steps", type=int, default=10)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--sileo", action="store_true", help="the SILEO agent's step against TD-MPC2's")
+    parser.add_argument(
+        "--subspace",
+        nargs="*",
+        type=int,
+        default=[16],
+        help="with --sileo: also the latent rotations in a shared subspace of these sizes",
+    )
     parser.add_argument("--compile", action="store_true", help="time TdMpc2Agent(compile=True)")
     parser.add_argument(
         "--rotation", action="store_true", help="a plan with rotation dynamics against the dynamics MLP"
@@ -297,9 +312,9 @@ def main() -> None:
     if args.sileo:
         for task in args.tasks:
             for size in args.sizes:
-                for r in bench_sileo(task, size, args.reps):
+                for r in bench_sileo(task, size, args.reps, tuple(args.subspace)):
                     sileo, tdmpc2 = 2 / (r["sileo"] + r["update"]), 2 / (r["tdmpc2"] + r["update"])
-                    name = "sileo" if r["space"] == "observation" else "sileo-latent"
+                    name = "sileo" if r["space"] == "observation" else f"sileo-{r['space']}"
                     log.info("%s %s %s heads %-11s: plan s SILEO %.3f TD-MPC2 %.3f (%.2fx), torchrl TdMpc2Planner "
                              "%.3f (%.2fx), update %.3f; env steps/CPU-s SILEO %.2f TD-MPC2 %.2f: %.2fx", name, task,
                              size, r["heads"], r["sileo"], r["tdmpc2"], r["tdmpc2"] / r["sileo"], r["torchrl"],

@@ -109,6 +109,11 @@ KILLED = {  # overrides, steps, the step of the kill, updates, the first and the
                                        "agent.skills.pretrain_steps=40",
                                        "agent.skills.prune_every=20", "agent.skills.num_primitives=3",
                                        "agent.skills.min_transitions=2"], 80, 65, 80, (50, 70)),
+    # the closed form in a shared subspace (its basis refitted at each pruning)
+    "sileo-latent-subspace-between-prunings": (["agent=sileo", "agent.dynamics_space=latent",
+                                                "agent.skills.subspace_dim=4", "agent.skills.pretrain_steps=40",
+                                                "agent.skills.prune_every=20", "agent.skills.num_primitives=3",
+                                                "agent.skills.min_transitions=2"], 80, 65, 80, (50, 70)),
 }  # fmt: skip
 
 

@@ -62,7 +62,12 @@ from torchrl_sileo.transfer import (
     match_skill_sets,
     substitute_skills,
 )
-from torchrl_sileo.world_model import RotationWorldModel, SphereScaleChoice, choose_sphere_scale
+from torchrl_sileo.world_model import (
+    RotationWorldModel,
+    SphereScaleChoice,
+    SubspaceRotations,
+    choose_sphere_scale,
+)
 
 __version__ = "0.1.0"
 
@@ -98,6 +103,7 @@ __all__ = [
     "SkillValue",
     "SphereEmbedding",
     "SphereScaleChoice",
+    "SubspaceRotations",
     "TdMpc2Agent",
     "UniformSkillPlanner",
     "choose_sphere_scale",

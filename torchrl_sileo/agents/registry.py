@@ -76,7 +76,8 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         continuous_envs=continuous, horizon=a.horizon, num_samples=a.num_samples, num_elites=a.num_elites,
         iterations=a.iterations, temperature=a.temperature, discount=discount, seed=cfg.seed,
         dynamics_space=a.dynamics_space, latent_dim=cfg.model.latent_dim, simnorm_dim=cfg.model.simnorm_dim,
-        latent_learner=sk.latent_learner, num_generators=sk.num_generators, rotation_coef=sk.rotation_coef,
+        latent_learner=sk.latent_learner, num_generators=sk.num_generators, subspace_dim=sk.subspace_dim,
+        rotation_coef=sk.rotation_coef,
         rotation_lr=sk.rotation_lr, shape_encoder=sk.shape_encoder,
         rotation_label_tolerance=sk.rotation_label_tolerance,
     )  # fmt: skip

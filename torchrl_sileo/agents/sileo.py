@@ -46,7 +46,12 @@ reward head and Q ensemble read the rotated latents directly (no encoding per im
   rebuilt from the re-encoded pruning buffer at each pruning (the encoder moves in between) and updated online
   from the encoded executed transitions. The default because it learns at the agent's budgets where the
   generators do not (``benchmarks/RESULTS.md``: at the walker transfer budget its held-out latent error is 0.76
-  of no change's at one step, the generators' 1.08).
+  of no change's at one step, the generators' 1.08). With ``subspace_dim=r`` every skill turns the same
+  ``r``-dimensional subspace of the latent sphere (:class:`~torchrl_sileo.world_model.SubspaceRotations`:
+  ``I + U (Q_k - I) U^T``, ``U`` refitted at each pruning to the re-encoded buffer's points, the ``Q_k`` solved
+  in closed form from the same statistics): ``r (r - 1) / 2`` parameters per skill instead of ``n (n - 1) / 2``,
+  usable from ``2 (r - 1)`` transitions instead of ``2 (n - 1)``, and a prediction step of ``2 n r + r^2``
+  multiply-adds instead of ``n^2``.
 
 Variants: ``continuous_envs`` (the paper's boosted agent plans some envs with TD-MPC2's continuous planner, their
 actions recast to the nearest skill for the rotation updates); ``composites=False`` (in ``pruning``: no composite
@@ -76,7 +81,12 @@ from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
 from torchrl_sileo.skills.data import recent_transitions
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.skills.pruning import PruningConfig, PruningSummary, prune_skills
-from torchrl_sileo.world_model import RotationWorldModel, SphereScaleChoice, choose_sphere_scale
+from torchrl_sileo.world_model import (
+    RotationWorldModel,
+    SphereScaleChoice,
+    SubspaceRotations,
+    choose_sphere_scale,
+)
 
 __all__ = ["DYNAMICS_SPACES", "LATENT_LEARNERS", "SileoAgent"]
 
@@ -129,6 +139,8 @@ class SileoAgent:
         latent_dim, simnorm_dim: the size of TD-MPC2's latent and of its SimNorm groups (``"latent"`` only).
         latent_learner: one of :data:`LATENT_LEARNERS`. Defaults to ``"wahba"``.
         num_generators: size of the generators' shared basis. Defaults to 32.
+        subspace_dim: the size of the subspace every skill turns (``latent_learner="wahba"`` only); ``None``
+            (default): whole-sphere rotations. ``min_transitions`` then defaults to ``2 (subspace_dim - 1)``.
         rotation_coef, rotation_lr: weight and Adam learning rate of the rotation-consistency step (the
             encoder's learning rate is TD-MPC2's ``lr * enc_lr_scale``, read off its optimiser). Defaults to 1 and
             1e-3.
@@ -186,6 +198,7 @@ class SileoAgent:
         simnorm_dim: int = 8,
         latent_learner: str = "wahba",
         num_generators: int = 32,
+        subspace_dim: int | None = None,
         rotation_coef: float = 1.0,
         rotation_lr: float = 1e-3,
         shape_encoder: bool = True,
@@ -221,13 +234,25 @@ class SileoAgent:
         self.dynamics_space = check_one_of("dynamics_space", dynamics_space, DYNAMICS_SPACES)
         self.latent_learner = check_one_of("latent_learner", latent_learner, LATENT_LEARNERS)
         latent = self.dynamics_space == "latent"
+        if subspace_dim is not None and not latent:
+            raise ValueError("subspace_dim needs dynamics_space='latent' (rotations of TD-MPC2's latent).")
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
         if latent:
             if latent_dim is None:
                 raise ValueError("dynamics_space='latent' needs latent_dim, the size of TD-MPC2's latent.")
             embedding = SimplexSphere(latent_dim, simnorm_dim)
             primitives = None
-            if self.latent_learner == "generators":
+            if subspace_dim is not None:
+                if self.latent_learner != "wahba":
+                    raise ValueError(
+                        f"subspace_dim needs latent_learner='wahba' (the closed form), got {self.latent_learner!r}."
+                    )
+                primitives = SubspaceRotations(
+                    max_skills, latent_dim, subspace_dim, identity_prior=identity_prior, forgetting=forgetting,
+                    resolve_every=resolve_every,
+                    min_transitions=2 * subspace_dim - 2 if min_transitions is None else min_transitions,
+                )  # fmt: skip
+            elif self.latent_learner == "generators":
                 primitives = GeneratorRotations(
                     max_skills, latent_dim, num_generators=check_integer("num_generators", num_generators),
                     identity_prior=identity_prior, forgetting=forgetting,
@@ -443,7 +468,10 @@ class SileoAgent:
         first (3 folds by episode, or contiguous folds in time
         order while the buffer holds fewer than 3 episodes; the scale is kept with fewer than 3 transitions)."""
         if self.dynamics_space == "latent":
-            self.dynamics.fit(self._encoded(transitions), skills)
+            encoded = self._encoded(transitions)
+            if self.dynamics.primitives.subspace is not None:
+                self.dynamics.fit_subspace(encoded)
+            self.dynamics.fit(encoded, skills)
             if self.rotation_step is not None:
                 self.dynamics.primitives.mark_learned(skills)  # usable at once, then trained by gradient
             return

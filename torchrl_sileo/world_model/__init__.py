@@ -5,6 +5,8 @@
   :class:`~torchrl_sileo.skills.SkillLibrary` it reads) and maps them back.
 - :class:`PrimitiveRotations` (``primitives.py``) learns: one rotation per primitive slot, solved from its Wahba
   statistics under an identity prior, and the rule that makes it usable.
+- :class:`SubspaceRotations` (``subspace.py``) is that learner with every rotation turning one shared
+  subspace, ``I + U (Q_k - I) U^T``: fewer parameters per skill and a cheaper prediction.
 - ``composites.py`` derives every skill's primitive sequence, duration, usability and rotation from the library
   and the primitives (a composite's rotation is the product of its primitives').
 - ``inputs.py`` validates what the model is given, so that a bad batch raises before anything changes.
@@ -22,11 +24,13 @@ from torchrl_sileo.world_model.sphere_scale import (
     choose_sphere_scale,
     default_sphere_scales,
 )
+from torchrl_sileo.world_model.subspace import SubspaceRotations
 
 __all__ = [
     "PrimitiveRotations",
     "RotationWorldModel",
     "SphereScaleChoice",
+    "SubspaceRotations",
     "choose_sphere_scale",
     "default_sphere_scales",
 ]

@@ -142,12 +142,18 @@ class CompositeSkills:
                 f"(primitives {sorted(set(self.sequences()[ids].flatten().tolist()) - {-1})} are not all fitted)."
             )
 
-    def rotations(self) -> torch.Tensor:
+    def rotations(self, primitive: torch.Tensor | None = None) -> torch.Tensor:
         """``(max_skills, n, n)``: the rotation of every skill, composites as products of their primitives'
-        (``R_L ... R_1`` for a sequence executed first to last); cached until a rotation or the library changes."""
-        seq, primitive = self.sequences(), self.primitives.rotations
+        (``R_L ... R_1`` for a sequence executed first to last); cached until a rotation or the library changes.
+
+        ``primitive`` ``(max_skills, r, r)`` replaces the primitives' rotations by another form of them whose
+        products are the skills' (the ``Q_k`` of :class:`~torchrl_sileo.world_model.SubspaceRotations`), cached
+        apart."""
+        name = "rotations" if primitive is None else "other_rotations"
+        seq = self.sequences()
+        primitive = self.primitives.rotations if primitive is None else primitive
         key = (primitive._version, id(primitive), self._cache.get("sequences_key"))
-        if self._cache.get("rotations_key") != key:
+        if self._cache.get(f"{name}_key") != key:
             steps = seq.shape[1]
             if steps == 1:
                 rotations = primitive
@@ -163,8 +169,8 @@ class CompositeSkills:
                     )
                     product = step_rotation @ product
                 rotations = rotations.index_copy(0, composite, product)
-            self._cache.update(rotations_key=key, rotations=rotations)
-        return self._cache["rotations"]
+            self._cache.update({f"{name}_key": key, name: rotations})
+        return self._cache[name]
 
     def trajectory(
         self,

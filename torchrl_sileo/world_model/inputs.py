@@ -100,7 +100,7 @@ def check_skill(model: RotationWorldModel, skill: torch.Tensor, batch_shape: tor
         raise ValueError(
             f"{name} must have the observation's batch shape {tuple(batch_shape)}, got {tuple(skill.shape)}."
         )
-    return skill.to(device=model.rotations.device, dtype=torch.long)
+    return skill.to(device=model.primitives.fitted.device, dtype=torch.long)
 
 
 def check_primitives(model: RotationWorldModel, skill: torch.Tensor, name: str) -> None:

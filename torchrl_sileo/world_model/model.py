@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -56,7 +56,8 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         primitives: the learner of the primitive rotations: ``None`` (default) builds the closed-form
             :class:`~torchrl_sileo.world_model.PrimitiveRotations` from the options below; a
             :class:`~torchrl_sileo.latent.GeneratorRotations` (``max_skills`` slots of the embedding's
-            ``sphere_dim``) learns them by gradient.
+            ``sphere_dim``) learns them by gradient; a :class:`~torchrl_sileo.world_model.SubspaceRotations`
+            makes every rotation turn one shared subspace, and the model predicts in its coordinates.
         sphere_map, sphere_scale, normalization, min_scale: the :class:`~torchrl_sileo.SphereEmbedding`
             (defaults ``"stereographic"``, ``sqrt(d)``, ``"running"``, 1e-4).
         resolve_every: re-solve a skill after this many new transitions; ``None`` (default) to solve only on
@@ -239,14 +240,43 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         return self._composites.rotations()
 
     def _rotate(self, y: torch.Tensor, skill: torch.Tensor, transposed: torch.Tensor) -> torch.Tensor:
-        """``R_skill y`` for ``y (N, n)`` and ``transposed`` ``(K, n, n)`` holding ``R_k^T``, by :meth:`rotation_path`."""
-        return rotate_points(y, skill, transposed, self.rotation_path(y.shape[0], transposed.shape[0]))
+        """``R_skill y`` for ``y (N, m)`` and ``transposed`` ``(K, m, m)`` holding ``R_k^T``, by :meth:`rotation_path`."""
+        return rotate_points(
+            y, skill, transposed, self.rotation_path(y.shape[0], transposed.shape[0], transposed.shape[-1])
+        )
 
-    def rotation_path(self, samples: int, skills: int) -> str:
-        """The product :meth:`predict` uses for ``samples`` points and ``skills`` rotations: ``prediction_path``
+    def _rotator(self, composites: bool) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """``rotate(y, index)``: the points ``y (N, n)`` rotated by the skills ``index`` (``composites``) or by the
+        primitive slots ``index``; in the ``r`` coordinates of the primitives' shared subspace when they have one
+        (``y + U (Q - I) U^T y``, :class:`~torchrl_sileo.world_model.SubspaceRotations`)."""
+        basis = self.primitives.subspace
+        if basis is None:
+            rotations = self.skill_rotations() if composites else self.rotations
+            transposed = self._composites.transposed(rotations, "skill" if composites else "primitive")
+            return lambda y, index: self._rotate(y, index, transposed)
+        small = self.primitives.subspace_rotations
+        small = self._composites.rotations(small) if composites else small
+        transposed = self._composites.transposed(
+            small, "subspace skill" if composites else "subspace primitive"
+        )
+
+        def rotate(y: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+            a = y @ basis
+            return torch.addmm(y, self._rotate(a, index, transposed) - a, basis.mT)
+
+        return rotate
+
+    def rotation_path(self, samples: int, skills: int, size: int | None = None) -> str:
+        """The product :meth:`predict` uses for ``samples`` points and ``skills`` rotations of ``size`` (default:
+        the sphere's; the subspace's with :class:`~torchrl_sileo.world_model.SubspaceRotations`): ``prediction_path``
         unless ``"auto"``, then by shape (:func:`~torchrl_sileo.geometry.products.product_path`)."""
         path = self.prediction_path
-        return product_path(samples, skills, self.sphere_dim) if path == "auto" else path
+        if path != "auto":
+            return path
+        if size is None:
+            basis = self.primitives.subspace
+            size = self.sphere_dim if basis is None else basis.shape[-1]
+        return product_path(samples, skills, size)
 
     def embed(self, observation: torch.Tensor) -> torch.Tensor:
         """The points ``p(x)`` of S^d that the rotations act on (:meth:`SphereEmbedding.embed`)."""
@@ -273,18 +303,16 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         """The predicted observation after ``skill`` (a composite runs to its end); no input checks."""
         batch = observation.shape[:-1]
         y = self.embedding.embed(observation.reshape(-1, self.observation_dim))
-        transposed = self._composites.transposed(self.skill_rotations(), "skill")
-        y = self._rotate(y, skill.reshape(-1).to(y.device, torch.long), transposed)
+        y = self._rotator(composites=True)(y, skill.reshape(-1).to(y.device, torch.long))
         return self.embedding.unembed(y).reshape(*batch, self.observation_dim).to(observation.dtype)
 
     def predict_trajectory(self, observation: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
         """The observations after each primitive step of ``skill``: ``(..., L, d)`` with ``L`` the longest
         duration in the library; entries past a skill's duration repeat its last observation. No input checks."""
         batch = observation.shape[:-1]
-        skill = skill.reshape(-1).to(self.rotations.device, torch.long)
+        skill = skill.reshape(-1).to(self.primitives.fitted.device, torch.long)
         y = self.embedding.embed(observation.reshape(-1, self.observation_dim))
-        transposed = self._composites.transposed(self.rotations, "primitive")
-        points = self._composites.trajectory(y, skill, lambda y, slots: self._rotate(y, slots, transposed))
+        points = self._composites.trajectory(y, skill, self._rotator(composites=False))
         return (
             self.embedding.unembed(points)
             .reshape(*batch, points.shape[1], self.observation_dim)
@@ -378,6 +406,25 @@ class RotationWorldModel(AcceptsKeys, TensorDictModuleBase):
         with torch.no_grad():
             self.primitives.add(skill, embed(x), embed(x_next), weights)
         self.primitives.solve(skills)
+
+    def fit_subspace(self, tensordict: TensorDictBase) -> None:
+        """Refit the subspace the primitives share (:meth:`SubspaceRotations.fit_basis
+        <torchrl_sileo.world_model.SubspaceRotations.fit_basis>`) to the embedded points of the labelled
+        transitions of ``tensordict``, before and after, and re-solve every primitive with data under it.
+
+        Raises:
+            ValueError: when the primitives share no subspace (they are not a
+                :class:`~torchrl_sileo.world_model.SubspaceRotations`), on the input errors of :meth:`fit`, or for
+                fewer points than the subspace's size; nothing changes then.
+        """
+        if self.primitives.subspace is None:
+            raise ValueError(
+                f"fit_subspace needs primitives that share a subspace (SubspaceRotations), got "
+                f"{type(self.primitives).__name__}."
+            )
+        _, x, x_next, _ = inputs.check_transitions(self, tensordict, None)
+        with torch.no_grad():
+            self.primitives.fit_basis(torch.cat([self.embed(x), self.embed(x_next)]))
 
     def solve(self, skills: torch.Tensor | Sequence[int] | None = None) -> None:
         """Re-solve the rotations of primitive ``skills`` (default: every slot with data) in one batched SVD."""

@@ -121,6 +121,13 @@ class PrimitiveRotations(nn.Module):
         return self.rotations[slots]
 
     @property
+    def subspace(self) -> torch.Tensor | None:
+        """``None``: every rotation may turn the whole sphere. A learner whose rotations share one subspace
+        (:class:`~torchrl_sileo.world_model.SubspaceRotations`) returns its orthonormal basis ``(n, r)``, so that
+        the model rotates ``r`` coordinates instead of ``n``."""
+        return None
+
+    @property
     def forgetting(self) -> float:
         """The statistics' decay factor per transition (the accumulator's)."""
         return self.accumulator.forgetting
@@ -168,14 +175,25 @@ class PrimitiveRotations(nn.Module):
     def solve(self, slots: torch.Tensor | Sequence[int] | None = None) -> None:
         """Re-solve the rotations of ``slots`` (default: every slot with data) in one batched SVD; a slot without
         data keeps its rotation."""
-        acc = self.accumulator
-        slots = (acc.count > 0).nonzero().squeeze(-1) if slots is None else self.indices(slots, "slots")
+        slots = self._slots_to_solve(slots)
         if slots.numel() == 0:
             return
+        acc = self.accumulator
         eye = torch.eye(self.sphere_dim, dtype=self.rotations.dtype, device=self.rotations.device)
         rotation, unique = solve_wahba(acc.B[slots] + self.identity_prior * eye)
         has_data = acc.count[slots] > 0
         self._write_rotations(slots, torch.where(has_data[:, None, None], rotation, self.rotations[slots]))
+        self._mark_solved(slots, has_data, unique)
+
+    def _slots_to_solve(self, slots: torch.Tensor | Sequence[int] | None) -> torch.Tensor:
+        """``slots`` as indices, or every slot with data when ``None``."""
+        if slots is None:
+            return (self.accumulator.count > 0).nonzero().squeeze(-1)
+        return self.indices(slots, "slots")
+
+    def _mark_solved(self, slots: torch.Tensor, has_data: torch.Tensor, unique: torch.Tensor) -> None:
+        """The bookkeeping of a solve of ``slots``: those ``has_data`` are fitted, no longer planted, and
+        ``unique`` as solved; every one of them has no pending transition."""
         self.unique[slots] = torch.where(has_data, unique, self.unique[slots])
         self.fitted[slots] |= has_data
         self.planted[slots] &= ~has_data
