@@ -101,6 +101,29 @@ POLICIES = ("planner", "planner 256x4", "uniform skills", "random actions")
 SPACES = ("observation", "latent")  # agent.dynamics_space of the study's agents
 
 
+def study_name(space: str, subspace_dim: int | None = None) -> str:
+    """The name of a study's runs, artefacts and report: its ``space``, and ``-subspace<r>`` for the latent
+    agent whose skills share a subspace of size r (``agent.skills.subspace_dim``)."""
+    if space not in SPACES:
+        raise ValueError(f"space must be one of {SPACES}, got {space!r}.")
+    if subspace_dim is not None and space != "latent":
+        raise ValueError(f"subspace_dim needs space='latent', got {space!r}.")
+    return space if subspace_dim is None else f"{space}-subspace{subspace_dim}"
+
+
+def _parse(study: str) -> tuple[str, int | None]:
+    """``(space, subspace_dim)`` of a study name (the inverse of :func:`study_name`)."""
+    space, _, subspace = study.partition("-subspace")
+    return space, int(subspace) if subspace else None
+
+
+def study_overrides(study: str) -> list[str]:
+    """The train overrides of a study (see :func:`study_name`) beyond the common budget."""
+    space, subspace = _parse(study)
+    overrides = [] if space == "observation" else [f"agent.dynamics_space={space}"]
+    return overrides + ([f"agent.skills.subspace_dim={subspace}"] if subspace else [])
+
+
 # --quick: budget=tiny's networks (in place of budget=demo), a run of seconds that still prunes (at 32, every 16)
 # and fits usable rotations (4 transitions suffice)
 QUICK_STEPS = 64
@@ -115,7 +138,8 @@ QUICK_OVERRIDES = [
 
 def run_dir(seed: int, quick: bool = False, task: str = TASK, space: str = "observation") -> Path:
     """The run's folder: under ``benchmarks/.cache/planner_study``, or a fresh temporary folder with ``quick``;
-    ``<task>-seed<N>`` for the observation-space agent, ``<task>-latent-seed<N>`` for the latent one."""
+    ``<task>-seed<N>`` for the observation-space agent, ``<task>-<study>-seed<N>`` for the others
+    (:func:`study_name`)."""
     name = f"{task}-seed{seed}" if space == "observation" else f"{task}-{space}-seed{seed}"
     return (quick_dir() if quick else CACHE) / name
 
@@ -123,15 +147,14 @@ def run_dir(seed: int, quick: bool = False, task: str = TASK, space: str = "obse
 def train_command(seed: int, quick: bool = False, task: str = TASK, space: str = "observation") -> list[str]:
     """The train recipe's command line of a run (also the agent regime of ``bench_model_quality.py``): it resumes
     the run when its folder holds a checkpoint, and starts it otherwise (the trainer refuses ``resume=true``
-    without one). ``space="latent"`` adds ``agent.dynamics_space=latent``."""
-    if space not in SPACES:
-        raise ValueError(f"space must be one of {SPACES}, got {space!r}.")
+    without one). ``space`` is a study (:func:`study_name`): ``"latent"`` adds ``agent.dynamics_space=latent``,
+    ``"latent-subspace16"`` also ``agent.skills.subspace_dim=16``."""
+    study_name(*_parse(space))  # a clear error for an unknown study
     d = run_dir(seed, quick, task, space)
     overrides = (
         [o.replace("budget=demo", "budget=tiny") for o in TRAIN_OVERRIDES] if quick else TRAIN_OVERRIDES
     )
-    if space != "observation":
-        overrides = [*overrides, f"agent.dynamics_space={space}"]
+    overrides = [*overrides, *study_overrides(space)]
     return ["recipes/train.py", f"task={task}", *overrides, *(QUICK_OVERRIDES if quick else []), f"seed={seed}",
             f"resume={str(has_checkpoint(d)).lower()}", f"run_dir={d}", f"hydra.run.dir={d}"]  # fmt: skip
 
@@ -345,8 +368,8 @@ def evaluate_seed(
         "uniform skills": agent.uniform_skill_policy(),
         "random actions": RandomPolicy(env.action_spec),
     }
-    if agent.dynamics_space != space:
-        raise RuntimeError(f"{d}: its agent's dynamics_space is {agent.dynamics_space!r}, not {space!r}")
+    if agent.dynamics_space != _parse(space)[0]:
+        raise RuntimeError(f"{d}: its agent's dynamics_space is {agent.dynamics_space!r}, not {space!r}'s")
     result = {"returns": {}, "decisions": {}, "seconds": {}, "diagnostics": {}, "run_dir": str(d), "step": step,
               "episodes": {}, "space": space}  # fmt: skip
     first_obs = None
@@ -547,8 +570,8 @@ def report(
 ) -> str:
     """The study's markdown report; ``committed``: the observation-space returns a latent study is set beside."""
     seeds = sorted(results)
-    space = getattr(args, "dynamics_space", "observation")
-    latent = space == "latent"
+    space = study_name(getattr(args, "dynamics_space", "observation"), getattr(args, "subspace_dim", None))
+    latent = space != "observation"
     big = (
         f", a copy searching 256 samples x 4 iterations (32 elites; on the first {args.big_episodes} episodes of "
         f"seeds {', '.join(map(str, getattr(args, 'big_seeds', None) or seeds))}: CPU time)"
@@ -563,6 +586,8 @@ def report(
         f"ensemble)? For {len(seeds)} seeds, a SILEO agent trained at `configs/transfer.yaml`'s walker budget"
         + (" with `agent.dynamics_space=latent` (the rotations act on TD-MPC2's encoder latent, the heads read "
            "the rotated latents)" if latent else "")
+        + (f" and `agent.skills.subspace_dim={args.subspace_dim}` (every skill turns the same subspace)"
+           if getattr(args, "subspace_dim", None) else "")
         + f" is evaluated on the same {args.episodes} episodes (env seeds `seed + 10000`, deterministic "
         f"exploration) by its planner{big}, uniformly random usable skills "
         "(`agent.uniform_skill_policy()`) and random continuous actions. Episodes of 250 agent steps (action "
@@ -574,7 +599,8 @@ def report(
         f"{' '.join(train_command(0, space=space)).replace(str(ROOT) + '/', '').replace('seed=0', 'seed=N').replace('seed0', 'seedN')}`",
         "* evaluation and this report: `PYTHONPATH=$PWD WANDB_MODE=offline MUJOCO_GL=egl python "
         "benchmarks/bench_skill_planner.py"
-        + (f" --dynamics-space {space}" if latent else "")
+        + (f" --dynamics-space {args.dynamics_space}" if latent else "")
+        + (f" --subspace-dim {args.subspace_dim}" if getattr(args, "subspace_dim", None) else "")
         + (f" --seeds {' '.join(map(str, seeds))}" if list(seeds) != list(SEEDS) else "")
         + (f" --big-episodes {args.big_episodes}" if args.big_episodes != EPISODES else "")
         + (f" --big-seeds {' '.join(map(str, args.big_seeds))}" if getattr(args, "big_seeds", None) else "")
@@ -694,7 +720,7 @@ def reading(results: dict[int, dict], seeds: list[int]) -> list[str]:
     pl, un = (torch.cat([results[s]["returns"][p] for s in seeds]) for p in ("planner", "uniform skills"))
     m1 = dg["model_error_1_vs_no_change"]
     against = "worse than" if m1 >= 1 else "barely better than" if m1 > 0.9 else "better than"
-    state = "latent" if results[seeds[0]].get("space", "observation") == "latent" else "observation"
+    state = "observation" if results[seeds[0]].get("space", "observation") == "observation" else "latent"
     return [
         "Reading (computed from the tables; seeds pooled):",
         "",
@@ -744,10 +770,13 @@ def main() -> None:
     parser.add_argument("--dynamics-space", choices=SPACES, default="observation",
                         help="where the agents' skill rotations act (agent.dynamics_space); latent: its own runs, "
                              "artefacts (planner_study/latent/) and report (skill_planner_latent.md)")  # fmt: skip
+    parser.add_argument("--subspace-dim", type=int, default=None,
+                        help="with --dynamics-space latent: agent.skills.subspace_dim of the agents (their own "
+                             "runs, artefacts and report, named latent-subspace<r>)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
     args = parse_args(parser, {"seeds": [1], "episodes": 2, "big_episodes": 1})
     torch.set_num_threads(1)
-    space = args.dynamics_space
+    space = study_name(args.dynamics_space, args.subspace_dim)
     dump = CACHE / ("results.pt" if space == "observation" else f"results_{space}.pt")
     if args.report_only:
         saved = torch.load(dump, weights_only=False)
