@@ -195,3 +195,18 @@ def test_a_benchmark_run_starts_without_a_checkpoint_and_resumes_with_one(
         c for c in resumed if not c.startswith("resume=")
     ]
     assert f"run_dir={run_dir}" in started and "seed=7" in started
+
+
+def test_a_study_names_its_runs_and_adds_its_overrides(skill_planner, tmp_path):
+    study = skill_planner.study_name("latent", 16)
+    command = skill_planner.train_command(3, quick=True, space=study)
+    assert study == "latent-subspace16"
+    assert command[-2] == f"run_dir={tmp_path / 'walker-walk-latent-subspace16-seed3'}"
+    assert "agent.dynamics_space=latent" in command and "agent.skills.subspace_dim=16" in command
+    plain = skill_planner.train_command(3, quick=True)
+    assert not any(c.startswith(("agent.dynamics_space", "agent.skills.subspace_dim")) for c in plain)
+    assert skill_planner.out_dir(3, study).parts[-2:] == ("latent-subspace16", "seed3")
+    with pytest.raises(ValueError, match="subspace_dim needs space='latent'"):
+        skill_planner.study_name("observation", 16)
+    with pytest.raises(ValueError, match="space must be one of"):
+        skill_planner.train_command(3, quick=True, space="sphere")
