@@ -156,10 +156,16 @@ def test_a_state_dict_round_trip_restores_the_basis_and_the_rotations():
 
 
 def test_the_latent_agent_with_a_subspace_refits_it_at_each_pruning_and_plans(tmp_path):
-    default = _tiny_agent(dynamics_space="latent", latent_dim=16, subspace_dim=6).dynamics.primitives
-    assert isinstance(default, SubspaceRotations) and default.min_transitions == 10  # 2 (r - 1)
-    with pytest.raises(ValueError, match=r"subspace_dim needs dynamics_space='latent'"):
-        _tiny_agent(subspace_dim=6)
+    default = _tiny_agent(dynamics_space="latent", latent_dim=32).dynamics.primitives
+    assert isinstance(default, SubspaceRotations) and default.subspace_dim == 16
+    assert default.min_transitions == 30  # 2 (r - 1)
+    # the whole sphere: no subspace, a subspace as large as the sphere, the generators, the observation space
+    for kwargs in ({"subspace_dim": None}, {"subspace_dim": 32}, {"latent_learner": "generators"}):
+        primitives = _tiny_agent(dynamics_space="latent", latent_dim=32, **kwargs).dynamics.primitives
+        assert not isinstance(primitives, SubspaceRotations)
+    assert not isinstance(_tiny_agent(subspace_dim=6).dynamics.primitives, SubspaceRotations)
+    with pytest.raises(ValueError, match=r"subspace_dim must be"):
+        _tiny_agent(dynamics_space="latent", latent_dim=32, subspace_dim=1)
     cfg = _sileo_run(tmp_path, "sileo", "walker-walk", "agent.dynamics_space=latent", "agent.skills.subspace_dim=6",
                      "agent.skills.min_transitions=2", "logger=csv", "logger.log_every=4")  # fmt: skip
     trainer = OnlineTrainer(cfg)
@@ -181,19 +187,8 @@ def test_the_latent_agent_with_a_subspace_refits_it_at_each_pruning_and_plans(tm
     )
 
 
-@pytest.mark.parametrize(
-    "overrides",
-    [
-        ("agent.dynamics_space=latent", "agent.skills.subspace_dim=1"),
-        ("agent.dynamics_space=latent", "agent.skills.subspace_dim=100000"),
-        (
-            "agent.dynamics_space=latent",
-            "agent.skills.latent_learner=generators",
-            "agent.skills.subspace_dim=8",
-        ),
-        ("agent.skills.subspace_dim=8",),  # the observation space
-    ],
-)
-def test_bad_subspace_settings_fail_at_start_naming_the_key(overrides):
-    with pytest.raises(ValueError, match=r"^agent.skills.subspace_dim must be null, or an integer in \[2, "):
-        validate(_compose("agent=sileo", "budget=tiny", "agent.skills.pretrain_steps=40", *overrides))
+@pytest.mark.parametrize("value", ["1", "0", "-3"])
+def test_bad_subspace_settings_fail_at_start_naming_the_key(value):
+    with pytest.raises(ValueError, match=r"^agent.skills.subspace_dim must be null or an integer >= 2"):
+        validate(_compose("agent=sileo", "budget=tiny", "agent.skills.pretrain_steps=40",
+                          "agent.dynamics_space=latent", f"agent.skills.subspace_dim={value}"))  # fmt: skip

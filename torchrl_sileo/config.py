@@ -95,8 +95,9 @@ class SkillsConfig(PruningConfig):
     # generators, or by the closed form per skill (wahba)
     latent_learner: str = "wahba"  # wahba (closed form per skill) | generators (a shared basis, by gradient)
     num_generators: int = 32  # size of the generators' basis shared by every skill
-    # wahba on the latent only: every skill turns the same subspace of this size (null: the whole sphere)
-    subspace_dim: int | None = None
+    # wahba on the latent only (ignored otherwise): every skill turns the same subspace of this size (null, or
+    # at least model.latent_dim: the whole sphere)
+    subspace_dim: int | None = 16
     rotation_coef: float = 1.0  # weight of the rotation consistency (generators)
     rotation_lr: float = 1e-3  # Adam learning rate of the generators (the encoder's: lr * enc_lr_scale)
     shape_encoder: bool = True  # the rotation consistency also trains TD-MPC2's encoder
@@ -301,11 +302,8 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
     check("agent.skills.num_generators", sk.num_generators,
           isinstance(sk.num_generators, int) and sk.num_generators > 0, "a positive integer")  # fmt: skip
     dim = sk.subspace_dim
-    check("agent.skills.subspace_dim", dim,
-          dim is None or (isinstance(dim, int) and 2 <= dim <= cfg.model.latent_dim
-                          and cfg.agent.dynamics_space == "latent" and sk.latent_learner == "wahba"),
-          f"null, or an integer in [2, model.latent_dim = {cfg.model.latent_dim}] with "
-          "agent.dynamics_space=latent and agent.skills.latent_learner=wahba")  # fmt: skip
+    check("agent.skills.subspace_dim", dim, dim is None or (isinstance(dim, int) and dim >= 2),
+          "null or an integer >= 2")  # fmt: skip
     check("agent.skills.rotation_coef", sk.rotation_coef, sk.rotation_coef >= 0, ">= 0")
     check("agent.skills.rotation_lr", sk.rotation_lr, sk.rotation_lr > 0, "> 0")
     tol = sk.rotation_label_tolerance

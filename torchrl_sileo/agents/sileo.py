@@ -46,12 +46,13 @@ reward head and Q ensemble read the rotated latents directly (no encoding per im
   rebuilt from the re-encoded pruning buffer at each pruning (the encoder moves in between) and updated online
   from the encoded executed transitions. The default because it learns at the agent's budgets where the
   generators do not (``benchmarks/RESULTS.md``: at the walker transfer budget its held-out latent error is 0.76
-  of no change's at one step, the generators' 1.08). With ``subspace_dim=r`` every skill turns the same
-  ``r``-dimensional subspace of the latent sphere (:class:`~torchrl_sileo.world_model.SubspaceRotations`:
+  of no change's at one step, the generators' 1.08). Every skill turns the same ``subspace_dim``-dimensional
+  subspace of the latent sphere (default 16; :class:`~torchrl_sileo.world_model.SubspaceRotations`:
   ``I + U (Q_k - I) U^T``, ``U`` refitted at each pruning to the re-encoded buffer's points, the ``Q_k`` solved
   in closed form from the same statistics): ``r (r - 1) / 2`` parameters per skill instead of ``n (n - 1) / 2``,
   usable from ``2 (r - 1)`` transitions instead of ``2 (n - 1)``, and a prediction step of ``2 n r + r^2``
-  multiply-adds instead of ``n^2``.
+  multiply-adds instead of ``n^2``. On three walker seeds it predicts as well as whole-sphere rotations
+  (``subspace_dim=None``) and one plan costs 0.6-0.9x theirs (``benchmarks/RESULTS.md``).
 
 Variants: ``continuous_envs`` (the paper's boosted agent plans some envs with TD-MPC2's continuous planner, their
 actions recast to the nearest skill for the rotation updates); ``composites=False`` (in ``pruning``: no composite
@@ -139,8 +140,9 @@ class SileoAgent:
         latent_dim, simnorm_dim: the size of TD-MPC2's latent and of its SimNorm groups (``"latent"`` only).
         latent_learner: one of :data:`LATENT_LEARNERS`. Defaults to ``"wahba"``.
         num_generators: size of the generators' shared basis. Defaults to 32.
-        subspace_dim: the size of the subspace every skill turns (``latent_learner="wahba"`` only); ``None``
-            (default): whole-sphere rotations. ``min_transitions`` then defaults to ``2 (subspace_dim - 1)``.
+        subspace_dim: the size of the subspace every skill turns (``dynamics_space="latent"`` with
+            ``latent_learner="wahba"`` only; ignored otherwise). Defaults to 16; ``None``, or at least
+            ``latent_dim``: whole-sphere rotations. ``min_transitions`` then defaults to ``2 (subspace_dim - 1)``.
         rotation_coef, rotation_lr: weight and Adam learning rate of the rotation-consistency step (the
             encoder's learning rate is TD-MPC2's ``lr * enc_lr_scale``, read off its optimiser). Defaults to 1 and
             1e-3.
@@ -198,7 +200,7 @@ class SileoAgent:
         simnorm_dim: int = 8,
         latent_learner: str = "wahba",
         num_generators: int = 32,
-        subspace_dim: int | None = None,
+        subspace_dim: int | None = 16,
         rotation_coef: float = 1.0,
         rotation_lr: float = 1e-3,
         shape_encoder: bool = True,
@@ -234,8 +236,6 @@ class SileoAgent:
         self.dynamics_space = check_one_of("dynamics_space", dynamics_space, DYNAMICS_SPACES)
         self.latent_learner = check_one_of("latent_learner", latent_learner, LATENT_LEARNERS)
         latent = self.dynamics_space == "latent"
-        if subspace_dim is not None and not latent:
-            raise ValueError("subspace_dim needs dynamics_space='latent' (rotations of TD-MPC2's latent).")
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
         if latent:
             if latent_dim is None:
@@ -243,10 +243,8 @@ class SileoAgent:
             embedding = SimplexSphere(latent_dim, simnorm_dim)
             primitives = None
             if subspace_dim is not None:
-                if self.latent_learner != "wahba":
-                    raise ValueError(
-                        f"subspace_dim needs latent_learner='wahba' (the closed form), got {self.latent_learner!r}."
-                    )
+                subspace_dim = check_integer("subspace_dim", subspace_dim, minimum=2)
+            if self.latent_learner == "wahba" and subspace_dim is not None and subspace_dim < latent_dim:
                 primitives = SubspaceRotations(
                     max_skills, latent_dim, subspace_dim, identity_prior=identity_prior, forgetting=forgetting,
                     resolve_every=resolve_every,
