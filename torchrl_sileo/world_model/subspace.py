@@ -37,7 +37,7 @@ class SubspaceRotations(PrimitiveRotations):
     re-solves every slot under it. Until then ``U`` is the first ``r`` coordinate axes. :class:`~torchrl_sileo.RotationWorldModel` predicts with the ``r``-dimensional form.
 
     ``rotations`` are the ``(K, n, n)`` matrices, derived from ``U`` and the ``Q_k`` and cached until either
-    changes; a rotation written (:meth:`plant`) must act within the subspace.
+    changes; a rotation written (:meth:`~torchrl_sileo.world_model.PrimitiveRotations.plant`) must act within the subspace.
 
     Args:
         num_slots: K, the number of primitive slots.
