@@ -13,6 +13,7 @@ from tests.test_sileo_agent import _sileo_run, _tiny_agent
 from tests.test_train_recipe import _compose, _rows
 from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel, SimplexSphere, match_skill_sets
 from torchrl_sileo.agents.rotation_step import RotationConsistencyStep
+from torchrl_sileo.agents.sileo import LATENT_FORGETTING
 from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.config import validate
@@ -351,3 +352,12 @@ def test_transfer_between_latent_agents_recovers_a_reflection_of_the_latent():
     # the two encoders are never taken for the same map: without observations there is no basis change
     with pytest.raises(ValueError, match="observations are needed"):
         match_skill_sets(current, reference)
+
+
+def test_the_rotation_statistics_decay_on_the_latent_by_default_and_not_on_observations():
+    latent = _tiny_agent(dynamics_space="latent", latent_dim=16).dynamics.primitives
+    observation = _tiny_agent().dynamics.primitives
+    assert LATENT_FORGETTING == 0.99
+    assert latent.forgetting == pytest.approx(LATENT_FORGETTING) and observation.forgetting == 1.0
+    explicit = _tiny_agent(dynamics_space="latent", latent_dim=16, forgetting=1.0).dynamics.primitives
+    assert explicit.forgetting == 1.0

@@ -82,7 +82,8 @@ class SkillsConfig(PruningConfig):
     # Typed Any: OmegaConf has no union of str and float.
     sphere_scale: Any = "auto"
     resolve_every: int = 64  # re-solve a skill's rotation after this many new transitions
-    forgetting: float = 1.0  # decay of the rotation accumulators per transition
+    # decay of the rotation accumulators per transition (null: 1 in the observation space, 0.99 on the latent)
+    forgetting: float | None = None
     identity_prior: float = 2.0  # B + prior * I: pseudo "no change" transitions per dimension (model quality)
     min_transitions: int | None = None  # transitions a fitted skill needs to be usable (None: 2 d)
     refit: bool = True  # refit the normalisation and every primitive's statistics at each pruning

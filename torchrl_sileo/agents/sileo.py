@@ -89,12 +89,16 @@ from torchrl_sileo.world_model import (
     choose_sphere_scale,
 )
 
-__all__ = ["DYNAMICS_SPACES", "LATENT_LEARNERS", "SileoAgent"]
+__all__ = ["DYNAMICS_SPACES", "LATENT_FORGETTING", "LATENT_LEARNERS", "SileoAgent"]
 
 #: Where the skills' rotations act, the sphere-embedded observation (the paper's main path) or TD-MPC2's latent.
 DYNAMICS_SPACES = ("observation", "latent")
 #: How rotations on TD-MPC2's latent are learned, by gradient over shared generators or in closed form per skill.
 LATENT_LEARNERS = ("generators", "wahba")
+#: The rotation statistics' decay per transition on TD-MPC2's latent (``forgetting=None``): on three walker seeds
+#: it keeps the 5-step latent error at the 1-step one's, where no decay lets it drift to 1.3-2.2x of it
+#: (``benchmarks/RESULTS.md``).
+LATENT_FORGETTING = 0.99
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +129,9 @@ class SileoAgent:
             pruning that refits the normalisation (the first, and every one with ``refit``); a positive number
             fixes it; ``None`` fixes it to ``sqrt(d)``.
         resolve_every: re-solve a skill's rotation after this many new transitions.
-        forgetting: decay of the rotation accumulators per transition.
+        forgetting: decay of the rotation accumulators per transition of a skill, in ``(0, 1]``; ``None``
+            (default): 1 (no decay) in the observation space, :data:`LATENT_FORGETTING` on TD-MPC2's latent,
+            where the encoder moves between prunings.
         identity_prior, min_transitions: the rotations' prior and usability rule (:class:`RotationWorldModel`).
         refit: refit the normalisation and every primitive's statistics at each pruning (see above).
         seed_steps: agent steps of the seed phase; ``fit_seed_phase=False`` (default) leaves them out of the
@@ -180,7 +186,7 @@ class SileoAgent:
         prune_sphere_map: str | None = None,
         sphere_scale: float | str | None = "auto",
         resolve_every: int | None = 64,
-        forgetting: float = 1.0,
+        forgetting: float | None = None,
         identity_prior: float = 2.0,
         min_transitions: int | None = None,
         refit: bool = True,
@@ -236,6 +242,8 @@ class SileoAgent:
         self.dynamics_space = check_one_of("dynamics_space", dynamics_space, DYNAMICS_SPACES)
         self.latent_learner = check_one_of("latent_learner", latent_learner, LATENT_LEARNERS)
         latent = self.dynamics_space == "latent"
+        if forgetting is None:
+            forgetting = LATENT_FORGETTING if latent else 1.0
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
         if latent:
             if latent_dim is None:
