@@ -1,0 +1,15 @@
+- task=walker-walk
+- agent=sileo
+- agent.dynamics_space=latent
+- model=1M
+- seed=1
+- steps=20000
+- eval_every=2000
+- eval_episodes=3
+- eval_at_start=false
+- num_threads=1
+- logger=csv
+- checkpoint_every=1000
+- agent.skills.pretrain_steps=4000
+- agent.skills.prune_every=2000
+- run_dir=benchmarks/curves/walker-walk-1M-sileo-latent-seed1
