@@ -60,9 +60,8 @@ def subspace_model(n: int, k: int, r: int, generator: torch.Generator) -> Rotati
     primitives = SubspaceRotations(k, n, r)
     primitives.fit_basis(torch.randn(4 * r, n, generator=generator))
     model = RotationWorldModel(n, k, embedding=SimplexSphere(n), primitives=primitives, validate_inputs=False)
-    u, eye = primitives.subspace, torch.eye(r)
     for slot, q in enumerate(random_rotation(r, (k,), generator=generator)):
-        model.set_rotation(slot, torch.eye(n) + u @ (q - eye) @ u.T)
+        model.set_rotation(slot, primitives.lift(q))
     return model
 
 

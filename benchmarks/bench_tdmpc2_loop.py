@@ -141,12 +141,13 @@ def bench_sileo(task: str, size: str, reps: int, subspace: tuple[int, ...] = ())
                     skew = torch.randn(obs_dim + 1, obs_dim + 1, generator=g)
                     agent.dynamics.set_rotation(k, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
             elif r is not None:  # small rotations of one random subspace
-                agent.dynamics.primitives.fit_basis(torch.randn(4 * r, latent_dim, generator=g))
-                u = agent.dynamics.primitives.subspace
+                primitives = agent.dynamics.primitives
+                primitives.fit_basis(torch.randn(4 * r, latent_dim, generator=g))
                 for k in range(64):
                     skew = torch.randn(r, r, generator=g)
-                    small = torch.linalg.matrix_exp(0.05 * (skew - skew.T))
-                    agent.dynamics.set_rotation(k, torch.eye(latent_dim) + u @ (small - torch.eye(r)) @ u.T)
+                    agent.dynamics.set_rotation(
+                        k, primitives.lift(torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
+                    )
             else:  # generators over the shared basis, as the agent learns them
                 with torch.no_grad():
                     agent.dynamics.primitives.coefficients.normal_(0, 0.5, generator=g)

@@ -44,6 +44,9 @@ def test_planted_subspace_rotations_are_recovered_from_their_displacements():
     # the fitted basis spans the planted one, and every rotation is recovered exactly
     torch.testing.assert_close(slots.subspace @ slots.subspace.T, basis @ basis.T)
     torch.testing.assert_close(slots.rotations[:3], planted)
+    torch.testing.assert_close(
+        slots.lift(slots.subspace_rotations[:3]), planted
+    )  # Q_k in the fitted coordinates
     assert slots.usable.tolist() == [True, True, True, False, False]
     assert slots.rotations.shape == (5, n, n) and slots.subspace_rotations.shape == (5, r, r)
 

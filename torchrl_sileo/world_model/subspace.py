@@ -88,8 +88,10 @@ class SubspaceRotations(PrimitiveRotations):
         """``(K, r, r)``: the rotations ``Q_k`` in the coordinates of :attr:`subspace`."""
         return self.small
 
-    def _full(self, small: torch.Tensor) -> torch.Tensor:
-        """``I + U (Q - I) U^T`` of ``small`` ``(S, r, r)``: ``(S, n, n)``."""
+    def lift(self, small: torch.Tensor) -> torch.Tensor:
+        """``I + U (Q - I) U^T``: the rotations of the sphere ``(..., n, n)`` that turn :attr:`subspace` by
+        ``small`` ``(..., r, r)`` (in its coordinates) and leave its complement fixed; what
+        :meth:`~torchrl_sileo.world_model.PrimitiveRotations.plant` takes."""
         u, eye = self.basis, torch.eye(self.subspace_dim, dtype=small.dtype, device=small.device)
         full = u @ (small - eye) @ u.mT
         return full + torch.eye(self.sphere_dim, dtype=small.dtype, device=small.device)
@@ -99,15 +101,15 @@ class SubspaceRotations(PrimitiveRotations):
         """``(K, n, n)``: ``I + U (Q_k - I) U^T``, cached until the basis or a ``Q_k`` changes."""
         key = tuple((id(t), t._version) for t in (self.basis, self.small))
         if self._cached is None or self._cached[0] != key:
-            self._cached = (key, self._full(self.small))
+            self._cached = (key, self.lift(self.small))
         return self._cached[1]
 
     def rotations_of(self, slots: torch.Tensor) -> torch.Tensor:
-        return self._full(self.small[slots])
+        return self.lift(self.small[slots])
 
     def _write_rotations(self, slots: torch.Tensor, rotations: torch.Tensor) -> None:
         small = self.basis.mT @ rotations.to(self.basis) @ self.basis
-        error = (self._full(small) - rotations.to(self.basis)).abs().amax() if len(slots) else 0.0
+        error = (self.lift(small) - rotations.to(self.basis)).abs().amax() if len(slots) else 0.0
         if error > rotation_tolerance(self.basis.dtype):
             raise ValueError(
                 f"rotation must act within the {self.subspace_dim}-dimensional subspace (I + U (Q - I) U^T with "
