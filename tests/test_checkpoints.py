@@ -18,6 +18,8 @@ import pytest
 import torch
 
 from tests.test_train_recipe import ENV, FAST, TRAIN, _compose, _rows
+from torchrl_sileo.agents.checkpoints import config_differences
+from torchrl_sileo.agents.registry import unused_settings
 from torchrl_sileo.agents.trainer import MANIFEST, CheckpointError, OnlineTrainer
 
 # Columns and logged series that measure time: they differ between any two runs.
@@ -292,6 +294,48 @@ def test_resume_without_a_checkpoint_fails_naming_the_directory(tmp_path):
         OnlineTrainer(_compose(*ARGS, f"run_dir={run}", "resume=true"))
     assert str(run) in str(error.value)
     assert not (run / "eval.csv").exists()
+
+
+def _files(folder: Path) -> dict[Path, bytes]:
+    return {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_resume_with_other_settings_fails_naming_them_and_changes_nothing(two_checkpoints, tmp_path):
+    shutil.copytree(two_checkpoints[1], tmp_path / "checkpoint")
+    before = _files(tmp_path)
+    with pytest.raises(CheckpointError, match="trained with other settings") as error:
+        OnlineTrainer(
+            _compose(*ARGS, "steps=60", "agent.lr=0.001", "seed=2", f"run_dir={tmp_path}", "resume=true")
+        )
+    message = str(error.value)
+    assert "agent.lr is 0.0003 in the checkpoint, 0.001 here; seed is 1 in the checkpoint, 2 here." in message
+    assert "Pass agent.lr=0.0003 seed=1 to continue the run as it was trained" in message
+    assert str(tmp_path) in message
+    assert _files(tmp_path) == before  # nothing read into a trainer, nothing cut or rewritten
+
+
+def test_a_resume_may_change_how_long_and_how_it_reports_and_what_the_agent_never_reads(
+    two_checkpoints, tmp_path
+):
+    shutil.copytree(two_checkpoints[1], tmp_path / "checkpoint")
+    trainer = OnlineTrainer(_compose(
+        *ARGS, "steps=60", "eval_every=30", "checkpoint_every=0", "logger=none", "num_threads=1",
+        "agent.skills.forgetting=0.5", "agent.skills.subspace_dim=null", f"run_dir={tmp_path}", "resume=true",
+    ))  # fmt: skip
+    assert (trainer.step, trainer.updates) == (50, 50)
+    trainer.close()
+
+
+def test_config_differences_reads_the_settings_a_checkpoint_holds():
+    saved = {"seed": 1, "steps": 9, "logger": {"name": "csv"}, "agent": {"lr": 0.1, "skills": {"prior": 2.0}}}
+    given = {"seed": 1, "steps": 99, "logger": {"name": "wandb"}, "num_threads": 4,  # run control, newer keys
+             "agent": {"lr": 0.1, "horizon": 5, "skills": {"prior": 0.5}}}  # fmt: skip
+    assert config_differences(saved, given) == {"agent.skills.prior": (2.0, 0.5)}
+    assert config_differences(saved, given, ignore=["agent.skills"]) == {}
+    assert config_differences(saved, saved) == {}
+    assert unused_settings("sileo") == ()  # the SILEO agent reads every setting
+    with pytest.raises(ValueError, match="agent.name must be one of"):
+        unused_settings("dreamer")
 
 
 def test_a_new_run_refuses_a_directory_with_outputs(two_checkpoints, tmp_path):

@@ -15,11 +15,15 @@ Examples:
     >>> run_dir = Path(tempfile.mkdtemp())
     >>> buffer = ReplayBuffer(storage=LazyTensorStorage(10))
     >>> _ = buffer.extend(TensorDict({"x": torch.arange(3)}, [3]))
-    >>> path = write_checkpoint(run_dir, {"step": 3, "config": {"num_envs": 1}}, buffer)
+    >>> path = write_checkpoint(run_dir, {"step": 3, "config": {"num_envs": 1, "steps": 3}}, buffer)
     >>> sorted(p.name for p in path.iterdir()), has_checkpoint(run_dir)
     (['buffer', 'manifest.json', 'state.pt'], True)
-    >>> read_checkpoint(run_dir, num_envs=1)["step"]
+    >>> read_checkpoint(run_dir, {"num_envs": 1, "steps": 10})["step"]  # a run may be resumed for longer
     3
+    >>> read_checkpoint(run_dir, {"num_envs": 2, "steps": 10})
+    Traceback (most recent call last):
+    ...
+    torchrl_sileo.agents.checkpoints.CheckpointError: ... was trained with other settings: num_envs is 1 in the checkpoint, 2 here. Pass num_envs=1 to continue the run as it was trained, ...
 """
 
 from __future__ import annotations
@@ -30,7 +34,9 @@ import logging
 import os
 import random
 import shutil
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -41,7 +47,9 @@ from torchrl_sileo.config import TrainConfig
 
 __all__ = [
     "MANIFEST",
+    "RUN_CONTROL",
     "CheckpointError",
+    "config_differences",
     "csv_sizes",
     "find_checkpoint",
     "has_checkpoint",
@@ -120,11 +128,63 @@ def write_checkpoint(run_dir: Path, state: dict, buffer: ReplayBuffer) -> Path:
     return current
 
 
-def read_checkpoint(run_dir: Path, num_envs: int) -> dict:
-    """The verified ``state.pt`` of the run's checkpoint, written with ``num_envs`` training envs.
+#: The top-level settings a resumed run may change: how long it runs, where it runs and how it reports, not what
+#: it learns (with other ``eval_episodes`` the evaluation envs start again from their seed).
+RUN_CONTROL = frozenset({
+    "steps", "resume", "run_dir", "progress", "num_threads", "device", "checkpoint_every", "logger", "eval_every",
+    "eval_at_start", "eval_episodes", "eval_video",
+})  # fmt: skip
+
+
+def config_differences(saved: dict, config: dict, ignore: Iterable[str] = ()) -> dict[str, tuple[Any, Any]]:
+    """The settings, by dotted name, whose value in ``config`` differs from the checkpoint's ``saved`` config:
+    ``{name: (saved value, value in config)}``.
+
+    :data:`RUN_CONTROL` and the names in ``ignore`` (with everything under them, as ``"agent.skills"``) are left
+    out, and so are settings that ``saved`` does not hold (added to the config after the checkpoint was written).
+
+    Examples:
+        >>> saved = {"seed": 1, "steps": 100, "agent": {"lr": 3e-4, "skills": {"forgetting": 1.0}}}
+        >>> config_differences(saved, {"seed": 1, "steps": 500, "agent": {"lr": 1e-3, "skills": {"forgetting": None}}})
+        {'agent.lr': (0.0003, 0.001), 'agent.skills.forgetting': (1.0, None)}
+        >>> config_differences(saved, {"seed": 1, "agent": {"lr": 3e-4, "skills": {}}}, ignore=["agent.skills"])
+        {}
+    """
+    ignored = tuple(ignore)
+    out: dict[str, tuple[Any, Any]] = {}
+
+    def walk(old: Any, new: Any, name: str) -> None:
+        if name in RUN_CONTROL or any(name == i or name.startswith(f"{i}.") for i in ignored):
+            return
+        if isinstance(old, dict) and isinstance(new, dict):
+            for key in old:
+                if key in new:
+                    walk(old[key], new[key], f"{name}.{key}" if name else str(key))
+        elif old != new:
+            out[name] = (old, new)
+
+    walk(saved, config, "")
+    return out
+
+
+def _override(name: str, value: Any) -> str:
+    """``name=value`` as a hydra command-line override."""
+    if isinstance(value, (list, tuple)):
+        return f"{name}=[{','.join(_override('', v)[1:] for v in value)}]"
+    text = "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
+    return f"{name}={text}"
+
+
+def read_checkpoint(run_dir: Path, config: TrainConfig | dict, ignore: Iterable[str] = ()) -> dict:
+    """The verified ``state.pt`` of the run's checkpoint, checked against the ``config`` that resumes it.
+
+    A resumed run must be the run that was trained: every setting but :data:`RUN_CONTROL` and ``ignore`` (the
+    settings the agent does not read, see :func:`~torchrl_sileo.agents.registry.unused_settings`) must equal the
+    checkpoint's. A default that changed since the checkpoint was written is caught here, and the error gives
+    the overrides that continue the run as it was.
 
     Raises:
-        CheckpointError: if ``run_dir`` holds none, a corrupt one, or one of another ``num_envs``.
+        CheckpointError: if ``run_dir`` holds none, a corrupt one, or one written with other settings.
     """
     path = find_checkpoint(run_dir)
     if path is None:
@@ -133,9 +193,19 @@ def read_checkpoint(run_dir: Path, num_envs: int) -> dict:
             "path, or pass resume=false to start a new run there."
         )
     state = torch.load(path / "state.pt", weights_only=False)
-    saved = state["config"]["num_envs"]
-    if saved != num_envs:
-        raise CheckpointError(f"num_envs must be the checkpoint's ({saved}) to resume, got {num_envs}")
+    if not isinstance(config, dict):
+        config = OmegaConf.to_container(OmegaConf.structured(config))
+    differences = config_differences(state["config"], config, ignore)
+    if differences:
+        found = "; ".join(
+            f"{name} is {old!r} in the checkpoint, {new!r} here" for name, (old, new) in differences.items()
+        )
+        overrides = " ".join(_override(name, old) for name, (old, _) in differences.items())
+        raise CheckpointError(
+            f"run_dir {run_dir} holds a run that was trained with other settings: {found}. Pass {overrides} to "
+            "continue the run as it was trained, or start a new run in another run_dir. A resumed run may change "
+            f"only {', '.join(sorted(RUN_CONTROL))}."
+        )
     return state
 
 

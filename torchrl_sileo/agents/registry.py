@@ -17,16 +17,33 @@ from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.config import TrainConfig, seed_steps
 
 AGENTS: dict[str, Callable[..., Any]] = {}
+_UNUSED: dict[str, tuple[str, ...]] = {}
 
 
-def register_agent(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """Decorator adding a builder ``(cfg, observation_dim, action_dim, discount) -> agent`` under ``name``."""
+def register_agent(
+    name: str, unused: tuple[str, ...] = ()
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorator adding a builder ``(cfg, observation_dim, action_dim, discount) -> agent`` under ``name``;
+    ``unused`` names the config settings (dotted, with everything under them) that the builder never reads."""
 
     def wrap(builder: Callable[..., Any]) -> Callable[..., Any]:
-        AGENTS[name] = builder
+        AGENTS[name], _UNUSED[name] = builder, tuple(unused)
         return builder
 
     return wrap
+
+
+def unused_settings(name: str) -> tuple[str, ...]:
+    """The config settings that the agent ``name`` never reads: a resumed run may change them
+    (:func:`~torchrl_sileo.agents.checkpoints.read_checkpoint`).
+
+    Examples:
+        >>> unused_settings("tdmpc2")
+        ('agent.dynamics_space', 'agent.skills')
+    """
+    if name not in AGENTS:
+        raise ValueError(f"agent.name must be one of {sorted(AGENTS)}, got {name!r}.")
+    return _UNUSED[name]
 
 
 def make_agent(cfg: TrainConfig, observation_dim: int, action_dim: int, discount: float) -> Any:
@@ -36,7 +53,7 @@ def make_agent(cfg: TrainConfig, observation_dim: int, action_dim: int, discount
     return AGENTS[cfg.agent.name](cfg, observation_dim, action_dim, discount)
 
 
-@register_agent("tdmpc2")
+@register_agent("tdmpc2", unused=("agent.dynamics_space", "agent.skills"))
 def build_tdmpc2(cfg: TrainConfig, observation_dim: int, action_dim: int, discount: float) -> TdMpc2Agent:
     """TD-MPC2 with the config's model and agent settings (``agent.dynamics``: its MLP or the rotation dynamics)."""
     m, a = cfg.model, cfg.agent

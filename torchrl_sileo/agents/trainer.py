@@ -21,7 +21,7 @@ from tqdm import tqdm
 from torchrl_sileo.agents import checkpoints, outputs
 from torchrl_sileo.agents.checkpoints import MANIFEST, CheckpointError, find_checkpoint, has_checkpoint
 from torchrl_sileo.agents.outputs import EVAL_COLUMNS
-from torchrl_sileo.agents.registry import make_agent
+from torchrl_sileo.agents.registry import make_agent, unused_settings
 from torchrl_sileo.agents.replay import ReplayStore, make_replay_buffer
 from torchrl_sileo.agents.tdmpc2 import tdmpc2_discount
 from torchrl_sileo.config import TrainConfig, seed_steps, validate
@@ -60,7 +60,10 @@ class OnlineTrainer:
     ``checkpoint_every`` agent steps plus one episode. The last one is written at the run's last step.
 
     **Resume.** ``resume=True`` requires a checkpoint (:class:`CheckpointError` otherwise, naming the directory),
-    verifies every file against its manifest and restores everything; before the resumed trainer first writes
+    verifies every file against its manifest, checks that the config is the checkpoint's but for the settings a
+    resumed run may change (:data:`~torchrl_sileo.agents.checkpoints.RUN_CONTROL`: how long it runs, where, how it
+    reports) and those the agent never reads (a default that changed since is an error that gives the overrides
+    continuing the run as it was), and restores everything; before the resumed trainer first writes
     (:meth:`train`, :meth:`evaluate`, :meth:`save`) it cuts ``eval.csv``, ``skills.csv`` and the csv logger's
     files back to their size at the checkpoint (rows written after it are produced again), so a trainer restored
     only to be read (:meth:`from_checkpoint`, as the factoring and transfer recipes do) leaves them as they are. The
@@ -82,7 +85,7 @@ class OnlineTrainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.ckpt_dir = self.run_dir / "checkpoint"
         if cfg.resume:
-            state = checkpoints.read_checkpoint(self.run_dir, cfg.num_envs)
+            state = checkpoints.read_checkpoint(self.run_dir, cfg, ignore=unused_settings(cfg.agent.name))
         else:
             checkpoints.refuse_prior_outputs(self.run_dir)
             state = None
