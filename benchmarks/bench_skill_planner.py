@@ -29,10 +29,11 @@ Diagnostics (the agent's planner, policy a), to explain the comparison:
   error does to the value the planner reads: ``|V(x_hat_{t+k}) - V(x_{t+k})|`` against the value part's spread.
 
 ``--dynamics-space latent`` runs the same study with the skill rotations on TD-MPC2's encoder latent
-(``agent.dynamics_space=latent`` added to the train overrides; the policies encode the observation once per plan and
-the heads read the latents): its runs, artefacts and report are kept apart from the observation-space study's
-(``walker-walk-latent-seed<N>``, ``benchmarks/planner_study/latent/seed<N>/``, ``benchmarks/skill_planner_latent.md``),
-and its report sets its returns beside the committed observation-space ones, episode by episode (the same env
+(``agent.dynamics_space=latent`` and ``agent.skills.subspace_dim=null``, whole-sphere rotations, added to the train
+overrides; the policies encode the observation once per plan and the heads read the latents): its runs,
+artefacts and report are kept apart from the observation-space study's (``walker-walk-latent-seed<N>``,
+``benchmarks/planner_study/latent/seed<N>/``, ``benchmarks/skill_planner_latent.md``). ``--subspace-dim 16`` adds
+the agent's default subspace instead, under ``latent-subspace16``. Each latent report sets its returns beside the committed observation-space ones, episode by episode (the same env
 seeds). The diagnostics read the planner's state (the latent there), encode the real observations with
 TD-MPC2's current encoder and measure the k-step error in latent units.
 
@@ -103,7 +104,8 @@ SPACES = ("observation", "latent")  # agent.dynamics_space of the study's agents
 
 def study_name(space: str, subspace_dim: int | None = None) -> str:
     """The name of a study's runs, artefacts and report: its ``space``, and ``-subspace<r>`` for the latent
-    agent whose skills share a subspace of size r (``agent.skills.subspace_dim``)."""
+    agent whose skills share a subspace of size r (``agent.skills.subspace_dim``); plain ``"latent"`` is the
+    latent agent with whole-sphere rotations (``agent.skills.subspace_dim=null``)."""
     if space not in SPACES:
         raise ValueError(f"space must be one of {SPACES}, got {space!r}.")
     if subspace_dim is not None and space != "latent":
@@ -121,7 +123,9 @@ def study_overrides(study: str) -> list[str]:
     """The train overrides of a study (see :func:`study_name`) beyond the common budget."""
     space, subspace = _parse(study)
     overrides = [] if space == "observation" else [f"agent.dynamics_space={space}"]
-    return overrides + ([f"agent.skills.subspace_dim={subspace}"] if subspace else [])
+    if space == "latent":  # pinned, not left to the agent's default: a study's name says what its agents are
+        overrides.append(f"agent.skills.subspace_dim={subspace if subspace else 'null'}")
+    return overrides
 
 
 # --quick: budget=tiny's networks (in place of budget=demo), a run of seconds that still prunes (at 32, every 16)
@@ -147,8 +151,9 @@ def run_dir(seed: int, quick: bool = False, task: str = TASK, space: str = "obse
 def train_command(seed: int, quick: bool = False, task: str = TASK, space: str = "observation") -> list[str]:
     """The train recipe's command line of a run (also the agent regime of ``bench_model_quality.py``): it resumes
     the run when its folder holds a checkpoint, and starts it otherwise (the trainer refuses ``resume=true``
-    without one). ``space`` is a study (:func:`study_name`): ``"latent"`` adds ``agent.dynamics_space=latent``,
-    ``"latent-subspace16"`` also ``agent.skills.subspace_dim=16``."""
+    without one). ``space`` is a study (:func:`study_name`): ``"latent"`` adds ``agent.dynamics_space=latent``
+    and ``agent.skills.subspace_dim=null`` (whole-sphere rotations), ``"latent-subspace16"`` the same with
+    ``agent.skills.subspace_dim=16``."""
     study_name(*_parse(space))  # a clear error for an unknown study
     d = run_dir(seed, quick, task, space)
     overrides = (
@@ -586,8 +591,9 @@ def report(
         f"ensemble)? For {len(seeds)} seeds, a SILEO agent trained at `configs/transfer.yaml`'s walker budget"
         + (" with `agent.dynamics_space=latent` (the rotations act on TD-MPC2's encoder latent, the heads read "
            "the rotated latents)" if latent else "")
-        + (f" and `agent.skills.subspace_dim={args.subspace_dim}` (every skill turns the same subspace)"
-           if getattr(args, "subspace_dim", None) else "")
+        + ((f" and `agent.skills.subspace_dim={args.subspace_dim}` (every skill turns the same subspace)"
+            if getattr(args, "subspace_dim", None) else " and `agent.skills.subspace_dim=null` (whole-sphere "
+            "rotations)") if latent else "")
         + f" is evaluated on the same {args.episodes} episodes (env seeds `seed + 10000`, deterministic "
         f"exploration) by its planner{big}, uniformly random usable skills "
         "(`agent.uniform_skill_policy()`) and random continuous actions. Episodes of 250 agent steps (action "
@@ -772,7 +778,8 @@ def main() -> None:
                              "artefacts (planner_study/latent/) and report (skill_planner_latent.md)")  # fmt: skip
     parser.add_argument("--subspace-dim", type=int, default=None,
                         help="with --dynamics-space latent: agent.skills.subspace_dim of the agents (their own "
-                             "runs, artefacts and report, named latent-subspace<r>)")  # fmt: skip
+                             "runs, artefacts and report, named latent-subspace<r>); without it, the latent "
+                             "agents rotate the whole sphere (subspace_dim=null)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
     args = parse_args(parser, {"seeds": [1], "episodes": 2, "big_episodes": 1})
     torch.set_num_threads(1)

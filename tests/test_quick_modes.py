@@ -203,6 +203,8 @@ def test_a_study_names_its_runs_and_adds_its_overrides(skill_planner, tmp_path):
     assert study == "latent-subspace16"
     assert command[-2] == f"run_dir={tmp_path / 'walker-walk-latent-subspace16-seed3'}"
     assert "agent.dynamics_space=latent" in command and "agent.skills.subspace_dim=16" in command
+    whole = skill_planner.train_command(3, quick=True, space="latent")
+    assert "agent.dynamics_space=latent" in whole and "agent.skills.subspace_dim=null" in whole
     plain = skill_planner.train_command(3, quick=True)
     assert not any(c.startswith(("agent.dynamics_space", "agent.skills.subspace_dim")) for c in plain)
     assert skill_planner.out_dir(3, study).parts[-2:] == ("latent-subspace16", "seed3")
