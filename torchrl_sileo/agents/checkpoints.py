@@ -128,8 +128,8 @@ def write_checkpoint(run_dir: Path, state: dict, buffer: ReplayBuffer) -> Path:
     return current
 
 
-#: The top-level settings a resumed run may change: how long it runs, where it runs and how it reports, not what
-#: it learns (with other ``eval_episodes`` the evaluation envs start again from their seed).
+#: The top-level settings that a resumed run may change, those of how long it runs, where it runs and how it
+#: reports, not of what it learns; with other ``eval_episodes`` the evaluation envs start again from their seed.
 RUN_CONTROL = frozenset({
     "steps", "resume", "run_dir", "progress", "num_threads", "device", "checkpoint_every", "logger", "eval_every",
     "eval_at_start", "eval_episodes", "eval_video",
