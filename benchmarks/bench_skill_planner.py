@@ -33,9 +33,10 @@ Diagnostics (the agent's planner, policy a), to explain the comparison:
 overrides; the policies encode the observation once per plan and the heads read the latents): its runs,
 artefacts and report are kept apart from the observation-space study's (``walker-walk-latent-seed<N>``,
 ``benchmarks/planner_study/latent/seed<N>/``, ``benchmarks/skill_planner_latent.md``). ``--subspace-dim 16`` adds
-the agent's default subspace instead, under ``latent-subspace16``. Each latent report sets its returns beside the committed observation-space ones, episode by episode (the same env
-seeds). The diagnostics read the planner's state (the latent there), encode the real observations with
-TD-MPC2's current encoder and measure the k-step error in latent units.
+the agent's default subspace instead, under ``latent-subspace16``. Each latent report sets its returns beside the
+committed observation-space ones, episode by episode (the same env seeds). The diagnostics read the planner's
+state (the latent there), encode the real observations with TD-MPC2's current encoder and measure the k-step
+error in latent units.
 
 Runs live in ``benchmarks/.cache/planner_study/walker-walk-seed<N>`` (gitignored): a run is started when its
 folder holds no checkpoint, resumed when it holds one short of the budget, and reused once it reached the budget;

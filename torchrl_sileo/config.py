@@ -321,6 +321,11 @@ def _get(cfg: Any, dotted: str) -> Any:
     return cfg
 
 
+def config_dict(cfg: TrainConfig) -> dict:
+    """``cfg`` as plain dicts and lists: what a checkpoint saves, a resume compares and the logger records."""
+    return OmegaConf.to_container(OmegaConf.structured(cfg))
+
+
 def seed_steps(cfg: TrainConfig) -> int:
     """Agent steps of uniformly random actions before training: ``max(1000, 5 * episode_length)`` by default."""
     return cfg.seed_steps if cfg.seed_steps is not None else max(1000, 5 * cfg.task.episode_length)

@@ -43,7 +43,7 @@ import torch
 from omegaconf import OmegaConf
 from torchrl.data import ReplayBuffer
 
-from torchrl_sileo.config import TrainConfig
+from torchrl_sileo.config import TrainConfig, config_dict
 
 __all__ = [
     "MANIFEST",
@@ -167,12 +167,11 @@ def config_differences(saved: dict, config: dict, ignore: Iterable[str] = ()) ->
     return out
 
 
-def _override(name: str, value: Any) -> str:
-    """``name=value`` as a hydra command-line override."""
+def _hydra_value(value: Any) -> str:
+    """``value`` as hydra's command line writes it (``null``, ``true``, ``[1,2]``)."""
     if isinstance(value, (list, tuple)):
-        return f"{name}=[{','.join(_override('', v)[1:] for v in value)}]"
-    text = "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
-    return f"{name}={text}"
+        return f"[{','.join(map(_hydra_value, value))}]"
+    return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def read_checkpoint(run_dir: Path, config: TrainConfig | dict, ignore: Iterable[str] = ()) -> dict:
@@ -194,13 +193,13 @@ def read_checkpoint(run_dir: Path, config: TrainConfig | dict, ignore: Iterable[
         )
     state = torch.load(path / "state.pt", weights_only=False)
     if not isinstance(config, dict):
-        config = OmegaConf.to_container(OmegaConf.structured(config))
+        config = config_dict(config)
     differences = config_differences(state["config"], config, ignore)
     if differences:
         found = "; ".join(
             f"{name} is {old!r} in the checkpoint, {new!r} here" for name, (old, new) in differences.items()
         )
-        overrides = " ".join(_override(name, old) for name, (old, _) in differences.items())
+        overrides = " ".join(f"{name}={_hydra_value(old)}" for name, (old, _) in differences.items())
         raise CheckpointError(
             f"run_dir {run_dir} holds a run that was trained with other settings: {found}. Pass {overrides} to "
             "continue the run as it was trained, or start a new run in another run_dir. A resumed run may change "

@@ -23,10 +23,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 
-from torchrl_sileo.config import TrainConfig
+from torchrl_sileo.config import TrainConfig, config_dict
 from torchrl_sileo.plotting import plot_skill_graph
 
 if TYPE_CHECKING:
@@ -86,7 +85,7 @@ def make_logger(cfg: TrainConfig, run_dir: Path) -> Logger | None:
             name, offline=cfg.logger.project is None, save_dir=str(run_dir), project=cfg.logger.project,
             entity=cfg.logger.entity, group=cfg.logger.group,
         )  # fmt: skip
-    logger.log_hparams(OmegaConf.to_container(OmegaConf.structured(cfg)))
+    logger.log_hparams(config_dict(cfg))
     return logger
 
 

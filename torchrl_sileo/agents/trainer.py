@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
@@ -24,7 +23,7 @@ from torchrl_sileo.agents.outputs import EVAL_COLUMNS
 from torchrl_sileo.agents.registry import make_agent, unused_settings
 from torchrl_sileo.agents.replay import ReplayStore, make_replay_buffer
 from torchrl_sileo.agents.tdmpc2 import tdmpc2_discount
-from torchrl_sileo.config import TrainConfig, seed_steps, validate
+from torchrl_sileo.config import TrainConfig, config_dict, seed_steps, validate
 from torchrl_sileo.envs import TaskRandomState, evaluate_returns, make_training_envs, task_dims
 
 __all__ = [
@@ -323,7 +322,7 @@ class OnlineTrainer:
             "eval_env": self.eval_env.state_dict(),
             "eval_episodes": self.cfg.eval_episodes,
             "outputs": checkpoints.csv_sizes(self.run_dir),
-            "config": OmegaConf.to_container(OmegaConf.structured(self.cfg)),
+            "config": config_dict(self.cfg),
         }
         checkpoints.write_checkpoint(self.run_dir, state, self.buffer)
         self.checkpoint_due = state["checkpoint_due"]
