@@ -8,8 +8,11 @@ evaluation seeds ``seed + 10_000``, deterministic exploration, ``torch.manual_se
 a. ``planner``: the agent's own policy (``DiscreteMPPIPlanner``, 64 samples x 2 iterations, 8 elites, horizon 3);
 b. ``planner 256x4``: a copy of that planner with 256 samples x 4 iterations (32 elites: the same share), on the
    first ``--big-episodes`` of the same episodes (it costs about 8 planner calls per decision on a CPU);
-c. ``uniform skills``: ``agent.uniform_skill_policy()``, a usable skill drawn uniformly at each decision;
-d. ``random actions``: uniformly random continuous actions.
+c. ``planner, Q terminal``: a copy of the agent's planner with ``terminal="skill"``: the last skill of a sequence
+   scored by its action value from the state before it (``agent.skill_action_value``, TD-MPC2's ``Q`` at its last
+   primitive step) instead of its reward plus the value after it;
+d. ``uniform skills``: ``agent.uniform_skill_policy()``, a usable skill drawn uniformly at each decision;
+e. ``random actions``: uniformly random continuous actions.
 
 Reported: mean return +- std per seed and pooled, the paired per-episode comparison (wins of the planner over
 uniform skills, mean difference, two-sided sign test) and, at every skill decision of a, b and c, whether the
@@ -99,7 +102,7 @@ TRAIN_OVERRIDES = [
     "agent.skills.prune_buffer_size=3000", "agent.skills.max_skills=64",
 ]  # fmt: skip
 STEPS = 3000
-POLICIES = ("planner", "planner 256x4", "uniform skills", "random actions")
+POLICIES = ("planner", "planner 256x4", "planner, Q terminal", "uniform skills", "random actions")
 SPACES = ("observation", "latent")  # agent.dynamics_space of the study's agents
 
 
@@ -179,12 +182,23 @@ def ensure_run(seed: int, quick: bool, task: str = TASK, space: str = "observati
 
 
 # ------------------------------------------------------------------------------------------- policies
-def big_search_policy(agent) -> SkillPolicy:
-    """The agent's policy with a copy of its skill planner that searches more (``BIG_SEARCH``)."""
+def planner_policy(agent, terminal: str | None = None, **search) -> SkillPolicy:
+    """The agent's policy with a copy of its skill planner: ``terminal`` (``"state"``: the value after the last
+    skill, ``agent.skill_value``; ``"skill"``: the last skill's action value, ``agent.skill_action_value``;
+    ``None``: the agent's own) and the ``search`` settings (``num_samples``, ``iterations``, ``num_elites``)
+    changed."""
     p = agent.skill_planner
+    terminal = p.terminal if terminal is None else terminal
+    value = agent.skill_action_value if terminal == "skill" else agent.skill_value
+    settings = {
+        "num_samples": p.num_samples,
+        "iterations": p.iterations,
+        "num_elites": p.num_elites,
+        **search,
+    }
     planner = DiscreteMPPIPlanner(
-        p.dynamics, p.reward_module, p.value_module, horizon=p.horizon, discount=p.discount,
-        temperature=p.temperature, uniform_weight=p.uniform_weight, **BIG_SEARCH,
+        p.dynamics, p.reward_module, value, horizon=p.horizon, discount=p.discount, temperature=p.temperature,
+        uniform_weight=p.uniform_weight, terminal=terminal, **settings,
     )  # fmt: skip
     policy = SkillPolicy(
         agent.tdmpc2.planner,
@@ -353,7 +367,7 @@ def evaluate_seed(
     step = torch.load(d / "checkpoint" / "state.pt", weights_only=False, mmap=True)["step"]
     if not quick and cached.exists():
         result = torch.load(cached, weights_only=False)
-        if result.get("step") == step:
+        if result.get("step") == step and "planner, Q terminal" in result["returns"]:
             print(f"seed {seed}: evaluation reused from {cached}", flush=True)
             return result
     trainer = OnlineTrainer.from_checkpoint(
@@ -370,7 +384,8 @@ def evaluate_seed(
     env = envs[episodes]
     policies = {
         "planner": agent.policy,
-        "planner 256x4": big_search_policy(agent) if big_episodes else None,
+        "planner 256x4": planner_policy(agent, **BIG_SEARCH) if big_episodes else None,
+        "planner, Q terminal": planner_policy(agent, terminal="skill"),
         "uniform skills": agent.uniform_skill_policy(),
         "random actions": RandomPolicy(env.action_spec),
     }
@@ -541,29 +556,33 @@ def against_observation(results: dict[int, dict], seeds: list[int], committed: d
            f"do NOT agree episode by episode (max |difference| {float((a - b).abs().max()) if a.numel() == b.numel() else float('nan'):.2f})")
         + ".",
     ]  # fmt: skip
+    lines += ["", "Goals (the issue's planning goal):"]
     u = torch.cat([results[s]["returns"]["uniform skills"] for s in seeds])
-    pl = torch.cat([results[s]["returns"]["planner"] for s in seeds])
-    w, l_ = int((pl > u).sum()), int((pl < u).sum())
-    p_uniform = sign_test(w, l_)
-    n = min(lat["planner"].numel(), obs["planner"].numel())
-    wo, lo = (
-        int((lat["planner"][:n] > obs["planner"][:n]).sum()),
-        int((lat["planner"][:n] < obs["planner"][:n]).sum()),
-    )
-    p_obs = sign_test(wo, lo)
-    met = w >= 24 and pl.numel() == 30 and p_uniform < 0.01
-    lines += [
-        "",
-        "Goals (the issue's planning goal):",
-        "",
-        f"* beats uniform usable skills in at least 24 of 30 paired episodes, sign test p < 0.01: "
-        f"{w} / {pl.numel()} wins, {l_} losses (p = {p_uniform:.3g}): **{'met' if met else 'not met'}**"
-        + ("" if pl.numel() == 30 else f" (only {pl.numel()} episodes were played, not 30)") + ".",
-        f"* beats the observation-space agent on the same seeds: latent planner {float(lat['planner'].mean()):.1f} "
-        f"against {float(obs['planner'].mean()):.1f} (mean over {n} episodes), {wo} / {n} paired wins, {lo} losses "
-        f"(p = {p_obs:.3g}): **{'higher in mean' if float(lat['planner'].mean()) > float(obs['planner'].mean()) else 'not higher in mean'}"
-        f"{', and significantly (p < 0.05)' if p_obs < 0.05 and wo > lo else ', not significantly (p >= 0.05)' if wo > lo else ''}**.",
-    ]  # fmt: skip
+    for policy in ("planner", "planner, Q terminal"):
+        if any(policy not in results[s]["returns"] for s in seeds):
+            continue
+        pl = torch.cat([results[s]["returns"][policy] for s in seeds])
+        w, l_ = int((pl > u).sum()), int((pl < u).sum())
+        p_uniform = sign_test(w, l_)
+        # the observation-space agent's own planner (its study ran the agent's default terminal)
+        b = obs["planner"]
+        n = min(pl.numel(), b.numel())
+        wo, lo = int((pl[:n] > b[:n]).sum()), int((pl[:n] < b[:n]).sum())
+        p_obs = sign_test(wo, lo)
+        met = w >= 24 and pl.numel() == 30 and p_uniform < 0.01
+        higher = float(pl[:n].mean()) > float(b[:n].mean())
+        lines += [
+            "",
+            f"{policy}:",
+            "",
+            f"* beats uniform usable skills in at least 24 of 30 paired episodes, sign test p < 0.01: "
+            f"{w} / {pl.numel()} wins, {l_} losses (p = {p_uniform:.3g}): **{'met' if met else 'not met'}**"
+            + ("" if pl.numel() == 30 else f" (only {pl.numel()} episodes were played, not 30)") + ".",
+            f"* beats the observation-space agent's planner on the same seeds: {float(pl[:n].mean()):.1f} "
+            f"against {float(b[:n].mean()):.1f} (mean over {n} episodes), {wo} / {n} paired wins, {lo} losses "
+            f"(p = {p_obs:.3g}): **{'higher in mean' if higher else 'not higher in mean'}"
+            f"{', and significantly (p < 0.05)' if p_obs < 0.05 and wo > lo else ', not significantly (p >= 0.05)' if wo > lo else ''}**.",
+        ]  # fmt: skip
     return lines
 
 
@@ -619,8 +638,9 @@ def report(
         "## Returns (mean ± std over the episodes)",
         "",
         "| seed | skills (primitives + composites, usable) | " + " | ".join(POLICIES)
-        + " | planner wins vs uniform (sign test p) | planner − uniform (mean ± std) | 256x4 wins vs uniform |",
-        "|---|---|" + "---|" * len(POLICIES) + "---|---|---|",
+        + " | planner wins vs uniform (sign test p) | planner − uniform (mean ± std) | 256x4 wins vs uniform "
+        "| Q terminal wins vs uniform | Q terminal − uniform |",
+        "|---|---|" + "---|" * len(POLICIES) + "---|---|---|---|---|",
     ]  # fmt: skip
     pooled = {p: torch.cat([results[s]["returns"].get(p, torch.zeros(0)) for s in seeds]) for p in POLICIES}
     none = torch.zeros(0)
@@ -638,14 +658,19 @@ def report(
         r, lib = results[s]["returns"], results[s]["library"]
         wins, diff = paired(r["planner"], r["uniform skills"])
         big, _ = paired(r.get("planner 256x4", none), r["uniform skills"])
+        q_wins, q_diff = paired(r.get("planner, Q terminal", none), r["uniform skills"])
         lines.append(f"| {s} | {lib['primitives']} + {lib['composites']} ({lib['usable']} usable) | "
-                     + " | ".join(ms(r.get(p, none)) for p in POLICIES) + f" | {wins} | {diff} | {big} |")  # fmt: skip
+                     + " | ".join(ms(r.get(p, none)) for p in POLICIES)
+                     + f" | {wins} | {diff} | {big} | {q_wins} | {q_diff} |")  # fmt: skip
     wins, diff = paired(pooled["planner"], pooled["uniform skills"])
     big_n = {s: results[s]["returns"].get("planner 256x4", none).numel() for s in seeds}
     pooled_uniform_big = torch.cat([results[s]["returns"]["uniform skills"][: big_n[s]] for s in seeds])
     big, _ = paired(pooled["planner 256x4"], pooled_uniform_big)
+    q_wins, q_diff = paired(pooled["planner, Q terminal"], pooled["uniform skills"])
     lines.append(
-        "| pooled | — | " + " | ".join(ms(pooled[p]) for p in POLICIES) + f" | {wins} | {diff} | {big} |"
+        "| pooled | — | "
+        + " | ".join(ms(pooled[p]) for p in POLICIES)
+        + f" | {wins} | {diff} | {big} | {q_wins} | {q_diff} |"
     )
     lines += [
         "",

@@ -285,6 +285,7 @@ def test_bad_latent_settings_fail_at_start():
             r"^model.latent_dim must be a multiple of model.simnorm_dim",
         ("agent=sileo", "agent.dynamics_space=latent", "agent.skills.rotation_label_tolerance=-1"):
             r"^agent.skills.rotation_label_tolerance must be null or a finite number >= 0",
+        ("agent=sileo", "agent.skills.terminal=end"): r"^agent.skills.terminal must be one of \('state', 'skill'\)",
     }  # fmt: skip
     for overrides, message in bad.items():
         with pytest.raises(ValueError, match=message):

@@ -550,3 +550,93 @@ def test_convergence_tolerance_stops_early_and_is_off_by_default():
     assert calls[1.0] < calls[None]  # one iteration's values against five
     with pytest.raises(ValueError, match="convergence_tol"):
         DiscreteMPPIPlanner(world_model, reward, num_skills=4, convergence_tol=-1.0)
+
+
+def _action_value(rotations, goal, discount, value_weight=2.0):
+    """The rotation world's exact action value: the reward after the skill plus the discounted value there."""
+
+    def q(x, k):
+        after = (rotations[k] @ x.unsqueeze(-1)).squeeze(-1)
+        distance = (after - goal).norm(dim=-1, keepdim=True)
+        return -distance - discount * value_weight * distance
+
+    return TensorDictModule(q, in_keys=["observation", "skill"], out_keys=["state_action_value"])
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+@pytest.mark.parametrize("deduplicate", [False, True])
+def test_skill_terminal_scores_as_the_state_terminal_with_an_exact_action_value(horizon, deduplicate):
+    """For an exact model, Q(x_{H-1}, k_H) = r(k_H) + discount V(x_H): both terminals score every sequence alike and
+    decide alike."""
+    generator = torch.Generator().manual_seed(3)
+    rotations, goal, world_model, reward, value = _rotation_world(5, 4, generator)
+    q = _action_value(rotations, goal, 0.9)
+    starts = _starts(3, 4, generator)
+    sequences = torch.randint(5, (3, 30, horizon), generator=generator)
+    common = {"num_skills": 5, "horizon": horizon, "discount": 0.9, "num_samples": 64, "num_elites": 8,
+              "deduplicate": deduplicate}  # fmt: skip
+    state = DiscreteMPPIPlanner(world_model, reward, value, **common)
+    skill = DiscreteMPPIPlanner(world_model, reward, q, terminal="skill", **common)
+    scores = [
+        _PrefixTree(p, starts).score(sequences) if deduplicate else p._score(starts, sequences, None)
+        for p in (state, skill)
+    ]
+    torch.testing.assert_close(scores[1], scores[0])
+    decided = []
+    for planner in (state, skill):
+        torch.manual_seed(5)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            decided.append(planner(TensorDict({"observation": starts}, [3]))["skill"])
+    assert torch.equal(decided[0], decided[1])
+
+
+def test_skill_terminal_finds_the_brute_force_optimum_of_its_score():
+    """With an action value that is not the model's (a planted table of Q(x, k) by the nearest of 3 anchors), the
+    search maximises ``r_1 + discount Q(x_1, k_2)`` (horizon 2) and, at horizon 1, is greedy in Q at the real
+    observation whatever the dynamics predicts."""
+    torch.manual_seed(0)
+    generator = torch.Generator().manual_seed(9)
+    rotations, goal, world_model, reward, _ = _rotation_world(4, 4, generator)
+    anchors = _starts(3, 4, generator)
+    table = torch.randn(3, 4, generator=generator, dtype=torch.float64)
+
+    def q_of(x, k):
+        return table[torch.cdist(x, anchors).argmin(-1), k].unsqueeze(-1)
+
+    q = TensorDictModule(q_of, in_keys=["observation", "skill"], out_keys=["state_action_value"])
+    hits = 0
+    starts = _starts(40, 4, generator)
+    for deduplicate in (False, True):
+        planner = DiscreteMPPIPlanner(world_model, reward, q, num_skills=4, horizon=2, discount=0.9, num_samples=64,
+                                      num_elites=8, terminal="skill", deduplicate=deduplicate)  # fmt: skip
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            chosen = planner(TensorDict({"observation": starts}, [40]))["skill"]
+        pairs = torch.cartesian_prod(torch.arange(4), torch.arange(4))
+        for index in range(40):
+            x1 = (rotations[pairs[:, 0]] @ starts[index]).reshape(16, 4)
+            score = -(x1 - goal).norm(dim=-1) + 0.9 * q_of(x1, pairs[:, 1]).squeeze(-1)
+            hits += int(chosen[index]) == int(pairs[score.argmax(), 0])
+    assert hits >= 76, f"{hits}/80"
+    broken = TensorDictModule(
+        lambda x, k: torch.full_like(x, float("nan")), in_keys=["observation", "skill"],
+        out_keys=[("next", "observation")],
+    )  # fmt: skip
+    greedy = DiscreteMPPIPlanner(broken, reward, q, num_skills=4, horizon=1, num_samples=64, num_elites=4,
+                                 terminal="skill")  # fmt: skip
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        chosen = greedy(TensorDict({"observation": starts}, [40]))["skill"]
+    assert torch.equal(chosen, table[torch.cdist(starts, anchors).argmin(-1)].argmax(-1))
+
+
+def test_skill_terminal_bad_arguments():
+    generator = torch.Generator().manual_seed(1)
+    rotations, goal, world_model, reward, value = _rotation_world(3, 4, generator)
+    with pytest.raises(ValueError, match=r"^terminal must be one of \['state', 'skill'\], got 'end'"):
+        DiscreteMPPIPlanner(world_model, reward, value, num_skills=3, terminal="end")
+    with pytest.raises(ValueError, match=r"^terminal='skill' needs a value_module"):
+        DiscreteMPPIPlanner(world_model, reward, None, num_skills=3, terminal="skill")
+    # a state value under terminal="skill": the action-value key it must write is named
+    with pytest.raises(
+        ValueError, match=r"the action_value key 'state_action_value' is not written by the value"
+    ):
+        DiscreteMPPIPlanner(world_model, reward, value, num_skills=3, terminal="skill")

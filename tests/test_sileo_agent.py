@@ -20,7 +20,7 @@ from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.config import DMC_TASKS, validate
 from torchrl_sileo.geometry import random_rotation
 from torchrl_sileo.planners.prefix_tree import _latent_head
-from torchrl_sileo.skills import PruningConfig, recent_transitions
+from torchrl_sileo.skills import PruningConfig, SkillLibrary, recent_transitions
 
 AGENTS = ["sileo", "sileo_boosted", "sileo_two_projections"]
 
@@ -352,3 +352,65 @@ def test_heads_take_latents_and_the_value_runs_only_the_drawn_pair(num_q):
     assert torch.equal(out[False]["skill"], out[True]["skill"])
     torch.testing.assert_close(out[False]["next", "_sileo_prev_logits"], out[True]["next", "_sileo_prev_logits"],
                                rtol=1e-4, atol=1e-4)  # fmt: skip
+
+
+@pytest.mark.parametrize("num_q", [2, 5])
+def test_skill_action_value_is_the_rewards_then_q_at_the_last_primitive_step(num_q):
+    """A primitive's action value is TD-MPC2's Q(enc(x), a) with the pair torchrl's ``reduce`` draws; a composite's
+    is its rewards at its predicted states, then Q at the state before its last step."""
+    from torchrl_sileo import SkillActionValue
+
+    modules = make_tdmpc2_modules(
+        observation_dim=5, action_dim=2, latent_dim=16, enc_dim=16, mlp_dim=16, num_q=num_q
+    )
+    wm, _, qs = modules
+    lib = SkillLibrary(2, max_skills=8)
+    a = lib.add_primitive(torch.tensor([0.5, -0.5]), step=0)
+    b = lib.add_primitive(torch.tensor([-1.0, 1.0]), step=0)
+    abb = lib.add_composite(a, lib.add_composite(b, b, step=0), step=0)  # a, b, b: 3 steps
+    g = torch.Generator().manual_seed(2)
+    for p in list(wm.reward_head.parameters()) + list(qs.parameters()):
+        p.data.normal_(generator=g)
+    head = SkillActionValue(wm, lib, qs, discount=0.9).eval()
+    reward = SkillReward(wm, lib, qs, discount=0.9)
+    x, trajectory = torch.randn(2, 5, generator=g), torch.randn(2, 3, 5, generator=g)
+    td = TensorDict(
+        {"observation": x, "skill": torch.tensor([a, abb]), ("next", "skill_trajectory"): trajectory}, [2]
+    )
+    torch.manual_seed(4)
+    out = head(td.clone())["state_action_value"]
+    act = lib.primitive_action
+
+    def q(obs, action):
+        z = reward.encode(obs)
+        torch.manual_seed(4)
+        return qs.reduce(TensorDict({"latent": z, "action": action}, [obs.shape[0]]), reduction="avg")[
+            "q_value"
+        ]
+
+    def r(obs, action):
+        return reward(TensorDict({"observation": obs, "skill": torch.tensor([action])}, [1]))[
+            "next", "reward"
+        ]
+
+    torch.testing.assert_close(out[0], q(x[:1], act[[a]])[0], rtol=1e-5, atol=1e-5)
+    expected = r(x[1:], a) + 0.9 * r(trajectory[1:, 0], b) + 0.81 * q(trajectory[1:, 1], act[[b]])
+    torch.testing.assert_close(out[1], expected[0], rtol=1e-5, atol=1e-5)
+    # handed the encoded observation, it reads it instead of encoding again
+    torch.manual_seed(4)
+    given = head(td.clone().set("skill_latent", reward.encode(x)))["state_action_value"]
+    torch.testing.assert_close(given, out, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("space", ["observation", "latent"])
+def test_agent_terminal_skill_plans_with_the_action_value(space):
+    latent = {"dynamics_space": "latent", "latent_dim": 16} if space == "latent" else {}
+    agent = _tiny_agent(terminal="skill", **latent)
+    planner = agent.skill_planner
+    assert planner.terminal == "skill" and planner.value_module is agent.skill_action_value
+    assert _latent_head(planner.reward_module, planner.value_module) is agent.skill_reward
+    default = _tiny_agent(**latent)
+    assert default.skill_planner.terminal == "state"
+    assert default.skill_planner.value_module is default.skill_value
+    with pytest.raises(ValueError, match=r"^terminal must be one of \['state', 'skill'\], got 'q'"):
+        _tiny_agent(terminal="q", **latent)

@@ -105,6 +105,9 @@ class SkillsConfig(PruningConfig):
     # the rotation consistency keeps only transitions whose action is within this of a primitive's (null: every
     # transition, labelled by its nearest primitive; benchmarks/latent_agent/)
     rotation_label_tolerance: float | None = 1e-5
+    # what the skill planner's value scores: state (V after the last skill, TD-MPC2's form) or skill (the last
+    # skill's action value Q from the state before it: one imagined skill fewer; benchmarks/RESULTS.md)
+    terminal: str = "state"
 
     @property
     def pruning(self) -> PruningConfig:
@@ -310,6 +313,9 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
     tol = sk.rotation_label_tolerance
     check("agent.skills.rotation_label_tolerance", tol,
           tol is None or (_finite_number(tol) and tol >= 0), "null or a finite number >= 0")  # fmt: skip
+    from torchrl_sileo.planners import TERMINALS
+
+    check("agent.skills.terminal", sk.terminal, sk.terminal in TERMINALS, f"one of {TERMINALS}")
     if cfg.agent.dynamics_space == "latent":
         check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map is None,
               "null with agent.dynamics_space=latent (the sphere of TD-MPC2's latent is fixed)")  # fmt: skip

@@ -6,7 +6,7 @@ from torchrl_sileo.agents.fast_mish import FastMish
 from torchrl_sileo.agents.replay import ReplayStore
 from torchrl_sileo.agents.rotation_dynamics import ActionRotationDynamics, with_rotation_dynamics
 from torchrl_sileo.agents.sileo import SileoAgent
-from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
+from torchrl_sileo.agents.skill_heads import SkillActionValue, SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules, tdmpc2_discount
 from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
@@ -19,6 +19,7 @@ __all__ = [
     "ReplayStore",
     "SampledPairTdMpc2Loss",
     "SileoAgent",
+    "SkillActionValue",
     "SkillPolicy",
     "SkillReward",
     "SkillValue",

@@ -96,5 +96,5 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         latent_learner=sk.latent_learner, num_generators=sk.num_generators, subspace_dim=sk.subspace_dim,
         rotation_coef=sk.rotation_coef,
         rotation_lr=sk.rotation_lr, shape_encoder=sk.shape_encoder,
-        rotation_label_tolerance=sk.rotation_label_tolerance,
+        rotation_label_tolerance=sk.rotation_label_tolerance, terminal=sk.terminal,
     )  # fmt: skip

@@ -73,7 +73,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_sileo._validation import check_integer, check_one_of, check_real
 from torchrl_sileo.agents.rotation_step import RotationConsistencyStep
-from torchrl_sileo.agents.skill_heads import SkillReward, SkillValue
+from torchrl_sileo.agents.skill_heads import SkillActionValue, SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent
 from torchrl_sileo.imagination import prediction_error
@@ -157,6 +157,10 @@ class SileoAgent:
             this (largest absolute difference) of its nearest primitive's, the executed primitives; ``None``
             labels every transition of TD-MPC2's batch by its nearest primitive, the seed phase's and TD-MPC2's
             continuous actions included. Defaults to 1e-5.
+        terminal: what the skill planner's value module scores, one of
+            :data:`~torchrl_sileo.planners.TERMINALS`: ``"state"`` (default), ``skill_value`` after the last
+            skill; ``"skill"``, ``skill_action_value`` (:class:`~torchrl_sileo.SkillActionValue`), the last skill's
+            action value from the state before it.
 
     Examples:
         >>> import torch
@@ -211,6 +215,7 @@ class SileoAgent:
         rotation_lr: float = 1e-3,
         shape_encoder: bool = True,
         rotation_label_tolerance: float | None = 1e-5,
+        terminal: str = "state",
     ) -> None:
         self.pretrain_steps = check_integer("pretrain_steps", pretrain_steps)
         self.prune_every = check_integer("prune_every", prune_every, minimum=0)
@@ -285,10 +290,13 @@ class SileoAgent:
             latent_model, self.library, q_ensemble, discount=discount, encoded=latent
         )
         self.skill_value = SkillValue(latent_model, prior, q_ensemble, encoded=latent)
+        self.skill_action_value = SkillActionValue(
+            latent_model, self.library, q_ensemble, discount=discount, encoded=latent
+        )
         # the pruning ranks composites by the value of the buffer's observations
         self.observation_value = SkillValue(latent_model, prior, q_ensemble) if latent else self.skill_value
         if latent:
-            for head in (self.skill_reward, self.skill_value):
+            for head in (self.skill_reward, self.skill_value, self.skill_action_value):
                 head.set_keys(observation=self.dynamics.tensor_keys.observation)
         self.rotation_step: RotationConsistencyStep | None = None
         if latent and self.latent_learner == "generators":
@@ -299,8 +307,10 @@ class SileoAgent:
                 grad_clip_norm=tdmpc2.grad_clip_norm, label_tolerance=rotation_label_tolerance,
             )  # fmt: skip
         self.skill_planner = DiscreteMPPIPlanner(
-            self.dynamics, self.skill_reward, self.skill_value, horizon=horizon, discount=discount,
-            num_samples=num_samples, num_elites=num_elites, iterations=iterations, temperature=temperature,
+            self.dynamics, self.skill_reward,
+            self.skill_action_value if terminal == "skill" else self.skill_value, horizon=horizon,
+            discount=discount, num_samples=num_samples, num_elites=num_elites, iterations=iterations,
+            temperature=temperature, terminal=terminal,
         )  # fmt: skip
         self.policy = SkillPolicy(
             tdmpc2.planner, self.skill_planner, self.library, continuous_envs=continuous_envs,

@@ -1,4 +1,4 @@
-"""TD-MPC2's reward head and Q ensemble as the reward and terminal value of skills (SILEO, section 4).
+"""TD-MPC2's heads as the reward, the action value and the terminal value of skills (SILEO, section 4).
 
 The :class:`~torchrl_sileo.DiscreteMPPIPlanner` imagines skills with the rotation dynamics in observation
 space; these modules encode the imagined observations with TD-MPC2's encoder and score them with its heads.
@@ -22,7 +22,7 @@ from torchrl_sileo._keys import AcceptsKeys
 from torchrl_sileo._validation import check_probability
 from torchrl_sileo.skills.library import SkillLibrary
 
-__all__ = ["SkillReward", "SkillValue"]
+__all__ = ["SkillActionValue", "SkillReward", "SkillValue"]
 
 
 def _encode(world_model: TensorDictModuleBase, observation: torch.Tensor) -> torch.Tensor:
@@ -98,6 +98,7 @@ class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
         self.encoded = bool(encoded)
         self.world_model = world_model
         self.library = library
+        self.q_ensemble = q_ensemble
         self.support = (q_ensemble.vmin, q_ensemble.vmax, q_ensemble.num_bins)
         self._init_keys()
 
@@ -111,7 +112,9 @@ class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
         td = TensorDict({head.in_keys[0]: latent, head.in_keys[1]: action}, batch_size=latent.shape[:-1])
         return symlog_two_hot_decode(head(td).get(head.out_keys[0]), *self.support)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _along(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The latents ``z_0 .. z_{S-1}`` ``(S, ..., D)`` a skill's primitive steps start from, their actions
+        ``(S, ..., A)`` and whether each step is inside the skill ``(S, ...)``, ``S`` the longest skill's length."""
         keys = self.tensor_keys
         skill = tensordict.get(keys.skill).long()
         observation = tensordict.get(keys.observation)
@@ -129,13 +132,110 @@ class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
         else:
             latents = torch.cat([latent.unsqueeze(0), self.encode(torch.stack(states[1:]))])
         primitives = [self.library.primitive_at(skill, j) for j in range(steps)]
-        actions = torch.stack([action for _, action in primitives])
+        actions = torch.stack([action for _, action in primitives]).to(observation)
         inside = torch.stack([primitive >= 0 for primitive, _ in primitives])
-        rewards = self._reward(latents, actions.to(observation))
-        discount = self.discount ** torch.arange(steps, dtype=observation.dtype, device=observation.device)
-        weight = inside.to(observation.dtype) * discount.reshape(steps, *([1] * skill.ndim))
-        tensordict.set(keys.reward, (weight.unsqueeze(-1) * rewards).sum(0))
+        return latents, actions, inside
+
+    def _weights(self, inside: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """``discount ** j`` at the steps ``j`` that are ``inside`` ``(S, ...)`` the skill, zero elsewhere."""
+        steps = inside.shape[0]
+        discount = self.discount ** torch.arange(steps, dtype=dtype, device=inside.device)
+        return inside.to(dtype) * discount.reshape(steps, *([1] * (inside.ndim - 1)))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        latents, actions, inside = self._along(tensordict)
+        rewards = self._reward(latents, actions)
+        weight = self._weights(inside, rewards.dtype)
+        tensordict.set(self.tensor_keys.reward, (weight.unsqueeze(-1) * rewards).sum(0))
         return tensordict
+
+
+class SkillActionValue(SkillReward):
+    """Action value of a skill from an observation: its rewards, then TD-MPC2's ``Q`` at its last primitive step.
+
+    For a skill of duration ``L`` executing primitives ``a_1 .. a_L`` from observation ``x_0``:
+    ``Q(x_0, k) = sum_{j<L-1} gamma^j R(enc(x_j), a_{j+1}) + gamma^(L-1) Q(enc(x_{L-1}), a_L)``, the states
+    ``x_1 .. x_{L-1}`` predicted by the dynamics as for :class:`SkillReward`, and ``Q`` the mean of two randomly
+    drawn Q-functions of the ensemble (as :class:`SkillValue`). For a primitive it is exactly TD-MPC2's
+    ``Q(enc(x_0), a_1)``: no imagined state at all. With it as the value module, a
+    :class:`~torchrl_sileo.DiscreteMPPIPlanner` with ``terminal="skill"`` scores the last skill of a sequence by
+    its action value from the state before it, instead of its reward plus the value of the state after it: one
+    rotation fewer between the real observation and the value it reads (and none at horizon 1).
+
+    Args:
+        world_model: TD-MPC2's world model (``encoder`` and ``reward_head``).
+        library: the :class:`~torchrl_sileo.skills.SkillLibrary` giving each skill's primitive actions.
+        q_ensemble: TD-MPC2's Q ensemble (and the two-hot support of the reward head).
+
+    Keyword Args:
+        discount: the per-primitive-step discount.
+        encoded: the observations (and the trajectory) are TD-MPC2 latents already, read as they are. Defaults
+            to ``False``.
+
+    Keys (``set_keys``): ``observation``, ``skill``, ``trajectory`` and ``latent`` (read, as
+    :class:`SkillReward`'s) and ``value`` (written, default ``"state_action_value"``, torchrl's name of an action
+    value).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_sileo.agents.tdmpc2 import make_tdmpc2_modules
+        >>> from torchrl_sileo.skills import SkillLibrary
+        >>> world_model, _, q = make_tdmpc2_modules(observation_dim=4, action_dim=2, latent_dim=16,
+        ...     enc_dim=16, mlp_dim=16, num_q=2)
+        >>> library = SkillLibrary(2, max_skills=4)
+        >>> push = library.add_primitive(torch.tensor([1.0, 0.0]), step=0)
+        >>> head = SkillActionValue(world_model, library, q).eval()
+        >>> td = head(TensorDict({"observation": torch.zeros(3, 4), "skill": torch.full((3,), push)}, [3]))
+        >>> td["state_action_value"].shape
+        torch.Size([3, 1])
+    """
+
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        observation: NestedKey = "observation"
+        skill: NestedKey = "skill"
+        trajectory: NestedKey = ("next", "skill_trajectory")
+        latent: NestedKey = "skill_latent"
+        value: NestedKey = "state_action_value"
+
+    def _keys_changed(self) -> None:
+        keys = self.tensor_keys
+        self.in_keys = [keys.observation, keys.skill, keys.trajectory]
+        self.out_keys = [keys.value]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        latents, actions, inside = self._along(tensordict)
+        steps = inside.shape[0]
+        last = (inside.sum(0) - 1).clamp_min(0)  # the skill's last primitive step
+        position = torch.arange(steps, device=last.device).reshape(steps, *([1] * last.ndim))
+        before_last = inside & (position < last)
+        rewards = self._reward(latents, actions)
+        weight = self._weights(before_last, rewards.dtype)
+        index = last.unsqueeze(0).unsqueeze(-1)
+        z_last = latents.gather(0, index.expand(1, *latents.shape[1:])).squeeze(0)
+        a_last = actions.gather(0, index.expand(1, *actions.shape[1:])).squeeze(0)
+        q = _action_value(self.q_ensemble, z_last, a_last)
+        value = (weight.unsqueeze(-1) * rewards).sum(0) + (self.discount ** last.to(q.dtype)).unsqueeze(
+            -1
+        ) * q
+        tensordict.set(self.tensor_keys.value, value)
+        return tensordict
+
+
+def _action_value(q: TdMpc2QEnsemble, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``Q(z, action)`` ``(..., 1)``: in eval mode the mean of two randomly drawn Q-functions (the same draw,
+    ``torch.randperm(num_q)[:2]``, and value as torchrl's :meth:`~torchrl.modules.TdMpc2QEnsemble.reduce`, with
+    only the two evaluated); in training mode, where dropout draws first, the ensemble's own ``reduce``."""
+    if q.training:
+        q_td = TensorDict({q.in_keys[0]: z, q.in_keys[1]: action}, batch_size=z.shape[:-1])
+        return q.reduce(q_td, reduction="avg", source="online").get(q.q_value_key)
+    pair = torch.randperm(q.num_q, device=z.device)[:2]
+    params = q.q_params if q.num_q == 2 else q.q_params[pair]
+    logits = torch.vmap(q._call, in_dims=(0, None, None), randomness="different")(
+        params, q._q_template, torch.cat((z, action), dim=-1)
+    )
+    return symlog_two_hot_decode(logits, q.vmin, q.vmax, q.num_bins).sum(dim=0) / 2
 
 
 class SkillValue(_Encodes, AcceptsKeys, TensorDictModuleBase):
@@ -203,17 +303,5 @@ class SkillValue(_Encodes, AcceptsKeys, TensorDictModuleBase):
         z = tensordict.get(self.tensor_keys.latent, None)
         if z is None:
             z = self.encode(tensordict.get(self.tensor_keys.observation))
-        action = self._action(z)
-        q = self.q_ensemble
-        if q.training:
-            q_td = TensorDict({q.in_keys[0]: z, q.in_keys[1]: action}, batch_size=z.shape[:-1])
-            value = q.reduce(q_td, reduction="avg", source="online").get(q.q_value_key)
-        else:
-            pair = torch.randperm(q.num_q, device=z.device)[:2]
-            params = q.q_params if q.num_q == 2 else q.q_params[pair]
-            logits = torch.vmap(q._call, in_dims=(0, None, None), randomness="different")(
-                params, q._q_template, torch.cat((z, action), dim=-1)
-            )
-            value = symlog_two_hot_decode(logits, q.vmin, q.vmax, q.num_bins).sum(dim=0) / 2
-        tensordict.set(self.tensor_keys.value, value)
+        tensordict.set(self.tensor_keys.value, _action_value(self.q_ensemble, z, self._action(z)))
         return tensordict

@@ -9,7 +9,7 @@ prefix tree it scores with, :mod:`~torchrl_sileo.planners.inputs` its argument, 
 from __future__ import annotations
 
 from torchrl_sileo.planners.inputs import TakesLatent
-from torchrl_sileo.planners.mppi import DiscreteMPPIPlanner
+from torchrl_sileo.planners.mppi import TERMINALS, DiscreteMPPIPlanner
 from torchrl_sileo.planners.uniform import UniformSkillPlanner
 
-__all__ = ["DiscreteMPPIPlanner", "TakesLatent", "UniformSkillPlanner"]
+__all__ = ["TERMINALS", "DiscreteMPPIPlanner", "TakesLatent", "UniformSkillPlanner"]

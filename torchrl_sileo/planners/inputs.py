@@ -53,6 +53,7 @@ class _PlannerKeys:
     skill: NestedKey | None = None
     reward: NestedKey = ("next", "reward")
     value: NestedKey = "state_value"
+    action_value: NestedKey = "state_action_value"
     done: NestedKey = ("next", "done")
     mask: NestedKey | None = "skill_mask"
     prior: NestedKey | None = "skill_prior"
@@ -134,10 +135,14 @@ def _check_keys(planner: DiscreteMPPIPlanner) -> tuple[list[NestedKey], list[Nes
     leaf = keys.prev_logits[-1] if isinstance(keys.prev_logits, tuple) else keys.prev_logits
     if not isinstance(leaf, str) or not leaf.startswith("_"):
         raise ValueError(f"prev_logits must be a private key (starting with '_'), got {keys.prev_logits!r}.")
-    for name, module in (("reward", planner.reward_module), ("value", planner.value_module)):
+    value = "action_value" if getattr(planner, "terminal", "state") == "skill" else "value"
+    for name, label, module in (
+        ("reward", "reward", planner.reward_module),
+        (value, "value", planner.value_module),
+    ):
         written = None if module is None else getattr(module, "out_keys", None)
         if written is not None and getattr(keys, name) not in list(written):
-            raise ValueError(f"the {name} key {getattr(keys, name)!r} is not written by the {name} module "
+            raise ValueError(f"the {name} key {getattr(keys, name)!r} is not written by the {label} module "
                              f"(its out keys: {list(written)}); rename it with set_keys({name}=...).")  # fmt: skip
     optional = [key for key in (keys.mask, keys.prior) if key is not None]
     in_keys = [keys.observation, keys.is_init, keys.prev_logits, *optional]

@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_sileo._keys import AcceptsKeys, next_key
+from torchrl_sileo._validation import check_one_of
 from torchrl_sileo.imagination import ImaginedStep, SkillDynamics, imagine_step
 from torchrl_sileo.planners.inputs import (
     _as_dynamics,
@@ -26,7 +27,10 @@ from torchrl_sileo.planners.prefix_tree import _PrefixTree
 if TYPE_CHECKING:
     from torchrl.envs.transforms import TensorDictPrimer
 
-__all__ = ["DiscreteMPPIPlanner"]
+__all__ = ["TERMINALS", "DiscreteMPPIPlanner"]
+
+#: What a planner's value module scores: the state after the last skill, or the last skill from the state before.
+TERMINALS = ("state", "skill")
 
 
 class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
@@ -42,6 +46,14 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
     elite frequencies, mixed with ``uniform_weight`` of the uniform distribution over the usable skills (the
     discrete analogue of TD-MPC2's ``min_std``). Rewards after an imagined ``done`` are dropped and a finished
     sequence has no terminal value, as in torchrl's :class:`~torchrl.modules.MPCPlannerBase`.
+
+    **Terminal.** With ``terminal="state"`` (default: TD-MPC2's form) the value module reads the state after the
+    last skill, ``value(x_H)``. With ``terminal="skill"`` it is an action value of the last skill from the state
+    before it (:class:`~torchrl_sileo.SkillActionValue`: its rewards, then TD-MPC2's ``Q`` at its last primitive
+    step), which replaces that skill's reward and the value after it:
+    ``sum_{h<H-1} discount ** c_h * reward_h + discount ** c_{H-1} * Q(x_{H-1}, k_H)``. The two agree for an
+    exact model and exact heads; the second imagines one skill fewer before the value it reads, so it leans less
+    on the dynamics (at horizon 1 the search is greedy in ``Q`` at the real observation).
 
     The refitted logits are written under ``("next", prev_logits)``; the next call starts from them shifted by one
     step (the last step restarts uniform), except in the environments whose ``is_init`` is set. Use
@@ -68,7 +80,8 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
     ``deduplicate=False`` avoids that.
 
     Keys (``set_keys``): ``observation`` and ``skill`` (default: the dynamics' own), ``reward``
-    (``("next", "reward")``, written by the reward module), ``value`` (``"state_value"``), ``done``
+    (``("next", "reward")``, written by the reward module), ``value`` (``"state_value"``, written by the value
+    module with ``terminal="state"``), ``action_value`` (``"state_action_value"``, with ``terminal="skill"``), ``done``
     (``("next", "done")``), ``mask`` (``"skill_mask"``, optional ``(*batch, num_skills)`` bool), ``prior``
     (``"skill_prior"``, optional ``(*batch, P, horizon)`` long), ``is_init`` and ``prev_logits``
     (``"_sileo_prev_logits"``, private).
@@ -82,7 +95,8 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
             (then ``num_skills`` is required).
         reward_module: TensorDict module called after the dynamics on the same imagined step, writing the reward.
         value_module: optional TensorDict module reading the observation (the final imagined one) and writing the
-            terminal value. ``None``: zero.
+            terminal value; with ``terminal="skill"``, reading the observation and the skill as the reward module
+            does and writing the skill's action value (required then). ``None``: zero.
 
     Keyword Args:
         num_skills: number of skills, for a plain TensorDict module (a SkillDynamics gives its own).
@@ -97,6 +111,7 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         deduplicate: imagine every distinct prefix of the sampled sequences once per plan (see "Cost" above).
             ``False`` imagines each sample on its own (and the first step once per skill), with no host
             synchronisation. Both give the same scores. Defaults to ``True``.
+        terminal: ``"state"`` (default) or ``"skill"``: what the value module scores (see "Terminal" above).
         convergence_tol: stop refitting early once no probability of the categoricals moved by more than this in
             an iteration (one host synchronisation per iteration; fewer random draws than the full search).
             ``None`` (default): always run ``iterations``.
@@ -140,11 +155,18 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         temperature: float = 0.5,
         uniform_weight: float = 0.1,
         deduplicate: bool = True,
+        terminal: str = "state",
         convergence_tol: float | None = None,
     ) -> None:
         super().__init__()
         if reward_module is None and type(self)._plan is DiscreteMPPIPlanner._plan:
             raise ValueError("reward_module must be a TensorDict module writing the reward, got None.")
+        self.terminal = check_one_of("terminal", terminal, TERMINALS)
+        if self.terminal == "skill" and value_module is None:
+            raise ValueError(
+                "terminal='skill' needs a value_module writing the last skill's action value "
+                "(SkillActionValue), got None."
+            )
         self.dynamics = _as_dynamics(dynamics, num_skills)
         self.reward_module, self.value_module = reward_module, value_module
         self.num_skills = self.dynamics.num_skills
@@ -171,6 +193,17 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
             self.dynamics, self.reward_module, state, skill, reward_key=self.tensor_keys.reward,
             done_key=self.tensor_keys.done, inputs=inputs,
         )  # fmt: skip
+
+    def _action_value(
+        self, state: torch.Tensor, skill: torch.Tensor, inputs: dict | None = None
+    ) -> torch.Tensor:
+        """The value module's action value ``(M,)`` of skills ``(M,)`` from states ``(M, d)`` (``terminal="skill"``):
+        the dynamics predicts (the skill's trajectory), then the value module scores."""
+        step = imagine_step(
+            self.dynamics, self.value_module, state, skill, reward_key=self.tensor_keys.action_value,
+            done_key=self.tensor_keys.done, inputs=inputs,
+        )  # fmt: skip
+        return step.reward
 
     def _value(self, state: torch.Tensor, inputs: dict | None = None) -> torch.Tensor:
         td = TensorDict(
@@ -202,7 +235,8 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         durations = self.dynamics.duration.to(start.device, start.dtype)[sequences].reshape(flat, horizon)
         elapsed, alive, score = (start.new_zeros(flat), start.new_ones(flat), start.new_zeros(flat))
         state = start.unsqueeze(1).expand(batch, num, start.shape[-1]).reshape(flat, -1)
-        for step in range(horizon):
+        scored = horizon - 1 if self.terminal == "skill" else horizon  # steps scored by their reward
+        for step in range(scored):
             skill = sequences[:, :, step]
             if step == 0 and first is not None:
                 index = skill.unsqueeze(-1).expand(batch, num, start.shape[-1])
@@ -214,7 +248,10 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
             score = score + alive * self.discount**elapsed * reward
             alive = alive if done is None else alive * (~done).to(alive.dtype)
             elapsed = elapsed + durations[:, step]
-        if self.value_module is not None:
+        if self.terminal == "skill":
+            q = self._action_value(state, sequences[:, :, -1].reshape(flat))
+            score = score + alive * self.discount**elapsed * q
+        elif self.value_module is not None:
             score = score + alive * self.discount**elapsed * self._value(state)
         return score.reshape(batch, num)
 
@@ -232,7 +269,8 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         low = torch.finfo(observation.dtype).min
         # 2. What the scores reuse: the prefixes imagined so far, or the first step of every skill.
         tree = _PrefixTree(self, observation) if self.deduplicate else None
-        first = self._first_steps(observation) if tree is None and num_skills < self.num_samples else None
+        gathers = tree is None and num_skills < self.num_samples and (horizon > 1 or self.terminal == "state")
+        first = self._first_steps(observation) if gathers else None
         for _ in range(self.iterations):
             # 3. Sample sequences from the per-step categoricals; the prior's sequences go first.
             sampled = torch.multinomial(probs.reshape(batch * horizon, num_skills), self.num_samples, True)

@@ -126,7 +126,7 @@ class _PrefixTree:
             ret = parent.ret[parents] + alive * planner.discount ** parent.elapsed[parents] * reward
             alive = alive if done is None else alive * (~done).to(alive.dtype)
             elapsed = parent.elapsed[parents] + self.durations[skill]
-            last = level == planner.horizon - 1
+            last = level == planner.horizon - 1  # with terminal="skill" the last level is never imagined here
             encode = self.heads is not None and (not last or planner.value_module is not None)
             latent = self.heads.encode(state) if encode else None
             if level == len(self.levels):
@@ -144,11 +144,21 @@ class _PrefixTree:
         batch, num, horizon = sequences.shape
         rows = torch.arange(batch, device=sequences.device).repeat_interleave(num)
         parent = self.root
-        for level in range(horizon):
+        scored = horizon - 1 if planner.terminal == "skill" else horizon  # levels scored by their reward
+        for level in range(scored):
             rows = self._extend(level, parent, rows, sequences[:, :, level].reshape(-1))
             parent = self.levels[level]
         score = parent.ret[rows]
-        if planner.value_module is not None:
+        if planner.terminal == "skill":  # the last skill's action value, drawn anew each iteration
+            last = sequences[:, :, -1].reshape(-1)
+            keys, inverse = torch.unique(rows * self.num_skills + last, return_inverse=True)
+            parents, skill = keys // self.num_skills, keys % self.num_skills
+            latent = None if parent.latent is None else parent.latent[parents]
+            q = planner._action_value(
+                parent.state[parents], skill, self._inputs(planner.value_module, latent)
+            )[inverse]
+            score = score + parent.alive[rows] * planner.discount ** parent.elapsed[rows] * q
+        elif planner.value_module is not None:
             final, inverse = torch.unique(rows, return_inverse=True)
             latent = None if parent.latent is None else parent.latent[final]
             value = planner._value(parent.state[final], self._inputs(planner.value_module, latent))[inverse]
