@@ -80,7 +80,7 @@ from torchrl_sileo.agents.skill_policy import SkillPolicy  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
 from torchrl_sileo.imagination import imagine_step, prediction_error  # noqa: E402
-from torchrl_sileo.planners import DiscreteMPPIPlanner  # noqa: E402
+from torchrl_sileo.planners import TERMINALS, DiscreteMPPIPlanner  # noqa: E402
 from torchrl_sileo.planners.inputs import _imagining  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -106,29 +106,36 @@ POLICIES = ("planner", "planner 256x4", "planner, Q terminal", "uniform skills",
 SPACES = ("observation", "latent")  # agent.dynamics_space of the study's agents
 
 
-def study_name(space: str, subspace_dim: int | None = None) -> str:
-    """The name of a study's runs, artefacts and report: its ``space``, and ``-subspace<r>`` for the latent
-    agent whose skills share a subspace of size r (``agent.skills.subspace_dim``); plain ``"latent"`` is the
-    latent agent with whole-sphere rotations (``agent.skills.subspace_dim=null``)."""
+def study_name(space: str, subspace_dim: int | None = None, terminal: str = "state") -> str:
+    """The name of a study's runs, artefacts and report: its ``space``, ``-subspace<r>`` for the latent agent
+    whose skills share a subspace of size r (``agent.skills.subspace_dim``; plain ``"latent"`` is the latent agent
+    with whole-sphere rotations, ``agent.skills.subspace_dim=null``), and ``-terminal-skill`` for agents trained
+    with ``agent.skills.terminal=skill``."""
     if space not in SPACES:
         raise ValueError(f"space must be one of {SPACES}, got {space!r}.")
     if subspace_dim is not None and space != "latent":
         raise ValueError(f"subspace_dim needs space='latent', got {space!r}.")
-    return space if subspace_dim is None else f"{space}-subspace{subspace_dim}"
+    if terminal not in TERMINALS:
+        raise ValueError(f"terminal must be one of {TERMINALS}, got {terminal!r}.")
+    name = space if subspace_dim is None else f"{space}-subspace{subspace_dim}"
+    return name if terminal == "state" else f"{name}-terminal-{terminal}"
 
 
-def _parse(study: str) -> tuple[str, int | None]:
-    """``(space, subspace_dim)`` of a study name (the inverse of :func:`study_name`)."""
+def _parse(study: str) -> tuple[str, int | None, str]:
+    """``(space, subspace_dim, terminal)`` of a study name (the inverse of :func:`study_name`)."""
+    study, _, terminal = study.partition("-terminal-")
     space, _, subspace = study.partition("-subspace")
-    return space, int(subspace) if subspace else None
+    return space, int(subspace) if subspace else None, terminal or "state"
 
 
 def study_overrides(study: str) -> list[str]:
     """The train overrides of a study (see :func:`study_name`) beyond the common budget."""
-    space, subspace = _parse(study)
+    space, subspace, terminal = _parse(study)
     overrides = [] if space == "observation" else [f"agent.dynamics_space={space}"]
     if space == "latent":  # pinned, not left to the agent's default: a study's name says what its agents are
         overrides.append(f"agent.skills.subspace_dim={subspace if subspace else 'null'}")
+    if terminal != "state":
+        overrides.append(f"agent.skills.terminal={terminal}")
     return overrides
 
 
@@ -595,7 +602,10 @@ def report(
 ) -> str:
     """The study's markdown report; ``committed``: the observation-space returns a latent study is set beside."""
     seeds = sorted(results)
-    space = study_name(getattr(args, "dynamics_space", "observation"), getattr(args, "subspace_dim", None))
+    terminal = getattr(args, "terminal", "state")
+    space = study_name(
+        getattr(args, "dynamics_space", "observation"), getattr(args, "subspace_dim", None), terminal
+    )
     latent = space != "observation"
     big = (
         f", a copy searching 256 samples x 4 iterations (32 elites; on the first {args.big_episodes} episodes of "
@@ -614,6 +624,8 @@ def report(
         + ((f" and `agent.skills.subspace_dim={args.subspace_dim}` (every skill turns the same subspace)"
             if getattr(args, "subspace_dim", None) else " and `agent.skills.subspace_dim=null` (whole-sphere "
             "rotations)") if latent else "")
+        + (f", trained with `agent.skills.terminal={terminal}` (its own planner scores the last skill by its action "
+           "value)" if terminal != "state" else "")
         + f" is evaluated on the same {args.episodes} episodes (env seeds `seed + 10000`, deterministic "
         f"exploration) by its planner{big}, uniformly random usable skills "
         "(`agent.uniform_skill_policy()`) and random continuous actions. Episodes of 250 agent steps (action "
@@ -627,6 +639,7 @@ def report(
         "benchmarks/bench_skill_planner.py"
         + (f" --dynamics-space {args.dynamics_space}" if latent else "")
         + (f" --subspace-dim {args.subspace_dim}" if getattr(args, "subspace_dim", None) else "")
+        + (f" --terminal {terminal}" if terminal != "state" else "")
         + (f" --seeds {' '.join(map(str, seeds))}" if list(seeds) != list(SEEDS) else "")
         + (f" --big-episodes {args.big_episodes}" if args.big_episodes != EPISODES else "")
         + (f" --big-seeds {' '.join(map(str, args.big_seeds))}" if getattr(args, "big_seeds", None) else "")
@@ -806,10 +819,13 @@ def main() -> None:
                         help="with --dynamics-space latent: agent.skills.subspace_dim of the agents (their own "
                              "runs, artefacts and report, named latent-subspace<r>); without it, the latent "
                              "agents rotate the whole sphere (subspace_dim=null)")  # fmt: skip
+    parser.add_argument("--terminal", choices=TERMINALS, default="state",
+                        help="agent.skills.terminal of the agents' training (skill: their own runs, artefacts and "
+                             "report, the study's name ending -terminal-skill)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
     args = parse_args(parser, {"seeds": [1], "episodes": 2, "big_episodes": 1})
     torch.set_num_threads(1)
-    space = study_name(args.dynamics_space, args.subspace_dim)
+    space = study_name(args.dynamics_space, args.subspace_dim, args.terminal)
     dump = CACHE / ("results.pt" if space == "observation" else f"results_{space}.pt")
     if args.report_only:
         saved = torch.load(dump, weights_only=False)

@@ -208,7 +208,20 @@ def test_a_study_names_its_runs_and_adds_its_overrides(skill_planner, tmp_path):
     plain = skill_planner.train_command(3, quick=True)
     assert not any(c.startswith(("agent.dynamics_space", "agent.skills.subspace_dim")) for c in plain)
     assert skill_planner.out_dir(3, study).parts[-2:] == ("latent-subspace16", "seed3")
+    trained = skill_planner.study_name("latent", 16, "skill")
+    assert trained == "latent-subspace16-terminal-skill"
+    assert skill_planner.study_overrides(trained) == [
+        "agent.dynamics_space=latent",
+        "agent.skills.subspace_dim=16",
+        "agent.skills.terminal=skill",
+    ]
+    assert skill_planner.study_overrides(skill_planner.study_name("observation", terminal="skill")) == [
+        "agent.skills.terminal=skill"
+    ]
+    assert not any("terminal" in c for c in command)
     with pytest.raises(ValueError, match="subspace_dim needs space='latent'"):
         skill_planner.study_name("observation", 16)
+    with pytest.raises(ValueError, match="terminal must be one of"):
+        skill_planner.study_name("latent", 16, "value")
     with pytest.raises(ValueError, match="space must be one of"):
         skill_planner.train_command(3, quick=True, space="sphere")
