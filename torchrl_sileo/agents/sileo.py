@@ -158,7 +158,7 @@ class SileoAgent:
             labels every transition of TD-MPC2's batch by its nearest primitive, the seed phase's and TD-MPC2's
             continuous actions included. Defaults to 1e-5.
         terminal: what the skill planner's value module scores, one of
-            :data:`~torchrl_sileo.planners.TERMINALS`: ``"state"`` (default), ``skill_value`` after the last
+            :data:`~torchrl_sileo.planners.mppi.TERMINALS`: ``"state"`` (default), ``skill_value`` after the last
             skill; ``"skill"``, ``skill_action_value`` (:class:`~torchrl_sileo.SkillActionValue`), the last skill's
             action value from the state before it.
 

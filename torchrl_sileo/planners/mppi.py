@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 
 __all__ = ["TERMINALS", "DiscreteMPPIPlanner"]
 
-#: What a planner's value module scores: the state after the last skill, or the last skill from the state before.
+#: What a planner's value module may score, the state after the last skill or the last skill from the state before.
 TERMINALS = ("state", "skill")
 
 
