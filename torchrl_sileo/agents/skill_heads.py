@@ -50,6 +50,16 @@ class _Encodes:
         return observation if self.encoded else _encode(self.world_model, observation)
 
 
+@dataclasses.dataclass
+class _SkillStepKeys:
+    """The keys a skill's heads read: the observation, the skill, the dynamics' trajectory and the latent."""
+
+    observation: NestedKey = "observation"
+    skill: NestedKey = "skill"
+    trajectory: NestedKey = ("next", "skill_trajectory")
+    latent: NestedKey = "skill_latent"
+
+
 class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
     """Reward of a skill from TD-MPC2's reward head, scored at every primitive step (SILEO, section 3.2).
 
@@ -77,11 +87,7 @@ class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
     """
 
     @dataclasses.dataclass
-    class _AcceptedKeys:
-        observation: NestedKey = "observation"
-        skill: NestedKey = "skill"
-        trajectory: NestedKey = ("next", "skill_trajectory")
-        latent: NestedKey = "skill_latent"
+    class _AcceptedKeys(_SkillStepKeys):
         reward: NestedKey = ("next", "reward")
 
     def __init__(
@@ -192,11 +198,7 @@ class SkillActionValue(SkillReward):
     """
 
     @dataclasses.dataclass
-    class _AcceptedKeys:
-        observation: NestedKey = "observation"
-        skill: NestedKey = "skill"
-        trajectory: NestedKey = ("next", "skill_trajectory")
-        latent: NestedKey = "skill_latent"
+    class _AcceptedKeys(_SkillStepKeys):
         value: NestedKey = "state_action_value"
 
     def _keys_changed(self) -> None:
