@@ -210,17 +210,16 @@ class SkillActionValue(SkillReward):
         latents, actions, inside = self._along(tensordict)
         steps = inside.shape[0]
         last = (inside.sum(0) - 1).clamp_min(0)  # the skill's last primitive step
-        position = torch.arange(steps, device=last.device).reshape(steps, *([1] * last.ndim))
-        before_last = inside & (position < last)
-        rewards = self._reward(latents, actions)
-        weight = self._weights(before_last, rewards.dtype)
         index = last.unsqueeze(0).unsqueeze(-1)
         z_last = latents.gather(0, index.expand(1, *latents.shape[1:])).squeeze(0)
         a_last = actions.gather(0, index.expand(1, *actions.shape[1:])).squeeze(0)
         q = _action_value(self.q_ensemble, z_last, a_last)
-        value = (weight.unsqueeze(-1) * rewards).sum(0) + (self.discount ** last.to(q.dtype)).unsqueeze(
-            -1
-        ) * q
+        value = (self.discount ** last.to(q.dtype)).unsqueeze(-1) * q
+        if steps > 1:  # the rewards of the steps before the last (never the longest skill's last row)
+            position = torch.arange(steps - 1, device=last.device).reshape(steps - 1, *([1] * last.ndim))
+            before_last = inside[:-1] & (position < last)
+            rewards = self._reward(latents[:-1], actions[:-1])
+            value = value + (self._weights(before_last, rewards.dtype).unsqueeze(-1) * rewards).sum(0)
         tensordict.set(self.tensor_keys.value, value)
         return tensordict
 

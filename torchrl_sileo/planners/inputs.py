@@ -135,7 +135,7 @@ def _check_keys(planner: DiscreteMPPIPlanner) -> tuple[list[NestedKey], list[Nes
     leaf = keys.prev_logits[-1] if isinstance(keys.prev_logits, tuple) else keys.prev_logits
     if not isinstance(leaf, str) or not leaf.startswith("_"):
         raise ValueError(f"prev_logits must be a private key (starting with '_'), got {keys.prev_logits!r}.")
-    value = "action_value" if getattr(planner, "terminal", "state") == "skill" else "value"
+    value = "action_value" if planner.terminal == "skill" else "value"
     for name, label, module in (
         ("reward", "reward", planner.reward_module),
         (value, "value", planner.value_module),

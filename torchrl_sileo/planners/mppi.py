@@ -194,6 +194,11 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
             done_key=self.tensor_keys.done, inputs=inputs,
         )  # fmt: skip
 
+    def _rewarded_steps(self, horizon: int) -> int:
+        """The steps of a sequence of ``horizon`` skills scored by their reward: all but the last with
+        ``terminal="skill"``."""
+        return horizon - 1 if self.terminal == "skill" else horizon
+
     def _action_value(
         self, state: torch.Tensor, skill: torch.Tensor, inputs: dict | None = None
     ) -> torch.Tensor:
@@ -235,8 +240,7 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         durations = self.dynamics.duration.to(start.device, start.dtype)[sequences].reshape(flat, horizon)
         elapsed, alive, score = (start.new_zeros(flat), start.new_ones(flat), start.new_zeros(flat))
         state = start.unsqueeze(1).expand(batch, num, start.shape[-1]).reshape(flat, -1)
-        scored = horizon - 1 if self.terminal == "skill" else horizon  # steps scored by their reward
-        for step in range(scored):
+        for step in range(self._rewarded_steps(horizon)):
             skill = sequences[:, :, step]
             if step == 0 and first is not None:
                 index = skill.unsqueeze(-1).expand(batch, num, start.shape[-1])
@@ -269,7 +273,7 @@ class DiscreteMPPIPlanner(AcceptsKeys, TensorDictModuleBase):
         low = torch.finfo(observation.dtype).min
         # 2. What the scores reuse: the prefixes imagined so far, or the first step of every skill.
         tree = _PrefixTree(self, observation) if self.deduplicate else None
-        gathers = tree is None and num_skills < self.num_samples and (horizon > 1 or self.terminal == "state")
+        gathers = tree is None and num_skills < self.num_samples and self._rewarded_steps(horizon) > 0
         first = self._first_steps(observation) if gathers else None
         for _ in range(self.iterations):
             # 3. Sample sequences from the per-step categoricals; the prior's sequences go first.

@@ -144,8 +144,7 @@ class _PrefixTree:
         batch, num, horizon = sequences.shape
         rows = torch.arange(batch, device=sequences.device).repeat_interleave(num)
         parent = self.root
-        scored = horizon - 1 if planner.terminal == "skill" else horizon  # levels scored by their reward
-        for level in range(scored):
+        for level in range(planner._rewarded_steps(horizon)):
             rows = self._extend(level, parent, rows, sequences[:, :, level].reshape(-1))
             parent = self.levels[level]
         score = parent.ret[rows]
