@@ -36,7 +36,11 @@ Diagnostics (the agent's planner, policy a), to explain the comparison:
 overrides; the policies encode the observation once per plan and the heads read the latents): its runs,
 artefacts and report are kept apart from the observation-space study's (``walker-walk-latent-seed<N>``,
 ``benchmarks/planner_study/latent/seed<N>/``, ``benchmarks/skill_planner_latent.md``). ``--subspace-dim 16`` adds
-the agent's default subspace instead, under ``latent-subspace16``. Each latent report sets its returns beside the
+the agent's default subspace instead, under ``latent-subspace16``. ``--terminal`` sets
+``agent.skills.terminal`` of the training (default: the agent's, ``state`` in the observation space and ``skill``
+on the latent; every study pins it in its overrides), and a study whose agents score the last skill by its action
+value is named with ``-terminal-skill`` (``latent-subspace16-terminal-skill``, the latent defaults; the
+state-terminal latent study needs ``--terminal state``). Each latent report sets its returns beside the
 committed observation-space ones, episode by episode (the same env seeds). The diagnostics read the planner's
 state (the latent there), encode the real observations with TD-MPC2's current encoder and measure the k-step
 error in latent units.
@@ -76,6 +80,7 @@ from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import RandomPolicy  # noqa: E402
 
 from torchrl_sileo.agents.checkpoints import has_checkpoint  # noqa: E402
+from torchrl_sileo.agents.sileo import LATENT_TERMINAL  # noqa: E402
 from torchrl_sileo.agents.skill_policy import SkillPolicy  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
@@ -134,9 +139,13 @@ def study_overrides(study: str) -> list[str]:
     overrides = [] if space == "observation" else [f"agent.dynamics_space={space}"]
     if space == "latent":  # pinned, not left to the agent's default: a study's name says what its agents are
         overrides.append(f"agent.skills.subspace_dim={subspace if subspace else 'null'}")
-    if terminal != "state":
-        overrides.append(f"agent.skills.terminal={terminal}")
+    overrides.append(f"agent.skills.terminal={terminal}")  # pinned as well (its default depends on the space)
     return overrides
+
+
+def default_terminal(space: str) -> str:
+    """The agent's ``agent.skills.terminal`` when left to its default (``null``) in ``space``."""
+    return LATENT_TERMINAL if space == "latent" else "state"
 
 
 # --quick: budget=tiny's networks (in place of budget=demo), a run of seconds that still prunes (at 32, every 16)
@@ -639,7 +648,7 @@ def report(
         "benchmarks/bench_skill_planner.py"
         + (f" --dynamics-space {args.dynamics_space}" if latent else "")
         + (f" --subspace-dim {args.subspace_dim}" if getattr(args, "subspace_dim", None) else "")
-        + (f" --terminal {terminal}" if terminal != "state" else "")
+        + (f" --terminal {terminal}" if terminal != default_terminal(getattr(args, "dynamics_space", "observation")) else "")
         + (f" --seeds {' '.join(map(str, seeds))}" if list(seeds) != list(SEEDS) else "")
         + (f" --big-episodes {args.big_episodes}" if args.big_episodes != EPISODES else "")
         + (f" --big-seeds {' '.join(map(str, args.big_seeds))}" if getattr(args, "big_seeds", None) else "")
@@ -819,12 +828,14 @@ def main() -> None:
                         help="with --dynamics-space latent: agent.skills.subspace_dim of the agents (their own "
                              "runs, artefacts and report, named latent-subspace<r>); without it, the latent "
                              "agents rotate the whole sphere (subspace_dim=null)")  # fmt: skip
-    parser.add_argument("--terminal", choices=TERMINALS, default="state",
-                        help="agent.skills.terminal of the agents' training (skill: their own runs, artefacts and "
-                             "report, the study's name ending -terminal-skill)")  # fmt: skip
+    parser.add_argument("--terminal", choices=TERMINALS, default=None,
+                        help="agent.skills.terminal of the agents' training (default: the agent's, state in the "
+                             "observation space and skill on the latent; skill: the study's name ends "
+                             "-terminal-skill)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
     args = parse_args(parser, {"seeds": [1], "episodes": 2, "big_episodes": 1})
     torch.set_num_threads(1)
+    args.terminal = args.terminal or default_terminal(args.dynamics_space)
     space = study_name(args.dynamics_space, args.subspace_dim, args.terminal)
     dump = CACHE / ("results.pt" if space == "observation" else f"results_{space}.pt")
     if args.report_only:

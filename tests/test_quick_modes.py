@@ -218,7 +218,11 @@ def test_a_study_names_its_runs_and_adds_its_overrides(skill_planner, tmp_path):
     assert skill_planner.study_overrides(skill_planner.study_name("observation", terminal="skill")) == [
         "agent.skills.terminal=skill"
     ]
-    assert not any("terminal" in c for c in command)
+    assert "agent.skills.terminal=state" in command  # pinned: the agent's default depends on the space
+    assert (
+        skill_planner.default_terminal("latent") == "skill"
+        and skill_planner.default_terminal("observation") == "state"
+    )
     with pytest.raises(ValueError, match="subspace_dim needs space='latent'"):
         skill_planner.study_name("observation", 16)
     with pytest.raises(ValueError, match="terminal must be one of"):

@@ -13,7 +13,7 @@ from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
 from tests.test_train_recipe import _compose, _rows
 from torchrl_sileo import DiscreteMPPIPlanner
-from torchrl_sileo.agents.sileo import SileoAgent
+from torchrl_sileo.agents.sileo import LATENT_TERMINAL, SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillReward
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
 from torchrl_sileo.agents.trainer import OnlineTrainer
@@ -409,8 +409,11 @@ def test_agent_terminal_skill_plans_with_the_action_value(space):
     planner = agent.skill_planner
     assert planner.terminal == "skill" and planner.value_module is agent.skill_action_value
     assert _latent_head(planner.reward_module, planner.value_module) is agent.skill_reward
-    default = _tiny_agent(**latent)
-    assert default.skill_planner.terminal == "state"
-    assert default.skill_planner.value_module is default.skill_value
+    state = _tiny_agent(terminal="state", **latent)
+    assert state.skill_planner.terminal == "state" and state.skill_planner.value_module is state.skill_value
+    # left to its default, the terminal is the space's: TD-MPC2's state value in the observation space, the
+    # action value on the latent
+    default = _tiny_agent(**latent).skill_planner
+    assert default.terminal == ("skill" if space == "latent" else "state") and LATENT_TERMINAL == "skill"
     with pytest.raises(ValueError, match=r"^terminal must be one of \['state', 'skill'\], got 'q'"):
         _tiny_agent(terminal="q", **latent)

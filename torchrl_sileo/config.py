@@ -106,8 +106,9 @@ class SkillsConfig(PruningConfig):
     # transition, labelled by its nearest primitive; benchmarks/latent_agent/)
     rotation_label_tolerance: float | None = 1e-5
     # what the skill planner's value scores: state (V after the last skill, TD-MPC2's form) or skill (the last
-    # skill's action value Q from the state before it: one imagined skill fewer; benchmarks/RESULTS.md)
-    terminal: str = "state"
+    # skill's action value Q from the state before it: one imagined skill fewer; benchmarks/RESULTS.md); null:
+    # state in the observation space, skill on the latent
+    terminal: str | None = None
 
     @property
     def pruning(self) -> PruningConfig:
@@ -315,7 +316,8 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
           tol is None or (_finite_number(tol) and tol >= 0), "null or a finite number >= 0")  # fmt: skip
     from torchrl_sileo.planners import TERMINALS
 
-    check("agent.skills.terminal", sk.terminal, sk.terminal in TERMINALS, f"one of {TERMINALS}")
+    check("agent.skills.terminal", sk.terminal, sk.terminal is None or sk.terminal in TERMINALS,
+          f"one of {TERMINALS}, or null (the dynamics space's default)")  # fmt: skip
     if cfg.agent.dynamics_space == "latent":
         check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map is None,
               "null with agent.dynamics_space=latent (the sphere of TD-MPC2's latent is fixed)")  # fmt: skip

@@ -89,7 +89,7 @@ from torchrl_sileo.world_model import (
     choose_sphere_scale,
 )
 
-__all__ = ["DYNAMICS_SPACES", "LATENT_FORGETTING", "LATENT_LEARNERS", "SileoAgent"]
+__all__ = ["DYNAMICS_SPACES", "LATENT_FORGETTING", "LATENT_LEARNERS", "LATENT_TERMINAL", "SileoAgent"]
 
 #: Where the skills' rotations act, the sphere-embedded observation (the paper's main path) or TD-MPC2's latent.
 DYNAMICS_SPACES = ("observation", "latent")
@@ -99,6 +99,10 @@ LATENT_LEARNERS = ("generators", "wahba")
 #: it keeps the 5-step latent error at the 1-step one's, where no decay lets it drift to 1.3-2.2x of it
 #: (``benchmarks/RESULTS.md``).
 LATENT_FORGETTING = 0.99
+#: The skill planner's terminal on TD-MPC2's latent (``terminal=None``), the last skill's action value. On six
+#: walker seeds the agents trained and planning with it beat uniform skills in 51 of 60 paired episodes, those
+#: with the state value after the last skill in 26 of 60 (``benchmarks/RESULTS.md``).
+LATENT_TERMINAL = "skill"
 
 log = logging.getLogger(__name__)
 
@@ -158,9 +162,10 @@ class SileoAgent:
             labels every transition of TD-MPC2's batch by its nearest primitive, the seed phase's and TD-MPC2's
             continuous actions included. Defaults to 1e-5.
         terminal: what the skill planner's value module scores, one of
-            :data:`~torchrl_sileo.planners.mppi.TERMINALS`: ``"state"`` (default), ``skill_value`` after the last
-            skill; ``"skill"``, ``skill_action_value`` (:class:`~torchrl_sileo.SkillActionValue`), the last skill's
-            action value from the state before it.
+            :data:`~torchrl_sileo.planners.mppi.TERMINALS`: ``"state"``, ``skill_value`` after the last skill
+            (TD-MPC2's form); ``"skill"``, ``skill_action_value`` (:class:`~torchrl_sileo.SkillActionValue`), the
+            last skill's action value from the state before it. ``None`` (default): ``"state"`` in the observation
+            space, :data:`LATENT_TERMINAL` on TD-MPC2's latent.
 
     Examples:
         >>> import torch
@@ -215,7 +220,7 @@ class SileoAgent:
         rotation_lr: float = 1e-3,
         shape_encoder: bool = True,
         rotation_label_tolerance: float | None = 1e-5,
-        terminal: str = "state",
+        terminal: str | None = None,
     ) -> None:
         self.pretrain_steps = check_integer("pretrain_steps", pretrain_steps)
         self.prune_every = check_integer("prune_every", prune_every, minimum=0)
@@ -249,6 +254,8 @@ class SileoAgent:
         latent = self.dynamics_space == "latent"
         if forgetting is None:
             forgetting = LATENT_FORGETTING if latent else 1.0
+        if terminal is None:
+            terminal = LATENT_TERMINAL if latent else "state"
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
         if latent:
             if latent_dim is None:
