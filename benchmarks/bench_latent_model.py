@@ -13,7 +13,7 @@ Models, each fitted on the training episodes only:
 * ``MLP``: one shared MLP of TD-MPC2's width, ``[z, onehot(k)] -> z' - z`` (``bench_model_quality.MLPPredictor``),
   trained for the same number of Adam steps of the same batch size as the latent models;
 * ``latent, generators``: ``LearnedSphereEmbedding(d, n)`` with ``GeneratorRotations`` trained together by
-  ``LatentRotationLoss`` (slices of ``--horizon`` 5 steps, the longest horizon evaluated; rho 0.5) through
+  ``LatentRotationLoss`` (slices of ``--horizon`` 5 steps, the longest horizon evaluated; ``--rho`` 0.5) through
   ``LatentModelTrainer``;
 * ``latent, Wahba``: the same embedding with the closed-form ``PrimitiveRotations``, refitted by Wahba under the
   current encoder every 100 steps, the last 20 % of the steps aligning encoder and decoder to the final fit.
@@ -153,7 +153,7 @@ def train_latent(model: RotationWorldModel, train: Split, args, seed: int) -> fl
     data = slices(train, args.horizon)
     flat = model.transitions_batch(train.obs, train.skill, train.nxt)
     g = torch.Generator().manual_seed(seed)
-    trainer = LatentModelTrainer(LatentRotationLoss(model), lr=args.lr)
+    trainer = LatentModelTrainer(LatentRotationLoss(model, rho=args.rho), lr=args.lr)
     closed_form = not trainer.learns_generators
     start = time.perf_counter()
     trainer.train(
@@ -406,7 +406,8 @@ def command_line(args) -> str:
         f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}".rstrip()
         for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds),
                      ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
-                     ("sphere_dim", args.sphere_dim), ("hidden", args.hidden))
+                     ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
+                     *((("rho", args.rho),) if args.rho != 0.5 else ()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {args.out.resolve().relative_to(HERE.parent)}")  # fmt: skip
 
 
@@ -432,8 +433,8 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         f"Data: 8 fixed random primitives, {EPISODES} episodes of {STEPS} agent steps (action repeat 2), "
         f"{TRAIN_EPISODES} for training and {EPISODES - TRAIN_EPISODES} held out; `spread`: a fresh primitive "
         "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and both latent "
-        f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {args.horizon} steps), "
-        f"lr {args.lr}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
+        f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {args.horizon} steps, "
+        f"weighted rho^t with rho {args.rho}), lr {args.lr}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
         f"Training took {mean_std(seconds)} s per latent model and {mean_std(mlp_seconds)} s per MLP.",
         "",
         "Held-out open-loop MSE (training std units) divided by no change's, at k = 1 / 3 / 5 steps, mean±std "
@@ -495,6 +496,9 @@ def main() -> None:
     parser.add_argument(
         "--horizon", type=int, default=5, help="steps per training slice of the latent models"
     )
+    parser.add_argument(
+        "--rho", type=float, default=0.5, help="weight decay over a slice's steps (TD-MPC2's 0.5)"
+    )
     parser.add_argument("--sphere-dim", type=int, default=64)
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -522,6 +526,8 @@ def main() -> None:
         store = args.out.with_suffix(".json")
         settings = {"steps": args.steps, "horizon": args.horizon, "sphere_dim": args.sphere_dim,
                     "hidden": args.hidden, "lr": args.lr}  # fmt: skip
+        if args.rho != 0.5:  # the results stored before rho was a setting ran at 0.5
+            settings["rho"] = args.rho
         saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
         if saved.get("settings") != settings:
             saved = {"settings": settings, "prediction": [], "transfer": []}
