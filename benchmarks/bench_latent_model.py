@@ -408,7 +408,13 @@ def command_line(args) -> str:
                      ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
                      *((("rho", args.rho),) if args.rho != 0.5 else ()))
-    ) + ("" if args.out == HERE / "latent_model" else f" --out {args.out.resolve().relative_to(HERE.parent)}")  # fmt: skip
+    ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
+
+
+def _shown(path: Path) -> Path:
+    """``path`` relative to the repository when it lies inside it (a folder outside is shown as given)."""
+    resolved = path.resolve()
+    return resolved.relative_to(HERE.parent) if resolved.is_relative_to(HERE.parent) else path
 
 
 def report(results: list[dict], transfers: list[dict], args, commands: list[str], path: Path) -> None:
