@@ -10,6 +10,7 @@ line is added to ``FIGURES``). The quick modes that cost the most are marked ``s
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import os
 import re
@@ -229,3 +230,19 @@ def test_a_study_names_its_runs_and_adds_its_overrides(skill_planner, tmp_path):
         skill_planner.study_name("latent", 16, "value")
     with pytest.raises(ValueError, match="space must be one of"):
         skill_planner.train_command(3, quick=True, space="sphere")
+
+
+def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp_path):
+    """The report's command: ``--rho`` only when it is not TD-MPC2's 0.5, ``--out`` relative to the repository
+    inside it and as given outside it (a folder outside used to fail after the runs)."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    module = importlib.import_module("bench_latent_model")
+    inside = ROOT / "benchmarks" / "latent_model_variants" / "walker"
+    args = argparse.Namespace(tasks=["walker-walk"], regimes=["spread"], seeds=[1, 2], transfer_seeds=[],
+                              steps=2000, horizon=5, sphere_dim=64, hidden=512, rho=0.8, out=inside)  # fmt: skip
+    assert module.command_line(args) == (
+        "python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 2 --transfer-seeds "
+        "--steps 2000 --horizon 5 --sphere-dim 64 --hidden 512 --rho 0.8 --out benchmarks/latent_model_variants/walker"
+    )
+    args.rho, args.out = 0.5, tmp_path / "elsewhere"
+    assert module.command_line(args).endswith(f"--hidden 512 --out {tmp_path / 'elsewhere'}")
