@@ -80,7 +80,7 @@ from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import RandomPolicy  # noqa: E402
 
 from torchrl_sileo.agents.checkpoints import has_checkpoint  # noqa: E402
-from torchrl_sileo.agents.sileo import LATENT_TERMINAL  # noqa: E402
+from torchrl_sileo.agents.sileo import default_terminal  # noqa: E402
 from torchrl_sileo.agents.skill_policy import SkillPolicy  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer, evaluate_returns  # noqa: E402
 from torchrl_sileo.envs import make_batched_env  # noqa: E402
@@ -141,11 +141,6 @@ def study_overrides(study: str) -> list[str]:
         overrides.append(f"agent.skills.subspace_dim={subspace if subspace else 'null'}")
     overrides.append(f"agent.skills.terminal={terminal}")  # pinned as well (its default depends on the space)
     return overrides
-
-
-def default_terminal(space: str) -> str:
-    """The agent's ``agent.skills.terminal`` when left to its default (``null``) in ``space``."""
-    return LATENT_TERMINAL if space == "latent" else "state"
 
 
 # --quick: budget=tiny's networks (in place of budget=demo), a run of seconds that still prunes (at 32, every 16)

@@ -89,7 +89,14 @@ from torchrl_sileo.world_model import (
     choose_sphere_scale,
 )
 
-__all__ = ["DYNAMICS_SPACES", "LATENT_FORGETTING", "LATENT_LEARNERS", "LATENT_TERMINAL", "SileoAgent"]
+__all__ = [
+    "DYNAMICS_SPACES",
+    "LATENT_FORGETTING",
+    "LATENT_LEARNERS",
+    "LATENT_TERMINAL",
+    "SileoAgent",
+    "default_terminal",
+]
 
 #: Where the skills' rotations act, the sphere-embedded observation (the paper's main path) or TD-MPC2's latent.
 DYNAMICS_SPACES = ("observation", "latent")
@@ -103,6 +110,17 @@ LATENT_FORGETTING = 0.99
 #: walker seeds the agents trained and planning with it beat uniform skills in 51 of 60 paired episodes, those
 #: with the state value after the last skill in 26 of 60 (``benchmarks/RESULTS.md``).
 LATENT_TERMINAL = "skill"
+
+
+def default_terminal(dynamics_space: str) -> str:
+    """The skill planner's terminal when none is given (``terminal=None``) in ``dynamics_space``.
+
+    Examples:
+        >>> default_terminal("latent"), default_terminal("observation")
+        ('skill', 'state')
+    """
+    return LATENT_TERMINAL if dynamics_space == "latent" else "state"
+
 
 log = logging.getLogger(__name__)
 
@@ -255,7 +273,7 @@ class SileoAgent:
         if forgetting is None:
             forgetting = LATENT_FORGETTING if latent else 1.0
         if terminal is None:
-            terminal = LATENT_TERMINAL if latent else "state"
+            terminal = default_terminal(self.dynamics_space)
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
         if latent:
             if latent_dim is None:
