@@ -62,6 +62,7 @@ from torchrl_sileo.latent import (
 HERE = Path(__file__).resolve().parent
 TASKS = ("walker-walk", "humanoid-walk", "dog-run")
 REGIMES = {"spread": 1, "confined": 25}  # agent steps each primitive is held
+RHO = 0.5  # the weight decay over a slice's steps by default (TD-MPC2's); the results stored before --rho ran at it
 EPISODES, TRAIN_EPISODES, STEPS = 12, 10, 250
 K_MAX, BATCH = 5, 256
 
@@ -407,7 +408,7 @@ def command_line(args) -> str:
         for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds),
                      ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
-                     *((("rho", args.rho),) if args.rho != 0.5 else ()))
+                     *((("rho", args.rho),) if args.rho != RHO else ()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
 
 
@@ -503,7 +504,7 @@ def main() -> None:
         "--horizon", type=int, default=5, help="steps per training slice of the latent models"
     )
     parser.add_argument(
-        "--rho", type=float, default=0.5, help="weight decay over a slice's steps (TD-MPC2's 0.5)"
+        "--rho", type=float, default=RHO, help=f"weight decay over a slice's steps (TD-MPC2's {RHO})"
     )
     parser.add_argument("--sphere-dim", type=int, default=64)
     parser.add_argument("--hidden", type=int, default=256)
@@ -532,7 +533,7 @@ def main() -> None:
         store = args.out.with_suffix(".json")
         settings = {"steps": args.steps, "horizon": args.horizon, "sphere_dim": args.sphere_dim,
                     "hidden": args.hidden, "lr": args.lr}  # fmt: skip
-        if args.rho != 0.5:  # the results stored before rho was a setting ran at 0.5
+        if args.rho != RHO:  # a setting only where it differs, so that the results stored before --rho merge
             settings["rho"] = args.rho
         saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
         if saved.get("settings") != settings:
