@@ -56,6 +56,8 @@ returns (``returns.csv``). ``--quick`` trains a run of seconds (``budget=tiny``'
     python benchmarks/bench_skill_planner.py --seeds 7      # one seed, trained here first
     python benchmarks/bench_skill_planner.py --quick        # smoke run, seconds (the tests run it)
     python benchmarks/bench_skill_planner.py --dynamics-space latent --big-episodes 0   # rotations on the latent
+    # the committed returns of the latent defaults' study beside the observation-space study's, nothing run:
+    python benchmarks/bench_skill_planner.py --dynamics-space latent --subspace-dim 16 --seeds 1 2 3 4 5 6 --compare-committed
 """
 
 from __future__ import annotations
@@ -364,9 +366,9 @@ def out_dir(seed: int, space: str = "observation") -> Path:
     return OUT / f"seed{seed}" if space == "observation" else OUT / space / f"seed{seed}"
 
 
-def report_path(space: str = "observation") -> Path:
-    """The study's report: ``skill_planner.md`` (observation space) or ``skill_planner_<space>.md``."""
-    return HERE / ("skill_planner.md" if space == "observation" else f"skill_planner_{space}.md")
+def report_path(space: str = "observation", suffix: str = "") -> Path:
+    """The study's report: ``skill_planner.md`` (observation space) or ``skill_planner_<space><suffix>.md``."""
+    return HERE / ("skill_planner.md" if space == "observation" else f"skill_planner_{space}{suffix}.md")
 
 
 def evaluate_seed(
@@ -495,12 +497,12 @@ def machine() -> str:
             f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1/5/15 min) at the end")  # fmt: skip
 
 
-def observation_returns(seeds) -> dict[int, dict[str, torch.Tensor]]:
-    """The committed per-episode returns of the observation-space study (``planner_study/seed<N>/returns.csv``)
-    of those ``seeds`` that have them: policy -> ``(episodes,)``, the policies it evaluated."""
+def committed_returns(seeds, space: str = "observation") -> dict[int, dict[str, torch.Tensor]]:
+    """The committed per-episode returns of a study (``planner_study/[<space>/]seed<N>/returns.csv``) of those
+    ``seeds`` that have them: policy -> ``(episodes,)``, the policies it evaluated."""
     out = {}
     for seed in seeds:
-        path = out_dir(seed) / "returns.csv"
+        path = out_dir(seed, space) / "returns.csv"
         if not path.exists():
             continue
         with path.open() as f:
@@ -588,13 +590,43 @@ def against_observation(results: dict[int, dict], seeds: list[int], committed: d
             "",
             f"* beats uniform usable skills in at least 24 of 30 paired episodes, sign test p < 0.01: "
             f"{w} / {pl.numel()} wins, {l_} losses (p = {p_uniform:.3g}): **{'met' if met else 'not met'}**"
-            + ("" if pl.numel() == 30 else f" (only {pl.numel()} episodes were played, not 30)") + ".",
+            + ("" if pl.numel() == 30 else f" (the goal counts 30 paired episodes; these are {pl.numel()})") + ".",
             f"* beats the observation-space agent's planner on the same seeds: {float(pl[:n].mean()):.1f} "
             f"against {float(b[:n].mean()):.1f} (mean over {n} episodes), {wo} / {n} paired wins, {lo} losses "
             f"(p = {p_obs:.3g}): **{'higher in mean' if higher else 'not higher in mean'}"
             f"{', and significantly (p < 0.05)' if p_obs < 0.05 and wo > lo else ', not significantly (p >= 0.05)' if wo > lo else ''}**.",
         ]  # fmt: skip
     return lines
+
+
+def comparison_report(seeds: list[int], space: str) -> str:
+    """The committed returns of the latent study ``space`` set beside the observation-space study's, for those of
+    ``seeds`` that both hold (``--compare-committed``: nothing is run; the two studies may have run apart).
+
+    Raises:
+        ValueError: for the observation-space study itself, or seeds that the latent study has not committed.
+    """
+    if space == "observation":
+        raise ValueError("--compare-committed sets a latent study beside the observation-space one: pass "
+                         "--dynamics-space latent (and its --subspace-dim / --terminal).")  # fmt: skip
+    latent = committed_returns(seeds, space)
+    missing = [s for s in seeds if s not in latent]
+    if missing:
+        raise ValueError(f"no committed returns of the study {space} for seeds {missing} "
+                         f"({out_dir(missing[0], space) / 'returns.csv'} is missing): run the study first.")  # fmt: skip
+    flags = " ".join(a for a in sys.argv[1:])
+    lines = [
+        f"# Skill planner on TD-MPC2's latent ({space}) against the observation-space agent",
+        "",
+        "Both studies' committed per-episode returns (`benchmarks/planner_study/<study>/seed<N>/returns.csv`), "
+        "set side by side; nothing is re-run. Command: "
+        f"`python benchmarks/bench_skill_planner.py {flags}`. Date: {datetime.date.today().isoformat()}. The "
+        "commands, commits and machines of each study are in their own reports "
+        f"(`{report_path(space).name}`, `skill_planner.md` and those kept beside them).",
+        "",
+    ]
+    results = {s: {"returns": r} for s, r in latent.items()}
+    return "\n".join(lines + against_observation(results, sorted(latent), committed_returns(seeds))) + "\n"
 
 
 def report(
@@ -828,16 +860,23 @@ def main() -> None:
                              "observation space and skill on the latent; skill: the study's name ends "
                              "-terminal-skill)")  # fmt: skip
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the last results")
+    parser.add_argument("--compare-committed", action="store_true",
+                        help="set the committed returns of this (latent) study beside the observation-space "
+                             "study's for --seeds, without running anything; writes skill_planner_<study>"
+                             "-against-observation.md")  # fmt: skip
     args = parse_args(parser, {"seeds": [1], "episodes": 2, "big_episodes": 1})
     torch.set_num_threads(1)
     args.terminal = args.terminal or default_terminal(args.dynamics_space)
     space = study_name(args.dynamics_space, args.subspace_dim, args.terminal)
     dump = CACHE / ("results.pt" if space == "observation" else f"results_{space}.pt")
+    if args.compare_committed:
+        report_path(space, "-against-observation").write_text(comparison_report(args.seeds, space))
+        return
     if args.report_only:
         saved = torch.load(dump, weights_only=False)
         report_path(space).write_text(
             report(saved["results"], saved["args"], saved["elapsed"], saved["machine"],
-                   observation_returns(saved["results"]))
+                   committed_returns(saved["results"]))
         )  # fmt: skip
         return
     started = time.perf_counter()
@@ -850,7 +889,7 @@ def main() -> None:
     }
     elapsed = time.perf_counter() - started
     # a quick run reads nothing of the repository: no committed observation-space returns to compare with
-    committed = {} if args.quick else observation_returns(results)
+    committed = {} if args.quick else committed_returns(results)
     text = report(results, args, elapsed, machine(), committed)
     print(text)
     if args.quick:

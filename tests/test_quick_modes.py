@@ -232,6 +232,35 @@ def test_a_study_names_its_runs_and_adds_its_overrides(skill_planner, tmp_path):
         skill_planner.train_command(3, quick=True, space="sphere")
 
 
+def test_committed_studies_are_compared_episode_by_episode(skill_planner, monkeypatch, tmp_path):
+    """``--compare-committed``: planted returns of both studies, the paired counts and the sign test known."""
+    monkeypatch.setattr(skill_planner, "OUT", tmp_path)
+    space = skill_planner.study_name("latent", 16, "skill")
+    policies = ("planner", "uniform skills", "random actions")
+    planted = {  # seed -> study -> per-episode returns of each policy
+        1: {space: ([3.0, 5.0, 1.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]),
+            "observation": ([2.0, 5.0, 0.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0])},
+        2: {space: ([4.0, 4.0], [5.0, 5.0], [1.0, 1.0]), "observation": ([3.0, 6.0], [5.0, 5.0], [1.0, 1.0])},
+    }  # fmt: skip
+    for seed, studies in planted.items():
+        for study, returns in studies.items():
+            folder = skill_planner.out_dir(seed, study)
+            folder.mkdir(parents=True)
+            rows = ["episode," + ",".join(policies)]
+            rows += [",".join([str(i), *(f"{r[i]:.2f}" for r in returns)]) for i in range(len(returns[0]))]
+            (folder / "returns.csv").write_text("\n".join(rows) + "\n")
+    text = skill_planner.comparison_report([1, 2], space)
+    # seed 1: wins 3 > 2 and 1 > 0, ties 5 = 5; seed 2: 4 > 3 wins, 4 < 6 loses; pooled 3 wins, 1 loss
+    assert "| 1 | 3.0 ± 2.0 | 2.3 ± 2.5 |" in text and "| 2 / 3 (p = 0.50) |" in text
+    assert "| 1 / 2 (p = 1.00) |" in text and "| pooled |" in text and "| 3 / 5 (p = 0.62) |" in text
+    assert "agree episode by episode" in text  # the same random-action returns: the same episodes
+    assert "the goal counts 30 paired episodes; these are 5" in text
+    with pytest.raises(ValueError, match=r"no committed returns of the study .* for seeds \[3\]"):
+        skill_planner.comparison_report([1, 3], space)
+    with pytest.raises(ValueError, match="pass --dynamics-space latent"):
+        skill_planner.comparison_report([1], "observation")
+
+
 def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp_path):
     """The report's command: ``--rho`` only when it is not TD-MPC2's 0.5, ``--out`` relative to the repository
     inside it and as given outside it (a folder outside used to fail after the runs)."""
