@@ -97,15 +97,17 @@ class RewardRegressor(torch.nn.Module):
     """A reward head ``r(x')`` fitted on the training transitions, shared by every model: the reward error of a
     prediction is that of the reward this head reads off the predicted observation."""
 
-    def __init__(self, norm: Normaliser, d: int, hidden: int = 256) -> None:
+    def __init__(self, norm: Normaliser, d: int, seed: int, hidden: int = 256) -> None:
         super().__init__()
         self.norm = norm
-        self.net = torch.nn.Sequential(
-            torch.nn.Linear(d, hidden),
-            torch.nn.LayerNorm(hidden),
-            torch.nn.Mish(),
-            torch.nn.Linear(hidden, 1),
-        )
+        with torch.random.fork_rng():  # the weights from seed alone, not from what ran before in the process
+            torch.manual_seed(seed)
+            self.net = torch.nn.Sequential(
+                torch.nn.Linear(d, hidden),
+                torch.nn.LayerNorm(hidden),
+                torch.nn.Mish(),
+                torch.nn.Linear(hidden, 1),
+            )
 
     def fit(self, x: torch.Tensor, reward: torch.Tensor, steps: int, seed: int) -> None:
         g = torch.Generator().manual_seed(seed)
@@ -138,9 +140,12 @@ def slices(split: Split, horizon: int) -> TensorDict:
 
 
 # ---------------------------------------------------------------------------------------------- models
-def latent_model(d: int, args, learner: str, library=None) -> RotationWorldModel:
-    embedding = LearnedSphereEmbedding(d, args.sphere_dim, hidden=args.hidden)
-    primitives = GeneratorRotations(NUM_PRIMITIVES, args.sphere_dim) if learner == "generators" else None
+def latent_model(d: int, args, learner: str, seed: int, library=None) -> RotationWorldModel:
+    """A latent model of ``learner`` (``generators`` or ``wahba``), its weights drawn from ``seed`` alone."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        embedding = LearnedSphereEmbedding(d, args.sphere_dim, hidden=args.hidden)
+        primitives = GeneratorRotations(NUM_PRIMITIVES, args.sphere_dim) if learner == "generators" else None
     slots = None if library is not None else NUM_PRIMITIVES
     return RotationWorldModel(
         d, slots, library=library, embedding=embedding, primitives=primitives, min_transitions=0
@@ -217,7 +222,7 @@ def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
     d = train.obs.shape[-1]
     norm = Normaliser(train.obs)
     starts, train_starts = test.windows(K_MAX), train.windows(K_MAX)
-    reward_head = RewardRegressor(norm, d)
+    reward_head = RewardRegressor(norm, d, seed)
     reward_head.fit(train.nxt, train_reward, args.steps, seed)
     still, still_predictions = step_errors(no_change, test, norm, starts)
     still_reward = reward_errors(reward_head, still_predictions, test_reward, starts)
@@ -234,12 +239,12 @@ def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
 
     rows["rotation, observation sphere (defaults)"] = observation_row(observation_rotation(train, d))
     rows["affine (least squares)"] = observation_row(AffinePredictor(norm, train, NUM_PRIMITIVES))
-    mlp = MLPPredictor(norm, d, NUM_PRIMITIVES)
+    mlp = MLPPredictor(norm, d, NUM_PRIMITIVES, seed)
     seconds = mlp.fit(train, args.steps, BATCH, seed)
     fit = ratio(step_errors(mlp, train, norm, train_starts)[0], still_train)
     rows["MLP 2x512, one-hot skill"] = observation_row(mlp, train=fit, seconds=seconds)
     for learner in ("generators", "Wahba"):
-        model = latent_model(d, args, learner.lower())
+        model = latent_model(d, args, learner.lower(), seed)
         seconds = train_latent(model, train, args, seed)
         held, predictions, latent, latent_still = latent_errors(model, test, norm, starts)
         fit = latent_errors(model, train, norm, train_starts)[0]
@@ -282,7 +287,7 @@ def transfer(seed: int, args, cache: Path) -> dict:
         library = SkillLibrary(data["primitives"].shape[-1], max_skills=NUM_PRIMITIVES)
         for action in data["primitives"]:
             library.add_primitive(action, step=0)
-        latent = latent_model(d, args, "generators", library)
+        latent = latent_model(d, args, "generators", 100 * seed + index, library)
         train_latent(latent, train, args, 100 * seed + index)
         observed = RotationWorldModel(d, library=library, min_transitions=0)  # every primitive takes part
         observed.observe(observed.transitions_batch(train.obs, train.skill, train.nxt))

@@ -357,17 +357,20 @@ class AffinePredictor:
 
 
 class MLPPredictor(nn.Module):
-    """One MLP of TD-MPC2's dynamics width conditioned on the primitive: ``z' = z + f([z, onehot(k)])``."""
+    """One MLP of TD-MPC2's dynamics width conditioned on the primitive: ``z' = z + f([z, onehot(k)])``, its
+    weights drawn from ``seed`` alone (not from what ran before it in the process)."""
 
-    def __init__(self, norm: Normaliser, d: int, k: int, hidden: int = 512) -> None:
+    def __init__(self, norm: Normaliser, d: int, k: int, seed: int, hidden: int = 512) -> None:
         super().__init__()
         self.norm, self.k = norm, k
         layers: list[nn.Module] = []
         width = d + k
-        for _ in range(2):
-            layers += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.Mish()]
-            width = hidden
-        layers.append(nn.Linear(width, d))
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            for _ in range(2):
+                layers += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.Mish()]
+                width = hidden
+            layers.append(nn.Linear(width, d))
         self.net = nn.Sequential(*layers)
 
     def delta(self, z: torch.Tensor, skill: torch.Tensor) -> torch.Tensor:
@@ -498,7 +501,7 @@ def evaluate(ds: Dataset, args) -> tuple[list[Row], dict]:
     add("rotation, pool of 2d most recent (no prior)", pool, pool.usable, rot_us)
     affine = AffinePredictor(norm, train, k)
     add("affine (least squares)", affine, us=per_sample_us(affine, d, k, norm, args.repeats))
-    mlp = MLPPredictor(norm, d, k)
+    mlp = MLPPredictor(norm, d, k, args.seed)
     seconds = mlp.fit(train, args.mlp_steps, 256, args.seed)
     mlp.eval()
     add("MLP 2x512 (TD-MPC2 width)", mlp, us=per_sample_us(mlp, d, k, norm, args.repeats),

@@ -275,3 +275,22 @@ def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp
     )
     args.rho, args.out = 0.5, tmp_path / "elsewhere"
     assert module.command_line(args).endswith(f"--hidden 512 --out {tmp_path / 'elsewhere'}")
+
+
+def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_path):
+    """Every model of a (task, regime, seed) draws its weights from the seed alone: the same numbers whatever
+    the global random state left by the runs before it in the process (a merged report mixes such runs)."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    module = importlib.import_module("bench_latent_model")
+    args = argparse.Namespace(steps=4, horizon=5, sphere_dim=8, hidden=16, lr=1e-3, rho=0.5, episodes=3,
+                              episode_steps=20)  # fmt: skip
+
+    def rows(state: int) -> dict:
+        torch.manual_seed(state)
+        torch.rand(state)  # another history before the run
+        out = module.evaluate("walker-walk", "spread", 1, args, tmp_path)["rows"]
+        return {name: {k: v for k, v in row.items() if k != "seconds"} for name, row in out.items()}
+
+    first, second = rows(0), rows(5)
+    assert set(first) >= {"MLP 2x512, one-hot skill", "latent, generators", "latent, Wahba"}
+    assert first == second
