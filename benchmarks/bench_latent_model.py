@@ -22,13 +22,17 @@ The metric is the open-loop MSE k = 1..5 steps ahead on held-out windows of 5 st
 of the training observations' std, divided by the same error of no change (the issue's metric; below 1 is
 better than no change). Latent models roll out in their latent and decode once at the end (decoded errors: a
 collapsing latent cannot game them); their latent error relative to no change under the same frozen encoder,
-and their decoded error on the training episodes (the overfit), are reported beside.
+and their decoded error on the training episodes (the overfit), are reported beside. Each latent model has a
+second row, ``re-encoded each step``: the same model chained through ``RotationWorldModel.predict``, every step's
+prediction decoded and encoded again, which is how the observation-space imagination (``imagination.rollout``,
+the skill planner) chains skills; a composite's own steps stay one product of rotations.
 
 Usage::
 
     python benchmarks/bench_latent_model.py                            # writes latent_model.{md,png,json}
     python benchmarks/bench_latent_model.py --quick                    # smoke run, tiny sizes, writes nothing
     python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 --steps 500
+    python benchmarks/bench_latent_model.py --learners generators    # the closed-form learner left out
 
 Transitions are cached under ``benchmarks/.cache/latent/`` (gitignored; ``--quick`` uses a temporary folder),
 and each finished (task, regime, seed) is kept in ``latent_model.json`` so that a rerun continues.
@@ -65,6 +69,7 @@ REGIMES = {"spread": 1, "confined": 25}  # agent steps each primitive is held
 RHO = 0.5  # the weight decay over a slice's steps by default (TD-MPC2's); the results stored before --rho ran at it
 EPISODES, TRAIN_EPISODES, STEPS = 12, 10, 250
 K_MAX, BATCH = 5, 256
+LEARNERS = {"generators": "generators", "wahba": "Wahba"}  # --learners value -> the name in the rows
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -243,7 +248,7 @@ def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
     seconds = mlp.fit(train, args.steps, BATCH, seed)
     fit = ratio(step_errors(mlp, train, norm, train_starts)[0], still_train)
     rows["MLP 2x512, one-hot skill"] = observation_row(mlp, train=fit, seconds=seconds)
-    for learner in ("generators", "Wahba"):
+    for learner in (LEARNERS[name] for name in getattr(args, "learners", LEARNERS)):
         model = latent_model(d, args, learner.lower(), seed)
         seconds = train_latent(model, train, args, seed)
         held, predictions, latent, latent_still = latent_errors(model, test, norm, starts)
@@ -253,6 +258,9 @@ def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
             "reward": ratio(reward_errors(reward_head, predictions, test_reward, starts), still_reward),
             "seconds": seconds,
         }  # fmt: skip
+        # the imagination's chain in observation space: each step's prediction decoded, then encoded again
+        fit = ratio(step_errors(model.predict, train, norm, train_starts)[0], still_train)
+        rows[f"latent, {learner}, re-encoded each step"] = observation_row(model.predict, train=fit)
     return {"task": task, "regime": regime, "seed": seed, "d": d, "windows": len(starts), "rows": rows}
 
 
@@ -408,12 +416,14 @@ def transfer_table(transfers: list[dict]) -> list[str]:
 
 def command_line(args) -> str:
     """The command of this run, repository-relative, with every setting that changes a result."""
+    learners = list(getattr(args, "learners", LEARNERS))
     return "python benchmarks/bench_latent_model.py " + " ".join(
         f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}".rstrip()
         for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds),
                      ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
-                     *((("rho", args.rho),) if args.rho != RHO else ()))
+                     *((("rho", args.rho),) if args.rho != RHO else ()),
+                     *((("learners", learners),) if learners != list(LEARNERS) else ()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
 
 
@@ -450,7 +460,9 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         f"Training took {mean_std(seconds)} s per latent model and {mean_std(mlp_seconds)} s per MLP.",
         "",
         "Held-out open-loop MSE (training std units) divided by no change's, at k = 1 / 3 / 5 steps, mean±std "
-        "over seeds (count in brackets); below 1 beats no change:",
+        "over seeds (count in brackets); below 1 beats no change. A latent model rolls out in its latent and "
+        "decodes once; its row `re-encoded each step` chains `RotationWorldModel.predict` instead (each step "
+        "decoded and encoded again, as the observation-space imagination chains skills):",
         "",
         *table(results, "held_out"),
         "",
@@ -513,6 +525,8 @@ def main() -> None:
     )
     parser.add_argument("--sphere-dim", type=int, default=64)
     parser.add_argument("--hidden", type=int, default=256)
+    parser.add_argument("--learners", nargs="+", choices=list(LEARNERS), default=list(LEARNERS),
+                        help="the latent models' learners to run (both by default)")  # fmt: skip
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument(
         "--quick", action="store_true", help="tiny sizes in a temporary folder; writes nothing"

@@ -275,6 +275,10 @@ def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp
     )
     args.rho, args.out = 0.5, tmp_path / "elsewhere"
     assert module.command_line(args).endswith(f"--hidden 512 --out {tmp_path / 'elsewhere'}")
+    args.learners = ["generators"]  # named only when not both
+    assert module.command_line(args).endswith(
+        f"--hidden 512 --learners generators --out {tmp_path / 'elsewhere'}"
+    )
 
 
 def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_path):
