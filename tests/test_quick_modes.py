@@ -254,7 +254,7 @@ def test_committed_studies_are_compared_episode_by_episode(skill_planner, monkey
     assert "| 1 | 3.0 ± 2.0 | 2.3 ± 2.5 |" in text and "| 2 / 3 (p = 0.50) |" in text
     assert "| 1 / 2 (p = 1.00) |" in text and "| pooled |" in text and "| 3 / 5 (p = 0.62) |" in text
     assert "agree episode by episode" in text  # the same random-action returns: the same episodes
-    assert "the goal counts 30 paired episodes; these are 5" in text
+    assert "over 5 episodes, the goal's share of 24 in 30 is 4" in text
     with pytest.raises(ValueError, match=r"no committed returns of the study .* for seeds \[3\]"):
         skill_planner.comparison_report([1, 3], space)
     with pytest.raises(ValueError, match="pass --dynamics-space latent"):
