@@ -454,7 +454,7 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         "",
         f"Data: 8 fixed random primitives, {EPISODES} episodes of {STEPS} agent steps (action repeat 2), "
         f"{TRAIN_EPISODES} for training and {EPISODES - TRAIN_EPISODES} held out; `spread`: a fresh primitive "
-        "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and both latent "
+        "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and the latent "
         f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {args.horizon} steps, "
         f"weighted rho^t with rho {args.rho}), lr {args.lr}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
         f"Training took {mean_std(seconds)} s per latent model and {mean_std(mlp_seconds)} s per MLP.",
