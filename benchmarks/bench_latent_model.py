@@ -52,7 +52,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 from _primitive_runs import NUM_PRIMITIVES, collect_primitive_runs
-from bench_model_quality import AffinePredictor, MLPPredictor, Normaliser, Split, machine, no_change
+from bench_model_quality import AffinePredictor, MLPPredictor, Normaliser, Split, machine, no_change, seeded
 from tensordict import TensorDict
 
 from torchrl_sileo import RotationWorldModel
@@ -105,8 +105,7 @@ class RewardRegressor(torch.nn.Module):
     def __init__(self, norm: Normaliser, d: int, seed: int, hidden: int = 256) -> None:
         super().__init__()
         self.norm = norm
-        with torch.random.fork_rng():  # the weights from seed alone, not from what ran before in the process
-            torch.manual_seed(seed)
+        with seeded(seed):
             self.net = torch.nn.Sequential(
                 torch.nn.Linear(d, hidden),
                 torch.nn.LayerNorm(hidden),
@@ -147,8 +146,7 @@ def slices(split: Split, horizon: int) -> TensorDict:
 # ---------------------------------------------------------------------------------------------- models
 def latent_model(d: int, args, learner: str, seed: int, library=None) -> RotationWorldModel:
     """A latent model of ``learner`` (``generators`` or ``wahba``), its weights drawn from ``seed`` alone."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
+    with seeded(seed):
         embedding = LearnedSphereEmbedding(d, args.sphere_dim, hidden=args.hidden)
         primitives = GeneratorRotations(NUM_PRIMITIVES, args.sphere_dim) if learner == "generators" else None
     slots = None if library is not None else NUM_PRIMITIVES
@@ -248,8 +246,9 @@ def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
     seconds = mlp.fit(train, args.steps, BATCH, seed)
     fit = ratio(step_errors(mlp, train, norm, train_starts)[0], still_train)
     rows["MLP 2x512, one-hot skill"] = observation_row(mlp, train=fit, seconds=seconds)
-    for learner in (LEARNERS[name] for name in getattr(args, "learners", LEARNERS)):
-        model = latent_model(d, args, learner.lower(), seed)
+    for name in args.learners:
+        learner = LEARNERS[name]
+        model = latent_model(d, args, name, seed)
         seconds = train_latent(model, train, args, seed)
         held, predictions, latent, latent_still = latent_errors(model, test, norm, starts)
         fit = latent_errors(model, train, norm, train_starts)[0]
@@ -416,14 +415,13 @@ def transfer_table(transfers: list[dict]) -> list[str]:
 
 def command_line(args) -> str:
     """The command of this run, repository-relative, with every setting that changes a result."""
-    learners = list(getattr(args, "learners", LEARNERS))
     return "python benchmarks/bench_latent_model.py " + " ".join(
         f"--{k.replace('_', '-')} {' '.join(map(str, v)) if isinstance(v, list) else v}".rstrip()
         for k, v in (("tasks", args.tasks), ("regimes", args.regimes), ("seeds", args.seeds),
                      ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
                      *((("rho", args.rho),) if args.rho != RHO else ()),
-                     *((("learners", learners),) if learners != list(LEARNERS) else ()))
+                     *((("learners", args.learners),) if args.learners != list(LEARNERS) else ()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
 
 

@@ -54,6 +54,8 @@ import datetime
 import math
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -356,6 +358,15 @@ class AffinePredictor:
         return self.norm.inverse(out)
 
 
+@contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """Draw from ``seed`` alone inside the block (weights built there do not depend on what ran before in the
+    process), and leave the global random state as it was."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        yield
+
+
 class MLPPredictor(nn.Module):
     """One MLP of TD-MPC2's dynamics width conditioned on the primitive: ``z' = z + f([z, onehot(k)])``, its
     weights drawn from ``seed`` alone (not from what ran before it in the process)."""
@@ -365,8 +376,7 @@ class MLPPredictor(nn.Module):
         self.norm, self.k = norm, k
         layers: list[nn.Module] = []
         width = d + k
-        with torch.random.fork_rng():
-            torch.manual_seed(seed)
+        with seeded(seed):
             for _ in range(2):
                 layers += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.Mish()]
                 width = hidden

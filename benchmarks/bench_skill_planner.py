@@ -601,9 +601,10 @@ def against_observation(results: dict[int, dict], seeds: list[int], committed: d
     return lines
 
 
-def comparison_report(seeds: list[int], space: str) -> str:
+def comparison_report(seeds: list[int], space: str, command: str) -> str:
     """The committed returns of the latent study ``space`` set beside the observation-space study's, for those of
-    ``seeds`` that both hold (``--compare-committed``: nothing is run; the two studies may have run apart).
+    ``seeds`` that both hold (``--compare-committed``: nothing is run; the two studies may have run apart);
+    ``command``: the command line the report names.
 
     Raises:
         ValueError: for the observation-space study itself, or seeds that the latent study has not committed.
@@ -616,13 +617,12 @@ def comparison_report(seeds: list[int], space: str) -> str:
     if missing:
         raise ValueError(f"no committed returns of the study {space} for seeds {missing} "
                          f"({out_dir(missing[0], space) / 'returns.csv'} is missing): run the study first.")  # fmt: skip
-    flags = " ".join(a for a in sys.argv[1:])
     lines = [
         f"# Skill planner on TD-MPC2's latent ({space}) against the observation-space agent",
         "",
         "Both studies' committed per-episode returns (`benchmarks/planner_study/<study>/seed<N>/returns.csv`), "
         "set side by side; nothing is re-run. Command: "
-        f"`python benchmarks/bench_skill_planner.py {flags}`. Date: {datetime.date.today().isoformat()}. The "
+        f"`{command}`. Date: {datetime.date.today().isoformat()}. The "
         "commands, commits and machines of each study are in their own reports "
         f"(`{report_path(space).name}`, `skill_planner.md` and those kept beside them).",
         "",
@@ -872,7 +872,8 @@ def main() -> None:
     space = study_name(args.dynamics_space, args.subspace_dim, args.terminal)
     dump = CACHE / ("results.pt" if space == "observation" else f"results_{space}.pt")
     if args.compare_committed:
-        report_path(space, "-against-observation").write_text(comparison_report(args.seeds, space))
+        command = "python benchmarks/bench_skill_planner.py " + " ".join(sys.argv[1:])
+        report_path(space, "-against-observation").write_text(comparison_report(args.seeds, space, command))
         return
     if args.report_only:
         saved = torch.load(dump, weights_only=False)

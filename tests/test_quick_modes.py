@@ -249,16 +249,19 @@ def test_committed_studies_are_compared_episode_by_episode(skill_planner, monkey
             rows = ["episode," + ",".join(policies)]
             rows += [",".join([str(i), *(f"{r[i]:.2f}" for r in returns)]) for i in range(len(returns[0]))]
             (folder / "returns.csv").write_text("\n".join(rows) + "\n")
-    text = skill_planner.comparison_report([1, 2], space)
+    text = skill_planner.comparison_report(
+        [1, 2], space, "python benchmarks/bench_skill_planner.py --compare"
+    )
+    assert "Command: `python benchmarks/bench_skill_planner.py --compare`." in text
     # seed 1: wins 3 > 2 and 1 > 0, ties 5 = 5; seed 2: 4 > 3 wins, 4 < 6 loses; pooled 3 wins, 1 loss
     assert "| 1 | 3.0 ± 2.0 | 2.3 ± 2.5 |" in text and "| 2 / 3 (p = 0.50) |" in text
     assert "| 1 / 2 (p = 1.00) |" in text and "| pooled |" in text and "| 3 / 5 (p = 0.62) |" in text
     assert "agree episode by episode" in text  # the same random-action returns: the same episodes
     assert "over 5 episodes, the goal's share of 24 in 30 is 4" in text
     with pytest.raises(ValueError, match=r"no committed returns of the study .* for seeds \[3\]"):
-        skill_planner.comparison_report([1, 3], space)
+        skill_planner.comparison_report([1, 3], space, "")
     with pytest.raises(ValueError, match="pass --dynamics-space latent"):
-        skill_planner.comparison_report([1], "observation")
+        skill_planner.comparison_report([1], "observation", "")
 
 
 def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp_path):
@@ -268,7 +271,8 @@ def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp
     module = importlib.import_module("bench_latent_model")
     inside = ROOT / "benchmarks" / "latent_model_variants" / "walker"
     args = argparse.Namespace(tasks=["walker-walk"], regimes=["spread"], seeds=[1, 2], transfer_seeds=[],
-                              steps=2000, horizon=5, sphere_dim=64, hidden=512, rho=0.8, out=inside)  # fmt: skip
+                              steps=2000, horizon=5, sphere_dim=64, hidden=512, rho=0.8,
+                              learners=["generators", "wahba"], out=inside)  # fmt: skip
     assert module.command_line(args) == (
         "python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 2 --transfer-seeds "
         "--steps 2000 --horizon 5 --sphere-dim 64 --hidden 512 --rho 0.8 --out benchmarks/latent_model_variants/walker"
@@ -287,7 +291,7 @@ def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_pat
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
     module = importlib.import_module("bench_latent_model")
     args = argparse.Namespace(steps=4, horizon=5, sphere_dim=8, hidden=16, lr=1e-3, rho=0.5, episodes=3,
-                              episode_steps=20)  # fmt: skip
+                              episode_steps=20, learners=["generators", "wahba"])  # fmt: skip
 
     def rows(state: int) -> dict:
         torch.manual_seed(state)
