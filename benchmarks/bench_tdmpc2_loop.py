@@ -21,7 +21,8 @@ often) with the agent's own heads, zero-initialised as built and "informative" (
 ``bench_planner.py``), with the rotations on the observation sphere (``sileo``) and on TD-MPC2's latent
 (``sileo-latent``: generators over the shared basis, the plan's one encoding included; the heads read the rotated
 latents), against our TD-MPC2 planner and torchrl's ``TdMpc2Planner``. ``--rotation`` times one plan of our TD-MPC2 planner with ``ActionRotationDynamics``
-(``agent.dynamics=rotation``) against the same planner with the dynamics MLP. ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
+(``agent.dynamics=rotation``) against the same planner with the dynamics MLP, and with a free dynamics
+(``z' = z``, a slice: the fastest plan that any dynamics allows, so the ceiling of the ratio). ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
 and CPU seconds of this process; inductor compiles in worker processes) and its plans after that.
 """
 
@@ -179,10 +180,25 @@ def bench_sileo(task: str, size: str, reps: int, subspace: tuple[int, ...] = ())
     return rows
 
 
+class FreeDynamics(torch.nn.Module):
+    """``z' = z``: the planner's ``(latent, action)`` input cut back to its latent, a dynamics that costs a slice.
+    A plan with it is the fastest that any dynamics can make TD-MPC2's search (the ceiling of the speed goal)."""
+
+    def __init__(self, latent_dim: int) -> None:
+        super().__init__()
+        self.latent_dim = latent_dim
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return inputs[..., : self.latent_dim]
+
+
 def bench_rotation(task: str, size: str, reps: int) -> dict[str, float]:
-    """CPU seconds per plan of our TD-MPC2 planner with its dynamics MLP and with ``ActionRotationDynamics``
-    (``agent.dynamics=rotation``), the same heads otherwise, alternating."""
+    """CPU seconds per plan of our TD-MPC2 planner with its dynamics MLP, with ``ActionRotationDynamics``
+    (``agent.dynamics=rotation``) and with :class:`FreeDynamics` (the ceiling), the same heads otherwise,
+    alternating."""
     agents = {side: _agent(task, size, True, dynamics=side) for side in ("mlp", "rotation")}
+    agents["free"] = _agent(task, size, True)
+    agents["free"].planner.world_model.dynamics.module = FreeDynamics(SIZES[size]["latent_dim"])
     td = _plan_input(task, 1)
     times: dict[str, list[float]] = {side: [] for side in agents}
     with set_exploration_type(ExplorationType.RANDOM):
@@ -324,8 +340,9 @@ def main() -> None:
         for task in args.tasks:
             for size in args.sizes:
                 r = bench_rotation(task, size, args.reps)
-                log.info("rotation dynamics %s %s: plan CPU s MLP %.3f rotation %.3f: %.2fx", task, size, r["mlp"],
-                         r["rotation"], r["mlp"] / r["rotation"])  # fmt: skip
+                log.info("rotation dynamics %s %s: plan CPU s MLP %.3f rotation %.3f: %.2fx; free dynamics (z' = z, "
+                         "the ceiling of any dynamics) %.3f: %.2fx", task, size, r["mlp"], r["rotation"],
+                         r["mlp"] / r["rotation"], r["free"], r["mlp"] / r["free"])  # fmt: skip
     if args.compile:
         for task in args.tasks:
             for size in args.sizes:
