@@ -67,7 +67,7 @@ FIGURES = {
                              rf"^sileo walker-walk 1M heads informative: .*: {NUMBER}x$",
                              rf"^sileo-latent walker-walk 1M heads informative: .*TdMpc2Planner {NUMBER} \({NUMBER}x\).*: {NUMBER}x$",
                              rf"^sileo-latent-subspace16 walker-walk 1M heads informative: .*TdMpc2Planner {NUMBER} \({NUMBER}x\).*: {NUMBER}x$",
-                             rf"^rotation dynamics walker-walk 1M: plan CPU s MLP {NUMBER} rotation {NUMBER}: {NUMBER}x$",
+                             rf"^rotation dynamics walker-walk 1M: plan CPU s MLP {NUMBER} rotation {NUMBER}: {NUMBER}x; free dynamics .* {NUMBER}: {NUMBER}x$",
                              rf"^loop walker-walk 1M, 1 env, .*: {NUMBER}x$"],
     "bench_transfer.py": [rf"^basis .* speed-up {NUMBER}x", rf"^match .* speed-up {NUMBER}x"],
     "bench_world_model.py": [rf"^predict  walker .* speed-up +{NUMBER}x", rf"^observe  d 28 -> 56: time x{NUMBER}"],
