@@ -14,7 +14,8 @@ Models, each fitted on the training episodes only:
   trained for the same number of Adam steps of the same batch size as the latent models;
 * ``latent, generators``: ``LearnedSphereEmbedding(d, n)`` with ``GeneratorRotations`` trained together by
   ``LatentRotationLoss`` (slices of ``--horizon`` 5 steps, the longest horizon evaluated; ``--rho`` 0.5) through
-  ``LatentModelTrainer``;
+  ``LatentModelTrainer``; with ``--reencode`` the loss rolls out the chain re-encoded each step (below) instead of
+  staying in the latent;
 * ``latent, Wahba``: the same embedding with the closed-form ``PrimitiveRotations``, refitted by Wahba under the
   current encoder every 100 steps, the last 20 % of the steps aligning encoder and decoder to the final fit.
 
@@ -33,6 +34,7 @@ Usage::
     python benchmarks/bench_latent_model.py --quick                    # smoke run, tiny sizes, writes nothing
     python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 --steps 500
     python benchmarks/bench_latent_model.py --learners generators    # the closed-form learner left out
+    python benchmarks/bench_latent_model.py --learners generators --reencode   # trained on the re-encoded chain
 
 Transitions are cached under ``benchmarks/.cache/latent/`` (gitignored; ``--quick`` uses a temporary folder),
 and each finished (task, regime, seed) is kept in ``latent_model.json`` so that a rerun continues.
@@ -70,6 +72,7 @@ RHO = 0.5  # the weight decay over a slice's steps by default (TD-MPC2's); the r
 EPISODES, TRAIN_EPISODES, STEPS = 12, 10, 250
 K_MAX, BATCH = 5, 256
 LEARNERS = {"generators": "generators", "wahba": "Wahba"}  # --learners value -> the name in the rows
+REENCODED = ", each step's prediction decoded and encoded again before the next (`--reencode`)"
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -162,7 +165,8 @@ def train_latent(model: RotationWorldModel, train: Split, args, seed: int) -> fl
     data = slices(train, args.horizon)
     flat = model.transitions_batch(train.obs, train.skill, train.nxt)
     g = torch.Generator().manual_seed(seed)
-    trainer = LatentModelTrainer(LatentRotationLoss(model, rho=args.rho), lr=args.lr)
+    loss = LatentRotationLoss(model, rho=args.rho, reencode=args.reencode)
+    trainer = LatentModelTrainer(loss, lr=args.lr)
     closed_form = not trainer.learns_generators
     start = time.perf_counter()
     trainer.train(
@@ -421,7 +425,8 @@ def command_line(args) -> str:
                      ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
                      *((("rho", args.rho),) if args.rho != RHO else ()),
-                     *((("learners", args.learners),) if args.learners != list(LEARNERS) else ()))
+                     *((("learners", args.learners),) if args.learners != list(LEARNERS) else ()),
+                     *((("reencode", ""),) if args.reencode else ()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
 
 
@@ -454,7 +459,7 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         f"{TRAIN_EPISODES} for training and {EPISODES - TRAIN_EPISODES} held out; `spread`: a fresh primitive "
         "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and the latent "
         f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {args.horizon} steps, "
-        f"weighted rho^t with rho {args.rho}), lr {args.lr}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
+        f"weighted rho^t with rho {args.rho}{REENCODED if args.reencode else ''}), lr {args.lr}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
         f"Training took {mean_std(seconds)} s per latent model and {mean_std(mlp_seconds)} s per MLP.",
         "",
         "Held-out open-loop MSE (training std units) divided by no change's, at k = 1 / 3 / 5 steps, mean±std "
@@ -527,6 +532,11 @@ def main() -> None:
                         help="the latent models' learners to run (both by default)")  # fmt: skip
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument(
+        "--reencode",
+        action="store_true",
+        help="train the latent models on the chain re-encoded each step (LatentRotationLoss(reencode=True))",
+    )
+    parser.add_argument(
         "--quick", action="store_true", help="tiny sizes in a temporary folder; writes nothing"
     )
     parser.add_argument("--transfer-seeds", nargs="*", type=int, default=[1, 2, 3])
@@ -552,6 +562,8 @@ def main() -> None:
                     "hidden": args.hidden, "lr": args.lr}  # fmt: skip
         if args.rho != RHO:  # a setting only where it differs, so that the results stored before --rho merge
             settings["rho"] = args.rho
+        if args.reencode:
+            settings["reencode"] = True
         saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
         if saved.get("settings") != settings:
             saved = {"settings": settings, "prediction": [], "transfer": []}

@@ -47,6 +47,12 @@ class LatentRotationLoss(LossModule):
     of a slice stops at its first masked step: a step counts while every step before it, and itself, is valid,
     and each step's error is averaged over the slices still rolling (masked steps may hold any skill index).
 
+    With ``reencode=True`` the rollout is the chain that :meth:`~torchrl_sileo.RotationWorldModel.predict` runs
+    (the observation-space imagination and the skill planner chain skills so): after each step the rotated
+    point is decoded and encoded again, ``z_(t+1) = p(decode(R_(k_t) z_t))``, and the gradients flow through the
+    decoder and encoder of every step. The three terms are the same, measured on each step's rotated point
+    before it is re-encoded. It needs a decoder and no ``encoder``.
+
     Args:
         model: a :class:`~torchrl_sileo.RotationWorldModel` whose embedding is a
             :class:`~torchrl_sileo.latent.LearnedSphereEmbedding` (or any embedding, with ``encoder``).
@@ -57,6 +63,8 @@ class LatentRotationLoss(LossModule):
         consistency_coef: weight of the latent consistency. Defaults to 1.
         prediction_coef: weight of the decoded prediction. Defaults to 1.
         reconstruction_coef: weight of the reconstruction. Defaults to 1.
+        reencode: roll out by decoding and encoding each step's prediction again (see above). Defaults to
+            ``False`` (the rollout stays in the latent).
 
     Examples:
         >>> import torch
@@ -105,6 +113,7 @@ class LatentRotationLoss(LossModule):
         consistency_coef: float = 1.0,
         prediction_coef: float = 1.0,
         reconstruction_coef: float = 1.0,
+        reencode: bool = False,
     ) -> None:
         embedding = getattr(model, "embedding", None)
         if embedding is None or (encoder is None and not isinstance(embedding, LearnedSphereEmbedding)):
@@ -114,6 +123,18 @@ class LatentRotationLoss(LossModule):
             )
         if encoder is not None and not isinstance(encoder, torch.nn.Module):
             raise ValueError(f"encoder must be a torch.nn.Module or None, got {type(encoder).__name__}.")
+        if not isinstance(reencode, bool):
+            raise ValueError(f"reencode must be a bool, got {type(reencode).__name__}.")
+        if reencode and (encoder is not None or not embedding.has_decoder):
+            raise ValueError(
+                "reencode=True decodes each step's prediction and encodes it again: it needs a "
+                "LearnedSphereEmbedding with a decoder and no encoder; got "
+                + (
+                    "an encoder."
+                    if encoder is not None
+                    else "an embedding without a decoder (decoder=False)."
+                )
+            )
         super().__init__()
         self.model = model
         self.encoder = encoder
@@ -121,6 +142,7 @@ class LatentRotationLoss(LossModule):
         self.consistency_coef = check_real("consistency_coef", consistency_coef, minimum=0.0)
         self.prediction_coef = check_real("prediction_coef", prediction_coef, minimum=0.0)
         self.reconstruction_coef = check_real("reconstruction_coef", reconstruction_coef, minimum=0.0)
+        self.reencode = reencode
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -206,8 +228,11 @@ class LatentRotationLoss(LossModule):
             rolling = None if mask is None else mask[:, t]
             consistency = consistency + weight * _mean((z - targets[:, t]).pow(2).sum(-1), rolling)
             if decode:
-                error = (read(z) - target_obs[:, t]).pow(2).mean(-1)
+                decoded = read(z)
+                error = (decoded - target_obs[:, t]).pow(2).mean(-1)
                 prediction = prediction + weight * _mean(error, rolling)
+                if self.reencode:  # p(unembed(z)): the encoder of the standardised prediction
+                    z = embedding.encoder.module(decoded)
         reconstruction = z.new_zeros(())
         if decode and self.encoder is None:
             every = torch.cat([x, x_next[:, -1:]], 1)
