@@ -230,6 +230,57 @@ def test_wahba_learner_keeps_decoder_in_agreement_after_its_last_refit():
 
 
 # ---------------------------------------------------------------------------------------------- bad input
+def _random_model(sphere_dim: int = 6) -> RotationWorldModel:
+    torch.manual_seed(0)
+    embedding = LearnedSphereEmbedding(N, sphere_dim, hidden=8)
+    model = RotationWorldModel(N, K, embedding=embedding, primitives=GeneratorRotations(K, sphere_dim))
+    with torch.no_grad():
+        model.primitives.generators.normal_(std=0.3)
+    model.primitives.mark_learned(list(range(K)))
+    return model
+
+
+def test_the_reencoded_loss_scores_the_chain_that_predict_runs():
+    """``reencode=True``: each step's terms are those of ``RotationWorldModel.predict`` chained step by step."""
+    model = _random_model()
+    data = sphere_slices(planted_rotations(), 16, 3, seed=8)
+    model.embedding.fit(data["observation"].reshape(-1, N))
+    rho, horizon = 0.5, data.shape[1]
+    emb = model.embedding
+    with torch.no_grad():
+        chained = LatentRotationLoss(model, rho=rho, reencode=True)(data)
+        in_latent = LatentRotationLoss(model, rho=rho)(data)
+        x, prediction, consistency = data["observation"][:, 0], 0.0, 0.0
+        for t in range(horizon):
+            skill, target = data["skill"][:, t], data["next", "observation"][:, t]
+            rotated = (model.rotations[skill] @ emb.embed(x).unsqueeze(-1)).squeeze(-1)
+            consistency += rho**t * (rotated - emb.embed(target)).pow(2).sum(-1).mean()
+            x = model.predict(x, skill)
+            prediction += rho**t * (emb.standardise(x) - emb.standardise(target)).pow(2).mean()
+    torch.testing.assert_close(chained["loss_prediction"], prediction / horizon, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(chained["loss_consistency"], consistency / horizon, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(chained["loss_reconstruction"], in_latent["loss_reconstruction"])
+    # a random decoder is no inverse of its encoder: the two chains part after the first step
+    assert not torch.allclose(chained["loss_prediction"], in_latent["loss_prediction"], rtol=1e-3)
+
+
+def test_the_reencoded_loss_equals_the_latent_one_under_an_exact_encoder_and_trains_through_the_chain():
+    planted = planted_rotations()
+    model = RotationWorldModel(N, K, embedding=identity_embedding(), primitives=GeneratorRotations(K, N))
+    data = sphere_slices(planted, 32, 3, seed=9)
+    chained = LatentRotationLoss(model, reencode=True)(data)
+    in_latent = LatentRotationLoss(model)(data)
+    for key in in_latent.keys():
+        torch.testing.assert_close(chained[key], in_latent[key])
+    learned = _random_model()
+    learned.embedding.fit(data["observation"].reshape(-1, N))
+    sum(LatentRotationLoss(learned, reencode=True)(data).values()).backward()
+    for name, param in learned.named_parameters():
+        assert param.grad is not None and torch.isfinite(param.grad).all() and param.grad.abs().sum() > 0, (
+            name
+        )
+
+
 def test_bad_construction_is_refused_with_a_named_argument():
     emb = LearnedSphereEmbedding(4, 6, hidden=8)
     with pytest.raises(ValueError, match="observation_dim"):
@@ -254,6 +305,11 @@ def test_bad_construction_is_refused_with_a_named_argument():
         LatentRotationLoss(RotationWorldModel(4, K))
     with pytest.raises(ValueError, match="no decoder"):
         LearnedSphereEmbedding(4, 6, decoder=False).unembed(torch.zeros(2, 6))
+    no_decoder = RotationWorldModel(4, K, embedding=LearnedSphereEmbedding(4, 6, hidden=8, decoder=False))
+    with pytest.raises(ValueError, match="reencode=True .* without a decoder"):
+        LatentRotationLoss(no_decoder, reencode=True)
+    with pytest.raises(ValueError, match="reencode must be a bool"):
+        LatentRotationLoss(RotationWorldModel(4, K, embedding=emb), reencode="yes")
 
 
 def test_bad_batches_change_nothing_learned():
