@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import statistics
 import time
 from collections.abc import Callable
@@ -46,6 +45,7 @@ from pathlib import Path
 
 import torch
 from _quick import parse_args
+from bench_model_quality import machine
 from torch import nn
 
 from torchrl_sileo.agents import ActionRotationDynamics, make_tdmpc2_modules
@@ -244,14 +244,6 @@ def quality(latent_dim: int, action_dim: int, mlp_dim: int, seeds: list[int], st
                     continue  # the same fit as block / too slow to fit at this size
                 out[kind].setdefault(name, []).append(fit(name, make, data, steps, lr, seed))
     return out
-
-
-def machine() -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), "unknown CPU")  # fmt: skip
-    load = os.getloadavg()[0]
-    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread; the machine was shared: a "
-            f"training run held the other core (load average {load:.2f} at the end)")  # fmt: skip
 
 
 def _cell(values: list[float]) -> str:

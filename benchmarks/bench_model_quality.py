@@ -664,10 +664,11 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    load = os.getloadavg()
-    busy = "busy" if load[0] > 0.8 else "quiet"
+    load = os.getloadavg()[0]
+    # the benchmark holds about one core itself: a load well above it means other processes ran alongside
+    busy = "busy: other processes ran alongside" if load > 1.5 else "quiet"
     return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread, "
-            f"load average {load[0]:.2f} at the end ({busy}: other jobs ran alongside, a training run held one core)")  # fmt: skip
+            f"load average {load:.2f} at the end ({busy})")  # fmt: skip
 
 
 def plot(results: dict, path: Path) -> None:
