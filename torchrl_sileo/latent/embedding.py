@@ -142,7 +142,12 @@ class LearnedSphereEmbedding(nn.Module):
 
     def embed(self, observation: torch.Tensor) -> torch.Tensor:
         """Points ``p(x)`` of the sphere, ``(..., n)``; differentiable, no input checks (a hot path)."""
-        return self.encoder.module(self.standardise(observation))
+        return self.embed_standardised(self.standardise(observation))
+
+    def embed_standardised(self, standardised: torch.Tensor) -> torch.Tensor:
+        """Points of observations already standardised (:meth:`standardise`, or :meth:`decode`'s output), so that
+        a decoded point is encoded again without a round trip through the observation units."""
+        return self.encoder.module(standardised)
 
     def decode(self, points: torch.Tensor) -> torch.Tensor:
         """Standardised observations ``(..., d)`` decoded from points ``(..., n)``.

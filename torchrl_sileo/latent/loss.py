@@ -231,8 +231,8 @@ class LatentRotationLoss(LossModule):
                 decoded = read(z)
                 error = (decoded - target_obs[:, t]).pow(2).mean(-1)
                 prediction = prediction + weight * _mean(error, rolling)
-                if self.reencode:  # p(unembed(z)): the encoder of the standardised prediction
-                    z = embedding.encoder.module(decoded)
+                if self.reencode:  # p(unembed(z)), from the standardised prediction
+                    z = embedding.embed_standardised(decoded)
         reconstruction = z.new_zeros(())
         if decode and self.encoder is None:
             every = torch.cat([x, x_next[:, -1:]], 1)
