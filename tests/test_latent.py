@@ -229,7 +229,6 @@ def test_wahba_learner_keeps_decoder_in_agreement_after_its_last_refit():
     assert isinstance(model.primitives, PrimitiveRotations) and model.usable_mask.all()
 
 
-# ---------------------------------------------------------------------------------------------- bad input
 def _random_model(sphere_dim: int = 6) -> RotationWorldModel:
     torch.manual_seed(0)
     embedding = LearnedSphereEmbedding(N, sphere_dim, hidden=8)
@@ -281,6 +280,7 @@ def test_the_reencoded_loss_equals_the_latent_one_under_an_exact_encoder_and_tra
         )
 
 
+# ---------------------------------------------------------------------------------------------- bad input
 def test_bad_construction_is_refused_with_a_named_argument():
     emb = LearnedSphereEmbedding(4, 6, hidden=8)
     with pytest.raises(ValueError, match="observation_dim"):
