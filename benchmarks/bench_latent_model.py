@@ -15,7 +15,7 @@ Models, each fitted on the training episodes only:
 * ``latent, generators``: ``LearnedSphereEmbedding(d, n)`` with ``GeneratorRotations`` trained together by
   ``LatentRotationLoss`` (slices of ``--horizon`` 5 steps, the longest horizon evaluated; ``--rho`` 0.5) through
   ``LatentModelTrainer``; with ``--reencode`` the loss rolls out the chain re-encoded each step (below) instead of
-  staying in the latent;
+  staying in the latent, and with ``--lr-schedule cosine`` the learning rate decays to 0 over the steps;
 * ``latent, Wahba``: the same embedding with the closed-form ``PrimitiveRotations``, refitted by Wahba under the
   current encoder every 100 steps, the last 20 % of the steps aligning encoder and decoder to the final fit.
 
@@ -35,6 +35,7 @@ Usage::
     python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 --steps 500
     python benchmarks/bench_latent_model.py --learners generators    # the closed-form learner left out
     python benchmarks/bench_latent_model.py --learners generators --reencode   # trained on the re-encoded chain
+    python benchmarks/bench_latent_model.py --learners generators --reencode --lr-schedule cosine
 
 Transitions are cached under ``benchmarks/.cache/latent/`` (gitignored; ``--quick`` uses a temporary folder),
 and each finished (task, regime, seed) is kept in ``latent_model.json`` so that a rerun continues.
@@ -73,6 +74,7 @@ EPISODES, TRAIN_EPISODES, STEPS = 12, 10, 250
 K_MAX, BATCH = 5, 256
 LEARNERS = {"generators": "generators", "wahba": "Wahba"}  # --learners value -> the name in the rows
 REENCODED = ", each step's prediction decoded and encoded again before the next (`--reencode`)"
+COSINE = " decaying to 0 on a cosine over the steps (`--lr-schedule cosine`)"
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -166,7 +168,7 @@ def train_latent(model: RotationWorldModel, train: Split, args, seed: int) -> fl
     flat = model.transitions_batch(train.obs, train.skill, train.nxt)
     g = torch.Generator().manual_seed(seed)
     loss = LatentRotationLoss(model, rho=args.rho, reencode=args.reencode)
-    trainer = LatentModelTrainer(loss, lr=args.lr)
+    trainer = LatentModelTrainer(loss, lr=args.lr, lr_schedule=args.lr_schedule)
     closed_form = not trainer.learns_generators
     start = time.perf_counter()
     trainer.train(
@@ -426,7 +428,8 @@ def command_line(args) -> str:
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
                      *((("rho", args.rho),) if args.rho != RHO else ()),
                      *((("learners", args.learners),) if args.learners != list(LEARNERS) else ()),
-                     *((("reencode", ""),) if args.reencode else ()))
+                     *((("reencode", ""),) if args.reencode else ()),
+                     *((("lr_schedule", args.lr_schedule),) if args.lr_schedule != "constant" else ()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
 
 
@@ -445,6 +448,7 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
     ]
     mlp_seconds = [r["rows"][n]["seconds"] for r in results for n in r["rows"] if n.startswith("MLP")]
     figure = path.with_suffix(".png").name
+    schedule = COSINE if args.lr_schedule == "cosine" else ""
     lines = [
         "# Rotations over a learned latent space: held-out prediction",
         "",
@@ -459,7 +463,7 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         f"{TRAIN_EPISODES} for training and {EPISODES - TRAIN_EPISODES} held out; `spread`: a fresh primitive "
         "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and the latent "
         f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {args.horizon} steps, "
-        f"weighted rho^t with rho {args.rho}{REENCODED if args.reencode else ''}), lr {args.lr}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
+        f"weighted rho^t with rho {args.rho}{REENCODED if args.reencode else ''}), lr {args.lr}{schedule}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
         f"Training took {mean_std(seconds)} s per latent model and {mean_std(mlp_seconds)} s per MLP.",
         "",
         "Held-out open-loop MSE (training std units) divided by no change's, at k = 1 / 3 / 5 steps, mean±std "
@@ -537,6 +541,12 @@ def main() -> None:
         help="train the latent models on the chain re-encoded each step (LatentRotationLoss(reencode=True))",
     )
     parser.add_argument(
+        "--lr-schedule",
+        choices=["constant", "cosine"],
+        default="constant",
+        help="the latent models' learning rate over the steps (LatentModelTrainer(lr_schedule=...))",
+    )
+    parser.add_argument(
         "--quick", action="store_true", help="tiny sizes in a temporary folder; writes nothing"
     )
     parser.add_argument("--transfer-seeds", nargs="*", type=int, default=[1, 2, 3])
@@ -564,6 +574,8 @@ def main() -> None:
             settings["rho"] = args.rho
         if args.reencode:
             settings["reencode"] = True
+        if args.lr_schedule != "constant":
+            settings["lr_schedule"] = args.lr_schedule
         saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
         if saved.get("settings") != settings:
             saved = {"settings": settings, "prediction": [], "transfer": []}

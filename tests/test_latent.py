@@ -281,6 +281,28 @@ def test_the_reencoded_loss_equals_the_latent_one_under_an_exact_encoder_and_tra
 
 
 # ---------------------------------------------------------------------------------------------- bad input
+def test_the_cosine_schedule_follows_its_formula_and_each_run_restarts_at_lr():
+    import math
+
+    torch.manual_seed(0)
+    model = RotationWorldModel(
+        N, K, embedding=LearnedSphereEmbedding(N, 6, hidden=8), primitives=GeneratorRotations(K, 6)
+    )
+    data = sphere_slices(planted_rotations(), 8, 3, 7)
+    for schedule, expected in (
+        ("cosine", [0.1 * (1 + math.cos(math.pi * i / 4)) / 2 for i in range(4)]),
+        ("constant", [0.1] * 4),
+    ):
+        trainer = LatentModelTrainer(LatentRotationLoss(model), lr=0.1, lr_schedule=schedule)
+        group = trainer.optimizer.param_groups[0]
+        for _ in range(2):  # a second run starts again at lr
+            seen = []
+            trainer.train(
+                lambda seen=seen, group=group: seen.append(group["lr"]) or data, steps=4, progress=False
+            )
+            assert seen == pytest.approx(expected, abs=1e-12), schedule
+
+
 def test_bad_construction_is_refused_with_a_named_argument():
     emb = LearnedSphereEmbedding(4, 6, hidden=8)
     with pytest.raises(ValueError, match="observation_dim"):
@@ -310,6 +332,8 @@ def test_bad_construction_is_refused_with_a_named_argument():
         LatentRotationLoss(no_decoder, reencode=True)
     with pytest.raises(ValueError, match="reencode must be a bool"):
         LatentRotationLoss(RotationWorldModel(4, K, embedding=emb), reencode="yes")
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        LatentModelTrainer(LatentRotationLoss(RotationWorldModel(4, K, embedding=emb)), lr_schedule="step")
 
 
 def test_bad_batches_change_nothing_learned():

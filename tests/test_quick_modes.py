@@ -272,7 +272,8 @@ def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp
     inside = ROOT / "benchmarks" / "latent_model_variants" / "walker"
     args = argparse.Namespace(tasks=["walker-walk"], regimes=["spread"], seeds=[1, 2], transfer_seeds=[],
                               steps=2000, horizon=5, sphere_dim=64, hidden=512, rho=0.8,
-                              learners=["generators", "wahba"], reencode=False, out=inside)  # fmt: skip
+                              learners=["generators", "wahba"], reencode=False, lr_schedule="constant",
+                              out=inside)  # fmt: skip
     assert module.command_line(args) == (
         "python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 2 --transfer-seeds "
         "--steps 2000 --horizon 5 --sphere-dim 64 --hidden 512 --rho 0.8 --out benchmarks/latent_model_variants/walker"
@@ -287,6 +288,10 @@ def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp
     assert module.command_line(args).endswith(
         f"--hidden 512 --learners generators --reencode --out {tmp_path / 'elsewhere'}"
     )
+    args.lr_schedule = "cosine"  # named only when not constant
+    assert module.command_line(args).endswith(
+        f"--reencode --lr-schedule cosine --out {tmp_path / 'elsewhere'}"
+    )
 
 
 def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_path):
@@ -294,7 +299,7 @@ def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_pat
     the global random state left by the runs before it in the process (a merged report mixes such runs)."""
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
     module = importlib.import_module("bench_latent_model")
-    args = argparse.Namespace(steps=4, horizon=5, sphere_dim=8, hidden=16, lr=1e-3, rho=0.5, reencode=False, episodes=3,
+    args = argparse.Namespace(steps=4, horizon=5, sphere_dim=8, hidden=16, lr=1e-3, rho=0.5, reencode=False, lr_schedule="constant", episodes=3,
                               episode_steps=20, learners=["generators", "wahba"])  # fmt: skip
 
     def rows(state: int) -> dict:

@@ -8,11 +8,13 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from torchrl_sileo._validation import check_integer, check_real
+from torchrl_sileo._validation import check_integer, check_one_of, check_real
 from torchrl_sileo.latent.generators import GeneratorRotations
 from torchrl_sileo.latent.loss import LatentRotationLoss
 
 __all__ = ["LatentModelTrainer"]
+
+LR_SCHEDULES = ("constant", "cosine")
 
 
 class LatentModelTrainer:
@@ -33,6 +35,9 @@ class LatentModelTrainer:
     Keyword Args:
         lr: Adam's learning rate. Defaults to 1e-3.
         grad_clip: maximum gradient norm (TD-MPC2's 20). Defaults to 20.
+        lr_schedule: the learning rate over a :meth:`train` run: ``"constant"`` (default) or ``"cosine"``
+            (``lr * (1 + cos(pi * i / steps)) / 2`` at step ``i``, torch's ``CosineAnnealingLR``; each run starts
+            again at ``lr``).
 
     Examples:
         >>> import torch
@@ -53,16 +58,23 @@ class LatentModelTrainer:
         (20, [True, False])
     """
 
-    def __init__(self, loss: LatentRotationLoss, *, lr: float = 1e-3, grad_clip: float = 20.0) -> None:
+    def __init__(
+        self,
+        loss: LatentRotationLoss,
+        *,
+        lr: float = 1e-3,
+        grad_clip: float = 20.0,
+        lr_schedule: str = "constant",
+    ) -> None:
         if not isinstance(loss, LatentRotationLoss):
             raise ValueError(f"loss must be a LatentRotationLoss, got {type(loss).__name__}.")
         self.loss = loss
         self.model = loss.model
         self.grad_clip = check_real("grad_clip", grad_clip, minimum=0.0, open_minimum=True)
+        self.lr = check_real("lr", lr, minimum=0.0, open_minimum=True)
+        self.lr_schedule = check_one_of("lr_schedule", lr_schedule, LR_SCHEDULES)
         self.parameters = [p for p in loss.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.Adam(
-            self.parameters, lr=check_real("lr", lr, minimum=0.0, open_minimum=True)
-        )
+        self.optimizer = torch.optim.Adam(self.parameters, lr=self.lr)
 
     @property
     def learns_generators(self) -> bool:
@@ -115,9 +127,16 @@ class LatentModelTrainer:
                 "refit must hold transitions: the model's rotations are closed-form (PrimitiveRotations), so they "
                 "only move when refitted by Wahba under the current encoder."
             )
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr
+        schedule = None
+        if self.lr_schedule == "cosine":
+            schedule = torch.optim.lr_scheduler.CosineAnnealingLR(self.optimizer, T_max=steps)
         history = []
         for i in tqdm(range(steps), desc="train latent rotations", disable=not progress, leave=False):
             if refit is not None and i % refit_every == 0 and steps - i > align_steps:
                 self.refit(refit)
             history.append(self.step(sample()))
+            if schedule is not None:
+                schedule.step()
         return history
