@@ -15,7 +15,10 @@ Models, each fitted on the training episodes only:
 * ``latent, generators``: ``LearnedSphereEmbedding(d, n)`` with ``GeneratorRotations`` trained together by
   ``LatentRotationLoss`` (slices of ``--horizon`` 5 steps, the longest horizon evaluated; ``--rho`` 0.5) through
   ``LatentModelTrainer``; with ``--reencode`` the loss rolls out the chain re-encoded each step (below) instead of
-  staying in the latent, and with ``--lr-schedule cosine`` the learning rate decays to 0 over the steps;
+  staying in the latent, with ``--lr-schedule cosine`` the learning rate decays to 0 over the steps, with
+  ``--linear-path`` the encoder and decoder each have a linear map beside their MLP (``LinearPath``), with
+  ``--input-noise s`` each slice's start is encoded from a noisy copy (std ``s``, standardised units) and
+  ``--consistency-coef c`` weighs the latent consistency;
 * ``latent, Wahba``: the same embedding with the closed-form ``PrimitiveRotations``, refitted by Wahba under the
   current encoder every 100 steps, the last 20 % of the steps aligning encoder and decoder to the final fit.
 
@@ -36,6 +39,8 @@ Usage::
     python benchmarks/bench_latent_model.py --learners generators    # the closed-form learner left out
     python benchmarks/bench_latent_model.py --learners generators --reencode   # trained on the re-encoded chain
     python benchmarks/bench_latent_model.py --learners generators --reencode --lr-schedule cosine
+    python benchmarks/bench_latent_model.py --tasks humanoid-walk --regimes spread --hidden 512 --learners generators \
+        --reencode --lr-schedule cosine --linear-path --input-noise 0.2 --consistency-coef 0.1   # regularised
 
 Transitions are cached under ``benchmarks/.cache/latent/`` (gitignored; ``--quick`` uses a temporary folder),
 and each finished (task, regime, seed) is kept in ``latent_model.json`` so that a rerun continues.
@@ -152,7 +157,9 @@ def slices(split: Split, horizon: int) -> TensorDict:
 def latent_model(d: int, args, learner: str, seed: int, library=None) -> RotationWorldModel:
     """A latent model of ``learner`` (``generators`` or ``wahba``), its weights drawn from ``seed`` alone."""
     with seeded(seed):
-        embedding = LearnedSphereEmbedding(d, args.sphere_dim, hidden=args.hidden)
+        embedding = LearnedSphereEmbedding(
+            d, args.sphere_dim, hidden=args.hidden, linear_path=args.linear_path
+        )
         primitives = GeneratorRotations(NUM_PRIMITIVES, args.sphere_dim) if learner == "generators" else None
     slots = None if library is not None else NUM_PRIMITIVES
     return RotationWorldModel(
@@ -167,7 +174,10 @@ def train_latent(model: RotationWorldModel, train: Split, args, seed: int) -> fl
     data = slices(train, args.horizon)
     flat = model.transitions_batch(train.obs, train.skill, train.nxt)
     g = torch.Generator().manual_seed(seed)
-    loss = LatentRotationLoss(model, rho=args.rho, reencode=args.reencode)
+    loss = LatentRotationLoss(
+        model, rho=args.rho, reencode=args.reencode, input_noise=args.input_noise,
+        consistency_coef=args.consistency_coef,
+    )  # fmt: skip
     trainer = LatentModelTrainer(loss, lr=args.lr, lr_schedule=args.lr_schedule)
     closed_form = not trainer.learns_generators
     start = time.perf_counter()
@@ -429,7 +439,10 @@ def command_line(args) -> str:
                      *((("rho", args.rho),) if args.rho != RHO else ()),
                      *((("learners", args.learners),) if args.learners != list(LEARNERS) else ()),
                      *((("reencode", ""),) if args.reencode else ()),
-                     *((("lr_schedule", args.lr_schedule),) if args.lr_schedule != "constant" else ()))
+                     *((("lr_schedule", args.lr_schedule),) if args.lr_schedule != "constant" else ()),
+                     *((("linear_path", ""),) if args.linear_path else ()),
+                     *((("input_noise", args.input_noise),) if args.input_noise else ()),
+                     *((("consistency_coef", args.consistency_coef),) if args.consistency_coef != 1 else ()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
 
 
@@ -449,6 +462,17 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
     mlp_seconds = [r["rows"][n]["seconds"] for r in results for n in r["rows"] if n.startswith("MLP")]
     figure = path.with_suffix(".png").name
     schedule = COSINE if args.lr_schedule == "cosine" else ""
+    regularised = "".join(
+        (
+            " and a linear map beside each (`--linear-path`)" if args.linear_path else "",
+            f", each slice's start encoded from a copy with Gaussian noise of std {args.input_noise} (`--input-noise`)"
+            if args.input_noise
+            else "",
+            f", the latent consistency weighted {args.consistency_coef} (`--consistency-coef`)"
+            if args.consistency_coef != 1
+            else "",
+        )
+    )
     lines = [
         "# Rotations over a learned latent space: held-out prediction",
         "",
@@ -463,7 +487,7 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         f"{TRAIN_EPISODES} for training and {EPISODES - TRAIN_EPISODES} held out; `spread`: a fresh primitive "
         "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and the latent "
         f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {args.horizon} steps, "
-        f"weighted rho^t with rho {args.rho}{REENCODED if args.reencode else ''}), lr {args.lr}{schedule}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}. "
+        f"weighted rho^t with rho {args.rho}{REENCODED if args.reencode else ''}), lr {args.lr}{schedule}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}{regularised}. "
         f"Training took {mean_std(seconds)} s per latent model and {mean_std(mlp_seconds)} s per MLP.",
         "",
         "Held-out open-loop MSE (training std units) divided by no change's, at k = 1 / 3 / 5 steps, mean±std "
@@ -547,6 +571,20 @@ def main() -> None:
         help="the latent models' learning rate over the steps (LatentModelTrainer(lr_schedule=...))",
     )
     parser.add_argument(
+        "--linear-path",
+        action="store_true",
+        help="a linear map beside the encoder's and decoder's MLPs (LearnedSphereEmbedding(linear_path=True))",
+    )
+    parser.add_argument(
+        "--input-noise",
+        type=float,
+        default=0.0,
+        help="std of the noise on each training slice's start, standardised units (LatentRotationLoss(input_noise))",
+    )
+    parser.add_argument(
+        "--consistency-coef", type=float, default=1.0, help="weight of the latent consistency term"
+    )
+    parser.add_argument(
         "--quick", action="store_true", help="tiny sizes in a temporary folder; writes nothing"
     )
     parser.add_argument("--transfer-seeds", nargs="*", type=int, default=[1, 2, 3])
@@ -576,6 +614,12 @@ def main() -> None:
             settings["reencode"] = True
         if args.lr_schedule != "constant":
             settings["lr_schedule"] = args.lr_schedule
+        if args.linear_path:
+            settings["linear_path"] = True
+        if args.input_noise:
+            settings["input_noise"] = args.input_noise
+        if args.consistency_coef != 1:
+            settings["consistency_coef"] = args.consistency_coef
         saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
         if saved.get("settings") != settings:
             saved = {"settings": settings, "prediction": [], "transfer": []}

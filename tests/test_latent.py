@@ -280,7 +280,6 @@ def test_the_reencoded_loss_equals_the_latent_one_under_an_exact_encoder_and_tra
         )
 
 
-# ---------------------------------------------------------------------------------------------- bad input
 def test_the_cosine_schedule_follows_its_formula_and_each_run_restarts_at_lr():
     import math
 
@@ -303,6 +302,46 @@ def test_the_cosine_schedule_follows_its_formula_and_each_run_restarts_at_lr():
             assert seen == pytest.approx(expected, abs=1e-12), schedule
 
 
+def test_input_noise_perturbs_only_the_start_of_each_rollout():
+    """The noisy loss equals the clean loss on a batch whose first observations carry the same noise draw, except
+    for the reconstruction, which sees the clean observations."""
+    model = RotationWorldModel(
+        N, K, embedding=identity_embedding(), primitives=GeneratorRotations(K, N, init_std=0.3)
+    )
+    data = sphere_slices(planted_rotations(), 16, 3, seed=11)
+    torch.manual_seed(5)
+    noisy = LatentRotationLoss(model, input_noise=0.1)(data)
+    torch.manual_seed(5)
+    moved = data.clone()
+    moved["observation"][:, 0] += 0.1 * torch.randn_like(data["observation"][:, 0])
+    by_hand, clean = LatentRotationLoss(model)(moved), LatentRotationLoss(model)(data)
+    for key in ("loss_consistency", "loss_prediction"):
+        torch.testing.assert_close(noisy[key], by_hand[key])
+        assert not torch.allclose(noisy[key], clean[key]), key
+    torch.testing.assert_close(noisy["loss_reconstruction"], clean["loss_reconstruction"])
+
+
+@pytest.mark.parametrize("linear_path", [False, True])
+def test_a_linear_path_sits_beside_each_network(linear_path):
+    torch.manual_seed(0)
+    embedding = LearnedSphereEmbedding(N, 6, hidden=8, linear_path=linear_path)
+    x = torch.randn(4, N)
+    if linear_path:  # with the networks' last layers at zero, the map is the linear path alone
+        for net in (embedding.encoder.module[0], embedding.decoder.module):
+            torch.nn.init.zeros_(net.net[-1].weight)
+            torch.nn.init.zeros_(net.net[-1].bias)
+        encoder, decoder = embedding.encoder.module[0].linear, embedding.decoder.module.linear
+        points = nn.functional.normalize(encoder(x), dim=-1)
+        torch.testing.assert_close(embedding.embed(x), points)
+        torch.testing.assert_close(embedding.decode(points), decoder(points))
+    else:
+        assert not any("linear" in name for name, _ in embedding.named_modules())
+    copy = LearnedSphereEmbedding(N, 6, hidden=8, linear_path=linear_path)
+    copy.load_state_dict(embedding.state_dict())
+    torch.testing.assert_close(copy.unembed(copy.embed(x)), embedding.unembed(embedding.embed(x)))
+
+
+# ---------------------------------------------------------------------------------------------- bad input
 def test_bad_construction_is_refused_with_a_named_argument():
     emb = LearnedSphereEmbedding(4, 6, hidden=8)
     with pytest.raises(ValueError, match="observation_dim"):
@@ -332,6 +371,12 @@ def test_bad_construction_is_refused_with_a_named_argument():
         LatentRotationLoss(no_decoder, reencode=True)
     with pytest.raises(ValueError, match="reencode must be a bool"):
         LatentRotationLoss(RotationWorldModel(4, K, embedding=emb), reencode="yes")
+    with pytest.raises(ValueError, match="input_noise"):
+        LatentRotationLoss(RotationWorldModel(4, K, embedding=emb), input_noise=-0.1)
+    with pytest.raises(ValueError, match="input_noise .* needs no encoder"):
+        LatentRotationLoss(RotationWorldModel(4, K, embedding=emb), encoder=nn.Identity(), input_noise=0.1)
+    with pytest.raises(ValueError, match="linear_path must be a bool"):
+        LearnedSphereEmbedding(4, 6, linear_path=1)
     with pytest.raises(ValueError, match="lr_schedule must be one of"):
         LatentModelTrainer(LatentRotationLoss(RotationWorldModel(4, K, embedding=emb)), lr_schedule="step")
 

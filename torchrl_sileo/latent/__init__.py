@@ -1,6 +1,7 @@
 """Rotations over a learned latent space: the paper's second representation, trained end to end.
 
-* :class:`LearnedSphereEmbedding`: an encoder from observations onto a sphere, and an optional decoder;
+* :class:`LearnedSphereEmbedding`: an encoder from observations onto a sphere, and an optional decoder (with
+  :class:`LinearPath`, a linear map beside each network);
 * :class:`GeneratorRotations`: rotations ``exp(G_k)`` learned by gradient (the closed-form learner is
   :class:`~torchrl_sileo.world_model.PrimitiveRotations`, the paper's Wahba fit);
 * :class:`LatentRotationLoss`: multi-step latent consistency, decoded prediction and reconstruction;
@@ -14,7 +15,7 @@ primitives' rotations.
 
 from __future__ import annotations
 
-from torchrl_sileo.latent.embedding import LearnedSphereEmbedding, SphereProjection
+from torchrl_sileo.latent.embedding import LearnedSphereEmbedding, LinearPath, SphereProjection
 from torchrl_sileo.latent.generators import GeneratorRotations, rotation_log
 from torchrl_sileo.latent.loss import LatentRotationLoss
 from torchrl_sileo.latent.simplex import SimplexSphere
@@ -25,6 +26,7 @@ __all__ = [
     "LatentModelTrainer",
     "LatentRotationLoss",
     "LearnedSphereEmbedding",
+    "LinearPath",
     "SimplexSphere",
     "SphereProjection",
     "rotation_log",

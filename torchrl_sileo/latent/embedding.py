@@ -15,7 +15,7 @@ from torchrl.modules import MLP
 
 from torchrl_sileo._validation import check_finite_tensor, check_integer, check_one_of
 
-__all__ = ["LearnedSphereEmbedding", "SphereProjection"]
+__all__ = ["LearnedSphereEmbedding", "LinearPath", "SphereProjection"]
 
 
 class SphereProjection(nn.Module):
@@ -23,6 +23,29 @@ class SphereProjection(nn.Module):
 
     def forward(self, vector: torch.Tensor) -> torch.Tensor:
         return nn.functional.normalize(vector, dim=-1, eps=1e-8)
+
+
+class LinearPath(nn.Module):
+    """``linear(x) + net(x)``: a network beside a linear map of its input, so that a near-linear map stays within
+    reach of a small network trained on little data.
+
+    Examples:
+        >>> import torch
+        >>> path = LinearPath(3, 2, torch.nn.Sequential(torch.nn.Linear(3, 2), torch.nn.Tanh()))
+        >>> x = torch.randn(4, 3)
+        >>> bool(torch.allclose(path(x), path.linear(x) + path.net(x)))
+        True
+    """
+
+    def __init__(
+        self, in_features: int, out_features: int, net: nn.Module, *, dtype=None, device=None
+    ) -> None:
+        super().__init__()
+        self.linear = nn.Linear(in_features, out_features, dtype=dtype, device=device)
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.linear(x) + self.net(x)
 
 
 def _mlp(in_features: int, out_features: int, hidden: int, depth: int, dtype, device) -> nn.Module:
@@ -61,6 +84,9 @@ class LearnedSphereEmbedding(nn.Module):
             the MLP (its output is projected onto the sphere). Defaults to ``None``.
         decoder_net: a network of your own from points ``(..., n)`` to standardised observations ``(..., d)``
             instead of the MLP (with ``decoder=True``). Defaults to ``None``.
+        linear_path: add a linear map of the input beside the encoder's and the decoder's networks
+            (:class:`LinearPath`): with it a skill's predicted change, ``decode(R encode(x))``, can be near-linear in
+            the observation, as an affine model is. Defaults to ``False``.
         dtype: ``torch.float32`` (default) or ``torch.float64``.
         device: device of the parameters.
 
@@ -96,6 +122,7 @@ class LearnedSphereEmbedding(nn.Module):
         decoder: bool = True,
         encoder_net: nn.Module | None = None,
         decoder_net: nn.Module | None = None,
+        linear_path: bool = False,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
     ) -> None:
@@ -108,16 +135,22 @@ class LearnedSphereEmbedding(nn.Module):
         for name, net in (("encoder_net", encoder_net), ("decoder_net", decoder_net)):
             if net is not None and not isinstance(net, nn.Module):
                 raise ValueError(f"{name} must be a torch.nn.Module or None, got {type(net).__name__}.")
+        if not isinstance(linear_path, bool):
+            raise ValueError(f"linear_path must be a bool, got {type(linear_path).__name__}.")
         if decoder_net is not None and not decoder:
             raise ValueError("decoder_net is given but decoder=False: pass decoder=True to use it.")
         if encoder_net is None:
             encoder_net = _mlp(observation_dim, sphere_dim, hidden, depth, dtype, device)
+        if linear_path:
+            encoder_net = LinearPath(observation_dim, sphere_dim, encoder_net, dtype=dtype, device=device)
         net = nn.Sequential(encoder_net, SphereProjection())
         self.encoder = TensorDictModule(net, in_keys=["observation"], out_keys=["latent"])
         self.decoder = None
         if decoder:
             if decoder_net is None:
                 decoder_net = _mlp(sphere_dim, observation_dim, hidden, depth, dtype, device)
+            if linear_path:
+                decoder_net = LinearPath(sphere_dim, observation_dim, decoder_net, dtype=dtype, device=device)
             self.decoder = TensorDictModule(decoder_net, in_keys=["latent"], out_keys=["reconstruction"])
         factory = {"dtype": dtype, "device": device}
         self.register_buffer("loc", torch.zeros(observation_dim, **factory))

@@ -65,6 +65,9 @@ class LatentRotationLoss(LossModule):
         reconstruction_coef: weight of the reconstruction. Defaults to 1.
         reencode: roll out by decoding and encoding each step's prediction again (see above). Defaults to
             ``False`` (the rollout stays in the latent).
+        input_noise: standard deviation of a Gaussian noise added to each slice's first observation, in the
+            standardised units, before it is encoded (the targets stay clean): a denoising regulariser for a
+            model that overfits few episodes. Needs no ``encoder``. Defaults to 0 (no noise).
 
     Examples:
         >>> import torch
@@ -114,6 +117,7 @@ class LatentRotationLoss(LossModule):
         prediction_coef: float = 1.0,
         reconstruction_coef: float = 1.0,
         reencode: bool = False,
+        input_noise: float = 0.0,
     ) -> None:
         embedding = getattr(model, "embedding", None)
         if embedding is None or (encoder is None and not isinstance(embedding, LearnedSphereEmbedding)):
@@ -135,8 +139,15 @@ class LatentRotationLoss(LossModule):
                     else "an embedding without a decoder (decoder=False)."
                 )
             )
+        input_noise = check_real("input_noise", input_noise, minimum=0.0)
+        if input_noise > 0 and encoder is not None:
+            raise ValueError(
+                "input_noise perturbs the standardised observations of a LearnedSphereEmbedding: it needs no "
+                "encoder; got an encoder."
+            )
         super().__init__()
         self.model = model
+        self.input_noise = input_noise
         self.encoder = encoder
         self.rho = check_real("rho", rho, minimum=0.0, maximum=1.0, open_minimum=True)
         self.consistency_coef = check_real("consistency_coef", consistency_coef, minimum=0.0)
@@ -212,7 +223,11 @@ class LatentRotationLoss(LossModule):
         transposed = self.model.primitives.rotations_of(used).mT
         with torch.no_grad():
             targets = self._embed(x_next)
-        z = self._embed(x[:, 0])
+        if self.input_noise > 0:  # the start encoded from a noisy copy of its observation
+            start = embedding.standardise(x[:, 0])
+            z = embedding.embed_standardised(start + self.input_noise * torch.randn_like(start))
+        else:
+            z = self._embed(x[:, 0])
         consistency = prediction = z.new_zeros(())
         if self.encoder is not None:  # the model's own observations, read out by the embedding's inverse
             read = embedding.unembed
