@@ -80,6 +80,10 @@ K_MAX, BATCH = 5, 256
 LEARNERS = {"generators": "generators", "wahba": "Wahba"}  # --learners value -> the name in the rows
 REENCODED = ", each step's prediction decoded and encoded again before the next (`--reencode`)"
 COSINE = " decaying to 0 on a cosine over the steps (`--lr-schedule cosine`)"
+# the training options that a report's settings and command name only where they differ from these defaults
+# (so that the results stored before an option existed still merge); a default of False is a flag
+TRAINING_DEFAULTS = {"reencode": False, "lr_schedule": "constant", "linear_path": False, "input_noise": 0.0,
+                     "consistency_coef": 1.0}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -438,12 +442,17 @@ def command_line(args) -> str:
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
                      *((("rho", args.rho),) if args.rho != RHO else ()),
                      *((("learners", args.learners),) if args.learners != list(LEARNERS) else ()),
-                     *((("reencode", ""),) if args.reencode else ()),
-                     *((("lr_schedule", args.lr_schedule),) if args.lr_schedule != "constant" else ()),
-                     *((("linear_path", ""),) if args.linear_path else ()),
-                     *((("input_noise", args.input_noise),) if args.input_noise else ()),
-                     *((("consistency_coef", args.consistency_coef),) if args.consistency_coef != 1 else ()))
+                     *((name, "" if value is True else value) for name, value in changed_training(args).items()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
+
+
+def changed_training(args) -> dict:
+    """The training options of ``args`` that differ from :data:`TRAINING_DEFAULTS`, in its order."""
+    return {
+        name: getattr(args, name)
+        for name, default in TRAINING_DEFAULTS.items()
+        if getattr(args, name) != default
+    }
 
 
 def _shown(path: Path) -> Path:
@@ -567,7 +576,7 @@ def main() -> None:
     parser.add_argument(
         "--lr-schedule",
         choices=["constant", "cosine"],
-        default="constant",
+        default=TRAINING_DEFAULTS["lr_schedule"],
         help="the latent models' learning rate over the steps (LatentModelTrainer(lr_schedule=...))",
     )
     parser.add_argument(
@@ -578,11 +587,14 @@ def main() -> None:
     parser.add_argument(
         "--input-noise",
         type=float,
-        default=0.0,
+        default=TRAINING_DEFAULTS["input_noise"],
         help="std of the noise on each training slice's start, standardised units (LatentRotationLoss(input_noise))",
     )
     parser.add_argument(
-        "--consistency-coef", type=float, default=1.0, help="weight of the latent consistency term"
+        "--consistency-coef",
+        type=float,
+        default=TRAINING_DEFAULTS["consistency_coef"],
+        help="weight of the latent consistency term",
     )
     parser.add_argument(
         "--quick", action="store_true", help="tiny sizes in a temporary folder; writes nothing"
@@ -610,16 +622,7 @@ def main() -> None:
                     "hidden": args.hidden, "lr": args.lr}  # fmt: skip
         if args.rho != RHO:  # a setting only where it differs, so that the results stored before --rho merge
             settings["rho"] = args.rho
-        if args.reencode:
-            settings["reencode"] = True
-        if args.lr_schedule != "constant":
-            settings["lr_schedule"] = args.lr_schedule
-        if args.linear_path:
-            settings["linear_path"] = True
-        if args.input_noise:
-            settings["input_noise"] = args.input_noise
-        if args.consistency_coef != 1:
-            settings["consistency_coef"] = args.consistency_coef
+        settings.update(changed_training(args))
         saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
         if saved.get("settings") != settings:
             saved = {"settings": settings, "prediction": [], "transfer": []}
