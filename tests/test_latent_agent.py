@@ -323,6 +323,14 @@ def test_the_reward_through_identity_rotations_is_the_reward_of_no_change():
             metrics[f"skills/reward_error_{k}_step{s}"] for s in ("", "_no_change", "_mlp")
         )
         assert rotation == pytest.approx(still, rel=1e-5) and mlp >= 0 and mlp != rotation
+        # the observed state k steps on, by hand: every window of the held-out episodes 1 and 3 that stays in one
+        t = torch.tensor([e * 10 + j for e in (1, 3) for j in range(10 - k)])
+        with torch.no_grad():
+            latent = agent.observation_value.encode(data.get("observation")[t + k])
+            reward = agent.skill_reward._reward(latent, data.get("action")[t + k])
+        expected = (reward - data.get(("next", "reward"))[t + k]).abs().mean()
+        assert metrics[f"skills/reward_error_{k}_step_observed"] == pytest.approx(float(expected), rel=1e-5)
+        assert metrics[f"skills/reward_error_{k}_step_observed"] != pytest.approx(still, rel=1e-3)
 
 
 class _Permute(torch.nn.Module):

@@ -545,8 +545,8 @@ class SileoAgent:
         held-out episodes' skill-phase steps among the buffer's last 20 000 transitions (windows that stay in one
         episode and in the skill planner's steps, with usable skills), with freshly solved rotations;
         ``..._vs_no_change`` divides it by predicting no change on the same windows. nan when no window fits.
-        ``skills/reward_error_{1,2,3}_step`` (and ``_mlp``, ``_no_change``) score the reward predicted through
-        TD-MPC2's heads on the same episodes (:meth:`_reward_errors`).
+        ``skills/reward_error_{1,2,3}_step`` (and ``_mlp``, ``_no_change``, ``_observed``) score the reward
+        predicted through TD-MPC2's heads on the same episodes (:meth:`_reward_errors`).
         """
         lib, policy = self.library, self.policy
         out = {
@@ -560,7 +560,7 @@ class SileoAgent:
                 "nan"
             )
         for k in (1, 2, 3):  # the same columns at every evaluation: nan until a held-out window fits
-            for name in ("", "_no_change", "_mlp"):
+            for name in ("", "_no_change", "_mlp", "_observed"):
                 out[f"skills/reward_error_{k}_step{name}"] = float("nan")
         if buffer is None or not bool(policy.skills_enabled) or not self.holdout_every:
             return out
@@ -592,7 +592,10 @@ class SileoAgent:
         held-out windows of :meth:`metrics`: the latent ``k`` steps on is imagined from the window's first
         observation by the skills' rotations (``skills/reward_error_{k}_step``), by TD-MPC2's own dynamics MLP
         with the actions executed (``..._mlp``) or left unchanged (``..._no_change``), then scored with the action
-        executed at that step against the reward observed (none without actions and rewards in ``data``)."""
+        executed at that step against the reward observed (none without actions and rewards in ``data``).
+        ``..._observed`` encodes the observation actually reached ``k`` steps on: what a perfect prediction of the
+        state would score through the same heads (TD-MPC2 trains its reward head on its dynamics' latents, so its
+        MLP can score below it)."""
         if data.get("action", None) is None or data.get(("next", "reward"), None) is None:
             return {}  # nothing to score: the errors stay nan
         world_model = self.tdmpc2.loss.world_model
@@ -619,6 +622,7 @@ class SileoAgent:
             latents = {
                 "": state if self.dynamics_space == "latent" else encode(state),
                 "_no_change": encode(data.get("observation")[rows, cols]),
+                "_observed": encode(data.get("observation")[rows, cols + k]),
             }
             z = latents["_no_change"]
             for j in range(k):
