@@ -1,0 +1,254 @@
+"""What bounds the reward error of the SILEO agent's rotations on TD-MPC2's latent: an offline comparison.
+
+On the checkpoints of train-recipe runs with ``agent.dynamics_space=latent``, under each run's final encoder
+(frozen), on the held-out windows that ``SileoAgent.metrics`` scores (executed skill-phase steps of the
+held-out episodes), the reward ``k = 1, 2, 3`` steps ahead through TD-MPC2's reward head, scored against the
+reward the env gave, for latents predicted from the window's first observation by:
+
+* the observed state itself, encoded (what a perfect prediction of the state scores; the column
+  ``skills/reward_error_{k}_step_observed`` of the agent's ``skills.csv``);
+* the agent's rotations, as trained;
+* rotations solved afresh per skill (Wahba with the agent's identity prior, in the agent's shared subspace when
+  it has one) from the run's executed skill-phase transitions, not held out;
+* a per-skill affine map of the latent, ``z' = z + W_k [z, 1]``, ridge least squares on the same transitions,
+  put back onto SimNorm's simplices (each group clamped at 0 and renormalised); and the same map without its
+  bias, a linear map as a rotation is;
+* with ``--learned-steps N``, rotations over a learned sphere of the latent: ``LearnedSphereEmbedding`` of the
+  latent onto S^63 (2x512 and a linear path) with ``GeneratorRotations``, trained for ``N`` steps on slices of 5
+  of the same transitions in the regularised setting of ``bench_latent_model.py`` (re-encoded chain, cosine
+  learning rate, input noise 0.2, consistency weighted 0.1), chained step by step and put back onto SimNorm;
+* TD-MPC2's own dynamics MLP with the executed actions (the goal's reference), and no change.
+
+Each row reports the mean absolute reward error over the MLP's (the goal: at most 1.25) and the mean L2 error of
+the latent over no change's. A model that predicts the latent as well as the MLP but scores a worse reward says
+that the reward head reads its own dynamics' latents.
+
+Usage::
+
+    python benchmarks/bench_latent_agent_reward.py --run-dirs <latent agent run dirs ...>
+    python benchmarks/bench_latent_agent_reward.py --quick   # trains a tiny latent run in a temporary folder
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _quick import parse_args, quick_dir  # noqa: E402
+from bench_latent_agent_model import QUICK_RUN, Data, buffer_data, load_trainer, wahba, window_starts  # noqa: E402
+
+from tensordict import TensorDict  # noqa: E402
+
+from torchrl_sileo import RotationWorldModel  # noqa: E402
+from torchrl_sileo.latent import (  # noqa: E402
+    GeneratorRotations,
+    LatentModelTrainer,
+    LatentRotationLoss,
+    LearnedSphereEmbedding,
+)
+from torchrl_sileo.skills.data import recent_transitions  # noqa: E402
+
+KS = (1, 2, 3)
+HORIZON, SPHERE_DIM, HIDDEN, BATCH = 5, 64, 512, 256  # the learned sphere's slices and sizes (bench_latent_model)
+OBSERVED, MLP, NO_CHANGE = "observed state, encoded", "TD-MPC2's dynamics MLP, executed actions", "no change"
+
+
+def simnorm(z: torch.Tensor, group: int) -> torch.Tensor:
+    """``z`` back onto SimNorm's simplices of ``group`` entries: each group clamped at 0 and renormalised."""
+    g = z.reshape(*z.shape[:-1], -1, group).clamp_min(1e-6)
+    return (g / g.sum(-1, keepdim=True)).reshape(z.shape)
+
+
+def per_skill_maps(d: Data, fit: torch.Tensor, labels: torch.Tensor, ridge: float, bias: bool) -> dict:
+    """Per skill, ``W_k`` of ``z' - z = W_k [z, 1]`` (or ``W_k z`` without ``bias``) by ridge least squares."""
+    maps = {}
+    for k in labels[fit].unique().tolist():
+        sel = fit & (labels == k)
+        x = d.z[sel].double()
+        if bias:
+            x = torch.cat([x, torch.ones_like(x[:, :1])], 1)
+        gram = x.T @ x + ridge * torch.eye(x.shape[1], dtype=x.dtype)
+        maps[k] = torch.linalg.solve(gram, x.T @ (d.z_next[sel] - d.z[sel]).double()).float()
+    return maps
+
+
+def map_advance(maps: dict, labels: torch.Tensor, group: int, bias: bool):
+    def advance(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        out = z.clone()
+        x = torch.cat([z, torch.ones_like(z[:, :1])], 1) if bias else z
+        for k, w in maps.items():
+            sel = labels[t] == k
+            out[sel] = z[sel] + x[sel] @ w
+        return simnorm(out, group)
+
+    return advance
+
+
+def learned_sphere(d: Data, fit: torch.Tensor, labels: torch.Tensor, slots: int, steps: int, hidden: int):
+    """Rotations over a learned sphere of the latent, trained on the ``fit`` transitions' slices of
+    :data:`HORIZON` steps in one episode (the regularised setting); returns the model and its seconds."""
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        n = d.z.shape[1]
+        model = RotationWorldModel(
+            n, slots, embedding=LearnedSphereEmbedding(n, SPHERE_DIM, hidden=hidden, linear_path=True),
+            primitives=GeneratorRotations(slots, SPHERE_DIM), min_transitions=0,
+        )  # fmt: skip
+        model.embedding.fit(torch.cat([d.z[~d.held_out], d.z_next[~d.held_out]]))
+        starts = window_starts(fit, d.done, HORIZON)
+        if not starts.numel():
+            raise SystemExit(f"no {HORIZON} consecutive executed skill-phase steps to train the learned sphere on")
+        index = starts[:, None] + torch.arange(HORIZON)
+        data = TensorDict(
+            {"observation": d.z[index], "skill": labels[index], ("next", "observation"): d.z_next[index]},
+            batch_size=index.shape,
+        )
+        loss = LatentRotationLoss(model, reencode=True, input_noise=0.2, consistency_coef=0.1)
+        g = torch.Generator().manual_seed(0)
+        tic = time.perf_counter()
+        LatentModelTrainer(loss, lr_schedule="cosine").train(
+            lambda: data[torch.randint(len(data), (BATCH,), generator=g)], steps
+        )
+    return model, time.perf_counter() - tic
+
+
+@torch.no_grad()
+def score(run_dir: Path, scratch: Path, ridge: float, learned_steps: int = 0, hidden: int = HIDDEN) -> dict:
+    """Every row's reward error and latent error on one run's held-out windows, ``k`` in :data:`KS`."""
+    trainer = load_trainer(run_dir / "checkpoint", scratch)
+    agent = trainer.agent
+    if agent.dynamics_space != "latent":
+        raise SystemExit(f"{run_dir} is not a run of agent.dynamics_space=latent")
+    d = buffer_data(trainer)
+    reward = recent_transitions(trainer.buffer).reshape(-1).get(("next", "reward")).float().reshape(-1)
+    skill_phase = (d.primitive >= 0) & ~d.continuous
+    fit, labels = skill_phase & ~d.held_out, d.primitive.clamp_min(0)
+    dyn, group = agent.dynamics, agent.dynamics.embedding.simnorm_dim
+    if agent.rotation_step is None:
+        dyn.solve()
+    fitted = torch.zeros(agent.library.max_skills, dtype=torch.bool)
+    fitted[labels[fit].unique()] = True
+    valid = skill_phase & d.held_out & dyn.usable_mask[labels] & fitted[labels]
+    subspace = getattr(dyn.primitives, "subspace_dim", None)
+    fresh = wahba(agent, d, fit, labels, dyn.primitives.identity_prior, subspace_dim=subspace)
+    mlp = agent.tdmpc2.loss.world_model.dynamics.module
+    out: dict = {"run": run_dir.name, "step": trainer.step, "fit_transitions": int(fit.sum()), "rows": {}}
+    learned = {}
+    if learned_steps:
+        with torch.enable_grad():
+            model, out["learned_s"] = learned_sphere(d, fit, labels, agent.library.max_skills, learned_steps, hidden)
+        learned[f"rotations over a learned sphere of the latent ({learned_steps} steps), onto SimNorm"] = (
+            lambda z, t: simnorm(model.predict(z, labels[t]), group)
+        )
+    advances = {
+        "the agent's rotations": lambda z, t: dyn.predict(z, labels[t]),
+        f"rotations solved afresh per skill (Wahba{f', subspace of {subspace}' if subspace else ''})":
+            lambda z, t: fresh.predict(z, labels[t]),
+        f"affine map per skill (ridge {ridge:g}), onto SimNorm":
+            map_advance(per_skill_maps(d, fit, labels, ridge, True), labels, group, True),
+        f"linear map per skill, no bias (ridge {ridge:g}), onto SimNorm":
+            map_advance(per_skill_maps(d, fit, labels, ridge, False), labels, group, False),
+        **learned,
+        MLP: lambda z, t: mlp(z, d.action[t]),
+        NO_CHANGE: lambda z, t: z,
+    }  # fmt: skip
+    head = agent.skill_reward._reward
+    for k in KS:
+        starts = window_starts(valid, d.done, k + 1)  # k imagined steps and the scored one, in one episode
+        out.setdefault("windows", []).append(int(starts.numel()))
+        action, target = d.action[starts + k], reward[starts + k].reshape(-1, 1)
+        still = (d.z[starts] - d.z[starts + k]).norm(dim=-1).mean()
+        latents = {OBSERVED: d.z[starts + k]}
+        for name, advance in advances.items():
+            z = d.z[starts]
+            for j in range(k):
+                z = advance(z, starts + j)
+            latents[name] = z
+        for name, z in latents.items():
+            row = out["rows"].setdefault(name, {"reward": [], "latent": []})
+            row["reward"].append(float((head(z, action) - target).abs().mean()))
+            row["latent"].append(float((z - d.z[starts + k]).norm(dim=-1).mean() / still))
+    trainer.close()
+    return out
+
+
+def report(results: list[dict], commands: list[str], path: Path) -> None:
+    names = list(results[0]["rows"])
+    ks = " / ".join(str(k) for k in KS)
+    lines = [
+        "# What bounds the latent agent's reward error", "",
+        "Command: " + "; ".join(f"`{c}`" for c in commands), "",
+        f"Runs: {', '.join(r['run'] for r in results)} (agent step {', '.join(str(r['step']) for r in results)}; "
+        f"{', '.join(str(r['fit_transitions']) for r in results)} executed skill-phase training transitions; "
+        f"held-out windows at k = 1: {', '.join(str(r['windows'][0]) for r in results)}).", "",
+        f"Reward error k = {ks} steps ahead through TD-MPC2's reward head, over that of TD-MPC2's MLP on the same "
+        "windows (the goal: at most 1.25), per run, then the mean over runs; and the latent's mean L2 error over no "
+        "change's, mean over runs:", "",
+        "| model | " + " | ".join(r["run"] for r in results) + " | mean | latent / no change |",
+        "|---|" + "---|" * (len(results) + 2),
+    ]  # fmt: skip
+    for name in names:
+        ratios = [[row / ref for row, ref in zip(r["rows"][name]["reward"], r["rows"][MLP]["reward"], strict=True)]
+                  for r in results]  # fmt: skip
+        mean = [sum(col) / len(col) for col in zip(*ratios, strict=True)]
+        latent = [sum(col) / len(col) for col in zip(*(r["rows"][name]["latent"] for r in results), strict=True)]
+        cells = [" / ".join(f"{v:.2f}" for v in ratio) for ratio in ratios]
+        lines.append(f"| {name} | " + " | ".join(cells) + " | " + " / ".join(f"{v:.2f}" for v in mean)
+                     + " | " + ("—" if name == OBSERVED else " / ".join(f"{v:.2f}" for v in latent)) + " |")  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run-dirs", type=Path, nargs="*", default=[], help="runs of agent.dynamics_space=latent")
+    parser.add_argument("--ridge", type=float, default=1.0, help="ridge of the per-skill maps")
+    parser.add_argument("--learned-steps", type=int, default=0, help="train the learned sphere row (0: left out)")
+    parser.add_argument("--hidden", type=int, default=HIDDEN, help="the learned sphere's encoder and decoder width")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "latent_agent" / "reward_limit.md")
+    args = parse_args(parser, {"learned_steps": 3, "hidden": 16}, argv)
+    torch.set_num_threads(1)
+    if args.quick:
+        args.out = quick_dir() / "reward_limit.md"
+        if not args.run_dirs:
+            run = quick_dir() / "run"
+            command = ["recipes/train.py", *QUICK_RUN, f"run_dir={run}", f"hydra.run.dir={run}"]
+            subprocess.run([sys.executable, *command], check=True, cwd=ROOT)
+            args.run_dirs = [run]
+    if not args.run_dirs:
+        parser.error("--run-dirs is required (or --quick)")
+    tic = time.perf_counter()
+    scratch = Path(tempfile.mkdtemp(prefix="sileo-reward-limit-"))
+    try:
+        results = [score(run, scratch, args.ridge, args.learned_steps, args.hidden) for run in args.run_dirs]
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    command = "python benchmarks/bench_latent_agent_reward.py --run-dirs " + " ".join(
+        str(p) for p in args.run_dirs
+    ) + ("" if args.ridge == 1.0 else f" --ridge {args.ridge:g}") + (
+        f" --learned-steps {args.learned_steps}" if args.learned_steps else ""
+    ) + ("" if args.hidden == HIDDEN else f" --hidden {args.hidden}")
+    report(results, [command], args.out)
+    args.out.with_suffix(".json").write_text(json.dumps(results, indent=1))
+    for r in results:
+        for name in (OBSERVED, "the agent's rotations"):
+            ratio = [a / b for a, b in zip(r["rows"][name]["reward"], r["rows"][MLP]["reward"], strict=True)]
+            print(f"{r['run']} | {name}: reward error / MLP's at k=1..3 " + " ".join(f"{v:.3f}" for v in ratio))
+    print(f"wrote {args.out} in {time.perf_counter() - tic:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
