@@ -48,7 +48,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _quick import parse_args, quick_dir  # noqa: E402
 from bench_latent_agent_model import QUICK_RUN, Data, buffer_data, load_trainer, wahba, window_starts  # noqa: E402
-
 from tensordict import TensorDict  # noqa: E402
 
 from torchrl_sileo import RotationWorldModel  # noqa: E402
@@ -61,7 +60,8 @@ from torchrl_sileo.latent import (  # noqa: E402
 from torchrl_sileo.skills.data import recent_transitions  # noqa: E402
 
 KS = (1, 2, 3)
-HORIZON, SPHERE_DIM, HIDDEN, BATCH = 5, 64, 512, 256  # the learned sphere's slices and sizes (bench_latent_model)
+# the learned sphere's slices, sphere, encoder and decoder width, and batch (as in bench_latent_model.py)
+HORIZON, SPHERE_DIM, HIDDEN, BATCH = 5, 64, 512, 256
 OBSERVED, MLP, NO_CHANGE = "observed state, encoded", "TD-MPC2's dynamics MLP, executed actions", "no change"
 
 
@@ -109,7 +109,9 @@ def learned_sphere(d: Data, fit: torch.Tensor, labels: torch.Tensor, slots: int,
         model.embedding.fit(torch.cat([d.z[~d.held_out], d.z_next[~d.held_out]]))
         starts = window_starts(fit, d.done, HORIZON)
         if not starts.numel():
-            raise SystemExit(f"no {HORIZON} consecutive executed skill-phase steps to train the learned sphere on")
+            raise SystemExit(
+                f"no {HORIZON} consecutive executed skill-phase steps to train the learned sphere on"
+            )
         index = starts[:, None] + torch.arange(HORIZON)
         data = TensorDict(
             {"observation": d.z[index], "skill": labels[index], ("next", "observation"): d.z_next[index]},
@@ -148,7 +150,9 @@ def score(run_dir: Path, scratch: Path, ridge: float, learned_steps: int = 0, hi
     learned = {}
     if learned_steps:
         with torch.enable_grad():
-            model, out["learned_s"] = learned_sphere(d, fit, labels, agent.library.max_skills, learned_steps, hidden)
+            model, out["learned_s"] = learned_sphere(
+                d, fit, labels, agent.library.max_skills, learned_steps, hidden
+            )
         learned[f"rotations over a learned sphere of the latent ({learned_steps} steps), onto SimNorm"] = (
             lambda z, t: simnorm(model.predict(z, labels[t]), group)
         )
@@ -203,7 +207,9 @@ def report(results: list[dict], commands: list[str], path: Path) -> None:
         ratios = [[row / ref for row, ref in zip(r["rows"][name]["reward"], r["rows"][MLP]["reward"], strict=True)]
                   for r in results]  # fmt: skip
         mean = [sum(col) / len(col) for col in zip(*ratios, strict=True)]
-        latent = [sum(col) / len(col) for col in zip(*(r["rows"][name]["latent"] for r in results), strict=True)]
+        latent = [
+            sum(col) / len(col) for col in zip(*(r["rows"][name]["latent"] for r in results), strict=True)
+        ]
         cells = [" / ".join(f"{v:.2f}" for v in ratio) for ratio in ratios]
         lines.append(f"| {name} | " + " | ".join(cells) + " | " + " / ".join(f"{v:.2f}" for v in mean)
                      + " | " + ("—" if name == OBSERVED else " / ".join(f"{v:.2f}" for v in latent)) + " |")  # fmt: skip
@@ -213,11 +219,19 @@ def report(results: list[dict], commands: list[str], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run-dirs", type=Path, nargs="*", default=[], help="runs of agent.dynamics_space=latent")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--run-dirs", type=Path, nargs="*", default=[], help="runs of agent.dynamics_space=latent"
+    )
     parser.add_argument("--ridge", type=float, default=1.0, help="ridge of the per-skill maps")
-    parser.add_argument("--learned-steps", type=int, default=0, help="train the learned sphere row (0: left out)")
-    parser.add_argument("--hidden", type=int, default=HIDDEN, help="the learned sphere's encoder and decoder width")
+    parser.add_argument(
+        "--learned-steps", type=int, default=0, help="train the learned sphere row (0: left out)"
+    )
+    parser.add_argument(
+        "--hidden", type=int, default=HIDDEN, help="the learned sphere's encoder and decoder width"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "latent_agent" / "reward_limit.md")
     args = parse_args(parser, {"learned_steps": 3, "hidden": 16}, argv)
     torch.set_num_threads(1)
@@ -236,17 +250,21 @@ def main(argv: list[str] | None = None) -> None:
         results = [score(run, scratch, args.ridge, args.learned_steps, args.hidden) for run in args.run_dirs]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    command = "python benchmarks/bench_latent_agent_reward.py --run-dirs " + " ".join(
-        str(p) for p in args.run_dirs
-    ) + ("" if args.ridge == 1.0 else f" --ridge {args.ridge:g}") + (
-        f" --learned-steps {args.learned_steps}" if args.learned_steps else ""
-    ) + ("" if args.hidden == HIDDEN else f" --hidden {args.hidden}")
+    command = (
+        "python benchmarks/bench_latent_agent_reward.py --run-dirs "
+        + " ".join(str(p) for p in args.run_dirs)
+        + ("" if args.ridge == 1.0 else f" --ridge {args.ridge:g}")
+        + (f" --learned-steps {args.learned_steps}" if args.learned_steps else "")
+        + ("" if args.hidden == HIDDEN else f" --hidden {args.hidden}")
+    )
     report(results, [command], args.out)
     args.out.with_suffix(".json").write_text(json.dumps(results, indent=1))
     for r in results:
         for name in (OBSERVED, "the agent's rotations"):
             ratio = [a / b for a, b in zip(r["rows"][name]["reward"], r["rows"][MLP]["reward"], strict=True)]
-            print(f"{r['run']} | {name}: reward error / MLP's at k=1..3 " + " ".join(f"{v:.3f}" for v in ratio))
+            print(
+                f"{r['run']} | {name}: reward error / MLP's at k=1..3 " + " ".join(f"{v:.3f}" for v in ratio)
+            )
     print(f"wrote {args.out} in {time.perf_counter() - tic:.0f} s")
 
 
