@@ -82,7 +82,7 @@ def plot_learning_curves(
     check_integer("action_repeat", action_repeat)
     scale = action_repeat if x == "updates" else 1
     reference = read_reference(task)
-    fig = Figure(figsize=(6, 4))
+    fig = Figure(figsize=(9, 4))
     ax = fig.add_subplot()
     ours_max = 0
     for label, pattern in runs.items():
@@ -107,7 +107,7 @@ def plot_learning_curves(
     if len(steps) <= 1:
         ax.text(0.98, 0.02, f"published points are every {100_000 // scale:,}: none after 0 in this range",
                 transform=ax.transAxes, ha="right", va="bottom", fontsize=7)  # fmt: skip
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1), fontsize=8)  # beside the axes: it hides no point
     ax.grid(alpha=0.3)
     return _save(fig, out)
 
