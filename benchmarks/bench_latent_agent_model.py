@@ -91,6 +91,7 @@ class Data:
     held_out: torch.Tensor  # (T,) bool
     observation: torch.Tensor  # (T, d)
     next_observation: torch.Tensor  # (T, d)
+    reward: torch.Tensor  # (T,) the reward of each transition
 
 
 def encode(agent, observation: torch.Tensor) -> torch.Tensor:
@@ -105,7 +106,7 @@ def buffer_data(trainer: OnlineTrainer) -> Data:
     return Data(
         encode(agent, obs), encode(agent, nxt), data.get("action").float(), data.get("primitive").long(),
         data.get("continuous").bool(), data.get(("next", "done")).reshape(-1).bool(), data.get("episode").long(),
-        agent.held_out(data).reshape(-1), obs, nxt,
+        agent.held_out(data).reshape(-1), obs, nxt, data.get(("next", "reward")).float().reshape(-1),
     )  # fmt: skip
 
 

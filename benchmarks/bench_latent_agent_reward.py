@@ -50,25 +50,18 @@ from _quick import parse_args, quick_dir  # noqa: E402
 from bench_latent_agent_model import QUICK_RUN, Data, buffer_data, load_trainer, wahba, window_starts  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from torchrl_sileo import RotationWorldModel  # noqa: E402
+from torchrl_sileo import RotationWorldModel, SimplexSphere  # noqa: E402
 from torchrl_sileo.latent import (  # noqa: E402
     GeneratorRotations,
     LatentModelTrainer,
     LatentRotationLoss,
     LearnedSphereEmbedding,
 )
-from torchrl_sileo.skills.data import recent_transitions  # noqa: E402
 
 KS = (1, 2, 3)
 # the learned sphere's slices, sphere, encoder and decoder width, and batch (as in bench_latent_model.py)
 HORIZON, SPHERE_DIM, HIDDEN, BATCH = 5, 64, 512, 256
 OBSERVED, MLP, NO_CHANGE = "observed state, encoded", "TD-MPC2's dynamics MLP, executed actions", "no change"
-
-
-def simnorm(z: torch.Tensor, group: int) -> torch.Tensor:
-    """``z`` back onto SimNorm's simplices of ``group`` entries: each group clamped at 0 and renormalised."""
-    g = z.reshape(*z.shape[:-1], -1, group).clamp_min(1e-6)
-    return (g / g.sum(-1, keepdim=True)).reshape(z.shape)
 
 
 def per_skill_maps(d: Data, fit: torch.Tensor, labels: torch.Tensor, ridge: float, bias: bool) -> dict:
@@ -84,14 +77,20 @@ def per_skill_maps(d: Data, fit: torch.Tensor, labels: torch.Tensor, ridge: floa
     return maps
 
 
-def map_advance(maps: dict, labels: torch.Tensor, group: int, bias: bool):
+def onto_simnorm(sphere: SimplexSphere, z: torch.Tensor) -> torch.Tensor:
+    """``z`` back onto SimNorm's simplices through ``sphere``'s own maps: each group clamped at 0 and
+    renormalised."""
+    return sphere.unembed(sphere.embed(z))
+
+
+def map_advance(maps: dict, labels: torch.Tensor, sphere: SimplexSphere, bias: bool):
     def advance(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         out = z.clone()
         x = torch.cat([z, torch.ones_like(z[:, :1])], 1) if bias else z
         for k, w in maps.items():
             sel = labels[t] == k
             out[sel] = z[sel] + x[sel] @ w
-        return simnorm(out, group)
+        return onto_simnorm(sphere, out)
 
     return advance
 
@@ -134,10 +133,10 @@ def score(run_dir: Path, scratch: Path, ridge: float, learned_steps: int = 0, hi
     if agent.dynamics_space != "latent":
         raise SystemExit(f"{run_dir} is not a run of agent.dynamics_space=latent")
     d = buffer_data(trainer)
-    reward = recent_transitions(trainer.buffer).reshape(-1).get(("next", "reward")).float().reshape(-1)
     skill_phase = (d.primitive >= 0) & ~d.continuous
     fit, labels = skill_phase & ~d.held_out, d.primitive.clamp_min(0)
-    dyn, group = agent.dynamics, agent.dynamics.embedding.simnorm_dim
+    dyn = agent.dynamics
+    sphere = dyn.embedding  # the SimplexSphere of TD-MPC2's latent
     if agent.rotation_step is None:
         dyn.solve()
     fitted = torch.zeros(agent.library.max_skills, dtype=torch.bool)
@@ -154,16 +153,16 @@ def score(run_dir: Path, scratch: Path, ridge: float, learned_steps: int = 0, hi
                 d, fit, labels, agent.library.max_skills, learned_steps, hidden
             )
         learned[f"rotations over a learned sphere of the latent ({learned_steps} steps), onto SimNorm"] = (
-            lambda z, t: simnorm(model.predict(z, labels[t]), group)
+            lambda z, t: onto_simnorm(sphere, model.predict(z, labels[t]))
         )
     advances = {
         "the agent's rotations": lambda z, t: dyn.predict(z, labels[t]),
         f"rotations solved afresh per skill (Wahba{f', subspace of {subspace}' if subspace else ''})":
             lambda z, t: fresh.predict(z, labels[t]),
         f"affine map per skill (ridge {ridge:g}), onto SimNorm":
-            map_advance(per_skill_maps(d, fit, labels, ridge, True), labels, group, True),
+            map_advance(per_skill_maps(d, fit, labels, ridge, True), labels, sphere, True),
         f"linear map per skill, no bias (ridge {ridge:g}), onto SimNorm":
-            map_advance(per_skill_maps(d, fit, labels, ridge, False), labels, group, False),
+            map_advance(per_skill_maps(d, fit, labels, ridge, False), labels, sphere, False),
         **learned,
         MLP: lambda z, t: mlp(z, d.action[t]),
         NO_CHANGE: lambda z, t: z,
@@ -172,7 +171,7 @@ def score(run_dir: Path, scratch: Path, ridge: float, learned_steps: int = 0, hi
     for k in KS:
         starts = window_starts(valid, d.done, k + 1)  # k imagined steps and the scored one, in one episode
         out.setdefault("windows", []).append(int(starts.numel()))
-        action, target = d.action[starts + k], reward[starts + k].reshape(-1, 1)
+        action, target = d.action[starts + k], d.reward[starts + k].reshape(-1, 1)
         still = (d.z[starts] - d.z[starts + k]).norm(dim=-1).mean()
         latents = {OBSERVED: d.z[starts + k]}
         for name, advance in advances.items():
