@@ -17,7 +17,15 @@ reward the env gave, for latents predicted from the window's first observation b
   latent onto S^63 (2x512 and a linear path) with ``GeneratorRotations``, trained for ``N`` steps on slices of 5
   of the same transitions in the regularised setting of ``bench_latent_model.py`` (re-encoded chain, cosine
   learning rate, input noise 0.2, consistency weighted 0.1), chained step by step and put back onto SimNorm;
+* with ``--reward-steps N`` (default 500), the agent's rotations tuned on the reward: each skill's rotation
+  turned further in the agent's subspace (the whole sphere without one), ``U Q_k exp(S_k - S_k^T) U^T``, the
+  ``S_k`` trained for ``N`` Adam steps on windows of 3 of the same transitions by the rho^t-weighted squared
+  error of the reward through TD-MPC2's frozen reward head (as TD-MPC2 trains its own dynamics) plus 0.1 of the
+  sphere's consistency, each ``S_k`` held near 0 by a squared penalty;
 * TD-MPC2's own dynamics MLP with the executed actions (the goal's reference), and no change.
+
+Run ``SileoAgent(holdout_world_model=True)`` agents (``agent.skills.holdout_world_model=true``) to score TD-MPC2's
+MLP and reward head out of sample on the held-out episodes too; by default TD-MPC2 trains on them.
 
 Each row reports the mean absolute reward error over the MLP's (the goal: at most 1.25) and the mean L2 error of
 the latent over no change's. A model that predicts the latent as well as the MLP but scores a worse reward says
@@ -61,6 +69,9 @@ from torchrl_sileo.latent import (  # noqa: E402
 KS = (1, 2, 3)
 # the learned sphere's slices, sphere, encoder and decoder width, and batch (as in bench_latent_model.py)
 HORIZON, SPHERE_DIM, HIDDEN, BATCH = 5, 64, 512, 256
+# the reward-tuned rotations: window, Adam learning rate, weight of the sphere's consistency, of the penalty on S_k
+REWARD_HORIZON, REWARD_LR, REWARD_CONSISTENCY, REWARD_ANCHOR = 3, 1e-3, 0.1, 1.0
+TUNED = "the agent's rotations tuned on the reward through TD-MPC2's head"
 OBSERVED, MLP, NO_CHANGE = "observed state, encoded", "TD-MPC2's dynamics MLP, executed actions", "no change"
 
 
@@ -125,8 +136,65 @@ def learned_sphere(d: Data, fit: torch.Tensor, labels: torch.Tensor, slots: int,
     return model, time.perf_counter() - tic
 
 
+def subspace_advance(sphere: SimplexSphere, basis: torch.Tensor, small: torch.Tensor, labels: torch.Tensor):
+    """``z -> unembed(y + U (Q_k - I) U^T y)``, ``y = embed(z)``: the rotations ``small`` ``(K, r, r)`` of the
+    subspace ``basis`` ``(n, r)``, as ``RotationWorldModel.predict`` applies them on TD-MPC2's latent."""
+
+    def advance(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        y = sphere.embed(z)
+        c = y @ basis
+        return sphere.unembed(y + ((small[labels[t]] @ c.unsqueeze(-1)).squeeze(-1) - c) @ basis.mT)
+
+    return advance
+
+
+def reward_tuned(agent, d: Data, fit: torch.Tensor, labels: torch.Tensor, steps: int):
+    """The agent's rotations turned further by ``exp(S_k - S_k^T)`` in its subspace, the ``S_k`` trained on the
+    reward through TD-MPC2's frozen head (see the module docstring); returns the advance and its seconds."""
+    dyn = agent.dynamics
+    sphere, primitives = dyn.embedding, dyn.primitives
+    n = sphere.sphere_dim
+    basis = getattr(primitives, "subspace", None)
+    basis = torch.eye(n) if basis is None else basis.float()
+    start = basis.mT @ primitives.rotations.float() @ basis  # Q_k: exactly the subspace rotations
+    head, rho = agent.skill_reward._reward, agent.tdmpc2.loss.rho
+    # the windows' starts: the steps rolled out and the one scored after each
+    starts = window_starts(fit, d.done, REWARD_HORIZON + 1)
+    if not starts.numel():
+        raise SystemExit(
+            f"no {REWARD_HORIZON + 1} consecutive executed skill-phase steps to tune the rotations on"
+        )
+    skew = torch.zeros_like(start, requires_grad=True)
+    optimiser = torch.optim.Adam([skew], lr=REWARD_LR)
+    g = torch.Generator().manual_seed(0)
+    tic = time.perf_counter()
+    for _ in range(steps):
+        b = starts[torch.randint(len(starts), (BATCH,), generator=g)]
+        generator = skew - skew.mT
+        advance = subspace_advance(sphere, basis, start @ torch.linalg.matrix_exp(generator), labels)
+        z, loss = d.z[b], REWARD_ANCHOR * generator.pow(2).sum() / len(start)
+        for j in range(REWARD_HORIZON):
+            z = advance(z, b + j)
+            t = b + j + 1
+            reward = (head(z, d.action[t]) - d.reward[t, None]).pow(2).mean()
+            consistency = (sphere.embed(z) - sphere.embed(d.z[t])).pow(2).sum(-1).mean()
+            loss = loss + rho**j * (reward + REWARD_CONSISTENCY * consistency)
+        (grad,) = torch.autograd.grad(loss, [skew])
+        skew.grad = grad
+        optimiser.step()
+    tuned = (start @ torch.linalg.matrix_exp(skew - skew.mT)).detach()
+    return subspace_advance(sphere, basis, tuned, labels), time.perf_counter() - tic
+
+
 @torch.no_grad()
-def score(run_dir: Path, scratch: Path, ridge: float, learned_steps: int = 0, hidden: int = HIDDEN) -> dict:
+def score(
+    run_dir: Path,
+    scratch: Path,
+    ridge: float,
+    learned_steps: int = 0,
+    hidden: int = HIDDEN,
+    reward_steps: int = 0,
+) -> dict:
     """Every row's reward error and latent error on one run's held-out windows, ``k`` in :data:`KS`."""
     trainer = load_trainer(run_dir / "checkpoint", scratch)
     agent = trainer.agent
@@ -155,8 +223,14 @@ def score(run_dir: Path, scratch: Path, ridge: float, learned_steps: int = 0, hi
         learned[f"rotations over a learned sphere of the latent ({learned_steps} steps), onto SimNorm"] = (
             lambda z, t: onto_simnorm(sphere, model.predict(z, labels[t]))
         )
+    tuned = {}
+    if reward_steps:
+        with torch.enable_grad():
+            advance, out["reward_tuned_s"] = reward_tuned(agent, d, fit, labels, reward_steps)
+        tuned[f"{TUNED} ({reward_steps} steps)"] = advance
     advances = {
         "the agent's rotations": lambda z, t: dyn.predict(z, labels[t]),
+        **tuned,
         f"rotations solved afresh per skill (Wahba{f', subspace of {subspace}' if subspace else ''})":
             lambda z, t: fresh.predict(z, labels[t]),
         f"affine map per skill (ridge {ridge:g}), onto SimNorm":
@@ -231,8 +305,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--hidden", type=int, default=HIDDEN, help="the learned sphere's encoder and decoder width"
     )
+    parser.add_argument(
+        "--reward-steps", type=int, default=500, help="tune the agent's rotations on the reward (0: left out)"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "latent_agent" / "reward_limit.md")
-    args = parse_args(parser, {"learned_steps": 3, "hidden": 16}, argv)
+    args = parse_args(parser, {"learned_steps": 3, "hidden": 16, "reward_steps": 3}, argv)
     torch.set_num_threads(1)
     if args.quick:
         args.out = quick_dir() / "reward_limit.md"
@@ -246,7 +323,10 @@ def main(argv: list[str] | None = None) -> None:
     tic = time.perf_counter()
     scratch = Path(tempfile.mkdtemp(prefix="sileo-reward-limit-"))
     try:
-        results = [score(run, scratch, args.ridge, args.learned_steps, args.hidden) for run in args.run_dirs]
+        results = [
+            score(run, scratch, args.ridge, args.learned_steps, args.hidden, args.reward_steps)
+            for run in args.run_dirs
+        ]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     command = (
@@ -255,11 +335,12 @@ def main(argv: list[str] | None = None) -> None:
         + ("" if args.ridge == 1.0 else f" --ridge {args.ridge:g}")
         + (f" --learned-steps {args.learned_steps}" if args.learned_steps else "")
         + ("" if args.hidden == HIDDEN else f" --hidden {args.hidden}")
+        + ("" if args.reward_steps == 500 else f" --reward-steps {args.reward_steps}")
     )
     report(results, [command], args.out)
     args.out.with_suffix(".json").write_text(json.dumps(results, indent=1))
     for r in results:
-        for name in (OBSERVED, "the agent's rotations"):
+        for name in (OBSERVED, "the agent's rotations", *(n for n in r["rows"] if n.startswith(TUNED))):
             ratio = [a / b for a, b in zip(r["rows"][name]["reward"], r["rows"][MLP]["reward"], strict=True)]
             print(
                 f"{r['run']} | {name}: reward error / MLP's at k=1..3 " + " ".join(f"{v:.3f}" for v in ratio)

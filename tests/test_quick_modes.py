@@ -47,7 +47,9 @@ FIGURES = {
     "bench_latent_agent_model.py": [rf"^\(a\) agent's rotations, as trained: held-out latent error / no change at k=1..5( {NUMBER}){{5}}$",
                                     rf"^\(e\) TD-MPC2's dynamics MLP, executed actions: held-out latent error / no change at k=1..5( {NUMBER}){{5}}$"],
     "bench_latent_agent_reward.py": [rf"^run \| observed state, encoded: reward error / MLP's at k=1..3( {NUMBER}){{3}}$",
-                                     rf"^run \| the agent's rotations: reward error / MLP's at k=1..3( {NUMBER}){{3}}$"],
+                                     rf"^run \| the agent's rotations: reward error / MLP's at k=1..3( {NUMBER}){{3}}$",
+                                     rf"^run \| the agent's rotations tuned on the reward through TD-MPC2's head \(3 "
+                                     rf"steps\): reward error / MLP's at k=1..3( {NUMBER}){{3}}$"],
     "bench_latent_model.py": [rf"^walker-walk spread seed 1 \| latent, generators: held-out MSE / no change at k=1..5( {NUMBER}){{5}}$",
                               rf"^walker-walk spread seed 1 \| latent, Wahba: held-out MSE / no change at k=1..5( {NUMBER}){{5}}$",
                               rf"^transfer seed 1 \| walk vs run, latent: distance {NUMBER} \+- {NUMBER}"],

@@ -300,6 +300,54 @@ def test_held_out_episodes_are_never_observed_and_score_the_metrics():
     assert math.isnan(agent.metrics(buffer)["skills/model_error_1_step"])
 
 
+def _slices(episodes: list[int], horizon: int = 3) -> TensorDict:
+    """``[B, horizon]`` replay slices, one per episode id, with what TD-MPC2's update reads."""
+    b, g = len(episodes), torch.Generator().manual_seed(0)
+    return TensorDict({
+        "observation": torch.randn(b, horizon, 5, generator=g), "action": torch.rand(b, horizon, 2, generator=g) * 2 - 1,
+        "episode": torch.tensor(episodes)[:, None].expand(b, horizon),
+        "next": {"observation": torch.randn(b, horizon, 5, generator=g), "reward": torch.rand(b, horizon, 1, generator=g),
+                 "terminated": torch.zeros(b, horizon, 1, dtype=torch.bool)}}, [b, horizon])  # fmt: skip
+
+
+def test_holdout_world_model_drops_the_held_out_slices_from_tdmpc2s_update():
+    def agent(**kwargs) -> SileoAgent:
+        torch.manual_seed(0)
+        return _tiny_agent(**kwargs)
+
+    batch = _slices([3, 9, 5, 19])  # episodes 9 and 19 are held out (holdout_every=10)
+    held, plain = agent(holdout_world_model=True), agent()
+    torch.testing.assert_close(held.tdmpc2.loss.state_dict(), plain.tdmpc2.loss.state_dict())
+    before = {k: v.clone() for k, v in held.tdmpc2.loss.state_dict().items()}
+    torch.manual_seed(1)  # the update draws the policy prior's samples
+    held.update(batch)
+    torch.manual_seed(1)
+    plain.update(batch[torch.tensor([0, 2])])  # the known answer: the update on the other slices alone
+    torch.testing.assert_close(held.tdmpc2.loss.state_dict(), plain.tdmpc2.loss.state_dict())
+    assert any(not torch.equal(v, before[k]) for k, v in held.tdmpc2.loss.state_dict().items())
+    # every slice held out: nothing updates
+    before = {k: v.clone() for k, v in held.tdmpc2.loss.state_dict().items()}
+    assert held.update(_slices([9, 19])).is_empty()
+    torch.testing.assert_close(held.tdmpc2.loss.state_dict(), before)
+    assert held.tdmpc2.stepper.update_count == 1
+    # by default TD-MPC2 trains on the held-out episodes too
+    other = agent()
+    torch.manual_seed(1)
+    other.update(batch)
+    trained_on_all = other.tdmpc2.loss.state_dict()
+    assert any(not torch.equal(v, trained_on_all[k]) for k, v in plain.tdmpc2.loss.state_dict().items())
+
+
+@pytest.mark.parametrize("value", [True, False])
+def test_holdout_world_model_setting_reaches_the_agent(value, tmp_path):
+    from torchrl_sileo.agents.registry import AGENTS as REGISTRY
+
+    cfg = _compose("agent=sileo", "budget=tiny", f"run_dir={tmp_path}", "agent.skills.pretrain_steps=40",
+                   f"agent.skills.holdout_world_model={str(value).lower()}")  # fmt: skip
+    validate(cfg)
+    assert REGISTRY["sileo"](cfg, 5, 2, 0.99).holdout_world_model is value
+
+
 @pytest.mark.parametrize("num_q", [2, 5])
 def test_heads_take_latents_and_the_value_runs_only_the_drawn_pair(num_q):
     """Handing the heads the encoded observation, and evaluating only the two drawn Q-functions, changes no value;

@@ -91,6 +91,8 @@ class SkillsConfig(PruningConfig):
     holdout_every: int = (
         10  # every this-many-th episode is held out of the rotations (honest metrics; 0: none)
     )
+    # true: those episodes are held out of TD-MPC2's updates too, so that its held-out errors are out of sample
+    holdout_world_model: bool = False
     continuous_envs: int = 0  # boosted agent: envs that keep TD-MPC2's continuous planner (paper 4.2: 2 of 4)
     # rotations on TD-MPC2's latent (agent.dynamics_space=latent): learned by gradient over a shared basis of
     # generators, or by the closed form per skill (wahba)

@@ -90,6 +90,7 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         prune_sphere_map=sk.prune_sphere_map, sphere_scale=sk.sphere_scale, resolve_every=sk.resolve_every, forgetting=sk.forgetting,
         identity_prior=sk.identity_prior, min_transitions=sk.min_transitions, refit=sk.refit,
         seed_steps=seed_steps(cfg), fit_seed_phase=sk.fit_seed_phase, holdout_every=sk.holdout_every,
+        holdout_world_model=sk.holdout_world_model,
         continuous_envs=continuous, horizon=a.horizon, num_samples=a.num_samples, num_elites=a.num_elites,
         iterations=a.iterations, temperature=a.temperature, discount=discount, seed=cfg.seed,
         dynamics_space=a.dynamics_space, latent_dim=cfg.model.latent_dim, simnorm_dim=cfg.model.simnorm_dim,

@@ -159,6 +159,11 @@ class SileoAgent:
         seed_steps: agent steps of the seed phase; ``fit_seed_phase=False`` (default) leaves them out of the
             first pruning.
         holdout_every: every this-many-th episode is held out of the rotations' updates (0: none).
+        holdout_world_model: whether those episodes are held out of TD-MPC2's updates as well (its encoder,
+            dynamics, reward head, Q ensemble and policy prior): :meth:`update` drops the slices drawn from them.
+            Then the held-out metrics score TD-MPC2's MLP out of sample too, as they score the rotations; by
+            default (``False``, the published agent) TD-MPC2 trains on every episode and its held-out errors are
+            in-sample ones.
         continuous_envs: boolean mask of the envs that keep TD-MPC2's continuous planner (boosted agent).
         horizon, num_samples, num_elites, iterations, temperature, discount: the skill planner's settings.
         seed: seed of the clustering.
@@ -220,6 +225,7 @@ class SileoAgent:
         seed_steps: int = 0,
         fit_seed_phase: bool = False,
         holdout_every: int = 10,
+        holdout_world_model: bool = False,
         continuous_envs: torch.Tensor | None = None,
         horizon: int = 3,
         num_samples: int = 512,
@@ -257,6 +263,7 @@ class SileoAgent:
         self.seed_steps = check_integer("seed_steps", seed_steps, minimum=0)
         self.fit_seed_phase = bool(fit_seed_phase)
         self.holdout_every = check_integer("holdout_every", holdout_every, minimum=0)
+        self.holdout_world_model = bool(holdout_world_model)
         self.prune_sphere_map = prune_sphere_map if prune_sphere_map != sphere_map else None
         if sphere_scale not in ("auto", None):
             sphere_scale = check_real("sphere_scale", sphere_scale, minimum=0.0, open_minimum=True)
@@ -363,7 +370,14 @@ class SileoAgent:
     # ----------------------------------------------------------------------------------------- learning
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One TD-MPC2 update on real primitive transitions; with rotations learned by gradient on TD-MPC2's
-        latent (and skills), then one rotation-consistency step on the same slices (``loss_rotation``)."""
+        latent (and skills), then one rotation-consistency step on the same slices (``loss_rotation``).
+
+        With ``holdout_world_model`` the ``[B, H]`` slices of held-out episodes are dropped first (a slice lies in
+        one episode); when every slice is, nothing updates and the result is empty."""
+        if self.holdout_world_model:
+            batch = batch[~self.held_out(batch).any(-1)]
+            if not batch.shape[0]:
+                return TensorDict()
         out = self.tdmpc2.update(batch)
         if self.rotation_step is not None and bool(self.policy.skills_enabled):
             out.set("loss_rotation", self.rotation_step(batch, self.held_out(batch)))
