@@ -17,11 +17,12 @@ reward the env gave, for latents predicted from the window's first observation b
   latent onto S^63 (2x512 and a linear path) with ``GeneratorRotations``, trained for ``N`` steps on slices of 5
   of the same transitions in the regularised setting of ``bench_latent_model.py`` (re-encoded chain, cosine
   learning rate, input noise 0.2, consistency weighted 0.1), chained step by step and put back onto SimNorm;
-* with ``--reward-steps N`` (default 500), the agent's rotations tuned on the reward: each skill's rotation
-  turned further in the agent's subspace (the whole sphere without one), ``U Q_k exp(S_k - S_k^T) U^T``, the
-  ``S_k`` trained for ``N`` Adam steps on windows of 3 of the same transitions by the rho^t-weighted squared
-  error of the reward through TD-MPC2's frozen reward head (as TD-MPC2 trains its own dynamics) plus 0.1 of the
-  sphere's consistency, each ``S_k`` held near 0 by a squared penalty;
+* with ``--reward-steps N`` (default 500), the agent's rotations tuned on the reward by
+  :class:`~torchrl_sileo.agents.RewardTuning` (what ``agent.skills.reward_tune_steps=N`` runs after each
+  pruning): each skill's rotation turned further in the agent's subspace, ``Q_k exp(G_k)``, the ``G_k`` trained
+  for ``N`` Adam steps on windows of 3 of the same transitions by the rho^t-weighted squared error of the reward
+  through TD-MPC2's frozen reward head (as TD-MPC2 trains its own dynamics) plus 0.1 of the sphere's
+  consistency, each ``G_k`` held near 0 by a squared penalty (agents with a shared subspace only);
 * TD-MPC2's own dynamics MLP with the executed actions (the goal's reference), and no change.
 
 Run ``SileoAgent(holdout_world_model=True)`` agents (``agent.skills.holdout_world_model=true``) to score TD-MPC2's
@@ -40,6 +41,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import shutil
 import subprocess
@@ -59,6 +61,7 @@ from bench_latent_agent_model import QUICK_RUN, Data, buffer_data, load_trainer,
 from tensordict import TensorDict  # noqa: E402
 
 from torchrl_sileo import RotationWorldModel, SimplexSphere  # noqa: E402
+from torchrl_sileo.agents import RewardTuning  # noqa: E402
 from torchrl_sileo.latent import (  # noqa: E402
     GeneratorRotations,
     LatentModelTrainer,
@@ -69,8 +72,6 @@ from torchrl_sileo.latent import (  # noqa: E402
 KS = (1, 2, 3)
 # the learned sphere's slices, sphere, encoder and decoder width, and batch (as in bench_latent_model.py)
 HORIZON, SPHERE_DIM, HIDDEN, BATCH = 5, 64, 512, 256
-# the reward-tuned rotations: window, Adam learning rate, weight of the sphere's consistency, of the penalty on S_k
-REWARD_HORIZON, REWARD_LR, REWARD_CONSISTENCY, REWARD_ANCHOR = 3, 1e-3, 0.1, 1.0
 TUNED = "the agent's rotations tuned on the reward through TD-MPC2's head"
 OBSERVED, MLP, NO_CHANGE = "observed state, encoded", "TD-MPC2's dynamics MLP, executed actions", "no change"
 
@@ -136,54 +137,20 @@ def learned_sphere(d: Data, fit: torch.Tensor, labels: torch.Tensor, slots: int,
     return model, time.perf_counter() - tic
 
 
-def subspace_advance(sphere: SimplexSphere, basis: torch.Tensor, small: torch.Tensor, labels: torch.Tensor):
-    """``z -> unembed(y + U (Q_k - I) U^T y)``, ``y = embed(z)``: the rotations ``small`` ``(K, r, r)`` of the
-    subspace ``basis`` ``(n, r)``, as ``RotationWorldModel.predict`` applies them on TD-MPC2's latent."""
-
-    def advance(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        y = sphere.embed(z)
-        c = y @ basis
-        return sphere.unembed(y + ((small[labels[t]] @ c.unsqueeze(-1)).squeeze(-1) - c) @ basis.mT)
-
-    return advance
-
-
 def reward_tuned(agent, d: Data, fit: torch.Tensor, labels: torch.Tensor, steps: int):
-    """The agent's rotations turned further by ``exp(S_k - S_k^T)`` in its subspace, the ``S_k`` trained on the
-    reward through TD-MPC2's frozen head (see the module docstring); returns the advance and its seconds."""
-    dyn = agent.dynamics
-    sphere, primitives = dyn.embedding, dyn.primitives
-    n = sphere.sphere_dim
-    basis = getattr(primitives, "subspace", None)
-    basis = torch.eye(n) if basis is None else basis.float()
-    start = basis.mT @ primitives.rotations.float() @ basis  # Q_k: exactly the subspace rotations
-    head, rho = agent.skill_reward._reward, agent.tdmpc2.loss.rho
-    # the windows' starts: the steps rolled out and the one scored after each
-    starts = window_starts(fit, d.done, REWARD_HORIZON + 1)
-    if not starts.numel():
-        raise SystemExit(
-            f"no {REWARD_HORIZON + 1} consecutive executed skill-phase steps to tune the rotations on"
-        )
-    skew = torch.zeros_like(start, requires_grad=True)
-    optimiser = torch.optim.Adam([skew], lr=REWARD_LR)
-    g = torch.Generator().manual_seed(0)
+    """A copy of the agent's rotations tuned on the reward (``RewardTuning``, as ``agent.skills.reward_tune_steps``
+    does after each pruning) on the ``fit`` transitions; returns the copy and its seconds."""
+    dynamics = copy.deepcopy(agent.dynamics)
+    boundary = d.done.clone()
+    boundary[-1] = True
     tic = time.perf_counter()
-    for _ in range(steps):
-        b = starts[torch.randint(len(starts), (BATCH,), generator=g)]
-        generator = skew - skew.mT
-        advance = subspace_advance(sphere, basis, start @ torch.linalg.matrix_exp(generator), labels)
-        z, loss = d.z[b], REWARD_ANCHOR * generator.pow(2).sum() / len(start)
-        for j in range(REWARD_HORIZON):
-            z = advance(z, b + j)
-            t = b + j + 1
-            reward = (head(z, d.action[t]) - d.reward[t, None]).pow(2).mean()
-            consistency = (sphere.embed(z) - sphere.embed(d.z[t])).pow(2).sum(-1).mean()
-            loss = loss + rho**j * (reward + REWARD_CONSISTENCY * consistency)
-        (grad,) = torch.autograd.grad(loss, [skew])
-        skew.grad = grad
-        optimiser.step()
-    tuned = (start @ torch.linalg.matrix_exp(skew - skew.mT)).detach()
-    return subspace_advance(sphere, basis, tuned, labels), time.perf_counter() - tic
+    windows = RewardTuning(steps, rho=agent.tdmpc2.loss.rho)(
+        dynamics, agent.skill_reward.reward, d.z, d.action, d.reward, labels, fit, boundary, next_latent=d.z_next,
+        generator=torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    if not windows:
+        raise SystemExit("no 4 consecutive executed skill-phase steps to tune the rotations on")
+    return dynamics, time.perf_counter() - tic
 
 
 @torch.no_grad()
@@ -225,9 +192,10 @@ def score(
         )
     tuned = {}
     if reward_steps:
-        with torch.enable_grad():
-            advance, out["reward_tuned_s"] = reward_tuned(agent, d, fit, labels, reward_steps)
-        tuned[f"{TUNED} ({reward_steps} steps)"] = advance
+        tuned_dynamics, out["reward_tuned_s"] = reward_tuned(
+            agent, d, fit & dyn.usable_mask[labels], labels, reward_steps
+        )
+        tuned[f"{TUNED} ({reward_steps} steps)"] = lambda z, t: tuned_dynamics.predict(z, labels[t])
     advances = {
         "the agent's rotations": lambda z, t: dyn.predict(z, labels[t]),
         **tuned,
@@ -241,7 +209,7 @@ def score(
         MLP: lambda z, t: mlp(z, d.action[t]),
         NO_CHANGE: lambda z, t: z,
     }  # fmt: skip
-    head = agent.skill_reward._reward
+    head = agent.skill_reward.reward
     for k in KS:
         starts = window_starts(valid, d.done, k + 1)  # k imagined steps and the scored one, in one episode
         out.setdefault("windows", []).append(int(starts.numel()))

@@ -319,7 +319,7 @@ def rollout_diagnostics(agent, rollout) -> dict[str, float]:
         latent = wm.encoder(TensorDict({wm.encoder.in_keys[0]: obs}, obs.shape[:-1])).get(
             wm.encoder.out_keys[0]
         )
-        predicted = agent.skill_reward._reward(latent, action)
+        predicted = agent.skill_reward.reward(latent, action)
         predicted = predicted.reshape(real.shape)
         out["reward_head_mae"] = float((predicted - real).abs().mean())
         out["reward_std"] = float(real.std())

@@ -116,6 +116,16 @@ KILLED = {  # overrides, steps, the step of the kill, updates, the first and the
                                                 "agent.skills.subspace_dim=4", "agent.skills.pretrain_steps=40",
                                                 "agent.skills.prune_every=20", "agent.skills.num_primitives=3",
                                                 "agent.skills.min_transitions=2"], 80, 65, 80, (50, 70)),
+    # the same with its rotations tuned on the reward after each pruning and the held-out episodes (the fourth, from
+    # 75) out of TD-MPC2's updates too; every step stored at once, so that the prunings (40, 60, 80) see the running
+    # episode and those at 60 and 80, after the resume from 50, tune on its skill-phase steps
+    "sileo-latent-reward-tuned-between-prunings": (["agent=sileo", "agent.dynamics_space=latent",
+                                                    "agent.skills.subspace_dim=4", "agent.skills.pretrain_steps=40",
+                                                    "agent.skills.prune_every=20", "agent.skills.num_primitives=3",
+                                                    "agent.skills.min_transitions=2", "agent.skills.reward_tune_steps=5",
+                                                    "agent.skills.holdout_world_model=true",
+                                                    "agent.skills.holdout_every=4", "buffer_store=step"],
+                                                   80, 65, 80, (40, 80)),
 }  # fmt: skip
 
 

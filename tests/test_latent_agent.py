@@ -327,7 +327,7 @@ def test_the_reward_through_identity_rotations_is_the_reward_of_no_change():
         t = torch.tensor([e * 10 + j for e in (1, 3) for j in range(10 - k)])
         with torch.no_grad():
             latent = agent.observation_value.encode(data.get("observation")[t + k])
-            reward = agent.skill_reward._reward(latent, data.get("action")[t + k])
+            reward = agent.skill_reward.reward(latent, data.get("action")[t + k])
         expected = (reward - data.get(("next", "reward"))[t + k]).abs().mean()
         assert metrics[f"skills/reward_error_{k}_step_observed"] == pytest.approx(float(expected), rel=1e-5)
         assert metrics[f"skills/reward_error_{k}_step_observed"] != pytest.approx(still, rel=1e-3)

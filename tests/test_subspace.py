@@ -158,6 +158,51 @@ def test_a_state_dict_round_trip_restores_the_basis_and_the_rotations():
     assert isinstance(slots, PrimitiveRotations) and PrimitiveRotations(2, n).subspace is None
 
 
+def test_a_correction_turns_the_closed_form_outlasts_its_solves_and_a_new_basis_clears_it():
+    n, r = 10, 4
+    basis, _, planted = _planted(n, r, 1, seed=21)
+    slots = SubspaceRotations(3, n, r, identity_prior=0.0, dtype=F64)
+    y = _points(40, n, seed=22)
+    slots.add(torch.zeros(40, dtype=torch.long), y, y @ planted[0].T)
+    slots.fit_basis(y @ planted[0].T - y)  # the displacements span the planted subspace
+    solved = slots.subspace_rotations[0].clone()
+    c = random_rotation(r, (2,), generator=torch.Generator().manual_seed(23), dtype=F64)
+    slots.correct([0], c[:1])
+    slots.correct([0], c[1:])  # corrections compose in order
+    expected = solved @ c[0] @ c[1]
+    torch.testing.assert_close(slots.subspace_rotations[0], expected)
+    torch.testing.assert_close(slots.rotations[0], slots.lift(expected))  # the cached lift follows
+    slots.add(torch.zeros(40, dtype=torch.long), y, y @ planted[0].T)
+    slots.solve()  # the closed form of the new statistics, times the corrections
+    torch.testing.assert_close(slots.subspace_rotations[0], solved @ c[0] @ c[1])
+    torch.testing.assert_close(slots.subspace_rotations[1:], torch.eye(r, dtype=F64).expand(2, r, r))
+    # a state dict carries the corrections; one written before they existed loads uncorrected
+    copy = SubspaceRotations(3, n, r, identity_prior=0.0, dtype=F64)
+    copy.load_state_dict(slots.state_dict())
+    copy.solve()
+    torch.testing.assert_close(copy.subspace_rotations, slots.subspace_rotations)
+    old = {k: v for k, v in slots.state_dict().items() if k != "correction"}
+    copy.load_state_dict(old)
+    copy.solve()
+    torch.testing.assert_close(copy.subspace_rotations[0], solved)
+    # bad corrections name the problem and change nothing
+    before = {k: v.clone() for k, v in slots.state_dict().items()}
+    with pytest.raises(ValueError, match=r"rotations must have shape \(1, 4, 4\)"):
+        slots.correct([0], c)
+    with pytest.raises(ValueError, match=r"rotations is not a rotation"):
+        slots.correct([0], 2 * c[:1])
+    with pytest.raises(ValueError, match=r"slots must be in \[0, 3\)"):
+        slots.correct([5], c[:1])
+    assert all(torch.equal(v, before[k]) for k, v in slots.state_dict().items())
+    # a new basis clears them (their coordinates are gone), and so does a planted rotation
+    slots.fit_basis(y @ planted[0].T - y)  # the displacements span the planted subspace
+    torch.testing.assert_close(slots.subspace_rotations[0], solved)
+    slots.correct([0], c[:1])
+    slots.plant(0, planted[0])
+    torch.testing.assert_close(slots.rotations[0], planted[0])
+    torch.testing.assert_close(slots.correction[0], torch.eye(r, dtype=F64))
+
+
 def test_the_latent_agent_with_a_subspace_refits_it_at_each_pruning_and_plans(tmp_path):
     default = _tiny_agent(dynamics_space="latent", latent_dim=32).dynamics.primitives
     assert isinstance(default, SubspaceRotations) and default.subspace_dim == 16

@@ -111,6 +111,9 @@ class SkillsConfig(PruningConfig):
     # skill's action value Q from the state before it: one imagined skill fewer; benchmarks/RESULTS.md); null:
     # state in the observation space, skill on the latent
     terminal: str | None = None
+    # wahba in a subspace of the latent only: after each pruning, this many Adam steps turn each skill's rotation
+    # further so that TD-MPC2's reward head reads the reward off its latents (0: none; benchmarks/RESULTS.md)
+    reward_tune_steps: int = 0
 
     @property
     def pruning(self) -> PruningConfig:
@@ -320,6 +323,13 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
 
     check("agent.skills.terminal", sk.terminal, sk.terminal is None or sk.terminal in TERMINALS,
           f"one of {TERMINALS}, or null (the dynamics space's default)")  # fmt: skip
+    steps = sk.reward_tune_steps
+    check("agent.skills.reward_tune_steps", steps, isinstance(steps, int) and steps >= 0, "an integer >= 0")
+    subspace = cfg.agent.dynamics_space == "latent" and sk.latent_learner == "wahba"
+    subspace = subspace and dim is not None and dim < cfg.model.latent_dim
+    check("agent.skills.reward_tune_steps", steps, steps == 0 or subspace,
+          "0 unless the rotations share a subspace of TD-MPC2's latent (agent.dynamics_space=latent, "
+          "agent.skills.latent_learner=wahba, agent.skills.subspace_dim below model.latent_dim)")  # fmt: skip
     if cfg.agent.dynamics_space == "latent":
         check("agent.skills.prune_sphere_map", sk.prune_sphere_map, sk.prune_sphere_map is None,
               "null with agent.dynamics_space=latent (the sphere of TD-MPC2's latent is fixed)")  # fmt: skip

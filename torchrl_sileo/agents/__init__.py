@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from torchrl_sileo.agents.fast_mish import FastMish
 from torchrl_sileo.agents.replay import ReplayStore
+from torchrl_sileo.agents.reward_tuning import RewardTuning
 from torchrl_sileo.agents.rotation_dynamics import ActionRotationDynamics, with_rotation_dynamics
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillActionValue, SkillReward, SkillValue
@@ -17,6 +18,7 @@ __all__ = [
     "BatchedTdMpc2Planner",
     "FastMish",
     "ReplayStore",
+    "RewardTuning",
     "SampledPairTdMpc2Loss",
     "SileoAgent",
     "SkillActionValue",

@@ -72,6 +72,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_sileo._validation import check_integer, check_one_of, check_real
+from torchrl_sileo.agents.reward_tuning import RewardTuning
 from torchrl_sileo.agents.rotation_step import RotationConsistencyStep
 from torchrl_sileo.agents.skill_heads import SkillActionValue, SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
@@ -180,6 +181,11 @@ class SileoAgent:
             encoder's learning rate is TD-MPC2's ``lr * enc_lr_scale``, read off its optimiser). Defaults to 1 and
             1e-3.
         shape_encoder: whether the rotation consistency also trains TD-MPC2's encoder. Defaults to ``True``.
+        reward_tune_steps: with ``latent_learner="wahba"`` in a subspace, after each pruning's closed-form fit, this
+            many Adam steps of :class:`~torchrl_sileo.agents.RewardTuning` on the pruning buffer's executed
+            skill-phase windows (held-out episodes left out): each skill's rotation turned further so that TD-MPC2's
+            reward head reads the reward off the rotated latents, as TD-MPC2's reward loss trains its MLP. Defaults
+            to 0 (none).
         rotation_label_tolerance: the rotation-consistency step keeps only the transitions whose action is within
             this (largest absolute difference) of its nearest primitive's, the executed primitives; ``None``
             labels every transition of TD-MPC2's batch by its nearest primitive, the seed phase's and TD-MPC2's
@@ -245,6 +251,7 @@ class SileoAgent:
         shape_encoder: bool = True,
         rotation_label_tolerance: float | None = 1e-5,
         terminal: str | None = None,
+        reward_tune_steps: int = 0,
     ) -> None:
         self.pretrain_steps = check_integer("pretrain_steps", pretrain_steps)
         self.prune_every = check_integer("prune_every", prune_every, minimum=0)
@@ -338,6 +345,16 @@ class SileoAgent:
                 encoder_lr=tdmpc2.stepper.optimizer_model.param_groups[0]["lr"] if shape_encoder else None,
                 grad_clip_norm=tdmpc2.grad_clip_norm, label_tolerance=rotation_label_tolerance,
             )  # fmt: skip
+        self.reward_tuning: RewardTuning | None = None
+        if check_integer("reward_tune_steps", reward_tune_steps, minimum=0):
+            if not latent or self.dynamics.primitives.subspace is None:
+                raise ValueError(
+                    "reward_tune_steps needs rotations that share a subspace of TD-MPC2's latent "
+                    "(dynamics_space='latent', latent_learner='wahba' and subspace_dim below latent_dim), got "
+                    f"dynamics_space={self.dynamics_space!r}, latent_learner={self.latent_learner!r}, "
+                    f"subspace_dim={subspace_dim!r}."
+                )
+            self.reward_tuning = RewardTuning(reward_tune_steps, rho=tdmpc2.loss.rho)
         self.skill_planner = DiscreteMPPIPlanner(
             self.dynamics, self.skill_reward,
             self.skill_action_value if terminal == "skill" else self.skill_value, horizon=horizon,
@@ -493,6 +510,11 @@ class SileoAgent:
             ):  # a medoid that no executed action is nearest to has nothing to be fitted from
                 executing = self.library.active & torch.isin(self.library.sequence, unbacked).any(-1)
                 self.library.retire(executing.nonzero().flatten())
+        tuned = (
+            {}
+            if self.reward_tuning is None
+            else {"pruning/reward_tuning_windows": float(self._tune(data, step))}
+        )
         self.policy.skills_enabled.fill_(True)
         self.last_prune = step
         self.last_summary = summary
@@ -513,7 +535,27 @@ class SileoAgent:
         )  # fmt: skip
         return {**summary.as_dict(), "pruning/not_usable": float(len(not_usable)),
                 "pruning/normalization_shift": shift,
-                "pruning/sphere_scale": float("nan") if latent else self.dynamics.embedding.sphere_scale}  # fmt: skip
+                "pruning/sphere_scale": float("nan") if latent else self.dynamics.embedding.sphere_scale,
+                **tuned}  # fmt: skip
+
+    def _tune(self, data: TensorDictBase, step: int) -> int:
+        """:attr:`reward_tuning` on the pruning buffer ``data`` (time last): its executed skill-phase transitions of
+        usable primitives, held-out episodes left out, encoded by the current encoder; returns the windows."""
+        flat = data.reshape(-1)  # each env's steps in time order, one env after another
+        last = torch.zeros(data.shape, dtype=torch.bool)
+        last[..., -1] = True  # where one env's steps end and the next env's begin
+        primitive = flat.get("primitive").long()
+        skill = primitive.clamp_min(0)
+        valid = (primitive >= 0) & ~flat.get("continuous").bool() & ~self.held_out(flat)
+        encode = self.observation_encoder
+        with torch.no_grad():
+            latent, next_latent = encode(flat.get("observation")), encode(flat.get(("next", "observation")))
+        return self.reward_tuning(
+            self.dynamics, self.skill_reward.reward, latent, flat.get("action"),
+            flat.get(("next", "reward")).reshape(-1), skill, valid & self.dynamics.primitive_usable[skill].cpu(),
+            flat.get(("next", "done")).reshape(-1).bool() | last.reshape(-1), next_latent=next_latent,
+            generator=torch.Generator().manual_seed(self.seed + step),
+        )  # fmt: skip
 
     def _fit_rotations(
         self, transitions: TensorDictBase, skills: torch.Tensor, episode: torch.Tensor, *, choose: bool
@@ -613,7 +655,7 @@ class SileoAgent:
         if data.get("action", None) is None or data.get(("next", "reward"), None) is None:
             return {}  # nothing to score: the errors stay nan
         world_model = self.tdmpc2.loss.world_model
-        encode, reward = self.observation_value.encode, self.skill_reward._reward
+        encode, reward = self.observation_value.encode, self.skill_reward.reward
         trajectory, valid = trajectory.reshape(-1, trajectory.shape[-1]), valid.reshape(-1, valid.shape[-1])
         data = data.reshape(-1, data.shape[-1])
         done = data.get(("next", "done")).reshape(valid.shape)

@@ -113,7 +113,8 @@ class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
         self.in_keys = [keys.observation, keys.skill, keys.trajectory]
         self.out_keys = [keys.reward]
 
-    def _reward(self, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def reward(self, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """TD-MPC2's reward head at latents ``(..., L)`` and actions ``(..., A)``: the decoded reward ``(..., 1)``."""
         head = self.world_model.reward_head
         td = TensorDict({head.in_keys[0]: latent, head.in_keys[1]: action}, batch_size=latent.shape[:-1])
         return symlog_two_hot_decode(head(td).get(head.out_keys[0]), *self.support)
@@ -150,7 +151,7 @@ class SkillReward(_Encodes, AcceptsKeys, TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         latents, actions, inside = self._along(tensordict)
-        rewards = self._reward(latents, actions)
+        rewards = self.reward(latents, actions)
         weight = self._weights(inside, rewards.dtype)
         tensordict.set(self.tensor_keys.reward, (weight.unsqueeze(-1) * rewards).sum(0))
         return tensordict
@@ -218,7 +219,7 @@ class SkillActionValue(SkillReward):
         if steps > 1:  # the rewards of the steps before the last (never the longest skill's last row)
             position = torch.arange(steps - 1, device=last.device).reshape(steps - 1, *([1] * last.ndim))
             before_last = inside[:-1] & (position < last)
-            rewards = self._reward(latents[:-1], actions[:-1])
+            rewards = self.reward(latents[:-1], actions[:-1])
             value = value + (self._weights(before_last, rewards.dtype).unsqueeze(-1) * rewards).sum(0)
         tensordict.set(self.tensor_keys.value, value)
         return tensordict

@@ -11,6 +11,10 @@ The closed form survives the restriction: the Wahba cost of ``R_k`` over transit
 plus that of ``Q_k`` over the projected pairs ``U^T y -> U^T y'``, whose attitude profile is ``U^T B_k U``. So the
 statistics stay the full ``B_k`` of :class:`~torchrl_sileo.world_model.PrimitiveRotations` (streamed, decayed,
 reset as before), a new basis needs no new data, and every slot is re-solved under it at once.
+
+A slot may also carry a correction ``C_k`` in SO(r) (:meth:`SubspaceRotations.correct`), a further turn learned
+from something the statistics do not hold (the reward, :class:`~torchrl_sileo.agents.RewardTuning`): every solve
+writes ``Q_k = solve(U^T B_k U) C_k``, so that the correction outlasts the online re-solves, until the basis moves.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import torch
 
 from torchrl_sileo._validation import check_finite_tensor, check_integer
 from torchrl_sileo.geometry import project_to_so, solve_wahba
-from torchrl_sileo.geometry._checks import rotation_tolerance
+from torchrl_sileo.geometry._checks import check_rotation, rotation_tolerance
 from torchrl_sileo.world_model.primitives import PrimitiveRotations
 
 __all__ = ["SubspaceRotations"]
@@ -74,6 +78,12 @@ class SubspaceRotations(PrimitiveRotations):
         like = dict(dtype=identity.dtype, device=identity.device)
         self.register_buffer("basis", torch.eye(identity.shape[-1], r, **like))
         self.register_buffer("small", torch.eye(r, **like).expand(identity.shape[0], r, r).clone())
+        self.register_buffer("correction", self.small.clone())
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # checkpoints written before the corrections existed hold none: every slot uncorrected
+        state_dict.setdefault(prefix + "correction", torch.eye(self.subspace_dim).expand_as(self.correction))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", subspace_dim={self.subspace_dim}"
@@ -117,6 +127,27 @@ class SubspaceRotations(PrimitiveRotations):
                 "to points it moves first (fit_basis), or use PrimitiveRotations."
             )
         self.small[slots] = small
+        self.correction[slots] = torch.eye(self.subspace_dim, dtype=small.dtype, device=small.device)
+
+    def correct(self, slots: torch.Tensor | list[int], rotations: torch.Tensor) -> None:
+        """Turn the rotations of ``slots`` further by ``rotations`` ``(S, r, r)`` in SO(r), in the coordinates of
+        :attr:`subspace`: ``Q_k <- Q_k C`` now, and every later solve writes its closed form times the slot's
+        corrections (their product, in order) until :meth:`fit_basis` or a planted rotation clears them.
+
+        Raises:
+            ValueError: for slots out of range, rotations of another shape, or matrices that are not rotations;
+                nothing changes then.
+        """
+        slots = self.indices(slots, "slots")
+        r = self.subspace_dim
+        if not isinstance(rotations, torch.Tensor) or rotations.shape != (slots.numel(), r, r):
+            got = tuple(rotations.shape) if isinstance(rotations, torch.Tensor) else type(rotations).__name__
+            raise ValueError(f"rotations must have shape ({slots.numel()}, {r}, {r}), got {got}.")
+        if slots.numel():
+            check_rotation(rotations, "rotations")
+        rotations = rotations.to(self.small)
+        self.correction[slots] = self.correction[slots] @ rotations
+        self.small[slots] = self.small[slots] @ rotations
 
     def solve(self, slots: torch.Tensor | list[int] | None = None) -> None:
         """Re-solve ``Q_k`` of ``slots`` (default: every slot with data) from ``U^T B_k U`` in one batched SVD; a
@@ -127,6 +158,7 @@ class SubspaceRotations(PrimitiveRotations):
         u, acc = self.basis, self.accumulator
         eye = torch.eye(self.subspace_dim, dtype=u.dtype, device=u.device)
         small, unique = solve_wahba(u.mT @ acc.B[slots] @ u + self.identity_prior * eye)
+        small = small @ self.correction[slots]
         has_data = acc.count[slots] > 0
         self.small[slots] = torch.where(has_data[:, None, None], small, self.small[slots])
         self._mark_solved(slots, has_data, unique)
@@ -161,4 +193,5 @@ class SubspaceRotations(PrimitiveRotations):
         kept = self.rotations_of(unsolved)
         self.basis.copy_(eigenvectors[:, -self.subspace_dim :].flip(-1))
         self.small[unsolved] = project_to_so(self.basis.mT @ kept @ self.basis)
+        self.correction.copy_(torch.eye(self.subspace_dim, dtype=self.basis.dtype, device=self.basis.device))
         self.solve()
