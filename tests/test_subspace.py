@@ -144,13 +144,20 @@ def test_bad_input_names_the_problem_and_changes_nothing():
         model.fit_subspace(td)
 
 
+def _observed(num_slots: int, prior: float, count: int, seed: int, n: int = 10, r: int = 4):
+    """Slots of ``SO(r)`` in ``R^n`` whose slot 0 observed ``count`` transitions of a planted rotation, the points
+    and the rotation."""
+    _, _, planted = _planted(n, r, 1, seed=seed)
+    slots = SubspaceRotations(num_slots, n, r, identity_prior=prior, dtype=F64)
+    y = _points(count, n, seed=seed + 1)
+    slots.add(torch.zeros(count, dtype=torch.long), y, y @ planted[0].T)
+    return slots, y, planted[0]
+
+
 def test_a_state_dict_round_trip_restores_the_basis_and_the_rotations():
     n, r = 10, 4
-    _, _, planted = _planted(n, r, 1, seed=13)
-    slots = SubspaceRotations(2, n, r, identity_prior=0.5, dtype=F64)
-    y = _points(30, n, seed=14)
-    slots.add(torch.zeros(30, dtype=torch.long), y, y @ planted[0].T)
-    slots.fit_basis(torch.cat([y, y @ planted[0].T]))
+    slots, y, planted = _observed(2, 0.5, 30, seed=13)
+    slots.fit_basis(torch.cat([y, y @ planted.T]))
     copy = SubspaceRotations(2, n, r, identity_prior=0.5, dtype=F64)
     copy.load_state_dict(slots.state_dict())
     torch.testing.assert_close(copy.rotations, slots.rotations)
@@ -160,11 +167,8 @@ def test_a_state_dict_round_trip_restores_the_basis_and_the_rotations():
 
 def test_a_correction_turns_the_closed_form_outlasts_its_solves_and_a_new_basis_clears_it():
     n, r = 10, 4
-    basis, _, planted = _planted(n, r, 1, seed=21)
-    slots = SubspaceRotations(3, n, r, identity_prior=0.0, dtype=F64)
-    y = _points(40, n, seed=22)
-    slots.add(torch.zeros(40, dtype=torch.long), y, y @ planted[0].T)
-    slots.fit_basis(y @ planted[0].T - y)  # the displacements span the planted subspace
+    slots, y, planted = _observed(3, 0.0, 40, seed=21)
+    slots.fit_basis(y @ planted.T - y)  # the displacements span the planted subspace
     solved = slots.subspace_rotations[0].clone()
     c = random_rotation(r, (2,), generator=torch.Generator().manual_seed(23), dtype=F64)
     slots.correct([0], c[:1])
@@ -172,7 +176,7 @@ def test_a_correction_turns_the_closed_form_outlasts_its_solves_and_a_new_basis_
     expected = solved @ c[0] @ c[1]
     torch.testing.assert_close(slots.subspace_rotations[0], expected)
     torch.testing.assert_close(slots.rotations[0], slots.lift(expected))  # the cached lift follows
-    slots.add(torch.zeros(40, dtype=torch.long), y, y @ planted[0].T)
+    slots.add(torch.zeros(40, dtype=torch.long), y, y @ planted.T)
     slots.solve()  # the closed form of the new statistics, times the corrections
     torch.testing.assert_close(slots.subspace_rotations[0], solved @ c[0] @ c[1])
     torch.testing.assert_close(slots.subspace_rotations[1:], torch.eye(r, dtype=F64).expand(2, r, r))
@@ -195,11 +199,11 @@ def test_a_correction_turns_the_closed_form_outlasts_its_solves_and_a_new_basis_
         slots.correct([5], c[:1])
     assert all(torch.equal(v, before[k]) for k, v in slots.state_dict().items())
     # a new basis clears them (their coordinates are gone), and so does a planted rotation
-    slots.fit_basis(y @ planted[0].T - y)  # the displacements span the planted subspace
+    slots.fit_basis(y @ planted.T - y)  # the displacements span the planted subspace
     torch.testing.assert_close(slots.subspace_rotations[0], solved)
     slots.correct([0], c[:1])
-    slots.plant(0, planted[0])
-    torch.testing.assert_close(slots.rotations[0], planted[0])
+    slots.plant(0, planted)
+    torch.testing.assert_close(slots.rotations[0], planted)
     torch.testing.assert_close(slots.correction[0], torch.eye(r, dtype=F64))
 
 

@@ -52,7 +52,9 @@ reward head and Q ensemble read the rotated latents directly (no encoding per im
   in closed form from the same statistics): ``r (r - 1) / 2`` parameters per skill instead of ``n (n - 1) / 2``,
   usable from ``2 (r - 1)`` transitions instead of ``2 (n - 1)``, and a prediction step of ``2 n r + r^2``
   multiply-adds instead of ``n^2``. On three walker seeds it predicts as well as whole-sphere rotations
-  (``subspace_dim=None``) and one plan costs 0.6-0.9x theirs (``benchmarks/RESULTS.md``).
+  (``subspace_dim=None``) and one plan costs 0.6-0.9x theirs (``benchmarks/RESULTS.md``). With
+  ``reward_tune_steps`` each pruning then turns them further on the reward read off the rotated latents by
+  TD-MPC2's reward head (:class:`~torchrl_sileo.agents.RewardTuning`), as TD-MPC2's reward loss trains its MLP.
 
 Variants: ``continuous_envs`` (the paper's boosted agent plans some envs with TD-MPC2's continuous planner, their
 actions recast to the nearest skill for the rotation updates); ``composites=False`` (in ``pruning``: no composite
