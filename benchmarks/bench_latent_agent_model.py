@@ -52,6 +52,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _quick import parse_args, quick_dir  # noqa: E402
 
 from torchrl_sileo import RotationWorldModel, SimplexSphere, SubspaceRotations  # noqa: E402
+from torchrl_sileo.agents.reward_tuning import window_starts  # noqa: E402
 from torchrl_sileo.agents.rotation_step import RotationConsistencyStep  # noqa: E402
 from torchrl_sileo.agents.trainer import OnlineTrainer  # noqa: E402
 from torchrl_sileo.latent import GeneratorRotations  # noqa: E402
@@ -118,19 +119,6 @@ def exact_labels(library, action: torch.Tensor, tolerance: float) -> tuple[torch
 
 
 # ---------------------------------------------------------------------------------------------- windows
-def window_starts(valid: torch.Tensor, done: torch.Tensor, k: int) -> torch.Tensor:
-    """Starts ``t`` of the windows ``t .. t+k-1`` that are all ``valid`` and cross no episode end."""
-    n = valid.numel() - k + 1
-    if n <= 0:
-        return torch.zeros(0, dtype=torch.long)
-    ok = torch.ones(n, dtype=torch.bool)
-    for j in range(k):
-        ok &= valid[j : j + n]
-    for j in range(k - 1):
-        ok &= ~done[j : j + n]
-    return ok.nonzero().flatten()
-
-
 @torch.no_grad()
 def kstep_ratios(d: Data, valid: torch.Tensor, advance, z=None, z_next=None) -> list[float]:
     """Mean L2 error of the latent ``k`` steps ahead over no change's, ``k`` in :data:`KS`; ``advance(z, t)``

@@ -22,7 +22,8 @@ reward the env gave, for latents predicted from the window's first observation b
   pruning): each skill's rotation turned further in the agent's subspace, ``Q_k exp(G_k)``, the ``G_k`` trained
   for ``N`` Adam steps on windows of 3 of the same transitions by the rho^t-weighted squared error of the reward
   through TD-MPC2's frozen reward head (as TD-MPC2 trains its own dynamics) plus 0.1 of the sphere's
-  consistency, each ``G_k`` held near 0 by a squared penalty (agents with a shared subspace only);
+  consistency, each ``G_k`` held near 0 by a squared penalty (agents whose rotations share a subspace; the row
+  is left out for the others);
 * TD-MPC2's own dynamics MLP with the executed actions (the goal's reference), and no change.
 
 Run ``SileoAgent(holdout_world_model=True)`` agents (``agent.skills.holdout_world_model=true``) to score TD-MPC2's
@@ -191,7 +192,9 @@ def score(
             lambda z, t: onto_simnorm(sphere, model.predict(z, labels[t]))
         )
     tuned = {}
-    if reward_steps:
+    if reward_steps and subspace is None:
+        print(f"{run_dir.name}: its rotations share no subspace, so the reward-tuned row is left out")
+    elif reward_steps:
         tuned_dynamics, out["reward_tuned_s"] = reward_tuned(
             agent, d, fit & dyn.usable_mask[labels], labels, reward_steps
         )
@@ -283,7 +286,9 @@ def main(argv: list[str] | None = None) -> None:
         args.out = quick_dir() / "reward_limit.md"
         if not args.run_dirs:
             run = quick_dir() / "run"
-            command = ["recipes/train.py", *QUICK_RUN, f"run_dir={run}", f"hydra.run.dir={run}"]
+            # a subspace smaller than the tiny latent, for the reward-tuned row
+            command = ["recipes/train.py", *QUICK_RUN, "agent.skills.subspace_dim=4", f"run_dir={run}",
+                       f"hydra.run.dir={run}"]  # fmt: skip
             subprocess.run([sys.executable, *command], check=True, cwd=ROOT)
             args.run_dirs = [run]
     if not args.run_dirs:
