@@ -142,11 +142,9 @@ def reward_tuned(agent, d: Data, fit: torch.Tensor, labels: torch.Tensor, steps:
     """A copy of the agent's rotations tuned on the reward (``RewardTuning``, as ``agent.skills.reward_tune_steps``
     does after each pruning) on the ``fit`` transitions; returns the copy and its seconds."""
     dynamics = copy.deepcopy(agent.dynamics)
-    boundary = d.done.clone()
-    boundary[-1] = True
     tic = time.perf_counter()
     windows = RewardTuning(steps, rho=agent.tdmpc2.loss.rho)(
-        dynamics, agent.skill_reward.reward, d.z, d.action, d.reward, labels, fit, boundary, next_latent=d.z_next,
+        dynamics, agent.skill_reward.reward, d.z, d.action, d.reward, labels, fit, d.done, next_latent=d.z_next,
         generator=torch.Generator().manual_seed(0),
     )  # fmt: skip
     if not windows:

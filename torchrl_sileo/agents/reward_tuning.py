@@ -135,9 +135,8 @@ class RewardTuning:
             raise ValueError(
                 f"every input must hold the same {n} transitions, got lengths {sorted(lengths)}."
             )
-        starts = window_starts(
-            valid, boundary, self.horizon + 1
-        )  # the rotated steps and the one each reaches
+        # the windows: the rotated steps and the one each reaches
+        starts = window_starts(valid, boundary, self.horizon + 1)
         if not starts.numel():
             return 0
         sphere, basis = dynamics.embedding, basis.to(latent)
