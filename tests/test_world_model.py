@@ -8,7 +8,13 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_sileo import ImaginedSkillEnv, RotationWorldModel, SkillLibrary, prediction_error
+from torchrl_sileo import (
+    ImaginedSkillEnv,
+    RotationWorldModel,
+    SkillLibrary,
+    SphereEmbedding,
+    prediction_error,
+)
 from torchrl_sileo.geometry import geodesic_distance, random_rotation, sphere_map
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -629,3 +635,36 @@ def test_observe_warns_when_a_fixed_standardisation_was_never_fitted():
     model = RotationWorldModel(3, max_skills=2, normalization="fixed")
     with pytest.warns(UserWarning, match="never fitted"):
         model.observe(_transitions(truth, torch.zeros(10, dtype=torch.long), generator))
+
+
+def test_caches_answer_for_the_tensors_they_were_given_not_for_freed_ones_that_took_their_ids():
+    """A cache keyed on ``id(t)`` and ``t._version`` answers a new tensor that took the id of a freed one at the
+    same version with the freed one's result (CPython gives a freed object's address to the next one it makes: each
+    tensor here is made by one call, right after the one before it is dropped). The caches hold what they key on, so
+    each answer is that of the tensor given: the composites of given rotations, the transposed rotations, and the
+    embedding's statistics after a buffer is replaced twice between reads."""
+    library = SkillLibrary(2, max_skills=3)
+    a, b = (library.add_primitive(torch.eye(2)[i], step=0) for i in range(2))
+    ab = library.add_composite(a, b, step=0)
+    skills = RotationWorldModel(2, library=library, normalization="fixed")._composites
+    g = torch.Generator().manual_seed(0)
+    for value in random_rotation(3, (8, 3), generator=g):
+        rotations = value.clone()
+        torch.testing.assert_close(skills.rotations(rotations)[ab], value[b] @ value[a], rtol=0, atol=0)
+        del rotations
+    for _ in range(8):
+        first = torch.randn(3, 3, 3, generator=g)
+        skills.transposed(first, "primitive")
+        del first
+        second = torch.randn(3, 3, 3, generator=g)
+        torch.testing.assert_close(skills.transposed(second, "primitive"), second.mT, rtol=0, atol=0)
+        del second
+    embedding, x = SphereEmbedding(3, normalization="fixed"), torch.randn(4, 3, generator=g)
+    for _ in range(8):
+        embedding.embed(x)
+        embedding.loc = torch.randn(3, generator=g)
+        embedding.loc = torch.randn(3, generator=g)
+        z = (x - embedding.loc) / embedding.scale
+        torch.testing.assert_close(
+            embedding.embed(x), sphere_map("stereographic").to_sphere(z, embedding.sphere_scale)
+        )

@@ -13,6 +13,7 @@ import math
 import torch
 from torch import nn
 
+from torchrl_sileo._cache import TensorVersions
 from torchrl_sileo._validation import check_finite_tensor, check_one_of, check_real
 from torchrl_sileo.geometry.sphere import _SQUARE_SAFE, POLE_EPS, SPHERE_MAPS
 
@@ -127,7 +128,7 @@ class SphereEmbedding(nn.Module):
 
     def _affine(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(loc, 1 / (scale s), scale s)`` with ``s`` the sphere map's scale, cached until the statistics change."""
-        key = (id(self.loc), self.loc._version, id(self.scale), self.scale._version, self.sphere_scale)
+        key = (TensorVersions(self.loc, self.scale), self.sphere_scale)
         if self._cache.get("affine_key") != key:
             out_scale = self.scale * self.sphere_scale
             self._cache.update(affine_key=key, affine=(self.loc.clone(), 1.0 / out_scale, out_scale))

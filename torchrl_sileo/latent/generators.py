@@ -13,6 +13,7 @@ import scipy.linalg
 import torch
 from torch import nn
 
+from torchrl_sileo._cache import TensorVersions
 from torchrl_sileo._validation import check_integer
 from torchrl_sileo.world_model.primitives import PrimitiveRotations
 
@@ -132,7 +133,7 @@ class GeneratorRotations(PrimitiveRotations):
         exactly the identity (an agent's library has far fewer primitives than slots)."""
         if torch.is_grad_enabled():
             return torch.linalg.matrix_exp(self.skew())
-        key = tuple((id(p), p._version) for p in self.parameters())
+        key = TensorVersions(*self.parameters())
         if self._cached is None or self._cached[0] != key:
             self._cached = (key, self._exponentials())
         return self._cached[1]

@@ -7,6 +7,7 @@ from collections.abc import Callable
 
 import torch
 
+from torchrl_sileo._cache import TensorVersions
 from torchrl_sileo._validation import check_integer
 from torchrl_sileo.skills.library import SkillLibrary
 from torchrl_sileo.world_model.primitives import PrimitiveRotations
@@ -80,7 +81,7 @@ class CompositeSkills:
         lib, rotations = self.library, self.primitives.rotations
         if lib is None:
             return torch.arange(self.max_skills, device=rotations.device)[:, None]
-        key = ("sequences", id(lib), lib.sequence._version, lib.length._version, lib.active._version)
+        key = ("sequences", lib, TensorVersions(lib.sequence, lib.length, lib.active))
         if self._cache.get("sequences_key") != key:
             longest = max(int(lib.length.max()), 1)
             seq = lib.sequence[:, :longest].to(rotations.device).clone()
@@ -118,9 +119,9 @@ class CompositeSkills:
         lib, prims = self.library, self.primitives
         self.sequences()  # refreshes the sequences' cache key
         key = (
-            tuple((id(t), t._version) for t in (prims.fitted, prims.planted, prims.transitions, prims.unique)),
+            TensorVersions(prims.fitted, prims.planted, prims.transitions, prims.unique),
             prims.min_transitions, prims.allow_non_unique, self._cache.get("sequences_key"),
-            None if lib is None else (id(lib.active), lib.active._version),
+            None if lib is None else TensorVersions(lib.active),
         )  # fmt: skip
         if self._cache.get("usable_key") != key:
             self._cache.update(usable_key=key, usable=self.usable())
@@ -152,7 +153,7 @@ class CompositeSkills:
         name = "rotations" if primitive is None else "other_rotations"
         seq = self.sequences()
         primitive = self.primitives.rotations if primitive is None else primitive
-        key = (primitive._version, id(primitive), self._cache.get("sequences_key"))
+        key = (TensorVersions(primitive), self._cache.get("sequences_key"))
         if self._cache.get(f"{name}_key") != key:
             steps = seq.shape[1]
             if steps == 1:
@@ -194,7 +195,7 @@ class CompositeSkills:
     def transposed(self, rotations: torch.Tensor, name: str) -> torch.Tensor:
         """``(K, n, n)`` contiguous ``R_k^T`` of ``rotations`` (the skills' or the primitives', told apart by
         ``name``), cached until they change: the model's products read them as right-hand operands."""
-        key = (id(rotations), rotations._version)
+        key = TensorVersions(rotations)
         if self._cache.get(f"{name}_transposed_key") != key:
             self._cache.update(
                 {f"{name}_transposed_key": key, f"{name}_transposed": rotations.mT.contiguous()}

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import torch
 
+from torchrl_sileo._cache import TensorVersions
 from torchrl_sileo._validation import check_finite_tensor, check_integer
 from torchrl_sileo.geometry import project_to_so, solve_wahba
 from torchrl_sileo.geometry._checks import check_rotation, rotation_tolerance
@@ -109,7 +110,7 @@ class SubspaceRotations(PrimitiveRotations):
     @property
     def rotations(self) -> torch.Tensor:  # type: ignore[override]
         """``(K, n, n)``: ``I + U (Q_k - I) U^T``, cached until the basis or a ``Q_k`` changes."""
-        key = tuple((id(t), t._version) for t in (self.basis, self.small))
+        key = TensorVersions(self.basis, self.small)
         if self._cached is None or self._cached[0] != key:
             self._cached = (key, self.lift(self.small))
         return self._cached[1]
