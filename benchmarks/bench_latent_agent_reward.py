@@ -9,7 +9,8 @@ reward the env gave, for latents predicted from the window's first observation b
   ``skills/reward_error_{k}_step_observed`` of the agent's ``skills.csv``);
 * the agent's rotations, as trained;
 * rotations solved afresh per skill (Wahba with the agent's identity prior, in the agent's shared subspace when
-  it has one) from the run's executed skill-phase transitions, not held out;
+  it has one) from the run's executed skill-phase transitions, not held out; with ``--fresh-subspaces r ...``, in
+  a shared subspace of each size ``r`` fitted to the same transitions (0: the whole sphere) instead;
 * a per-skill affine map of the latent, ``z' = z + W_k [z, 1]``, ridge least squares on the same transitions,
   put back onto SimNorm's simplices (each group clamped at 0 and renormalised); and the same map without its
   bias, a linear map as a rotation is;
@@ -58,7 +59,15 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _quick import parse_args, quick_dir  # noqa: E402
-from bench_latent_agent_model import QUICK_RUN, Data, buffer_data, load_trainer, wahba, window_starts  # noqa: E402
+from bench_latent_agent_model import (  # noqa: E402
+    QUICK_RUN,
+    Data,
+    buffer_data,
+    load_trainer,
+    rotation_advance,
+    wahba,
+    window_starts,
+)
 from tensordict import TensorDict  # noqa: E402
 
 from torchrl_sileo import RotationWorldModel, SimplexSphere  # noqa: E402
@@ -160,6 +169,7 @@ def score(
     learned_steps: int = 0,
     hidden: int = HIDDEN,
     reward_steps: int = 0,
+    fresh_subspaces: list[int] | None = None,
 ) -> dict:
     """Every row's reward error and latent error on one run's held-out windows, ``k`` in :data:`KS`."""
     trainer = load_trainer(run_dir / "checkpoint", scratch)
@@ -177,7 +187,10 @@ def score(
     fitted[labels[fit].unique()] = True
     valid = skill_phase & d.held_out & dyn.usable_mask[labels] & fitted[labels]
     subspace = getattr(dyn.primitives, "subspace_dim", None)
-    fresh = wahba(agent, d, fit, labels, dyn.primitives.identity_prior, subspace_dim=subspace)
+    fresh = {
+        r or None: wahba(agent, d, fit, labels, dyn.primitives.identity_prior, subspace_dim=r or None)
+        for r in ([subspace or 0] if fresh_subspaces is None else fresh_subspaces)
+    }
     mlp = agent.tdmpc2.loss.world_model.dynamics.module
     out: dict = {"run": run_dir.name, "step": trainer.step, "fit_transitions": int(fit.sum()), "rows": {}}
     learned = {}
@@ -200,8 +213,11 @@ def score(
     advances = {
         "the agent's rotations": lambda z, t: dyn.predict(z, labels[t]),
         **tuned,
-        f"rotations solved afresh per skill (Wahba{f', subspace of {subspace}' if subspace else ''})":
-            lambda z, t: fresh.predict(z, labels[t]),
+        **{
+            f"rotations solved afresh per skill (Wahba{f', subspace of {r}' if r else ''})":
+                rotation_advance(model, labels)
+            for r, model in fresh.items()
+        },
         f"affine map per skill (ridge {ridge:g}), onto SimNorm":
             map_advance(per_skill_maps(d, fit, labels, ridge, True), labels, sphere, True),
         f"linear map per skill, no bias (ridge {ridge:g}), onto SimNorm":
@@ -277,6 +293,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--reward-steps", type=int, default=500, help="tune the agent's rotations on the reward (0: left out)"
     )
+    parser.add_argument(
+        "--fresh-subspaces", type=int, nargs="*", default=None,
+        help="sizes of the shared subspace of the rotations solved afresh (0: the whole sphere; default: the agent's)",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "latent_agent" / "reward_limit.md")
     args = parse_args(parser, {"learned_steps": 3, "hidden": 16, "reward_steps": 3}, argv)
     torch.set_num_threads(1)
@@ -295,7 +315,15 @@ def main(argv: list[str] | None = None) -> None:
     scratch = Path(tempfile.mkdtemp(prefix="sileo-reward-limit-"))
     try:
         results = [
-            score(run, scratch, args.ridge, args.learned_steps, args.hidden, args.reward_steps)
+            score(
+                run,
+                scratch,
+                args.ridge,
+                args.learned_steps,
+                args.hidden,
+                args.reward_steps,
+                args.fresh_subspaces,
+            )
             for run in args.run_dirs
         ]
     finally:
@@ -307,6 +335,11 @@ def main(argv: list[str] | None = None) -> None:
         + (f" --learned-steps {args.learned_steps}" if args.learned_steps else "")
         + ("" if args.hidden == HIDDEN else f" --hidden {args.hidden}")
         + ("" if args.reward_steps == 500 else f" --reward-steps {args.reward_steps}")
+        + (
+            ""
+            if args.fresh_subspaces is None
+            else " --fresh-subspaces " + " ".join(map(str, args.fresh_subspaces))
+        )
     )
     report(results, [command], args.out)
     args.out.with_suffix(".json").write_text(json.dumps(results, indent=1))

@@ -10,6 +10,7 @@ from tests.test_sileo_agent import _tiny_agent
 from tests.test_train_recipe import _compose
 from torchrl_sileo import RotationWorldModel, SimplexSphere, SubspaceRotations
 from torchrl_sileo.agents import RewardTuning
+from torchrl_sileo.agents.registry import AGENTS
 from torchrl_sileo.agents.reward_tuning import window_starts
 from torchrl_sileo.config import validate
 from torchrl_sileo.geometry import random_rotation
@@ -108,7 +109,12 @@ def test_bad_input_names_the_problem():
 
 
 def test_the_agents_setting_needs_rotations_in_a_subspace_of_the_latent():
-    assert _tiny_agent(dynamics_space="latent", latent_dim=32, reward_tune_steps=5).reward_tuning.steps == 5
+    tuning = _tiny_agent(dynamics_space="latent", latent_dim=32, reward_tune_steps=5).reward_tuning
+    assert (tuning.steps, tuning.consistency_coef) == (5, 0.1)
+    tuning = _tiny_agent(
+        dynamics_space="latent", latent_dim=32, reward_tune_steps=5, reward_tune_consistency=1.0
+    ).reward_tuning
+    assert tuning.consistency_coef == 1.0
     assert _tiny_agent(dynamics_space="latent", latent_dim=32).reward_tuning is None
     for kwargs in ({}, {"dynamics_space": "latent", "latent_dim": 32, "subspace_dim": None},
                    {"dynamics_space": "latent", "latent_dim": 32, "latent_learner": "generators"}):  # fmt: skip
@@ -126,4 +132,14 @@ def test_the_agents_setting_needs_rotations_in_a_subspace_of_the_latent():
         validate(_compose(*base))
     with pytest.raises(ValueError, match=r"^agent.skills.reward_tune_steps must be an integer >= 0"):
         validate(_compose(*base[:-1], "agent.skills.reward_tune_steps=-1"))
+    for value in ("-0.5", "nan"):
+        with pytest.raises(
+            ValueError, match=r"^agent.skills.reward_tune_consistency must be a finite number >= 0"
+        ):
+            validate(_compose(*base, f"agent.skills.reward_tune_consistency={value}"))
     validate(_compose(*base, "agent.dynamics_space=latent", "agent.skills.subspace_dim=4"))
+    cfg = _compose(*base, "agent.dynamics_space=latent", "agent.skills.subspace_dim=4",
+                   "agent.skills.reward_tune_consistency=1.0")  # fmt: skip
+    assert (
+        AGENTS["sileo"](cfg, 5, 2, 0.99).reward_tuning.consistency_coef == 1.0
+    )  # the config reaches the agent

@@ -114,6 +114,8 @@ class SkillsConfig(PruningConfig):
     # wahba in a subspace of the latent only: after each pruning, this many Adam steps turn each skill's rotation
     # further so that TD-MPC2's reward head reads the reward off its latents (0: none; benchmarks/RESULTS.md)
     reward_tune_steps: int = 0
+    # the weight of the sphere's consistency in that tuning: what holds the tuned latents near the observed ones
+    reward_tune_consistency: float = 0.1
 
     @property
     def pruning(self) -> PruningConfig:
@@ -325,6 +327,8 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
           f"one of {TERMINALS}, or null (the dynamics space's default)")  # fmt: skip
     steps = sk.reward_tune_steps
     check("agent.skills.reward_tune_steps", steps, isinstance(steps, int) and steps >= 0, "an integer >= 0")
+    check("agent.skills.reward_tune_consistency", sk.reward_tune_consistency,
+          _finite_number(sk.reward_tune_consistency) and sk.reward_tune_consistency >= 0, "a finite number >= 0")  # fmt: skip
     subspace = cfg.agent.dynamics_space == "latent" and sk.latent_learner == "wahba"
     subspace = subspace and dim is not None and dim < cfg.model.latent_dim
     check("agent.skills.reward_tune_steps", steps, steps == 0 or subspace,

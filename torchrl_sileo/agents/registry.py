@@ -98,5 +98,5 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         rotation_coef=sk.rotation_coef,
         rotation_lr=sk.rotation_lr, shape_encoder=sk.shape_encoder,
         rotation_label_tolerance=sk.rotation_label_tolerance, terminal=sk.terminal,
-        reward_tune_steps=sk.reward_tune_steps,
+        reward_tune_steps=sk.reward_tune_steps, reward_tune_consistency=sk.reward_tune_consistency,
     )  # fmt: skip

@@ -188,6 +188,9 @@ class SileoAgent:
             skill-phase windows (held-out episodes left out): each skill's rotation turned further so that TD-MPC2's
             reward head reads the reward off the rotated latents, as TD-MPC2's reward loss trains its MLP. Defaults
             to 0 (none).
+        reward_tune_consistency: the weight of the sphere's consistency in that tuning
+            (:class:`~torchrl_sileo.agents.RewardTuning`'s ``consistency_coef``): what holds the tuned rotations'
+            latents near the observed ones. Defaults to 0.1.
         rotation_label_tolerance: the rotation-consistency step keeps only the transitions whose action is within
             this (largest absolute difference) of its nearest primitive's, the executed primitives; ``None``
             labels every transition of TD-MPC2's batch by its nearest primitive, the seed phase's and TD-MPC2's
@@ -254,6 +257,7 @@ class SileoAgent:
         rotation_label_tolerance: float | None = 1e-5,
         terminal: str | None = None,
         reward_tune_steps: int = 0,
+        reward_tune_consistency: float = 0.1,
     ) -> None:
         self.pretrain_steps = check_integer("pretrain_steps", pretrain_steps)
         self.prune_every = check_integer("prune_every", prune_every, minimum=0)
@@ -356,7 +360,9 @@ class SileoAgent:
                     f"dynamics_space={self.dynamics_space!r}, latent_learner={self.latent_learner!r}, "
                     f"subspace_dim={subspace_dim!r}."
                 )
-            self.reward_tuning = RewardTuning(reward_tune_steps, rho=tdmpc2.loss.rho)
+            self.reward_tuning = RewardTuning(
+                reward_tune_steps, consistency_coef=reward_tune_consistency, rho=tdmpc2.loss.rho
+            )
         self.skill_planner = DiscreteMPPIPlanner(
             self.dynamics, self.skill_reward,
             self.skill_action_value if terminal == "skill" else self.skill_value, horizon=horizon,
