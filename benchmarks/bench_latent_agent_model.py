@@ -100,12 +100,14 @@ def encode(agent, observation: torch.Tensor) -> torch.Tensor:
         return torch.cat([agent.observation_value.encode(x) for x in observation.split(1024)])
 
 
-def buffer_data(trainer: OnlineTrainer) -> Data:
-    agent = trainer.agent
+def buffer_data(trainer: OnlineTrainer, agent=None) -> Data:
+    """``trainer``'s buffer, its latents under ``agent``'s encoder (default: the trainer's own agent); the held-out
+    episodes are the trainer's agent's."""
+    encoder, agent = agent or trainer.agent, trainer.agent
     data = recent_transitions(trainer.buffer).reshape(-1)
     obs, nxt = data.get("observation").float(), data.get(("next", "observation")).float()
     return Data(
-        encode(agent, obs), encode(agent, nxt), data.get("action").float(), data.get("primitive").long(),
+        encode(encoder, obs), encode(encoder, nxt), data.get("action").float(), data.get("primitive").long(),
         data.get("continuous").bool(), data.get(("next", "done")).reshape(-1).bool(), data.get("episode").long(),
         agent.held_out(data).reshape(-1), obs, nxt, data.get(("next", "reward")).float().reshape(-1),
     )  # fmt: skip

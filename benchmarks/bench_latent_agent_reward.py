@@ -30,6 +30,14 @@ reward the env gave, for latents predicted from the window's first observation b
 Run ``SileoAgent(holdout_world_model=True)`` agents (``agent.skills.holdout_world_model=true``) to score TD-MPC2's
 MLP and reward head out of sample on the held-out episodes too; by default TD-MPC2 trains on them.
 
+With ``--test-run-dirs``, one per run, each run is scored on the held-out episodes of the other run instead of its
+own (its encoder, heads and models; the windows' skills are the test episodes' actions labelled by the run's own
+primitives, where they equal one of them): a test set that every agent compared on it shares and none has
+chosen. A run whose reward tuning changes which episodes it plays is then scored on the episodes of its untuned
+twin, which neither its rotations nor its TD-MPC2 trained on. ``--merge REPORT.json ...`` writes one report of
+several such runs of the script (each run and test episodes a column, the mean over all of them), without
+scoring anything again.
+
 Each row reports the mean absolute reward error over the MLP's (the goal: at most 1.25) and the mean L2 error of
 the latent over no change's. A model that predicts the latent as well as the MLP but scores a worse reward says
 that the reward head reads its own dynamics' latents.
@@ -63,6 +71,7 @@ from bench_latent_agent_model import (  # noqa: E402
     QUICK_RUN,
     Data,
     buffer_data,
+    exact_labels,
     load_trainer,
     rotation_advance,
     wahba,
@@ -83,6 +92,7 @@ KS = (1, 2, 3)
 # the learned sphere's slices, sphere, encoder and decoder width, and batch (as in bench_latent_model.py)
 HORIZON, SPHERE_DIM, HIDDEN, BATCH = 5, 64, 512, 256
 TUNED = "the agent's rotations tuned on the reward through TD-MPC2's head"
+DEFAULT_OUT = ROOT / "benchmarks" / "latent_agent" / "reward_limit.md"
 OBSERVED, MLP, NO_CHANGE = "observed state, encoded", "TD-MPC2's dynamics MLP, executed actions", "no change"
 
 
@@ -161,6 +171,25 @@ def reward_tuned(agent, d: Data, fit: torch.Tensor, labels: torch.Tensor, steps:
     return dynamics, time.perf_counter() - tic
 
 
+def other_windows(trainer, test, d: Data) -> tuple[Data, torch.Tensor, torch.Tensor]:
+    """The held-out episodes of the run ``test`` as ``trainer``'s agent sees them: their latents under its encoder,
+    their skill-phase actions labelled by its own primitives, and the steps it may be scored on (held out in
+    ``test``, executing one of its primitives exactly); ``d`` is ``trainer``'s own data. A test step that ``trainer``
+    trained on (the same observation at the same place of a buffer in which it is not held out) is refused."""
+    agent = trainer.agent
+    e = buffer_data(test, agent)
+    test.close()
+    n = min(len(e.observation), len(d.observation))
+    seen = e.held_out[:n] & ~d.held_out[:n] & (e.observation[:n] == d.observation[:n]).all(-1)
+    if bool(seen.any()):
+        raise SystemExit(
+            f"{int(seen.sum())} held-out steps of the test run are training steps of the scored run: pick a test run"
+            " whose held-out episodes the scored run did not train on"
+        )
+    e_labels, exact = exact_labels(agent.library, e.action, 1e-5)
+    return e, e_labels, (e.primitive >= 0) & ~e.continuous & e.held_out & exact
+
+
 @torch.no_grad()
 def score(
     run_dir: Path,
@@ -170,8 +199,10 @@ def score(
     hidden: int = HIDDEN,
     reward_steps: int = 0,
     fresh_subspaces: list[int] | None = None,
+    test_dir: Path | None = None,
 ) -> dict:
-    """Every row's reward error and latent error on one run's held-out windows, ``k`` in :data:`KS`."""
+    """Every row's reward error and latent error on one run's held-out windows, ``k`` in :data:`KS` (those of the
+    run ``test_dir`` instead, when given)."""
     trainer = load_trainer(run_dir / "checkpoint", scratch)
     agent = trainer.agent
     if agent.dynamics_space != "latent":
@@ -185,7 +216,10 @@ def score(
         dyn.solve()
     fitted = torch.zeros(agent.library.max_skills, dtype=torch.bool)
     fitted[labels[fit].unique()] = True
-    valid = skill_phase & d.held_out & dyn.usable_mask[labels] & fitted[labels]
+    e, e_labels, valid = d, labels, skill_phase & d.held_out & dyn.usable_mask[labels] & fitted[labels]
+    if test_dir is not None:
+        e, e_labels, valid = other_windows(trainer, load_trainer(test_dir / "checkpoint", scratch), d)
+        valid &= dyn.usable_mask[e_labels] & fitted[e_labels]
     subspace = getattr(dyn.primitives, "subspace_dim", None)
     fresh = {
         r or None: wahba(agent, d, fit, labels, dyn.primitives.identity_prior, subspace_dim=r or None)
@@ -193,6 +227,8 @@ def score(
     }
     mlp = agent.tdmpc2.loss.world_model.dynamics.module
     out: dict = {"run": run_dir.name, "step": trainer.step, "fit_transitions": int(fit.sum()), "rows": {}}
+    if test_dir is not None:
+        out["test_run"] = test_dir.name
     learned = {}
     if learned_steps:
         with torch.enable_grad():
@@ -200,7 +236,7 @@ def score(
                 d, fit, labels, agent.library.max_skills, learned_steps, hidden
             )
         learned[f"rotations over a learned sphere of the latent ({learned_steps} steps), onto SimNorm"] = (
-            lambda z, t: onto_simnorm(sphere, model.predict(z, labels[t]))
+            lambda z, t: onto_simnorm(sphere, model.predict(z, e_labels[t]))
         )
     tuned = {}
     if reward_steps and subspace is None:
@@ -209,57 +245,67 @@ def score(
         tuned_dynamics, out["reward_tuned_s"] = reward_tuned(
             agent, d, fit & dyn.usable_mask[labels], labels, reward_steps
         )
-        tuned[f"{TUNED} ({reward_steps} steps)"] = lambda z, t: tuned_dynamics.predict(z, labels[t])
+        tuned[f"{TUNED} ({reward_steps} steps)"] = lambda z, t: tuned_dynamics.predict(z, e_labels[t])
     advances = {
-        "the agent's rotations": lambda z, t: dyn.predict(z, labels[t]),
+        "the agent's rotations": lambda z, t: dyn.predict(z, e_labels[t]),
         **tuned,
         **{
             f"rotations solved afresh per skill (Wahba{f', subspace of {r}' if r else ''})":
-                rotation_advance(model, labels)
+                rotation_advance(model, e_labels)
             for r, model in fresh.items()
         },
         f"affine map per skill (ridge {ridge:g}), onto SimNorm":
-            map_advance(per_skill_maps(d, fit, labels, ridge, True), labels, sphere, True),
+            map_advance(per_skill_maps(d, fit, labels, ridge, True), e_labels, sphere, True),
         f"linear map per skill, no bias (ridge {ridge:g}), onto SimNorm":
-            map_advance(per_skill_maps(d, fit, labels, ridge, False), labels, sphere, False),
+            map_advance(per_skill_maps(d, fit, labels, ridge, False), e_labels, sphere, False),
         **learned,
-        MLP: lambda z, t: mlp(z, d.action[t]),
+        MLP: lambda z, t: mlp(z, e.action[t]),
         NO_CHANGE: lambda z, t: z,
     }  # fmt: skip
     head = agent.skill_reward.reward
     for k in KS:
-        starts = window_starts(valid, d.done, k + 1)  # k imagined steps and the scored one, in one episode
+        starts = window_starts(valid, e.done, k + 1)  # k imagined steps and the scored one, in one episode
         out.setdefault("windows", []).append(int(starts.numel()))
-        action, target = d.action[starts + k], d.reward[starts + k].reshape(-1, 1)
-        still = (d.z[starts] - d.z[starts + k]).norm(dim=-1).mean()
-        latents = {OBSERVED: d.z[starts + k]}
+        action, target = e.action[starts + k], e.reward[starts + k].reshape(-1, 1)
+        still = (e.z[starts] - e.z[starts + k]).norm(dim=-1).mean()
+        latents = {OBSERVED: e.z[starts + k]}
         for name, advance in advances.items():
-            z = d.z[starts]
+            z = e.z[starts]
             for j in range(k):
                 z = advance(z, starts + j)
             latents[name] = z
         for name, z in latents.items():
             row = out["rows"].setdefault(name, {"reward": [], "latent": []})
             row["reward"].append(float((head(z, action) - target).abs().mean()))
-            row["latent"].append(float((z - d.z[starts + k]).norm(dim=-1).mean() / still))
+            row["latent"].append(float((z - e.z[starts + k]).norm(dim=-1).mean() / still))
     trainer.close()
     return out
 
 
+def _shown(path: Path) -> str:
+    """``path`` as a command given from the repository root would name it."""
+    path = path.resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def _column(result: dict) -> str:
+    return result["run"] + (f" on {result['test_run']}'s episodes" if "test_run" in result else "")
+
+
 def report(results: list[dict], commands: list[str], path: Path) -> None:
-    names = list(results[0]["rows"])
+    names = [name for name in results[0]["rows"] if all(name in r["rows"] for r in results)]
     ks = " / ".join(str(k) for k in KS)
     lines = [
         "# What bounds the latent agent's reward error", "",
         "Command: " + "; ".join(f"`{c}`" for c in commands), "",
-        f"Runs: {', '.join(r['run'] for r in results)} (agent step {', '.join(str(r['step']) for r in results)}; "
+        f"Runs: {', '.join(_column(r) for r in results)} (agent step {', '.join(str(r['step']) for r in results)}; "
         f"{', '.join(str(r['fit_transitions']) for r in results)} executed skill-phase training transitions; "
         f"held-out windows at k = 1: {', '.join(str(r['windows'][0]) for r in results)}).", "",
         f"Reward error k = {ks} steps ahead through TD-MPC2's reward head, over that of TD-MPC2's MLP on the same "
-        "windows (the goal: at most 1.25), per run, then the mean over runs; and the latent's mean L2 error over no "
-        "change's, mean over runs:", "",
-        "| model | " + " | ".join(r["run"] for r in results) + " | mean | latent / no change |",
-        "|---|" + "---|" * (len(results) + 2),
+        "windows (the goal: at most 1.25), per run, then the mean over runs and the runs within 1.25x at every k; "
+        "and the latent's mean L2 error over no change's, mean over runs:", "",
+        "| model | " + " | ".join(_column(r) for r in results) + " | mean | within 1.25x | latent / no change |",
+        "|---|" + "---|" * (len(results) + 3),
     ]  # fmt: skip
     for name in names:
         ratios = [[row / ref for row, ref in zip(r["rows"][name]["reward"], r["rows"][MLP]["reward"], strict=True)]
@@ -269,8 +315,10 @@ def report(results: list[dict], commands: list[str], path: Path) -> None:
             sum(col) / len(col) for col in zip(*(r["rows"][name]["latent"] for r in results), strict=True)
         ]
         cells = [" / ".join(f"{v:.2f}" for v in ratio) for ratio in ratios]
+        within = sum(all(v <= 1.25 for v in ratio) for ratio in ratios)
         lines.append(f"| {name} | " + " | ".join(cells) + " | " + " / ".join(f"{v:.2f}" for v in mean)
-                     + " | " + ("—" if name == OBSERVED else " / ".join(f"{v:.2f}" for v in latent)) + " |")  # fmt: skip
+                     + f" | {within} of {len(ratios)} | "
+                     + ("—" if name == OBSERVED else " / ".join(f"{v:.2f}" for v in latent)) + " |")  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -297,7 +345,18 @@ def main(argv: list[str] | None = None) -> None:
         "--fresh-subspaces", type=int, nargs="*", default=None,
         help="sizes of the shared subspace of the rotations solved afresh (0: the whole sphere; default: the agent's)",
     )  # fmt: skip
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "latent_agent" / "reward_limit.md")
+    parser.add_argument(
+        "--test-run-dirs", type=Path, nargs="*", default=None,
+        help="score each run on the held-out episodes of the run at the same place here instead of its own",
+    )  # fmt: skip
+    parser.add_argument(
+        "--merge",
+        type=Path,
+        nargs="*",
+        default=None,
+        help="reports' results (.json) to merge into one report",
+    )
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     args = parse_args(parser, {"learned_steps": 3, "hidden": 16, "reward_steps": 3}, argv)
     torch.set_num_threads(1)
     if args.quick:
@@ -309,11 +368,23 @@ def main(argv: list[str] | None = None) -> None:
                        f"hydra.run.dir={run}"]  # fmt: skip
             subprocess.run([sys.executable, *command], check=True, cwd=ROOT)
             args.run_dirs = [run]
+    if args.merge:
+        results = [r for path in args.merge for r in json.loads(path.read_text())]
+        commands = [r["command"] for r in results if "command" in r]
+        merge = "python benchmarks/bench_latent_agent_reward.py --merge " + " ".join(map(_shown, args.merge))
+        merge += "" if args.out == DEFAULT_OUT else f" --out {_shown(args.out)}"
+        report(results, [*dict.fromkeys(commands), merge], args.out)
+        args.out.with_suffix(".json").write_text(json.dumps(results, indent=1))
+        return
     if not args.run_dirs:
-        parser.error("--run-dirs is required (or --quick)")
+        parser.error("--run-dirs is required (or --quick, or --merge)")
+    if args.test_run_dirs is not None and len(args.test_run_dirs) != len(args.run_dirs):
+        parser.error(f"--test-run-dirs needs one run per run of --run-dirs ({len(args.run_dirs)}), got "
+                     f"{len(args.test_run_dirs)}")  # fmt: skip
     tic = time.perf_counter()
     scratch = Path(tempfile.mkdtemp(prefix="sileo-reward-limit-"))
     try:
+        tests = args.test_run_dirs or [None] * len(args.run_dirs)
         results = [
             score(
                 run,
@@ -323,8 +394,9 @@ def main(argv: list[str] | None = None) -> None:
                 args.hidden,
                 args.reward_steps,
                 args.fresh_subspaces,
-            )
-            for run in args.run_dirs
+                test,
+            )  # fmt: skip
+            for run, test in zip(args.run_dirs, tests, strict=True)
         ]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -340,7 +412,11 @@ def main(argv: list[str] | None = None) -> None:
             if args.fresh_subspaces is None
             else " --fresh-subspaces " + " ".join(map(str, args.fresh_subspaces))
         )
+        + ("" if args.test_run_dirs is None else " --test-run-dirs " + " ".join(map(str, args.test_run_dirs)))
+        + ("" if args.quick or args.out == DEFAULT_OUT else f" --out {_shown(args.out)}")
     )
+    for r in results:
+        r["command"] = command
     report(results, [command], args.out)
     args.out.with_suffix(".json").write_text(json.dumps(results, indent=1))
     for r in results:
