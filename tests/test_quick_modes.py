@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import re
 import subprocess
@@ -149,6 +150,47 @@ def test_skill_planner_quick_mode_with_latent_rotations():
                     rf"^\| 1 \| {NUMBER} / {NUMBER} \| {NUMBER} \({NUMBER}\) \|",
                     r"^No committed observation-space returns .* no comparison\.$"])  # fmt: skip
     assert _repository_files() == before
+
+
+@pytest.mark.slow
+def test_latent_agent_reward_scored_on_a_runs_own_episodes_as_a_test_run_equals_its_default(
+    tmp_path, monkeypatch
+):
+    """``bench_latent_agent_reward.py --test-run-dirs``: a run scored on its own held-out episodes as if they were
+    another run's (skills relabelled by its primitives) equals its default report, windows and errors; ``--merge``
+    of the two reports holds both columns and counts the runs within 1.25x."""
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # the bench restores trainers, with their envs, in this process
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    model = importlib.import_module("bench_latent_agent_model")
+    bench = importlib.import_module("bench_latent_agent_reward")
+    run = tmp_path / "run"
+    _check(_run(["recipes/train.py", *model.QUICK_RUN, f"run_dir={run}", f"hydra.run.dir={run}"]), [])
+    common = ["--run-dirs", str(run), "--reward-steps", "0"]
+    bench.main([*common, "--out", str(tmp_path / "own.md")])
+    bench.main([*common, "--test-run-dirs", str(run), "--out", str(tmp_path / "test.md")])
+    (own,), (test,) = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("own", "test"))
+    assert test["test_run"] == "run" and test["windows"] == own["windows"] and min(own["windows"]) > 0
+    assert test["rows"].keys() == own["rows"].keys()
+    for name, row in own["rows"].items():
+        for key in ("reward", "latent"):
+            assert test["rows"][name][key] == pytest.approx(row[key], rel=1e-4), (name, key)
+    bench.main(
+        [
+            "--merge",
+            str(tmp_path / "own.json"),
+            str(tmp_path / "test.json"),
+            "--out",
+            str(tmp_path / "all.md"),
+        ]
+    )
+    lines = (tmp_path / "all.md").read_text().splitlines()
+    assert any(
+        line.startswith("Command: ") and "--test-run-dirs" in line and "--merge" in line for line in lines
+    )
+    header = next(line for line in lines if line.startswith("| model |"))
+    assert "| run | run on run's episodes | mean | within 1.25x |" in header
+    mlp = next(line for line in lines if line.startswith(f"| {bench.MLP} |"))
+    assert "| 2 of 2 |" in mlp  # the reference is within 1.25x of itself
 
 
 def test_fidelity_official_without_the_checkout_says_how_to_get_it():
