@@ -94,6 +94,11 @@ class Data:
     next_observation: torch.Tensor  # (T, d)
     reward: torch.Tensor  # (T,) the reward of each transition
 
+    @property
+    def skill_phase(self) -> torch.Tensor:
+        """``(T,)`` bool: the steps that executed a primitive in the skill phase."""
+        return (self.primitive >= 0) & ~self.continuous
+
 
 def encode(agent, observation: torch.Tensor) -> torch.Tensor:
     with torch.no_grad():
@@ -299,7 +304,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{int(lib.is_composite.sum())} composites, latent {d.z.shape[1]}, horizon {horizon}."
     )
     # the held-out windows metrics() scores: executed skill-phase steps of held-out episodes, usable primitives
-    skill_phase = (d.primitive >= 0) & ~d.continuous
+    skill_phase = d.skill_phase
     labels = d.primitive.clamp_min(0)
     valid = skill_phase & d.held_out & dyn.usable_mask[labels]
     nearest, exact = exact_labels(lib, d.action, args.tolerance)

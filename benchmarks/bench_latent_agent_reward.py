@@ -171,12 +171,12 @@ def reward_tuned(agent, d: Data, fit: torch.Tensor, labels: torch.Tensor, steps:
     return dynamics, time.perf_counter() - tic
 
 
-def other_windows(trainer, test, d: Data) -> tuple[Data, torch.Tensor, torch.Tensor]:
-    """The held-out episodes of the run ``test`` as ``trainer``'s agent sees them: their latents under its encoder,
-    their skill-phase actions labelled by its own primitives, and the steps it may be scored on (held out in
-    ``test``, executing one of its primitives exactly); ``d`` is ``trainer``'s own data. A test step that ``trainer``
-    trained on (the same observation at the same place of a buffer in which it is not held out) is refused."""
-    agent = trainer.agent
+def other_windows(agent, test_dir: Path, scratch: Path, d: Data) -> tuple[Data, torch.Tensor, torch.Tensor]:
+    """The held-out episodes of the run ``test_dir`` as ``agent`` sees them: their latents under its encoder, their
+    skill-phase actions labelled by its own primitives, and the steps it may be scored on (held out in that run,
+    executing one of its primitives exactly); ``d`` is ``agent``'s own data. A test step that ``agent`` trained on
+    (the same observation at the same place of a buffer in which it is not held out) is refused."""
+    test = load_trainer(test_dir / "checkpoint", scratch)
     e = buffer_data(test, agent)
     test.close()
     n = min(len(e.observation), len(d.observation))
@@ -187,7 +187,7 @@ def other_windows(trainer, test, d: Data) -> tuple[Data, torch.Tensor, torch.Ten
             " whose held-out episodes the scored run did not train on"
         )
     e_labels, exact = exact_labels(agent.library, e.action, 1e-5)
-    return e, e_labels, (e.primitive >= 0) & ~e.continuous & e.held_out & exact
+    return e, e_labels, e.skill_phase & e.held_out & exact
 
 
 @torch.no_grad()
@@ -208,7 +208,7 @@ def score(
     if agent.dynamics_space != "latent":
         raise SystemExit(f"{run_dir} is not a run of agent.dynamics_space=latent")
     d = buffer_data(trainer)
-    skill_phase = (d.primitive >= 0) & ~d.continuous
+    skill_phase = d.skill_phase
     fit, labels = skill_phase & ~d.held_out, d.primitive.clamp_min(0)
     dyn = agent.dynamics
     sphere = dyn.embedding  # the SimplexSphere of TD-MPC2's latent
@@ -218,7 +218,7 @@ def score(
     fitted[labels[fit].unique()] = True
     e, e_labels, valid = d, labels, skill_phase & d.held_out & dyn.usable_mask[labels] & fitted[labels]
     if test_dir is not None:
-        e, e_labels, valid = other_windows(trainer, load_trainer(test_dir / "checkpoint", scratch), d)
+        e, e_labels, valid = other_windows(agent, test_dir, scratch, d)
         valid &= dyn.usable_mask[e_labels] & fitted[e_labels]
     subspace = getattr(dyn.primitives, "subspace_dim", None)
     fresh = {
