@@ -163,13 +163,12 @@ def wahba(
 ) -> RotationWorldModel:
     """Per-skill closed form on the frozen latents of the ``fit_mask`` transitions, labelled ``labels``; with
     ``subspace_dim``, in one subspace of that size shared by every skill, fitted to the same transitions."""
-    sphere = agent.dynamics.embedding
-    n, slots = sphere.sphere_dim, agent.library.max_skills
+    n, slots = agent.dynamics.observation_dim, agent.library.max_skills
     primitives = None
     if subspace_dim is not None:
         primitives = SubspaceRotations(slots, n, subspace_dim, identity_prior=prior, min_transitions=1)
     model = RotationWorldModel(
-        n, slots, embedding=SimplexSphere(n, sphere.simnorm_dim), primitives=primitives, identity_prior=prior,
+        n, slots, embedding=SimplexSphere(n, agent.simnorm_dim), primitives=primitives, identity_prior=prior,
         min_transitions=1,
     )  # fmt: skip
     skills = labels[fit_mask].unique()

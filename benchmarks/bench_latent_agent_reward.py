@@ -211,8 +211,8 @@ def score(
     skill_phase = d.skill_phase
     fit, labels = skill_phase & ~d.held_out, d.primitive.clamp_min(0)
     dyn = agent.dynamics
-    sphere = dyn.embedding  # the SimplexSphere of TD-MPC2's latent
-    if agent.rotation_step is None:
+    sphere = SimplexSphere(dyn.observation_dim, agent.simnorm_dim)  # TD-MPC2's latent as a sphere
+    if not agent.learns_by_gradient:
         dyn.solve()
     fitted = torch.zeros(agent.library.max_skills, dtype=torch.bool)
     fitted[labels[fit].unique()] = True

@@ -11,7 +11,11 @@ the rotation's, measured in the same run. The last columns time the SILEO agent'
 time the same whole step when every skill turns one shared subspace of size r (``--subspace``, the SILEO
 agent's ``agent.skills.subspace_dim``): :meth:`~torchrl_sileo.RotationWorldModel.predict` of a model whose
 primitives are a :class:`~torchrl_sileo.SubspaceRotations`, ``y + U (Q_k - I) U^T y`` (``2 n r + r^2``
-multiply-adds per sample instead of ``n^2``).
+multiply-adds per sample instead of ``n^2``). The last pair times the whole step over a sphere learned from the
+latent (``agent.skills.latent_learner=learned_sphere``, ``--learned-sphere m hidden``, default S^63 and 512):
+:meth:`~torchrl_sileo.RotationWorldModel.predict` of a :class:`~torchrl_sileo.latent.LearnedSphereEmbedding`
+(an encoder of two hidden layers and a linear path onto S^(m-1), a rotation ``exp(G_k)``, a decoder back, the
+SimNorm read-out), with random networks and generators: the cost does not depend on what they learned.
 
 Usage::
 
@@ -33,7 +37,7 @@ from torchrl_sileo import RotationWorldModel, SubspaceRotations
 from torchrl_sileo.agents.tdmpc2 import make_tdmpc2_modules
 from torchrl_sileo.geometry import random_rotation
 from torchrl_sileo.geometry.products import product_path, rotate_points
-from torchrl_sileo.latent import SimplexSphere
+from torchrl_sileo.latent import GeneratorRotations, LearnedSphereEmbedding, SimNormProjection, SimplexSphere
 
 SIZES = {"1M": {"latent_dim": 128, "mlp_dim": 384}, "5M": {"latent_dim": 512, "mlp_dim": 512}}
 ACTION_DIM = 6  # walker
@@ -65,6 +69,19 @@ def subspace_model(n: int, k: int, r: int, generator: torch.Generator) -> Rotati
     return model
 
 
+def learned_sphere_model(
+    n: int, k: int, m: int, hidden: int, generator: torch.Generator
+) -> RotationWorldModel:
+    """A model of ``k`` random rotations over a random learned sphere S^(m-1) of TD-MPC2's latent, as the SILEO
+    agent builds it (``latent_learner="learned_sphere"``)."""
+    embedding = LearnedSphereEmbedding(n, m, hidden=hidden, linear_path=True, readout=SimNormProjection(n))
+    primitives = GeneratorRotations(k, m, min_transitions=0)
+    with torch.no_grad():
+        primitives.generators.copy_(0.1 * torch.randn(k, m, m, generator=generator))
+    primitives.mark_learned(list(range(k)))
+    return RotationWorldModel(n, k, embedding=embedding, primitives=primitives, validate_inputs=False)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -75,21 +92,27 @@ def main() -> None:
     parser.add_argument(
         "--subspace", nargs="*", type=int, default=[16, 32], help="sizes r of a shared subspace"
     )
+    parser.add_argument(
+        "--learned-sphere", nargs=2, type=int, default=[64, 512], metavar=("M", "HIDDEN"),
+        help="the learned sphere's size and its networks' width",
+    )  # fmt: skip
     parser.add_argument("--quick", action="store_true", help="tiny sizes, a smoke run")
     args = parser.parse_args()
     torch.set_num_threads(1)
     sizes = SIZES
     if args.quick:
         sizes = {"tiny": {"latent_dim": 16, "mlp_dim": 16}}
-        args.batch, args.skills, args.repeats, args.subspace = 32, [4], 2, [4]
+        args.batch, args.skills, args.repeats, args.subspace, args.learned_sphere = 32, [4], 2, [4], [6, 8]
     g = torch.Generator().manual_seed(0)
     print(f"machine: {machine()}")
     subspace = "".join(f" subspace r = {r}, with the maps (ms) | MLP / that |" for r in args.subspace)
+    m, hidden = args.learned_sphere
     print(
         "| model | latent | skills K | rotation path | dynamics MLP (ms) | rotation (ms) | MLP / rotation "
-        f"| with the SimNorm sphere maps (ms) | MLP / that |{subspace}"
+        f"| with the SimNorm sphere maps (ms) | MLP / that |{subspace} learned sphere S^{m - 1}, {hidden} wide (ms) "
+        "| MLP / that |"
     )
-    print("|---|---|---|---|---|---|---|---|---|" + "---|---|" * len(args.subspace))
+    print("|---|---|---|---|---|---|---|---|---|" + "---|---|" * (len(args.subspace) + 1))
     for size, dims in sizes.items():
         world_model, _, _ = make_tdmpc2_modules(observation_dim=24, action_dim=ACTION_DIM, num_q=2, **dims)
         net = world_model.dynamics.module  # MLP([z, a]) with SimNorm, as TdMpc2Planner calls it
@@ -111,6 +134,11 @@ def main() -> None:
                         partial(net, latent, action), partial(model.predict, latent, skill), args.repeats
                     )
                     cells += f" {seconds * 1e3:.3f} | {mlp_again / seconds:.2f} |"
+                model = learned_sphere_model(n, k, m, hidden, g)
+                mlp_again, seconds = race(
+                    partial(net, latent, action), partial(model.predict, latent, skill), args.repeats
+                )
+                cells += f" {seconds * 1e3:.3f} | {mlp_again / seconds:.2f} |"
             path = product_path(args.batch, k, n)
             print(
                 f"| {size} | {n} | {k} | {path} | {mlp * 1e3:.3f} | {rotation * 1e3:.3f} | {mlp / rotation:.2f} "

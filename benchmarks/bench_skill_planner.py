@@ -36,7 +36,9 @@ Diagnostics (the agent's planner, policy a), to explain the comparison:
 overrides; the policies encode the observation once per plan and the heads read the latents): its runs,
 artefacts and report are kept apart from the observation-space study's (``walker-walk-latent-seed<N>``,
 ``benchmarks/planner_study/latent/seed<N>/``, ``benchmarks/skill_planner_latent.md``). ``--subspace-dim 16`` adds
-the agent's default subspace instead, under ``latent-subspace16``. ``--terminal`` sets
+the agent's default subspace instead, under ``latent-subspace16``; ``--learned-sphere`` trains the agents with
+``agent.skills.latent_learner=learned_sphere`` (rotations over a sphere learned from the latent), under
+``latent-learned-sphere``. ``--terminal`` sets
 ``agent.skills.terminal`` of the training (default: the agent's, ``state`` in the observation space and ``skill``
 on the latent; every study pins it in its overrides), and a study whose agents score the last skill by its action
 value is named with ``-terminal-skill`` (``latent-subspace16-terminal-skill``, the latent defaults; the
@@ -113,33 +115,44 @@ POLICIES = ("planner", "planner 256x4", "planner, Q terminal", "uniform skills",
 SPACES = ("observation", "latent")  # agent.dynamics_space of the study's agents
 
 
-def study_name(space: str, subspace_dim: int | None = None, terminal: str = "state") -> str:
+def study_name(
+    space: str, subspace_dim: int | None = None, terminal: str = "state", learned_sphere: bool = False
+) -> str:
     """The name of a study's runs, artefacts and report: its ``space``, ``-subspace<r>`` for the latent agent
     whose skills share a subspace of size r (``agent.skills.subspace_dim``; plain ``"latent"`` is the latent agent
-    with whole-sphere rotations, ``agent.skills.subspace_dim=null``), and ``-terminal-skill`` for agents trained
-    with ``agent.skills.terminal=skill``."""
+    with whole-sphere rotations, ``agent.skills.subspace_dim=null``), ``-learned-sphere`` for the latent agent
+    whose rotations act on a sphere learned from the latent (``agent.skills.latent_learner=learned_sphere``), and
+    ``-terminal-skill`` for agents trained with ``agent.skills.terminal=skill``."""
     if space not in SPACES:
         raise ValueError(f"space must be one of {SPACES}, got {space!r}.")
-    if subspace_dim is not None and space != "latent":
-        raise ValueError(f"subspace_dim needs space='latent', got {space!r}.")
+    if (subspace_dim is not None or learned_sphere) and space != "latent":
+        raise ValueError(f"subspace_dim and learned_sphere need space='latent', got {space!r}.")
+    if subspace_dim is not None and learned_sphere:
+        raise ValueError("learned_sphere rotations share no subspace: leave subspace_dim out.")
     if terminal not in TERMINALS:
         raise ValueError(f"terminal must be one of {TERMINALS}, got {terminal!r}.")
     name = space if subspace_dim is None else f"{space}-subspace{subspace_dim}"
+    name = f"{name}-learned-sphere" if learned_sphere else name
     return name if terminal == "state" else f"{name}-terminal-{terminal}"
 
 
-def _parse(study: str) -> tuple[str, int | None, str]:
-    """``(space, subspace_dim, terminal)`` of a study name (the inverse of :func:`study_name`)."""
+def _parse(study: str) -> tuple[str, int | None, str, bool]:
+    """``(space, subspace_dim, terminal, learned_sphere)`` of a study name (the inverse of :func:`study_name`)."""
     study, _, terminal = study.partition("-terminal-")
+    study, learned, _ = study.partition("-learned-sphere")
     space, _, subspace = study.partition("-subspace")
-    return space, int(subspace) if subspace else None, terminal or "state"
+    return space, int(subspace) if subspace else None, terminal or "state", bool(learned)
 
 
 def study_overrides(study: str) -> list[str]:
     """The train overrides of a study (see :func:`study_name`) beyond the common budget."""
-    space, subspace, terminal = _parse(study)
+    space, subspace, terminal, learned_sphere = _parse(study)
     overrides = [] if space == "observation" else [f"agent.dynamics_space={space}"]
-    if space == "latent":  # pinned, not left to the agent's default: a study's name says what its agents are
+    if learned_sphere:
+        overrides.append("agent.skills.latent_learner=learned_sphere")
+    elif (
+        space == "latent"
+    ):  # pinned, not left to the agent's default: a study's name says what its agents are
         overrides.append(f"agent.skills.subspace_dim={subspace if subspace else 'null'}")
     overrides.append(f"agent.skills.terminal={terminal}")  # pinned as well (its default depends on the space)
     return overrides
@@ -641,9 +654,11 @@ def report(
     """The study's markdown report; ``committed``: the observation-space returns a latent study is set beside."""
     seeds = sorted(results)
     terminal = getattr(args, "terminal", "state")
+    learned_sphere = getattr(args, "learned_sphere", False)
     space = study_name(
-        getattr(args, "dynamics_space", "observation"), getattr(args, "subspace_dim", None), terminal
-    )
+        getattr(args, "dynamics_space", "observation"), getattr(args, "subspace_dim", None), terminal,
+        learned_sphere,
+    )  # fmt: skip
     latent = space != "observation"
     big = (
         f", a copy searching 256 samples x 4 iterations (32 elites; on the first {args.big_episodes} episodes of "
@@ -659,7 +674,9 @@ def report(
         f"ensemble)? For {len(seeds)} seeds, a SILEO agent trained at `configs/transfer.yaml`'s walker budget"
         + (" with `agent.dynamics_space=latent` (the rotations act on TD-MPC2's encoder latent, the heads read "
            "the rotated latents)" if latent else "")
-        + ((f" and `agent.skills.subspace_dim={args.subspace_dim}` (every skill turns the same subspace)"
+        + ((" and `agent.skills.latent_learner=learned_sphere` (the rotations act on a sphere learned from the "
+            "latent, trained at each pruning)") if learned_sphere else
+           (f" and `agent.skills.subspace_dim={args.subspace_dim}` (every skill turns the same subspace)"
             if getattr(args, "subspace_dim", None) else " and `agent.skills.subspace_dim=null` (whole-sphere "
             "rotations)") if latent else "")
         + (f", trained with `agent.skills.terminal={terminal}` (its own planner scores the last skill by its action "
@@ -677,6 +694,7 @@ def report(
         "benchmarks/bench_skill_planner.py"
         + (f" --dynamics-space {args.dynamics_space}" if latent else "")
         + (f" --subspace-dim {args.subspace_dim}" if getattr(args, "subspace_dim", None) else "")
+        + (" --learned-sphere" if learned_sphere else "")
         + (f" --terminal {terminal}" if terminal != default_terminal(getattr(args, "dynamics_space", "observation")) else "")
         + (f" --seeds {' '.join(map(str, seeds))}" if list(seeds) != list(SEEDS) else "")
         + (f" --big-episodes {args.big_episodes}" if args.big_episodes != EPISODES else "")
@@ -857,6 +875,9 @@ def main() -> None:
                         help="with --dynamics-space latent: agent.skills.subspace_dim of the agents (their own "
                              "runs, artefacts and report, named latent-subspace<r>); without it, the latent "
                              "agents rotate the whole sphere (subspace_dim=null)")  # fmt: skip
+    parser.add_argument("--learned-sphere", action="store_true",
+                        help="with --dynamics-space latent: agent.skills.latent_learner=learned_sphere (their own "
+                             "runs, artefacts and report, named latent-learned-sphere)")  # fmt: skip
     parser.add_argument("--terminal", choices=TERMINALS, default=None,
                         help="agent.skills.terminal of the agents' training (default: the agent's, state in the "
                              "observation space and skill on the latent; skill: the study's name ends "
@@ -869,7 +890,7 @@ def main() -> None:
     args = parse_args(parser, {"seeds": [1], "episodes": 2, "big_episodes": 1})
     torch.set_num_threads(1)
     args.terminal = args.terminal or default_terminal(args.dynamics_space)
-    space = study_name(args.dynamics_space, args.subspace_dim, args.terminal)
+    space = study_name(args.dynamics_space, args.subspace_dim, args.terminal, args.learned_sphere)
     dump = CACHE / ("results.pt" if space == "observation" else f"results_{space}.pt")
     if args.compare_committed:
         command = "python benchmarks/bench_skill_planner.py " + " ".join(sys.argv[1:])

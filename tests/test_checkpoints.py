@@ -126,6 +126,15 @@ KILLED = {  # overrides, steps, the step of the kill, updates, the first and the
                                                     "agent.skills.holdout_world_model=true",
                                                     "agent.skills.holdout_every=4", "buffer_store=step"],
                                                    80, 65, 80, (40, 80)),
+    # rotations over a learned sphere of the latent, trained at each pruning (its model kept from one to the next)
+    "sileo-latent-learned-sphere-between-prunings": (["agent=sileo", "agent.dynamics_space=latent",
+                                                      "agent.skills.latent_learner=learned_sphere",
+                                                      "agent.skills.sphere_dim=6", "agent.skills.sphere_hidden=16",
+                                                      "agent.skills.sphere_steps=5", "agent.skills.pretrain_steps=40",
+                                                      "agent.skills.prune_every=20", "agent.skills.num_primitives=3",
+                                                      "agent.skills.holdout_world_model=true",
+                                                      "agent.skills.holdout_every=4", "buffer_store=step"],
+                                                     80, 65, 80, (40, 80)),
 }  # fmt: skip
 
 

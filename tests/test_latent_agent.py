@@ -253,17 +253,33 @@ def test_the_imagined_env_over_latents_passes_torchrl_spec_checks():
     assert bool(agent.dynamics.usable_mask[rollout["skill"]].all())
 
 
-@pytest.mark.parametrize("learner", ["generators", "wahba"])
+# the learned sphere small enough for a test: its fits at each pruning take a fraction of a second
+SMALL_SPHERE = ("agent.skills.sphere_dim=8", "agent.skills.sphere_hidden=16", "agent.skills.sphere_steps=10")
+
+
+@pytest.mark.parametrize("learner", ["generators", "learned_sphere", "wahba"])
 def test_a_latent_agent_trains_prunes_and_plans(learner, tmp_path):
     cfg = _sileo_run(tmp_path, "sileo", "walker-walk", "agent.dynamics_space=latent",
                      f"agent.skills.latent_learner={learner}", "agent.skills.min_transitions=2",
-                     "logger=csv", "logger.log_every=4")  # fmt: skip
+                     "logger=csv", "logger.log_every=4",
+                     *(SMALL_SPHERE if learner == "learned_sphere" else ()))  # fmt: skip
     trainer = OnlineTrainer(cfg)
     trainer.train()
     agent = trainer.agent
     assert agent.dynamics_space == "latent" and agent.dynamics.observation_dim == cfg.model.latent_dim
     assert bool(agent.policy.skills_enabled) and int(agent.policy.plans) > 0
     agent.dynamics.verify()
+    if learner == "learned_sphere":
+        # trained at the pruning (usable because learned, not because solved), predicting latents on SimNorm's
+        # simplices that differ from the ones they start at
+        usable = agent.dynamics.primitive_usable.nonzero().flatten()
+        assert usable.numel() and bool(agent.dynamics.primitives.planted[usable].all())
+        assert agent.dynamics.sphere_dim == 8 and not bool(agent.dynamics.primitives.transitions.any())
+        z = agent.observation_encoder(trainer.buffer[:16].get("observation"))
+        moved = agent.dynamics.predict(z, usable[:1].expand(16))
+        groups = moved.unflatten(-1, (-1, cfg.model.simnorm_dim))
+        torch.testing.assert_close(groups.sum(-1), torch.ones(groups.shape[:-1]))
+        assert bool((moved >= 0).all()) and float((moved - z).abs().max()) > 1e-4
     logged = list((tmp_path / "logs").glob("*/scalars/train/loss_rotation.csv"))
     assert bool(logged) == (learner == "generators")
     if logged:  # the rotation consistency was logged, finite, after the first pruning
@@ -286,6 +302,10 @@ def test_bad_latent_settings_fail_at_start():
         ("agent=sileo", "agent.dynamics_space=latent", "agent.skills.rotation_label_tolerance=-1"):
             r"^agent.skills.rotation_label_tolerance must be null or a finite number >= 0",
         ("agent=sileo", "agent.skills.terminal=end"): r"^agent.skills.terminal must be one of \('state', 'skill'\)",
+        ("agent=sileo", "agent.dynamics_space=latent", "agent.skills.latent_learner=learned_sphere",
+         "agent.skills.sphere_dim=1"): r"^agent.skills.sphere_dim must be an integer >= 2, got 1",
+        ("agent=sileo", "agent.skills.sphere_steps=0"): r"^agent.skills.sphere_steps must be an integer >= 1, got 0",
+        ("agent=sileo", "agent.skills.sphere_hidden=-3"): r"^agent.skills.sphere_hidden must be an integer >= 1, got -3",
     }  # fmt: skip
     for overrides, message in bad.items():
         with pytest.raises(ValueError, match=message):

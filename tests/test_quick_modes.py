@@ -54,7 +54,7 @@ FIGURES = {
     "bench_latent_model.py": [rf"^walker-walk spread seed 1 \| latent, generators: held-out MSE / no change at k=1..5( {NUMBER}){{5}}$",
                               rf"^walker-walk spread seed 1 \| latent, Wahba: held-out MSE / no change at k=1..5( {NUMBER}){{5}}$",
                               rf"^transfer seed 1 \| walk vs run, latent: distance {NUMBER} \+- {NUMBER}"],
-    "bench_latent_speed.py": [rf"^\| tiny \| 16 \| 4 \| dense \| {NUMBER} \| {NUMBER} \| {NUMBER} \| {NUMBER} \| {NUMBER} \| {NUMBER} \| {NUMBER} \|$"],
+    "bench_latent_speed.py": [rf"^\| tiny \| 16 \| 4 \| dense( \| {NUMBER}){{9}} \|$"],
     "bench_model_quality.py": [r"^## walker-walk, random$", r"^## walker-walk, agent \(seed 1\)$",
                                rf"^\| rotation, defaults .* \| \*\*{NUMBER}\*\* \|", rf"^\| MLP .* \| \*\*{NUMBER}\*\* \|"],
     "bench_planner.py": [rf"heads zero: DiscreteMPPIPlanner .* speed-up +{NUMBER}x",
@@ -271,8 +271,20 @@ def test_a_study_names_its_runs_and_adds_its_overrides(skill_planner, tmp_path):
         skill_planner.default_terminal("latent") == "skill"
         and skill_planner.default_terminal("observation") == "state"
     )
-    with pytest.raises(ValueError, match="subspace_dim needs space='latent'"):
+    learned = skill_planner.study_name("latent", terminal="skill", learned_sphere=True)
+    assert learned == "latent-learned-sphere-terminal-skill"
+    assert skill_planner.study_overrides(learned) == [
+        "agent.dynamics_space=latent",
+        "agent.skills.latent_learner=learned_sphere",
+        "agent.skills.terminal=skill",
+    ]
+    assert skill_planner.train_command(3, quick=True, space=learned)[-2] == (
+        f"run_dir={tmp_path / 'walker-walk-latent-learned-sphere-terminal-skill-seed3'}"
+    )
+    with pytest.raises(ValueError, match="subspace_dim and learned_sphere need space='latent'"):
         skill_planner.study_name("observation", 16)
+    with pytest.raises(ValueError, match="learned_sphere rotations share no subspace"):
+        skill_planner.study_name("latent", 16, learned_sphere=True)
     with pytest.raises(ValueError, match="terminal must be one of"):
         skill_planner.study_name("latent", 16, "value")
     with pytest.raises(ValueError, match="space must be one of"):

@@ -94,10 +94,16 @@ class SkillsConfig(PruningConfig):
     # true: those episodes are held out of TD-MPC2's updates too, so that its held-out errors are out of sample
     holdout_world_model: bool = False
     continuous_envs: int = 0  # boosted agent: envs that keep TD-MPC2's continuous planner (paper 4.2: 2 of 4)
-    # rotations on TD-MPC2's latent (agent.dynamics_space=latent): learned by gradient over a shared basis of
-    # generators, or by the closed form per skill (wahba)
-    latent_learner: str = "wahba"  # wahba (closed form per skill) | generators (a shared basis, by gradient)
-    num_generators: int = 32  # size of the generators' basis shared by every skill
+    # rotations on TD-MPC2's latent (agent.dynamics_space=latent): by the closed form per skill (wahba), by
+    # gradient over a shared basis of generators, or by gradient over a sphere learned from the latent, trained at
+    # each pruning (learned_sphere; benchmarks/RESULTS.md)
+    latent_learner: str = "wahba"  # wahba | generators | learned_sphere
+    num_generators: int = 32  # size of the generators' basis shared by every skill (generators)
+    # learned_sphere only: the size of the sphere's points, the width of its encoder and decoder, and the Adam
+    # steps of each pruning's fit (about a minute at these sizes on one CPU thread)
+    sphere_dim: int = 64
+    sphere_hidden: int = 512
+    sphere_steps: int = 200
     # wahba on the latent only (ignored otherwise): every skill turns the same subspace of this size (null, or
     # at least model.latent_dim: the whole sphere)
     subspace_dim: int | None = 16
@@ -313,6 +319,11 @@ def _validate_skills(cfg: TrainConfig, check) -> None:
           f"one of {LATENT_LEARNERS}")  # fmt: skip
     check("agent.skills.num_generators", sk.num_generators,
           isinstance(sk.num_generators, int) and sk.num_generators > 0, "a positive integer")  # fmt: skip
+    for key in ("sphere_dim", "sphere_hidden", "sphere_steps"):
+        value, least = getattr(sk, key), 2 if key == "sphere_dim" else 1
+        check(
+            f"agent.skills.{key}", value, isinstance(value, int) and value >= least, f"an integer >= {least}"
+        )
     dim = sk.subspace_dim
     check("agent.skills.subspace_dim", dim, dim is None or (isinstance(dim, int) and dim >= 2),
           "null or an integer >= 2")  # fmt: skip

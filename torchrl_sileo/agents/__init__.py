@@ -9,6 +9,7 @@ from torchrl_sileo.agents.rotation_dynamics import ActionRotationDynamics, with_
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillActionValue, SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
+from torchrl_sileo.agents.sphere_fit import LearnedSphereFit
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules, tdmpc2_discount
 from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
@@ -17,6 +18,7 @@ __all__ = [
     "ActionRotationDynamics",
     "BatchedTdMpc2Planner",
     "FastMish",
+    "LearnedSphereFit",
     "ReplayStore",
     "RewardTuning",
     "SampledPairTdMpc2Loss",

@@ -99,4 +99,5 @@ def build_sileo(cfg: TrainConfig, observation_dim: int, action_dim: int, discoun
         rotation_lr=sk.rotation_lr, shape_encoder=sk.shape_encoder,
         rotation_label_tolerance=sk.rotation_label_tolerance, terminal=sk.terminal,
         reward_tune_steps=sk.reward_tune_steps, reward_tune_consistency=sk.reward_tune_consistency,
+        sphere_dim=sk.sphere_dim, sphere_hidden=sk.sphere_hidden, sphere_steps=sk.sphere_steps,
     )  # fmt: skip

@@ -42,6 +42,17 @@ reward head and Q ensemble read the rotated latents directly (no encoding per im
   ``shape_encoder`` the term also trains TD-MPC2's encoder, so that it learns a latent in which skills are
   rotations. A pruning warm-starts its new primitives from the closed-form fit on the encoded pruning buffer and
   keeps the learned ones.
+* ``latent_learner="learned_sphere"``: rotations over a sphere learned from TD-MPC2's latent: a
+  :class:`~torchrl_sileo.latent.LearnedSphereEmbedding` onto S^(``sphere_dim`` - 1), its encoder and decoder
+  ``sphere_hidden`` wide with a linear path beside each, and one generator per skill
+  (:class:`~torchrl_sileo.latent.GeneratorRotations`). Each pruning trains it for ``sphere_steps`` Adam steps of
+  :class:`~torchrl_sileo.agents.LearnedSphereFit` on the re-encoded pruning buffer, held-out episodes left out;
+  the model is kept from one pruning to the next and fixed in between. A primitive the skill planner has executed
+  learns from its executions, one not executed yet from the transitions that Algorithm 1's EXTRACT labels to it;
+  a new primitive with neither is retired. The predictions are decoded and put back onto SimNorm's simplices
+  (:class:`~torchrl_sileo.latent.SimNormProjection`) for TD-MPC2's heads. Fitted offline to walker agents'
+  buffers, this model predicts the reward 2-3 steps ahead on held-out episodes better than no change, which the
+  closed form does not (``benchmarks/RESULTS.md``); a fit costs about a minute on one CPU thread.
 * ``latent_learner="wahba"`` (default): the paper's closed form per skill on latent pairs; the statistics are
   rebuilt from the re-encoded pruning buffer at each pruning (the encoder moves in between) and updated online
   from the encoded executed transitions. The default because it learns at the agent's budgets where the
@@ -78,9 +89,10 @@ from torchrl_sileo.agents.reward_tuning import RewardTuning
 from torchrl_sileo.agents.rotation_step import RotationConsistencyStep
 from torchrl_sileo.agents.skill_heads import SkillActionValue, SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
+from torchrl_sileo.agents.sphere_fit import LearnedSphereFit
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent
 from torchrl_sileo.imagination import prediction_error
-from torchrl_sileo.latent import GeneratorRotations, SimplexSphere
+from torchrl_sileo.latent import GeneratorRotations, LearnedSphereEmbedding, SimNormProjection, SimplexSphere
 from torchrl_sileo.planners import DiscreteMPPIPlanner, UniformSkillPlanner
 from torchrl_sileo.skills.data import recent_transitions
 from torchrl_sileo.skills.library import SkillLibrary
@@ -104,7 +116,7 @@ __all__ = [
 #: Where the skills' rotations act, the sphere-embedded observation (the paper's main path) or TD-MPC2's latent.
 DYNAMICS_SPACES = ("observation", "latent")
 #: How rotations on TD-MPC2's latent are learned, by gradient over shared generators or in closed form per skill.
-LATENT_LEARNERS = ("generators", "wahba")
+LATENT_LEARNERS = ("generators", "learned_sphere", "wahba")
 #: The rotation statistics' decay per transition on TD-MPC2's latent (``forgetting=None``): on three walker seeds
 #: it keeps the 5-step latent error at the 1-step one's, where no decay lets it drift to 1.3-2.2x of it
 #: (``benchmarks/RESULTS.md``).
@@ -133,6 +145,7 @@ class SileoAgent:
 
     Attributes:
         tdmpc2: the TD-MPC2 agent (its latent world model, losses, optimisers and continuous planner).
+        simnorm_dim: the size of TD-MPC2's SimNorm groups (what makes its latent a product of simplices).
         library: the skill graph (:class:`~torchrl_sileo.skills.SkillLibrary`).
         dynamics: the rotation dynamics of the skills (:class:`~torchrl_sileo.RotationWorldModel`).
         skill_planner: the :class:`~torchrl_sileo.DiscreteMPPIPlanner` over the skills.
@@ -175,7 +188,10 @@ class SileoAgent:
             those of the observation space and ignored with ``"latent"``.
         latent_dim, simnorm_dim: the size of TD-MPC2's latent and of its SimNorm groups (``"latent"`` only).
         latent_learner: one of :data:`LATENT_LEARNERS`. Defaults to ``"wahba"``.
-        num_generators: size of the generators' shared basis. Defaults to 32.
+        num_generators: size of the generators' shared basis (``latent_learner="generators"``). Defaults to 32.
+        sphere_dim, sphere_hidden, sphere_steps: with ``latent_learner="learned_sphere"``, the size of the learned
+            sphere's points, the width of its encoder and decoder, and the Adam steps of each pruning's fit.
+            Defaults to 64, 512 and 200.
         subspace_dim: the size of the subspace every skill turns (``dynamics_space="latent"`` with
             ``latent_learner="wahba"`` only; ignored otherwise). Defaults to 16; ``None``, or at least
             ``latent_dim``: whole-sphere rotations. ``min_transitions`` then defaults to ``2 (subspace_dim - 1)``.
@@ -194,7 +210,8 @@ class SileoAgent:
         rotation_label_tolerance: the rotation-consistency step keeps only the transitions whose action is within
             this (largest absolute difference) of its nearest primitive's, the executed primitives; ``None``
             labels every transition of TD-MPC2's batch by its nearest primitive, the seed phase's and TD-MPC2's
-            continuous actions included. Defaults to 1e-5.
+            continuous actions included. The learned sphere's fit tells a primitive's executions by the same
+            tolerance (``None``: every labelled transition). Defaults to 1e-5.
         terminal: what the skill planner's value module scores, one of
             :data:`~torchrl_sileo.planners.mppi.TERMINALS`: ``"state"``, ``skill_value`` after the last skill
             (TD-MPC2's form); ``"skill"``, ``skill_action_value`` (:class:`~torchrl_sileo.SkillActionValue`), the
@@ -258,6 +275,9 @@ class SileoAgent:
         terminal: str | None = None,
         reward_tune_steps: int = 0,
         reward_tune_consistency: float = 0.1,
+        sphere_dim: int = 64,
+        sphere_hidden: int = 512,
+        sphere_steps: int = 200,
     ) -> None:
         self.pretrain_steps = check_integer("pretrain_steps", pretrain_steps)
         self.prune_every = check_integer("prune_every", prune_every, minimum=0)
@@ -295,11 +315,22 @@ class SileoAgent:
         if terminal is None:
             terminal = default_terminal(self.dynamics_space)
         self.library = SkillLibrary(action_dim, max_skills=max_skills, max_length=max_length)
+        self.simnorm_dim = simnorm_dim
         if latent:
             if latent_dim is None:
                 raise ValueError("dynamics_space='latent' needs latent_dim, the size of TD-MPC2's latent.")
             embedding = SimplexSphere(latent_dim, simnorm_dim)
             primitives = None
+            if self.latent_learner == "learned_sphere":
+                sphere_dim = check_integer("sphere_dim", sphere_dim, minimum=2)
+                embedding = LearnedSphereEmbedding(
+                    latent_dim, sphere_dim, hidden=check_integer("sphere_hidden", sphere_hidden),
+                    linear_path=True, readout=SimNormProjection(latent_dim, simnorm_dim),
+                )  # fmt: skip
+                primitives = GeneratorRotations(
+                    max_skills, sphere_dim, identity_prior=identity_prior, forgetting=forgetting,
+                    min_transitions=1 if min_transitions is None else min_transitions,
+                )  # fmt: skip
             if subspace_dim is not None:
                 subspace_dim = check_integer("subspace_dim", subspace_dim, minimum=2)
             if self.latent_learner == "wahba" and subspace_dim is not None and subspace_dim < latent_dim:
@@ -351,6 +382,12 @@ class SileoAgent:
                 encoder_lr=tdmpc2.stepper.optimizer_model.param_groups[0]["lr"] if shape_encoder else None,
                 grad_clip_norm=tdmpc2.grad_clip_norm, label_tolerance=rotation_label_tolerance,
             )  # fmt: skip
+        self.sphere_fit: LearnedSphereFit | None = None
+        self.label_tolerance = rotation_label_tolerance
+        if latent and self.latent_learner == "learned_sphere":
+            self.sphere_fit = LearnedSphereFit(
+                check_integer("sphere_steps", sphere_steps), rho=tdmpc2.loss.rho
+            )
         self.reward_tuning: RewardTuning | None = None
         if check_integer("reward_tune_steps", reward_tune_steps, minimum=0):
             if not latent or self.dynamics.primitives.subspace is None:
@@ -426,6 +463,12 @@ class SileoAgent:
             x, x_next = encode(x), encode(x_next)
         return self.dynamics.transitions_batch(x, transitions.get("skill"), x_next)
 
+    @property
+    def learns_by_gradient(self) -> bool:
+        """Whether the rotations are learned by gradient (``latent_learner`` ``"generators"`` or
+        ``"learned_sphere"``): then no closed-form solve or online statistics move them."""
+        return self.rotation_step is not None or self.sphere_fit is not None
+
     def held_out(self, data: TensorDictBase) -> torch.Tensor:
         """Which transitions of ``data`` the rotations never observe: those of every ``holdout_every``-th episode,
         by the ``"episode"`` id the trainer stores (or the collector's ``("collector", "traj_ids")``)."""
@@ -449,7 +492,7 @@ class SileoAgent:
         primitive = flat.get("primitive")
         executed = primitive >= 0
         observe = executed & ~self.held_out(flat)
-        if bool(observe.any()) and self.rotation_step is None:  # gradient-learned rotations train in update()
+        if bool(observe.any()) and not self.learns_by_gradient:  # they train in update() or at the prunings
             sel = flat[observe]
             self.dynamics.observe(self._encoded(sel.select("observation", ("next", "observation")).set(
                 "skill", sel.get("primitive"))))  # fmt: skip
@@ -503,26 +546,36 @@ class SileoAgent:
             # the held-out episodes are never fitted; with refit, every live primitive with transitions in the
             # buffer is refitted under the new normalisation (or the moved encoder), else only the new primitives
             # are; rotations learned by gradient are kept, and only new primitives get the closed-form warm start
+            # (the learned sphere's are reset, then trained with the rest after the pruning)
             fitted = ~self.held_out(data.reshape(-1))
             transitions, episode = summary.transitions[fitted], _episodes(data.reshape(-1))[fitted]
             labelled = transitions.get("skill").unique()
             new = torch.tensor(summary.primitives, dtype=torch.long)
             refitted = self.refit and self.rotation_step is None
             skills = labelled[torch.isin(labelled, self.library.live_primitives() if refitted else new)]
-            if skills.numel():
+            if self.sphere_fit is not None:
+                # a new primitive's slot may hold a retired one's rotation: it starts again from the identity
+                self.dynamics.reset(new)
+            elif skills.numel():
                 chosen = torch.isin(transitions.get("skill"), skills)
                 self._fit_rotations(transitions[chosen], skills, episode[chosen], choose=first or self.refit)
-            unbacked = new[~torch.isin(new, labelled)]
-            if (
-                unbacked.numel()
-            ):  # a medoid that no executed action is nearest to has nothing to be fitted from
-                executing = self.library.active & torch.isin(self.library.sequence, unbacked).any(-1)
-                self.library.retire(executing.nonzero().flatten())
+            # a medoid that no executed action is nearest to has nothing to be fitted from
+            self._retire_executing(new[~torch.isin(new, labelled)])
         tuned = (
             {}
             if self.reward_tuning is None
             else {"pruning/reward_tuning_windows": float(self._tune(data, step))}
         )
+        if self.sphere_fit is not None:
+            tuned["pruning/sphere_fit_windows"] = float(self._fit_sphere(data, step))
+            untrained = new[~self.dynamics.primitives.planted[new]]
+            if untrained.numel():  # nor has a new primitive that no transition of the fit was labelled to
+                warnings.warn(
+                    f"new primitives {untrained.tolist()} have no transition out of the held-out episodes to train "
+                    "their rotations on: they are retired.",
+                    stacklevel=2,
+                )
+                self._retire_executing(untrained)
         self.policy.skills_enabled.fill_(True)
         self.last_prune = step
         self.last_summary = summary
@@ -546,22 +599,62 @@ class SileoAgent:
                 "pruning/sphere_scale": float("nan") if latent else self.dynamics.embedding.sphere_scale,
                 **tuned}  # fmt: skip
 
-    def _tune(self, data: TensorDictBase, step: int) -> int:
-        """:attr:`reward_tuning` on the pruning buffer ``data`` (time last): its executed skill-phase transitions of
-        usable primitives, held-out episodes left out, encoded by the current encoder; returns the windows."""
+    def _retire_executing(self, primitives: torch.Tensor) -> None:
+        """Retire every active skill that executes one of ``primitives`` (the primitives themselves included)."""
+        if primitives.numel():
+            executing = self.library.active & torch.isin(self.library.sequence, primitives).any(-1)
+            self.library.retire(executing.nonzero().flatten())
+
+    def _skill_phase(
+        self, data: TensorDictBase
+    ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The pruning buffer ``data`` (time last) flat, each env's steps in time order: the transitions, the
+        primitive slot each executed, which were executed in the skill phase out of the held-out episodes, and
+        after which time jumps (an episode's end, or one env's steps giving way to the next's)."""
         flat = data.reshape(-1)  # each env's steps in time order, one env after another
         last = torch.zeros(data.shape, dtype=torch.bool)
         last[..., -1] = True  # where one env's steps end and the next env's begin
         primitive = flat.get("primitive").long()
-        skill = primitive.clamp_min(0)
         valid = (primitive >= 0) & ~flat.get("continuous").bool() & ~self.held_out(flat)
+        boundary = flat.get(("next", "done")).reshape(-1).bool() | last.reshape(-1)
+        return flat, primitive.clamp_min(0), valid, boundary
+
+    @torch.no_grad()
+    def _encode_pairs(self, flat: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """TD-MPC2's latents of ``flat``'s observations and next observations under the current encoder."""
         encode = self.observation_encoder
-        with torch.no_grad():
-            latent, next_latent = encode(flat.get("observation")), encode(flat.get(("next", "observation")))
+        return encode(flat.get("observation")), encode(flat.get(("next", "observation")))
+
+    def _tune(self, data: TensorDictBase, step: int) -> int:
+        """:attr:`reward_tuning` on the pruning buffer ``data``'s executed skill-phase transitions of usable
+        primitives, held-out episodes left out, encoded by the current encoder; returns the windows."""
+        flat, skill, valid, boundary = self._skill_phase(data)
+        latent, next_latent = self._encode_pairs(flat)
         return self.reward_tuning(
             self.dynamics, self.skill_reward.reward, latent, flat.get("action"),
             flat.get(("next", "reward")).reshape(-1), skill, valid & self.dynamics.primitive_usable[skill].cpu(),
-            flat.get(("next", "done")).reshape(-1).bool() | last.reshape(-1), next_latent=next_latent,
+            boundary, next_latent=next_latent, generator=torch.Generator().manual_seed(self.seed + step),
+        )  # fmt: skip
+
+    def _fit_sphere(self, data: TensorDictBase, step: int) -> int:
+        """:attr:`sphere_fit` on the pruning buffer ``data``, held-out episodes left out, encoded by the current
+        encoder. Each step is labelled by the library's nearest primitive (Algorithm 1's EXTRACT); a primitive that
+        the skill planner executed in the buffer (an action within ``rotation_label_tolerance`` of it) is learned
+        from those executions alone, one never executed yet (every primitive at the first pruning, a new one at
+        the others) from the steps labelled to it. Returns the windows."""
+        flat, _, _, boundary = self._skill_phase(data)
+        action = flat.get("action")
+        skill = self.library.nearest_primitive(action)
+        valid = ~self.held_out(flat)
+        if self.label_tolerance is not None:
+            gap = (action - self.library.primitive_action[skill].to(action)).abs().amax(-1)
+            executed = valid & (gap <= self.label_tolerance)
+            has_executions = torch.zeros(self.library.max_skills, dtype=torch.bool)
+            has_executions[skill[executed]] = True
+            valid = executed | (valid & ~has_executions[skill])
+        latent, next_latent = self._encode_pairs(flat)
+        return self.sphere_fit(
+            self.dynamics, latent, next_latent, skill, valid, boundary,
             generator=torch.Generator().manual_seed(self.seed + step),
         )  # fmt: skip
 
@@ -628,7 +721,7 @@ class SileoAgent:
                 out[f"skills/reward_error_{k}_step{name}"] = float("nan")
         if buffer is None or not bool(policy.skills_enabled) or not self.holdout_every:
             return out
-        if self.rotation_step is None:  # rotations learned by gradient are what they are
+        if not self.learns_by_gradient:  # rotations learned by gradient are what they are
             self.dynamics.solve()
         data = recent_transitions(buffer, 20_000)
         primitive, usable = data.get("primitive"), self.dynamics.usable_mask

@@ -87,6 +87,9 @@ class LearnedSphereEmbedding(nn.Module):
         linear_path: add a linear map of the input beside the encoder's and the decoder's networks
             (:class:`LinearPath`): with it a skill's predicted change, ``decode(R encode(x))``, can be near-linear in
             the observation, as an affine model is. Defaults to ``False``.
+        readout: a module applied to the decoded observations (:meth:`unembed`) that puts them back where
+            observations live: :class:`~torchrl_sileo.latent.SimNormProjection` for TD-MPC2 latents. It is not
+            trained through (the losses score :meth:`decode`'s output). Defaults to ``None`` (none).
         dtype: ``torch.float32`` (default) or ``torch.float64``.
         device: device of the parameters.
 
@@ -123,6 +126,7 @@ class LearnedSphereEmbedding(nn.Module):
         encoder_net: nn.Module | None = None,
         decoder_net: nn.Module | None = None,
         linear_path: bool = False,
+        readout: nn.Module | None = None,
         dtype: torch.dtype = torch.float32,
         device: torch.device | str | None = None,
     ) -> None:
@@ -132,11 +136,13 @@ class LearnedSphereEmbedding(nn.Module):
         check_integer("hidden", hidden)
         check_integer("depth", depth)
         check_one_of("dtype", dtype, (torch.float32, torch.float64))
-        for name, net in (("encoder_net", encoder_net), ("decoder_net", decoder_net)):
+        for name, net in (("encoder_net", encoder_net), ("decoder_net", decoder_net), ("readout", readout)):
             if net is not None and not isinstance(net, nn.Module):
                 raise ValueError(f"{name} must be a torch.nn.Module or None, got {type(net).__name__}.")
         if not isinstance(linear_path, bool):
             raise ValueError(f"linear_path must be a bool, got {type(linear_path).__name__}.")
+        if readout is not None and not decoder:
+            raise ValueError("readout is given but decoder=False: a readout maps decoded observations.")
         if decoder_net is not None and not decoder:
             raise ValueError("decoder_net is given but decoder=False: pass decoder=True to use it.")
         if encoder_net is None:
@@ -152,6 +158,7 @@ class LearnedSphereEmbedding(nn.Module):
             if linear_path:
                 decoder_net = LinearPath(sphere_dim, observation_dim, decoder_net, dtype=dtype, device=device)
             self.decoder = TensorDictModule(decoder_net, in_keys=["latent"], out_keys=["reconstruction"])
+        self.readout = readout
         factory = {"dtype": dtype, "device": device}
         self.register_buffer("loc", torch.zeros(observation_dim, **factory))
         self.register_buffer("scale", torch.ones(observation_dim, **factory))
@@ -196,8 +203,10 @@ class LearnedSphereEmbedding(nn.Module):
         return self.decoder.module(points)
 
     def unembed(self, points: torch.Tensor) -> torch.Tensor:
-        """Observations ``(..., d)`` decoded from points ``(..., n)`` (:meth:`decode`, then un-standardised)."""
-        return torch.addcmul(self.loc, self.decode(points), self.scale)
+        """Observations ``(..., d)`` decoded from points ``(..., n)`` (:meth:`decode`, then un-standardised, then
+        the ``readout`` if any)."""
+        observation = torch.addcmul(self.loc, self.decode(points), self.scale)
+        return observation if self.readout is None else self.readout(observation)
 
     def draw(self, noise: torch.Tensor) -> torch.Tensor:
         """A typical observation from standard normal ``noise`` ``(..., d)``: ``loc + scale * noise``."""

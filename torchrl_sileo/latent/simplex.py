@@ -20,7 +20,7 @@ from torch import nn
 
 from torchrl_sileo._validation import check_integer
 
-__all__ = ["SimplexSphere"]
+__all__ = ["SimNormProjection", "SimplexSphere"]
 
 
 class SimplexSphere(nn.Module):
@@ -71,8 +71,7 @@ class SimplexSphere(nn.Module):
 
     def unembed(self, points: torch.Tensor) -> torch.Tensor:
         """SimNorm latents ``(..., L)``: each group's squared entries over their sum."""
-        squares = (points * points).unflatten(-1, (self.groups, self.simnorm_dim))
-        return (squares / squares.sum(-1, keepdim=True).clamp_min(1e-12)).flatten(-2)
+        return _normalise_groups(points * points, self.simnorm_dim)
 
     def draw(self, noise: torch.Tensor) -> torch.Tensor:
         """A latent of SimNorm's product of simplices from standard normal ``noise`` ``(..., L)``."""
@@ -94,3 +93,49 @@ class SimplexSphere(nn.Module):
             self.sphere_dim,
             self.simnorm_dim,
         )
+
+
+def _normalise_groups(entries: torch.Tensor, simnorm_dim: int) -> torch.Tensor:
+    """Non-negative ``entries`` ``(..., L)``, each group of ``simnorm_dim`` divided by its sum."""
+    groups = entries.unflatten(-1, (-1, simnorm_dim))
+    return (groups / groups.sum(-1, keepdim=True).clamp_min(1e-12)).flatten(-2)
+
+
+class SimNormProjection(nn.Module):
+    """Any vector of R^L back onto TD-MPC2's SimNorm latent: each group clamped at 0 and divided by its sum.
+
+    The read-out of a model that predicts TD-MPC2 latents through a network of its own (a
+    :class:`~torchrl_sileo.latent.LearnedSphereEmbedding`'s decoder, ``readout=``): TD-MPC2's reward head and
+    Q-functions then read latents of the kind its encoder writes. Points already on the simplices are left as they
+    are. A group with no positive entry is left at 0 (it has no direction on its simplex).
+
+    Args:
+        latent_dim: L, the size of the latent.
+        simnorm_dim: V, the size of each SimNorm group (TD-MPC2's ``simnorm_dim``, 8). ``L`` must be a multiple.
+
+    Examples:
+        >>> import torch
+        >>> project = SimNormProjection(16, simnorm_dim=8)
+        >>> z = torch.randn(5, 2, 8).softmax(-1).reshape(5, 16)
+        >>> bool(torch.allclose(project(z), z))
+        True
+        >>> moved = project(z + 0.1 * torch.randn(5, 16))
+        >>> bool(torch.allclose(moved.reshape(5, 2, 8).sum(-1), torch.ones(5, 2))), bool((moved >= 0).all())
+        (True, True)
+    """
+
+    def __init__(self, latent_dim: int, simnorm_dim: int = 8) -> None:
+        super().__init__()
+        self.latent_dim = check_integer("latent_dim", latent_dim, minimum=2)
+        self.simnorm_dim = check_integer("simnorm_dim", simnorm_dim)
+        if latent_dim % simnorm_dim:
+            raise ValueError(
+                f"latent_dim ({latent_dim}) must be a multiple of simnorm_dim ({simnorm_dim}): SimNorm splits the "
+                "latent into groups of simnorm_dim entries."
+            )
+
+    def extra_repr(self) -> str:
+        return f"latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}"
+
+    def forward(self, latent: torch.Tensor) -> torch.Tensor:
+        return _normalise_groups(latent.clamp_min(0.0), self.simnorm_dim)
