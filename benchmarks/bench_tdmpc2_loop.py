@@ -20,7 +20,8 @@ for both). The skill planner plans over 64 primitive skills (a plan per agent st
 often) with the agent's own heads, zero-initialised as built and "informative" (their zero layers re-drawn,
 ``bench_planner.py``), with the rotations on the observation sphere (``sileo``) and on TD-MPC2's latent
 (``sileo-latent``: generators over the shared basis, the plan's one encoding included; the heads read the rotated
-latents), against our TD-MPC2 planner and torchrl's ``TdMpc2Planner``. ``--rotation`` times one plan of our TD-MPC2 planner with ``ActionRotationDynamics``
+latents; ``--subspace r``: the closed form in a shared subspace; ``--learned-sphere``: over a learned sphere of the
+latent, ``sileo-latent-learned-sphere``), against our TD-MPC2 planner and torchrl's ``TdMpc2Planner``. ``--rotation`` times one plan of our TD-MPC2 planner with ``ActionRotationDynamics``
 (``agent.dynamics=rotation``) against the same planner with the dynamics MLP, and with a free dynamics
 (``z' = z``, a slice: the fastest plan that any dynamics allows, so the ceiling of the ratio). ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
 and CPU seconds of this process; inductor compiles in worker processes) and its plans after that.
@@ -113,10 +114,13 @@ def bench_components(task: str, size: str, envs: int, reps: int) -> dict[str, fl
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def bench_sileo(task: str, size: str, reps: int, subspace: tuple[int, ...] = ()) -> list[dict[str, float]]:
+def bench_sileo(
+    task: str, size: str, reps: int, subspace: tuple[int, ...] = (), learned_sphere: bool = False
+) -> list[dict[str, float]]:
     """CPU seconds per plan of the SILEO agent's skill planner (rotations on the observation sphere, then on
     TD-MPC2's latent: one encoding per plan included; then in shared subspaces of the sizes ``subspace`` of the
-    latent), of our TD-MPC2 planner and of torchrl's ``TdMpc2Planner``, and per update."""
+    latent; with ``learned_sphere``, over a learned sphere of the latent), of our TD-MPC2 planner and of torchrl's
+    ``TdMpc2Planner``, and per update."""
     from bench_planner import _informative
 
     from torchrl_sileo.agents.sileo import SileoAgent
@@ -126,13 +130,15 @@ def bench_sileo(task: str, size: str, reps: int, subspace: tuple[int, ...] = ())
     latent_dim = SIZES[size]["latent_dim"]
     torchrl_planner = _agent(task, size, False).planner
     rows = []
-    for space, r in [("observation", None), ("latent", None), *(("latent", r) for r in subspace)]:
+    learned = [("latent", "learned_sphere")] if learned_sphere else []
+    for space, r in [("observation", None), ("latent", None), *(("latent", r) for r in subspace), *learned]:
         for heads in ("zero", "informative"):
             tdmpc2 = _agent(task, size, True)
+            learner = "generators" if r is None else "learned_sphere" if r == "learned_sphere" else "wahba"
             agent = SileoAgent(tdmpc2, obs_dim, act_dim, pretrain_steps=1, max_skills=64,
                                pruning=PruningConfig(num_primitives=16), dynamics_space=space,
-                               latent_dim=latent_dim, latent_learner="generators" if r is None else "wahba",
-                               subspace_dim=r)  # fmt: skip
+                               latent_dim=latent_dim, latent_learner=learner,
+                               subspace_dim=r if learner == "wahba" else None)  # fmt: skip
             g = torch.Generator().manual_seed(0)
             for action in torch.rand(64, act_dim, generator=g) * 2 - 1:
                 agent.library.add_primitive(action, step=0)
@@ -141,6 +147,10 @@ def bench_sileo(task: str, size: str, reps: int, subspace: tuple[int, ...] = ())
                 for k in range(64):
                     skew = torch.randn(obs_dim + 1, obs_dim + 1, generator=g)
                     agent.dynamics.set_rotation(k, torch.linalg.matrix_exp(0.05 * (skew - skew.T)))
+            elif learner == "learned_sphere":  # random networks and small rotations: the cost is the same
+                with torch.no_grad():
+                    agent.dynamics.primitives.generators.normal_(0, 0.05, generator=g)
+                agent.dynamics.primitives.mark_learned(list(range(64)))
             elif r is not None:  # small rotations of one random subspace
                 primitives = agent.dynamics.primitives
                 primitives.fit_basis(torch.randn(4 * r, latent_dim, generator=g))
@@ -175,7 +185,10 @@ def bench_sileo(task: str, size: str, reps: int, subspace: tuple[int, ...] = ())
                         if rep:
                             times[key].append(elapsed)
             row: dict = {k: statistics.median(v) for k, v in times.items()}
-            row["heads"], row["space"] = heads, space if r is None else f"latent-subspace{r}"
+            row["heads"], row["space"] = heads, (
+                space if r is None else f"latent-{r.replace('_', '-')}" if learner == "learned_sphere"
+                else f"latent-subspace{r}"
+            )  # fmt: skip
             rows.append(row)
     return rows
 
@@ -301,6 +314,8 @@ def main() -> None:
         default=[16],
         help="with --sileo: also the latent rotations in a shared subspace of these sizes",
     )
+    parser.add_argument("--learned-sphere", action="store_true",
+                        help="with --sileo: also the rotations over a learned sphere of the latent")  # fmt: skip
     parser.add_argument("--compile", action="store_true", help="time TdMpc2Agent(compile=True)")
     parser.add_argument(
         "--rotation", action="store_true", help="a plan with rotation dynamics against the dynamics MLP"
@@ -308,7 +323,8 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=512, help="planner samples (elites 1/8, policy 3/64)")
     parser.add_argument("--batch-size", type=int, default=256, help="update batch")
     quick = {"tasks": ["walker-walk"], "sizes": ["1M"], "reps": 1, "loop_steps": 2, "loop_seed_steps": 4,
-             "sileo": True, "rotation": True, "samples": 64, "batch_size": 32, "threads": 1}  # fmt: skip
+             "sileo": True, "learned_sphere": True, "rotation": True, "samples": 64, "batch_size": 32,
+             "threads": 1}  # fmt: skip
     args = parse_args(parser, quick)
     SEARCH.update(num_samples=args.samples, num_elites=args.samples // 8, num_pi_trajs=3 * args.samples // 64,
                   batch_size=args.batch_size)  # fmt: skip
@@ -329,7 +345,7 @@ def main() -> None:
     if args.sileo:
         for task in args.tasks:
             for size in args.sizes:
-                for r in bench_sileo(task, size, args.reps, tuple(args.subspace)):
+                for r in bench_sileo(task, size, args.reps, tuple(args.subspace), args.learned_sphere):
                     sileo, tdmpc2 = 2 / (r["sileo"] + r["update"]), 2 / (r["tdmpc2"] + r["update"])
                     name = "sileo" if r["space"] == "observation" else f"sileo-{r['space']}"
                     log.info("%s %s %s heads %-11s: plan s SILEO %.3f TD-MPC2 %.3f (%.2fx), torchrl TdMpc2Planner "

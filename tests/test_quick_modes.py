@@ -71,6 +71,7 @@ FIGURES = {
     "bench_tdmpc2_loop.py": [rf"^walker-walk  1M +1 \| .* {NUMBER}x \| .* {NUMBER}x$",
                              rf"^sileo walker-walk 1M heads informative: .*: {NUMBER}x$",
                              rf"^sileo-latent walker-walk 1M heads informative: .*TdMpc2Planner {NUMBER} \({NUMBER}x\).*: {NUMBER}x$",
+                             rf"^sileo-latent-learned-sphere walker-walk 1M heads informative: .*TdMpc2Planner {NUMBER} \({NUMBER}x\).*: {NUMBER}x$",
                              rf"^sileo-latent-subspace16 walker-walk 1M heads informative: .*TdMpc2Planner {NUMBER} \({NUMBER}x\).*: {NUMBER}x$",
                              rf"^rotation dynamics walker-walk 1M: plan CPU s MLP {NUMBER} rotation {NUMBER}: {NUMBER}x; free dynamics .* {NUMBER}: {NUMBER}x$",
                              rf"^loop walker-walk 1M, 1 env, .*: {NUMBER}x$"],
