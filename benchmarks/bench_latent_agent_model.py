@@ -118,13 +118,6 @@ def buffer_data(trainer: OnlineTrainer, agent=None) -> Data:
     )  # fmt: skip
 
 
-def exact_labels(library, action: torch.Tensor, tolerance: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """The nearest active primitive of each action, and whether the action equals it (max abs difference)."""
-    nearest = library.nearest_primitive(action)
-    gap = (action - library.primitive_action[nearest]).abs().amax(-1)
-    return nearest, gap <= tolerance
-
-
 # ---------------------------------------------------------------------------------------------- windows
 @torch.no_grad()
 def kstep_ratios(d: Data, valid: torch.Tensor, advance, z=None, z_next=None) -> list[float]:
@@ -306,7 +299,7 @@ def main(argv: list[str] | None = None) -> None:
     skill_phase = d.skill_phase
     labels = d.primitive.clamp_min(0)
     valid = skill_phase & d.held_out & dyn.usable_mask[labels]
-    nearest, exact = exact_labels(lib, d.action, args.tolerance)
+    nearest, exact = lib.executed_primitive(d.action, args.tolerance)
     train = ~d.held_out
     rows: list[tuple[str, list[float], str]] = []
     fitted_windows = (

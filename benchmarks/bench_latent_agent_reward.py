@@ -71,7 +71,6 @@ from bench_latent_agent_model import (  # noqa: E402
     QUICK_RUN,
     Data,
     buffer_data,
-    exact_labels,
     load_trainer,
     rotation_advance,
     wahba,
@@ -186,7 +185,7 @@ def other_windows(agent, test_dir: Path, scratch: Path, d: Data) -> tuple[Data, 
             f"{int(seen.sum())} held-out steps of the test run are training steps of the scored run: pick a test run"
             " whose held-out episodes the scored run did not train on"
         )
-    e_labels, exact = exact_labels(agent.library, e.action, 1e-5)
+    e_labels, exact = agent.library.executed_primitive(e.action, 1e-5)
     return e, e_labels, e.skill_phase & e.held_out & exact
 
 

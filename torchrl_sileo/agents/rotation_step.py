@@ -97,11 +97,10 @@ class RotationConsistencyStep:
         ``held_out`` steps masked (and, with ``label_tolerance``, the steps that executed no primitive); returns
         the detached loss."""
         action = batch.get("action")
-        labels = self.library.nearest_primitive(action)
+        labels, executed = self.library.executed_primitive(action, self.label_tolerance)
         mask = ~held_out & self.dynamics.primitive_usable[labels]
         if self.label_tolerance is not None:
-            primitive = self.library.primitive_action[labels].to(action)
-            mask &= (action - primitive).abs().amax(-1) <= self.label_tolerance
+            mask &= executed
             if not bool(mask.any()):  # nothing to learn from: no step, so that Adam's moments do not move
                 return action.new_zeros(())
         td = TensorDict(

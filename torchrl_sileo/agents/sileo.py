@@ -605,20 +605,6 @@ class SileoAgent:
             executing = self.library.active & torch.isin(self.library.sequence, primitives).any(-1)
             self.library.retire(executing.nonzero().flatten())
 
-    def _skill_phase(
-        self, data: TensorDictBase
-    ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The pruning buffer ``data`` (time last) flat, each env's steps in time order: the transitions, the
-        primitive slot each executed, which were executed in the skill phase out of the held-out episodes, and
-        after which time jumps (an episode's end, or one env's steps giving way to the next's)."""
-        flat = data.reshape(-1)  # each env's steps in time order, one env after another
-        last = torch.zeros(data.shape, dtype=torch.bool)
-        last[..., -1] = True  # where one env's steps end and the next env's begin
-        primitive = flat.get("primitive").long()
-        valid = (primitive >= 0) & ~flat.get("continuous").bool() & ~self.held_out(flat)
-        boundary = flat.get(("next", "done")).reshape(-1).bool() | last.reshape(-1)
-        return flat, primitive.clamp_min(0), valid, boundary
-
     @torch.no_grad()
     def _encode_pairs(self, flat: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """TD-MPC2's latents of ``flat``'s observations and next observations under the current encoder."""
@@ -628,7 +614,10 @@ class SileoAgent:
     def _tune(self, data: TensorDictBase, step: int) -> int:
         """:attr:`reward_tuning` on the pruning buffer ``data``'s executed skill-phase transitions of usable
         primitives, held-out episodes left out, encoded by the current encoder; returns the windows."""
-        flat, skill, valid, boundary = self._skill_phase(data)
+        flat, boundary = _in_time_order(data)
+        primitive = flat.get("primitive").long()
+        skill = primitive.clamp_min(0)
+        valid = (primitive >= 0) & ~flat.get("continuous").bool() & ~self.held_out(flat)
         latent, next_latent = self._encode_pairs(flat)
         return self.reward_tuning(
             self.dynamics, self.skill_reward.reward, latent, flat.get("action"),
@@ -642,16 +631,13 @@ class SileoAgent:
         the skill planner executed in the buffer (an action within ``rotation_label_tolerance`` of it) is learned
         from those executions alone, one never executed yet (every primitive at the first pruning, a new one at
         the others) from the steps labelled to it. Returns the windows."""
-        flat, _, _, boundary = self._skill_phase(data)
-        action = flat.get("action")
-        skill = self.library.nearest_primitive(action)
+        flat, boundary = _in_time_order(data)
+        skill, executed = self.library.executed_primitive(flat.get("action"), self.label_tolerance)
         valid = ~self.held_out(flat)
-        if self.label_tolerance is not None:
-            gap = (action - self.library.primitive_action[skill].to(action)).abs().amax(-1)
-            executed = valid & (gap <= self.label_tolerance)
-            has_executions = torch.zeros(self.library.max_skills, dtype=torch.bool)
-            has_executions[skill[executed]] = True
-            valid = executed | (valid & ~has_executions[skill])
+        executed &= valid
+        has_executions = torch.zeros(self.library.max_skills, dtype=torch.bool)
+        has_executions[skill[executed]] = True
+        valid = executed | (valid & ~has_executions[skill])  # without a tolerance: every valid transition
         latent, next_latent = self._encode_pairs(flat)
         return self.sphere_fit(
             self.dynamics, latent, next_latent, skill, valid, boundary,
@@ -820,6 +806,15 @@ class SileoAgent:
 def _written(buffer) -> int:
     """The transitions ever written to a torchrl ``ReplayBuffer`` (each write of a 2-D storage is a row of envs)."""
     return buffer.write_count * buffer.storage.shape[1:].numel() if buffer.write_count else 0
+
+
+def _in_time_order(data: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
+    """A buffer ``data`` (time last) flat, each env's steps in time order one env after another, and after which of
+    its transitions time jumps: an episode's end, or one env's steps giving way to the next's."""
+    last = torch.zeros(data.shape, dtype=torch.bool)
+    last[..., -1] = True
+    flat = data.reshape(-1)
+    return flat, flat.get(("next", "done")).reshape(-1).bool() | last.reshape(-1)
 
 
 def _episodes(data: TensorDictBase) -> torch.Tensor:

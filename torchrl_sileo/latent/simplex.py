@@ -52,14 +52,9 @@ class SimplexSphere(nn.Module):
 
     def __init__(self, latent_dim: int, simnorm_dim: int = 8) -> None:
         super().__init__()
-        self.observation_dim = self.sphere_dim = check_integer("latent_dim", latent_dim, minimum=2)
-        self.simnorm_dim = check_integer("simnorm_dim", simnorm_dim)
-        if latent_dim % simnorm_dim:
-            raise ValueError(
-                f"latent_dim ({latent_dim}) must be a multiple of simnorm_dim ({simnorm_dim}): SimNorm splits the "
-                "latent into groups of simnorm_dim entries."
-            )
-        self.groups = latent_dim // simnorm_dim
+        latent_dim, self.simnorm_dim = _simnorm_sizes(latent_dim, simnorm_dim)
+        self.observation_dim = self.sphere_dim = latent_dim
+        self.groups = latent_dim // self.simnorm_dim
 
     def extra_repr(self) -> str:
         return f"latent_dim={self.sphere_dim}, simnorm_dim={self.simnorm_dim}"
@@ -95,6 +90,22 @@ class SimplexSphere(nn.Module):
         )
 
 
+def _simnorm_sizes(latent_dim: int, simnorm_dim: int) -> tuple[int, int]:
+    """``(latent_dim, simnorm_dim)`` checked: a latent of at least 2 entries that SimNorm splits into groups.
+
+    Raises:
+        ValueError: naming the argument, for sizes that are not integers in range or that SimNorm cannot split.
+    """
+    latent_dim = check_integer("latent_dim", latent_dim, minimum=2)
+    simnorm_dim = check_integer("simnorm_dim", simnorm_dim)
+    if latent_dim % simnorm_dim:
+        raise ValueError(
+            f"latent_dim ({latent_dim}) must be a multiple of simnorm_dim ({simnorm_dim}): SimNorm splits the "
+            "latent into groups of simnorm_dim entries."
+        )
+    return latent_dim, simnorm_dim
+
+
 def _normalise_groups(entries: torch.Tensor, simnorm_dim: int) -> torch.Tensor:
     """Non-negative ``entries`` ``(..., L)``, each group of ``simnorm_dim`` divided by its sum."""
     groups = entries.unflatten(-1, (-1, simnorm_dim))
@@ -126,13 +137,7 @@ class SimNormProjection(nn.Module):
 
     def __init__(self, latent_dim: int, simnorm_dim: int = 8) -> None:
         super().__init__()
-        self.latent_dim = check_integer("latent_dim", latent_dim, minimum=2)
-        self.simnorm_dim = check_integer("simnorm_dim", simnorm_dim)
-        if latent_dim % simnorm_dim:
-            raise ValueError(
-                f"latent_dim ({latent_dim}) must be a multiple of simnorm_dim ({simnorm_dim}): SimNorm splits the "
-                "latent into groups of simnorm_dim entries."
-            )
+        self.latent_dim, self.simnorm_dim = _simnorm_sizes(latent_dim, simnorm_dim)
 
     def extra_repr(self) -> str:
         return f"latent_dim={self.latent_dim}, simnorm_dim={self.simnorm_dim}"

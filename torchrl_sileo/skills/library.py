@@ -322,6 +322,27 @@ class SkillLibrary(nn.Module):
         dist = dist.masked_fill(~self.is_primitive, float("inf"))
         return dist.argmin(-1).reshape(action.shape[:-1])
 
+    def executed_primitive(
+        self, action: torch.Tensor, tolerance: float | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The nearest active primitive of each action ``(..., action_dim)`` (:meth:`nearest_primitive`), and
+        whether the action is that primitive's own: their largest absolute difference is at most ``tolerance``
+        (the skill planner executed it, rather than TD-MPC2 or the seed phase acting near it). ``None`` counts every
+        action as its nearest primitive's.
+
+        Examples:
+            >>> library = SkillLibrary(2, max_skills=4)
+            >>> k = library.add_primitive(torch.tensor([1.0, 0.0]), step=0)
+            >>> nearest, executed = library.executed_primitive(torch.tensor([[1.0, 0.0], [0.9, 0.1]]), 1e-5)
+            >>> nearest.tolist(), executed.tolist()
+            ([0, 0], [True, False])
+        """
+        nearest = self.nearest_primitive(action)
+        if tolerance is None:
+            return nearest, torch.ones_like(nearest, dtype=torch.bool)
+        gap = (action - self.primitive_action[nearest].to(action)).abs().amax(-1)
+        return nearest, gap <= tolerance
+
     def occurrence_entropy(self) -> torch.Tensor:
         """Shannon entropy (nats) of the occurrence distribution over active skills; 0 when nothing occurred."""
         occ = torch.where(self.active, self.occurrences, torch.zeros_like(self.occurrences)).double()
