@@ -1,8 +1,9 @@
 """Rotations over a learned latent against no change, the observation rotation, an affine map and an MLP.
 
 The data, per task and seed: 8 fixed random primitives (uniform in [-1, 1]^A), 12 episodes of 250 agent steps
-at action repeat 2, the first 10 for training and the last 2 held out. Two regimes: ``spread`` draws a fresh
-primitive every step, ``confined`` holds each primitive for 25 steps.
+at action repeat 2, the first 10 for training and the last 2 held out (``--train-episodes n`` collects n + 2 and
+trains on the first n: how the models scale with data). Two regimes: ``spread`` draws a fresh primitive every
+step, ``confined`` holds each primitive for 25 steps.
 
 Models, each fitted on the training episodes only:
 
@@ -38,6 +39,7 @@ Usage::
     python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 --steps 500
     python benchmarks/bench_latent_model.py --learners generators    # the closed-form learner left out
     python benchmarks/bench_latent_model.py --learners generators --reencode   # trained on the re-encoded chain
+    python benchmarks/bench_latent_model.py --tasks humanoid-walk --regimes spread --train-episodes 20  # twice the data
     python benchmarks/bench_latent_model.py --learners generators --reencode --lr-schedule cosine
     python benchmarks/bench_latent_model.py --tasks humanoid-walk --regimes spread --hidden 512 --learners generators \
         --reencode --lr-schedule cosine --linear-path --input-noise 0.2 --consistency-coef 0.1   # regularised
@@ -75,7 +77,7 @@ HERE = Path(__file__).resolve().parent
 TASKS = ("walker-walk", "humanoid-walk", "dog-run")
 REGIMES = {"spread": 1, "confined": 25}  # agent steps each primitive is held
 RHO = 0.5  # the weight decay over a slice's steps by default (TD-MPC2's); the results stored before --rho ran at it
-EPISODES, TRAIN_EPISODES, STEPS = 12, 10, 250
+TRAIN_EPISODES, HELD_OUT_EPISODES, STEPS = 10, 2, 250  # --train-episodes changes the first
 K_MAX, BATCH = 5, 256
 LEARNERS = {"generators": "generators", "wahba": "Wahba"}  # --learners value -> the name in the rows
 REENCODED = ", each step's prediction decoded and encoded again before the next (`--reencode`)"
@@ -241,7 +243,7 @@ def observation_rotation(train: Split, d: int):
 
 def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
     data = collect(task, regime, seed, cache, args.episodes, args.episode_steps)
-    train, test, train_reward, test_reward = splits(data, args.episodes - (EPISODES - TRAIN_EPISODES))
+    train, test, train_reward, test_reward = splits(data, args.train_episodes)
     d = train.obs.shape[-1]
     norm = Normaliser(train.obs)
     starts, train_starts = test.windows(K_MAX), train.windows(K_MAX)
@@ -309,7 +311,7 @@ def transfer(seed: int, args, cache: Path) -> dict:
     sets, observations = {}, []
     for index, (name, task, variant) in enumerate(TRANSFER_SETS):
         data = collect(task, "spread", seed, cache, args.episodes, args.episode_steps, variant)
-        train, test, _, _ = splits(data, args.episodes - (EPISODES - TRAIN_EPISODES))
+        train, test, _, _ = splits(data, args.train_episodes)
         d = train.obs.shape[-1]
         library = SkillLibrary(data["primitives"].shape[-1], max_skills=NUM_PRIMITIVES)
         for action in data["primitives"]:
@@ -441,6 +443,7 @@ def command_line(args) -> str:
                      ("transfer_seeds", args.transfer_seeds), ("steps", args.steps), ("horizon", args.horizon),
                      ("sphere_dim", args.sphere_dim), ("hidden", args.hidden),
                      *((("rho", args.rho),) if args.rho != RHO else ()),
+                     *((("train_episodes", args.train_episodes),) if args.train_episodes != TRAIN_EPISODES else ()),
                      *((("learners", args.learners),) if args.learners != list(LEARNERS) else ()),
                      *((name, "" if value is True else value) for name, value in changed_training(args).items()))
     ) + ("" if args.out == HERE / "latent_model" else f" --out {_shown(args.out)}")  # fmt: skip
@@ -492,8 +495,9 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         "",
         f"Machine: {machine()}.",
         "",
-        f"Data: 8 fixed random primitives, {EPISODES} episodes of {STEPS} agent steps (action repeat 2), "
-        f"{TRAIN_EPISODES} for training and {EPISODES - TRAIN_EPISODES} held out; `spread`: a fresh primitive "
+        f"Data: 8 fixed random primitives, {args.episodes} episodes of {args.episode_steps} agent steps (action "
+        f"repeat 2), {args.train_episodes} for training and {args.episodes - args.train_episodes} held out; "
+        "`spread`: a fresh primitive "
         "every step, `confined`: each held for 25 steps. Budget: every learned model (the MLP and the latent "
         f"models) takes {args.steps} Adam steps of {BATCH} samples (the latent ones slices of {args.horizon} steps, "
         f"weighted rho^t with rho {args.rho}{REENCODED if args.reencode else ''}), lr {args.lr}{schedule}; latent models: sphere S^{args.sphere_dim - 1}, encoder and decoder 2x{args.hidden}{regularised}. "
@@ -563,6 +567,12 @@ def main() -> None:
     parser.add_argument(
         "--rho", type=float, default=RHO, help=f"weight decay over a slice's steps (TD-MPC2's {RHO})"
     )
+    parser.add_argument(
+        "--train-episodes",
+        type=int,
+        default=TRAIN_EPISODES,
+        help=f"episodes to train on, before the {HELD_OUT_EPISODES} held out (how the models scale with data)",
+    )
     parser.add_argument("--sphere-dim", type=int, default=64)
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--learners", nargs="+", choices=list(LEARNERS), default=list(LEARNERS),
@@ -610,11 +620,14 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=HERE / "latent_model")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    args.episodes, args.episode_steps = EPISODES, STEPS
+    if args.train_episodes < 1:
+        parser.error(f"--train-episodes must be at least 1, got {args.train_episodes}")
+    args.episodes, args.episode_steps = args.train_episodes + HELD_OUT_EPISODES, STEPS
     if args.quick:
         args.tasks, args.regimes, args.seeds = args.tasks[:1], args.regimes[:1], args.seeds[:1]
         args.transfer_seeds = args.transfer_seeds[:1]
-        args.steps, args.sphere_dim, args.hidden, args.episodes, args.episode_steps = 4, 8, 16, 3, 20
+        args.steps, args.sphere_dim, args.hidden, args.train_episodes, args.episode_steps = 4, 8, 16, 1, 20
+        args.episodes = args.train_episodes + HELD_OUT_EPISODES
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) if args.quick else HERE / ".cache" / "latent"
         store = args.out.with_suffix(".json")
@@ -622,6 +635,8 @@ def main() -> None:
                     "hidden": args.hidden, "lr": args.lr}  # fmt: skip
         if args.rho != RHO:  # a setting only where it differs, so that the results stored before --rho merge
             settings["rho"] = args.rho
+        if args.train_episodes != TRAIN_EPISODES:  # the same for --train-episodes
+            settings["train_episodes"] = args.train_episodes
         settings.update(changed_training(args))
         saved = {} if args.quick or not store.exists() else json.loads(store.read_text())
         if saved.get("settings") != settings:

@@ -333,7 +333,8 @@ def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp
     args = argparse.Namespace(tasks=["walker-walk"], regimes=["spread"], seeds=[1, 2], transfer_seeds=[],
                               steps=2000, horizon=5, sphere_dim=64, hidden=512, rho=0.8,
                               learners=["generators", "wahba"], reencode=False, lr_schedule="constant",
-                              linear_path=False, input_noise=0.0, consistency_coef=1.0, out=inside)  # fmt: skip
+                              linear_path=False, input_noise=0.0, consistency_coef=1.0, train_episodes=10,
+                              out=inside)  # fmt: skip
     assert module.command_line(args) == (
         "python benchmarks/bench_latent_model.py --tasks walker-walk --regimes spread --seeds 1 2 --transfer-seeds "
         "--steps 2000 --horizon 5 --sphere-dim 64 --hidden 512 --rho 0.8 --out benchmarks/latent_model_variants/walker"
@@ -357,6 +358,11 @@ def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp
         "--lr-schedule cosine --linear-path --input-noise 0.2 --consistency-coef 0.1 "
         f"--out {tmp_path / 'elsewhere'}"
     )
+    args.train_episodes = 20  # named only when not the 10 of the published data
+    assert module.command_line(args).endswith(
+        "--hidden 512 --train-episodes 20 --learners generators --reencode --lr-schedule cosine --linear-path "
+        f"--input-noise 0.2 --consistency-coef 0.1 --out {tmp_path / 'elsewhere'}"
+    )
 
 
 def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_path):
@@ -366,7 +372,8 @@ def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_pat
     module = importlib.import_module("bench_latent_model")
     args = argparse.Namespace(steps=4, horizon=5, sphere_dim=8, hidden=16, lr=1e-3, rho=0.5, reencode=False,
                               lr_schedule="constant", linear_path=False, input_noise=0.0, consistency_coef=1.0,
-                              episodes=3, episode_steps=20, learners=["generators", "wahba"])  # fmt: skip
+                              episodes=3, train_episodes=1, episode_steps=20,
+                              learners=["generators", "wahba"])  # fmt: skip
 
     def rows(state: int) -> dict:
         torch.manual_seed(state)
