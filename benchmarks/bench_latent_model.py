@@ -62,7 +62,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 from _primitive_runs import NUM_PRIMITIVES, collect_primitive_runs
-from bench_model_quality import AffinePredictor, MLPPredictor, Normaliser, Split, machine, no_change, seeded
+from bench_model_quality import (
+    AffinePredictor,
+    MLPPredictor,
+    Normaliser,
+    Split,
+    busy,
+    hardware,
+    machine,
+    no_change,
+    seeded,
+)
 from tensordict import TensorDict
 
 from torchrl_sileo import RotationWorldModel
@@ -282,7 +292,8 @@ def evaluate(task: str, regime: str, seed: int, args, cache: Path) -> dict:
         # the imagination's chain in observation space: each step's prediction decoded, then encoded again
         fit = ratio(step_errors(model.predict, train, norm, train_starts)[0], still_train)
         rows[f"latent, {learner}, re-encoded each step"] = observation_row(model.predict, train=fit)
-    return {"task": task, "regime": regime, "seed": seed, "d": d, "windows": len(starts), "rows": rows}
+    return {"task": task, "regime": regime, "seed": seed, "d": d, "windows": len(starts), "rows": rows,
+            "load": os.getloadavg()[0]}  # fmt: skip
 
 
 TRANSFER_SETS = (
@@ -464,6 +475,22 @@ def _shown(path: Path) -> Path:
     return resolved.relative_to(HERE.parent) if resolved.is_relative_to(HERE.parent) else path
 
 
+def run_machine(results: list[dict]) -> str:
+    """The machine line of a report: the load averages recorded at the end of its prediction runs (a report that
+    merges stored runs was not written under their load), or the load now where it has none."""
+    if not results:
+        return machine()
+    loads = [r["load"] for r in results if "load" in r]
+    line = hardware()
+    if loads:
+        line += (
+            f", load average {min(loads):.2f}-{max(loads):.2f} at the end of the runs ({busy(max(loads))})"
+        )
+    if len(loads) < len(results):
+        line += f"; the load of {len(results) - len(loads)} of the {len(results)} runs was not recorded"
+    return line
+
+
 def report(results: list[dict], transfers: list[dict], args, commands: list[str], path: Path) -> None:
     seconds = [
         r["rows"][n]["seconds"]
@@ -493,7 +520,7 @@ def report(results: list[dict], transfers: list[dict], args, commands: list[str]
         "",
         *[f"- `{command}`" for command in commands],
         "",
-        f"Machine: {machine()}.",
+        f"Machine: {run_machine(results)}.",
         "",
         f"Data: 8 fixed random primitives, {args.episodes} episodes of {args.episode_steps} agent steps (action "
         f"repeat 2), {args.train_episodes} for training and {args.episodes - args.train_episodes} held out; "

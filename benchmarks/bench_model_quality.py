@@ -655,7 +655,8 @@ def rule_ratio(fits: list[dict], c: float, tau: float, name: str) -> float:
     return math.sqrt(num / den)
 
 
-def machine() -> str:
+def hardware() -> str:
+    """The CPU model, cores, torch version and thread count of this machine."""
     cpu = "unknown CPU"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -664,11 +665,18 @@ def machine() -> str:
                 break
     except OSError:
         pass
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread"
+
+
+def busy(load: float) -> str:
+    """Whether a 1-minute load average says that other processes ran beside a benchmark, which holds about one
+    core itself."""
+    return "busy: other processes ran alongside" if load > 1.5 else "quiet"
+
+
+def machine() -> str:
     load = os.getloadavg()[0]
-    # the benchmark holds about one core itself: a load well above it means other processes ran alongside
-    busy = "busy: other processes ran alongside" if load > 1.5 else "quiet"
-    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread, "
-            f"load average {load:.2f} at the end ({busy})")  # fmt: skip
+    return f"{hardware()}, load average {load:.2f} at the end ({busy(load)})"
 
 
 def plot(results: dict, path: Path) -> None:

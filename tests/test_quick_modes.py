@@ -365,6 +365,24 @@ def test_latent_model_command_names_its_settings_and_out_folder(monkeypatch, tmp
     )
 
 
+def test_latent_model_report_states_the_load_of_its_runs(monkeypatch):
+    """A report gives the load recorded at the end of each prediction run, not the load while it is written
+    (a report that merges stored runs would call a busy run quiet), and says which runs recorded none."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    module = importlib.import_module("bench_latent_model")
+    monkeypatch.setattr(module.os, "getloadavg", lambda: (0.1, 0.1, 0.1))  # the load now: quiet
+    line = module.run_machine([{"load": 2.1}, {"load": 1.8}])
+    assert line.endswith(
+        "1 torch thread, load average 1.80-2.10 at the end of the runs (busy: other processes ran alongside)"
+    )
+    line = module.run_machine([{"load": 0.9}, {}, {}])
+    assert line.endswith(
+        "load average 0.90-0.90 at the end of the runs (quiet); the load of 2 of the 3 runs was not recorded"
+    )
+    assert module.run_machine([{}]).endswith("1 torch thread; the load of 1 of the 1 runs was not recorded")
+    assert module.run_machine([]).endswith("load average 0.10 at the end (quiet)")  # no runs: the load now
+
+
 def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_path):
     """Every model of a (task, regime, seed) draws its weights from the seed alone: the same numbers whatever
     the global random state left by the runs before it in the process (a merged report mixes such runs)."""
