@@ -649,12 +649,12 @@ def main() -> None:
     torch.set_num_threads(1)
     if args.train_episodes < 1:
         parser.error(f"--train-episodes must be at least 1, got {args.train_episodes}")
-    args.episodes, args.episode_steps = args.train_episodes + HELD_OUT_EPISODES, STEPS
+    args.episode_steps = STEPS
     if args.quick:
         args.tasks, args.regimes, args.seeds = args.tasks[:1], args.regimes[:1], args.seeds[:1]
         args.transfer_seeds = args.transfer_seeds[:1]
         args.steps, args.sphere_dim, args.hidden, args.train_episodes, args.episode_steps = 4, 8, 16, 1, 20
-        args.episodes = args.train_episodes + HELD_OUT_EPISODES
+    args.episodes = args.train_episodes + HELD_OUT_EPISODES
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) if args.quick else HERE / ".cache" / "latent"
         store = args.out.with_suffix(".json")

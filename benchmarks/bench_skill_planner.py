@@ -148,11 +148,10 @@ def study_overrides(study: str) -> list[str]:
     """The train overrides of a study (see :func:`study_name`) beyond the common budget."""
     space, subspace, terminal, learned_sphere = _parse(study)
     overrides = [] if space == "observation" else [f"agent.dynamics_space={space}"]
+    # pinned, not left to the agent's default: a study's name says what its agents are
     if learned_sphere:
         overrides.append("agent.skills.latent_learner=learned_sphere")
-    elif (
-        space == "latent"
-    ):  # pinned, not left to the agent's default: a study's name says what its agents are
+    elif space == "latent":
         overrides.append(f"agent.skills.subspace_dim={subspace if subspace else 'null'}")
     overrides.append(f"agent.skills.terminal={terminal}")  # pinned as well (its default depends on the space)
     return overrides

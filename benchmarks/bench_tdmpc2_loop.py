@@ -130,15 +130,16 @@ def bench_sileo(
     latent_dim = SIZES[size]["latent_dim"]
     torchrl_planner = _agent(task, size, False).planner
     rows = []
-    learned = [("latent", "learned_sphere")] if learned_sphere else []
-    for space, r in [("observation", None), ("latent", None), *(("latent", r) for r in subspace), *learned]:
+    # (the row's name, agent.dynamics_space, agent.skills.latent_learner, agent.skills.subspace_dim)
+    agents = [("observation", "observation", "generators", None), ("latent", "latent", "generators", None),
+              *((f"latent-subspace{r}", "latent", "wahba", r) for r in subspace),
+              *([("latent-learned-sphere", "latent", "learned_sphere", None)] if learned_sphere else [])]  # fmt: skip
+    for name, space, learner, r in agents:
         for heads in ("zero", "informative"):
             tdmpc2 = _agent(task, size, True)
-            learner = "generators" if r is None else "learned_sphere" if r == "learned_sphere" else "wahba"
             agent = SileoAgent(tdmpc2, obs_dim, act_dim, pretrain_steps=1, max_skills=64,
                                pruning=PruningConfig(num_primitives=16), dynamics_space=space,
-                               latent_dim=latent_dim, latent_learner=learner,
-                               subspace_dim=r if learner == "wahba" else None)  # fmt: skip
+                               latent_dim=latent_dim, latent_learner=learner, subspace_dim=r)  # fmt: skip
             g = torch.Generator().manual_seed(0)
             for action in torch.rand(64, act_dim, generator=g) * 2 - 1:
                 agent.library.add_primitive(action, step=0)
@@ -151,7 +152,7 @@ def bench_sileo(
                 with torch.no_grad():
                     agent.dynamics.primitives.generators.normal_(0, 0.05, generator=g)
                 agent.dynamics.primitives.mark_learned(list(range(64)))
-            elif r is not None:  # small rotations of one random subspace
+            elif learner == "wahba":  # small rotations of one random subspace
                 primitives = agent.dynamics.primitives
                 primitives.fit_basis(torch.randn(4 * r, latent_dim, generator=g))
                 for k in range(64):
@@ -185,10 +186,7 @@ def bench_sileo(
                         if rep:
                             times[key].append(elapsed)
             row: dict = {k: statistics.median(v) for k, v in times.items()}
-            row["heads"], row["space"] = heads, (
-                space if r is None else f"latent-{r.replace('_', '-')}" if learner == "learned_sphere"
-                else f"latent-subspace{r}"
-            )  # fmt: skip
+            row["heads"], row["space"] = heads, name
             rows.append(row)
     return rows
 
