@@ -104,6 +104,8 @@ KILLED = {  # overrides, steps, the step of the kill, updates, the first and the
                         None),
     "tdmpc2-rotation": (["agent=tdmpc2", "agent.dynamics=rotation", "task.episode_length=10", "seed_steps=10"],
                         40, 30, 40, None),
+    "tdmpc2-state-rotation": (["agent=tdmpc2", "agent.dynamics=state_rotation", "task.episode_length=10",
+                               "seed_steps=10"], 40, 30, 40, None),
     "sileo-between-prunings": (["agent=sileo", "agent.skills.pretrain_steps=40", "agent.skills.prune_every=20",
                                 "agent.skills.num_primitives=3"], 80, 65, 80, (50, 70)),
     # the same on TD-MPC2's latent, with the rotations learned by gradient (their optimiser resumes too)

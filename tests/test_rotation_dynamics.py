@@ -171,10 +171,14 @@ def test_bad_arguments_name_the_argument():
         ActionRotationDynamics(16, 2, angle_init=-1.0)
     with pytest.raises(TypeError, match="takes \\(latent, action\\)"):
         ActionRotationDynamics(16, 2)(*torch.zeros(3, 1, 16))
-    with pytest.raises(ValueError, match="dynamics must be one of \\['mlp', 'rotation'\\], got 'spline'"):
+    with pytest.raises(
+        ValueError, match="dynamics must be one of \\['mlp', 'rotation', 'state_rotation'\\], got 'spline'"
+    ):
         make_tdmpc2_modules(observation_dim=5, action_dim=2, latent_dim=16, dynamics="spline")
     world_model = make_tdmpc2_modules(observation_dim=5, action_dim=2, latent_dim=16, mlp_dim=16, num_q=2)[0]
-    with pytest.raises(TypeError, match="dynamics must be an ActionRotationDynamics"):
+    with pytest.raises(
+        TypeError, match="dynamics must be an ActionRotationDynamics or a StateRotationDynamics"
+    ):
         with_rotation_dynamics(world_model, world_model.dynamics.module)
 
 
@@ -220,14 +224,18 @@ def test_a_tdmpc2_update_trains_the_rotation_and_the_planner_plans(optimized):
 
 def test_bad_dynamics_settings_fail_at_start(tmp_path):
     fast = ["budget=tiny", f"run_dir={tmp_path}"]
-    with pytest.raises(ValueError, match=r"^agent.dynamics must be one of 'mlp', 'rotation', got 'spline'"):
+    with pytest.raises(
+        ValueError, match=r"^agent.dynamics must be one of 'mlp', 'rotation', 'state_rotation', got 'spline'"
+    ):
         OnlineTrainer(_compose(*fast, "agent.dynamics=spline"))
     with pytest.raises(
-        ValueError, match=r"^agent.dynamics must be 'mlp' unless model.latent_dim \(20\) is even"
+        ValueError,
+        match=r"^agent.dynamics must be 'mlp' or 'state_rotation' unless model.latent_dim \(20\) is even",
     ):
         OnlineTrainer(_compose(*fast, "agent.dynamics=rotation", "model.latent_dim=20"))
     with pytest.raises(
-        ValueError, match=r"^agent.dynamics must be 'mlp' unless model.latent_dim \(15\) is even"
+        ValueError,
+        match=r"^agent.dynamics must be 'mlp' or 'state_rotation' unless model.latent_dim \(15\) is even",
     ):
         OnlineTrainer(
             _compose(*fast, "agent.dynamics=rotation", "model.latent_dim=15", "model.simnorm_dim=5")

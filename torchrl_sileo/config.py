@@ -157,8 +157,9 @@ class AgentConfig:
     discount_min: float = 0.95  # discount_min
     discount_max: float = 0.995  # discount_max
     buffer_size: int = 1_000_000  # buffer_size (transitions)
-    # ours: the world model's dynamics: mlp (TD-MPC2's, the published agent) or rotation (the latent rotated by the
-    # action, torchrl_sileo.agents.ActionRotationDynamics; needs an even model.latent_dim)
+    # ours: the world model's dynamics: mlp (TD-MPC2's, the published agent), rotation (the latent rotated by the
+    # action, torchrl_sileo.agents.ActionRotationDynamics; needs an even model.latent_dim) or state_rotation (rotated
+    # by a generator of the latent and the action, torchrl_sileo.agents.StateRotationDynamics)
     dynamics: str = "mlp"
     # ours, not in the official config: True plans the envs of a batch at once, runs only the two sampled
     # Q-functions of the value rules and uses a one-exp Mish (same algorithm); False is torchrl's TD-MPC2 as is.
@@ -237,10 +238,13 @@ def validate(cfg: TrainConfig) -> None:
           f"<= agent.num_samples ({cfg.agent.num_samples})")  # fmt: skip
     check("agent.num_pi_trajs", cfg.agent.num_pi_trajs, 0 <= cfg.agent.num_pi_trajs <= cfg.agent.num_samples,
           f"in [0, agent.num_samples={cfg.agent.num_samples}]")  # fmt: skip
+    from torchrl_sileo.agents.sileo import DYNAMICS_SPACES  # here: the agents package imports this module
+    from torchrl_sileo.agents.tdmpc2 import DYNAMICS
+
     dynamics, latent, groups = cfg.agent.dynamics, cfg.model.latent_dim, cfg.model.simnorm_dim
-    check("agent.dynamics", dynamics, dynamics in ("mlp", "rotation"), "one of 'mlp', 'rotation'")
-    check("agent.dynamics", dynamics, dynamics == "mlp" or (latent % 2 == 0 and latent % groups == 0),
-          f"'mlp' unless model.latent_dim ({latent}) is even and a multiple of model.simnorm_dim ({groups}) (the "
+    check("agent.dynamics", dynamics, dynamics in DYNAMICS, f"one of {', '.join(map(repr, DYNAMICS))}")
+    check("agent.dynamics", dynamics, dynamics != "rotation" or (latent % 2 == 0 and latent % groups == 0),
+          f"'mlp' or 'state_rotation' unless model.latent_dim ({latent}) is even and a multiple of model.simnorm_dim ({groups}) (the "
           "rotation turns latent_dim / 2 planes of SimNorm's sphere)")  # fmt: skip
     check("model.latent_dim", cfg.model.latent_dim, cfg.model.latent_dim % cfg.model.simnorm_dim == 0,
           f"a multiple of model.simnorm_dim ({cfg.model.simnorm_dim})")  # fmt: skip
@@ -253,7 +257,6 @@ def validate(cfg: TrainConfig) -> None:
           "null or a string of 1 to 128 characters (wandb's limit)")  # fmt: skip
     check("task.episode_length", cfg.task.episode_length, cfg.task.episode_length > cfg.agent.horizon,
           f"> agent.horizon ({cfg.agent.horizon})")  # fmt: skip
-    from torchrl_sileo.agents.sileo import DYNAMICS_SPACES  # here: the agents package imports this module
 
     check("agent.dynamics_space", cfg.agent.dynamics_space, cfg.agent.dynamics_space in DYNAMICS_SPACES,
           f"one of {DYNAMICS_SPACES}")  # fmt: skip

@@ -10,6 +10,7 @@ from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillActionValue, SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
 from torchrl_sileo.agents.sphere_fit import LearnedSphereFit
+from torchrl_sileo.agents.state_rotation_dynamics import StateRotationDynamics
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules, tdmpc2_discount
 from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
@@ -27,6 +28,7 @@ __all__ = [
     "SkillPolicy",
     "SkillReward",
     "SkillValue",
+    "StateRotationDynamics",
     "TdMpc2Agent",
     "make_tdmpc2_modules",
     "tdmpc2_discount",

@@ -38,6 +38,7 @@ from torch import nn
 from torchrl.modules import WorldModel
 
 from torchrl_sileo._validation import check_integer, check_real
+from torchrl_sileo.agents.state_rotation_dynamics import StateRotationDynamics
 from torchrl_sileo.latent.simplex import SimplexSphere
 
 __all__ = ["ActionRotationDynamics", "with_rotation_dynamics"]
@@ -168,7 +169,9 @@ class ActionRotationDynamics(nn.Module):
         return self.sphere.unembed(self.rotate(self.sphere.embed(latent), action))
 
 
-def with_rotation_dynamics(world_model: WorldModel, dynamics: ActionRotationDynamics) -> WorldModel:
+def with_rotation_dynamics(
+    world_model: WorldModel, dynamics: ActionRotationDynamics | StateRotationDynamics
+) -> WorldModel:
     """``world_model`` with ``dynamics`` in place of its dynamics module, on the same keys (its encoder and reward
     head are shared, not copied).
 
@@ -180,8 +183,10 @@ def with_rotation_dynamics(world_model: WorldModel, dynamics: ActionRotationDyna
         >>> rotated.dynamics.in_keys, rotated.dynamics.out_keys, rotated.encoder is wm.encoder
         (['latent', 'action'], [('next', 'latent')], True)
     """
-    if not isinstance(dynamics, ActionRotationDynamics):
-        raise TypeError(f"dynamics must be an ActionRotationDynamics, got {type(dynamics).__name__}.")
+    if not isinstance(dynamics, ActionRotationDynamics | StateRotationDynamics):
+        raise TypeError(
+            f"dynamics must be an ActionRotationDynamics or a StateRotationDynamics, got {type(dynamics).__name__}."
+        )
     old = world_model.dynamics
     module = TensorDictModule(dynamics, in_keys=list(old.in_keys), out_keys=list(old.out_keys))
     return WorldModel(

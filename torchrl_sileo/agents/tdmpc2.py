@@ -15,11 +15,13 @@ from torchrl.trainers.algorithms.tdmpc2 import TdMpc2OptimizationStepper
 from torchrl_sileo._validation import check_integer, check_one_of, check_real
 from torchrl_sileo.agents.fast_mish import use_fast_mish
 from torchrl_sileo.agents.rotation_dynamics import ActionRotationDynamics, with_rotation_dynamics
+from torchrl_sileo.agents.state_rotation_dynamics import StateRotationDynamics
 from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
 
-#: the dynamics of :func:`make_tdmpc2_modules`: TD-MPC2's MLP, or the latent rotated by the action
-DYNAMICS = ("mlp", "rotation")
+#: the dynamics of :func:`make_tdmpc2_modules`: TD-MPC2's MLP, the latent rotated by the action, or rotated by a
+#: generator of the latent and the action
+DYNAMICS = ("mlp", "rotation", "state_rotation")
 
 
 def tdmpc2_discount(episode_length: int, denom: float = 5, low: float = 0.95, high: float = 0.995) -> float:
@@ -56,9 +58,10 @@ def make_tdmpc2_modules(
 
     ``num_enc_layers`` follows the official config: the encoder has ``max(num_enc_layers - 1, 1)`` hidden
     layers of width ``enc_dim``. ``fast_mish`` swaps torchrl's ``nn.Mish`` activations for :class:`FastMish`
-    (same function, one exponential). ``dynamics`` is ``"mlp"`` (TD-MPC2's, the published agent) or
+    (same function, one exponential). ``dynamics`` is ``"mlp"`` (TD-MPC2's, the published agent),
     ``"rotation"`` (:class:`~torchrl_sileo.agents.ActionRotationDynamics` on the same keys: the latent rotated
-    by the action; ``latent_dim`` must then be even).
+    by the action; ``latent_dim`` must then be even) or ``"state_rotation"``
+    (:class:`~torchrl_sileo.agents.StateRotationDynamics`: rotated by a generator of the latent and the action).
 
     >>> wm, pi, qs = make_tdmpc2_modules(observation_dim=24, action_dim=6, latent_dim=128, mlp_dim=384, num_q=2)
     >>> qs.num_q, wm.encoder.out_keys
@@ -114,8 +117,9 @@ def make_tdmpc2_modules(
             device=device,
         )  # fmt: skip
     )
-    if dynamics == "rotation":
-        rotation = ActionRotationDynamics(latent_dim, action_dim, simnorm_dim=simnorm_dim, device=device)
+    if dynamics != "mlp":
+        rotation_cls = ActionRotationDynamics if dynamics == "rotation" else StateRotationDynamics
+        rotation = rotation_cls(latent_dim, action_dim, simnorm_dim=simnorm_dim, device=device)
         world_model = with_rotation_dynamics(world_model, rotation)
     if fast_mish:
         for module in (world_model, policy, q_ensemble._q_template, q_ensemble._target_q_template):
