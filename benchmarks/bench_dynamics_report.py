@@ -42,6 +42,7 @@ from bench_model_quality import machine
 from tensordict import TensorDict, TensorDictBase
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
+from torchrl_sileo.agents import TdMpc2Agent
 from torchrl_sileo.agents.checkpoints import CheckpointError
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.envs import evaluate_returns
@@ -72,9 +73,8 @@ def episodes_of(trainer: OnlineTrainer) -> TensorDictBase:
 
 
 @torch.no_grad()
-def scores(trainer: OnlineTrainer, rollout: TensorDictBase, horizon: int) -> dict[str, list[float]]:
-    """Latent error over no change's and reward errors, k = 1..horizon, of the trainer's TD-MPC2 on ``rollout``."""
-    agent = trainer.agent
+def scores(agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int) -> dict[str, list[float]]:
+    """Latent error over no change's and reward errors, k = 1..horizon, of a TD-MPC2 agent on ``rollout``."""
     world_model, q = agent.loss.world_model, agent.loss.q_ensemble
     support = (q.vmin, q.vmax, q.num_bins)
     head = world_model.reward_head
@@ -207,7 +207,7 @@ def main() -> None:
             rollouts.append(episodes_of(trainer))
         pooled = torch.cat(rollouts)
         for run, trainer in zip(args.runs, trainers, strict=True):
-            result = scores(trainer, pooled, args.horizon)
+            result = scores(trainer.agent, pooled, args.horizon)
             dynamics = trainer.cfg.agent.dynamics
             name = run.name if args.quick else os.path.relpath(run, ROOT)
             runs.append({"run": name, "dynamics": dynamics, "agent_step": trainer.step,

@@ -22,7 +22,8 @@ often) with the agent's own heads, zero-initialised as built and "informative" (
 (``sileo-latent``: generators over the shared basis, the plan's one encoding included; the heads read the rotated
 latents; ``--subspace r``: the closed form in a shared subspace; ``--learned-sphere``: over a learned sphere of the
 latent, ``sileo-latent-learned-sphere``), against our TD-MPC2 planner and torchrl's ``TdMpc2Planner``. ``--rotation`` times one plan of our TD-MPC2 planner with ``ActionRotationDynamics``
-(``agent.dynamics=rotation``) against the same planner with the dynamics MLP, and with a free dynamics
+(``agent.dynamics=rotation``) and with ``StateRotationDynamics`` (``state_rotation``) against the same planner with
+the dynamics MLP, and with a free dynamics
 (``z' = z``, a slice: the fastest plan that any dynamics allows, so the ceiling of the ratio). ``--compile`` times ``TdMpc2Agent(compile=True)``: its first plan (the compilation, wall
 and CPU seconds of this process; inductor compiles in worker processes) and its plans after that.
 """
@@ -205,9 +206,9 @@ class FreeDynamics(torch.nn.Module):
 
 def bench_rotation(task: str, size: str, reps: int) -> dict[str, float]:
     """CPU seconds per plan of our TD-MPC2 planner with its dynamics MLP, with ``ActionRotationDynamics``
-    (``agent.dynamics=rotation``) and with :class:`FreeDynamics` (the ceiling), the same heads otherwise,
-    alternating."""
-    agents = {side: _agent(task, size, True, dynamics=side) for side in ("mlp", "rotation")}
+    (``agent.dynamics=rotation``), with ``StateRotationDynamics`` (``state_rotation``) and with
+    :class:`FreeDynamics` (the ceiling), the same heads otherwise, alternating."""
+    agents = {side: _agent(task, size, True, dynamics=side) for side in ("mlp", "rotation", "state_rotation")}
     agents["free"] = _agent(task, size, True)
     agents["free"].planner.world_model.dynamics.module = FreeDynamics(SIZES[size]["latent_dim"])
     td = _plan_input(task, 1)
@@ -354,9 +355,10 @@ def main() -> None:
         for task in args.tasks:
             for size in args.sizes:
                 r = bench_rotation(task, size, args.reps)
-                log.info("rotation dynamics %s %s: plan CPU s MLP %.3f rotation %.3f: %.2fx; free dynamics (z' = z, "
-                         "the ceiling of any dynamics) %.3f: %.2fx", task, size, r["mlp"], r["rotation"],
-                         r["mlp"] / r["rotation"], r["free"], r["mlp"] / r["free"])  # fmt: skip
+                log.info("rotation dynamics %s %s: plan CPU s MLP %.3f rotation %.3f: %.2fx; state rotation %.3f: "
+                         "%.2fx; free dynamics (z' = z, the ceiling of any dynamics) %.3f: %.2fx", task, size,
+                         r["mlp"], r["rotation"], r["mlp"] / r["rotation"], r["state_rotation"],
+                         r["mlp"] / r["state_rotation"], r["free"], r["mlp"] / r["free"])  # fmt: skip
     if args.compile:
         for task in args.tasks:
             for size in args.sizes:

@@ -9,9 +9,9 @@ every step a rotation of SimNorm's sphere but lets its generator see where it ac
 
 with ``k`` learned generators ``G_i`` and their weights ``w(z, a)`` from a small MLP of the latent and the
 action. ``exp(A) u`` is applied by ``terms`` Taylor terms ``A^n u / n!`` without forming any ``(L, L)`` matrix
-(each term is one product with the stacked generators), then put back on the sphere; :meth:`rotation` gives the
+(each term is one product with the stacked generators), then put back on the sphere; :meth:`StateRotationDynamics.rotation` gives the
 exact ``exp(A(z, a))`` for analysis. A trajectory's rotation is the product of its steps' rotations
-(:meth:`trajectory_rotation`), each read at the latent its step starts from: a cocycle over the latent, not a
+(:meth:`StateRotationDynamics.trajectory_rotation`), each read at the latent its step starts from: a cocycle over the latent, not a
 representation of the actions alone.
 """
 
@@ -122,7 +122,7 @@ class StateRotationDynamics(nn.Module):
         return product
 
     def rotate(self, points: torch.Tensor, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``exp(A(z, a)) u`` for points ``u`` ``(..., L)`` of the sphere by :attr:`terms` Taylor terms, put back
+        """``exp(A(z, a)) u`` for points ``u`` ``(..., L)`` of the sphere by ``terms`` Taylor terms, put back
         on the sphere; no ``(L, L)`` matrix is formed (``A^n u = sum_i w_i G_i (A^(n-1) u)``)."""
         weights = self._weights(latent, action).unsqueeze(-1)
         stacked = self.generators().flatten(0, 1).mT  # (L, k L): every G_i v from one product
