@@ -176,9 +176,7 @@ def test_bad_arguments_name_the_argument():
     ):
         make_tdmpc2_modules(observation_dim=5, action_dim=2, latent_dim=16, dynamics="spline")
     world_model = make_tdmpc2_modules(observation_dim=5, action_dim=2, latent_dim=16, mlp_dim=16, num_q=2)[0]
-    with pytest.raises(
-        TypeError, match="dynamics must be an ActionRotationDynamics or a StateRotationDynamics"
-    ):
+    with pytest.raises(TypeError, match="dynamics must be a SphereDynamics"):
         with_rotation_dynamics(world_model, world_model.dynamics.module)
 
 

@@ -9,6 +9,7 @@ from torchrl_sileo.agents.rotation_dynamics import ActionRotationDynamics, with_
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.skill_heads import SkillActionValue, SkillReward, SkillValue
 from torchrl_sileo.agents.skill_policy import SkillPolicy
+from torchrl_sileo.agents.sphere_dynamics import SphereDynamics
 from torchrl_sileo.agents.sphere_fit import LearnedSphereFit
 from torchrl_sileo.agents.state_rotation_dynamics import StateRotationDynamics
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules, tdmpc2_discount
@@ -28,6 +29,7 @@ __all__ = [
     "SkillPolicy",
     "SkillReward",
     "SkillValue",
+    "SphereDynamics",
     "StateRotationDynamics",
     "TdMpc2Agent",
     "make_tdmpc2_modules",

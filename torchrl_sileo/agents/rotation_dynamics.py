@@ -37,14 +37,13 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import WorldModel
 
-from torchrl_sileo._validation import check_integer, check_real
-from torchrl_sileo.agents.state_rotation_dynamics import StateRotationDynamics
-from torchrl_sileo.latent.simplex import SimplexSphere
+from torchrl_sileo._validation import check_real
+from torchrl_sileo.agents.sphere_dynamics import SphereDynamics
 
 __all__ = ["ActionRotationDynamics", "with_rotation_dynamics"]
 
 
-class ActionRotationDynamics(nn.Module):
+class ActionRotationDynamics(SphereDynamics):
     """TD-MPC2's dynamics ``(latent, action) -> next latent`` as the rotation ``R(a) = Q^T B(W a + b) Q`` in SO(L).
 
     The next latent is ``unembed(R(a) embed(z))`` with :class:`~torchrl_sileo.latent.simplex.SimplexSphere`'s
@@ -86,15 +85,12 @@ class ActionRotationDynamics(nn.Module):
         angle_init: float = 0.1,
         device: torch.device | str | None = None,
     ) -> None:
-        super().__init__()
-        self.latent_dim = check_integer("latent_dim", latent_dim, minimum=2)
-        self.action_dim = check_integer("action_dim", action_dim)
+        super().__init__(latent_dim, action_dim, simnorm_dim)
         if latent_dim % 2:
             raise ValueError(
                 f"latent_dim must be even (the rotation turns latent_dim / 2 planes), got {latent_dim}."
             )
         check_real("angle_init", angle_init, minimum=0.0)
-        self.sphere = SimplexSphere(latent_dim, simnorm_dim)
         #: ``P``: the basis is the Cayley transform of the skew-symmetric ``P - P^T`` (0: the identity)
         self.skew = nn.Parameter(torch.zeros(latent_dim, latent_dim, device=device))
         #: ``W`` ``(L / 2, A)`` and ``b`` ``(L / 2,)``: the angles ``theta(a) = W a + b`` of the planes
@@ -156,22 +152,12 @@ class ActionRotationDynamics(nn.Module):
         turned = torch.stack((cos * x - sin * y, sin * x + cos * y), -1).flatten(-2)
         return turned @ q
 
-    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        """The next SimNorm latent ``(..., L)`` from ``(latent, action)`` or their concatenation."""
-        if len(inputs) == 1:
-            latent, action = inputs[0].split((self.latent_dim, self.action_dim), dim=-1)
-        elif len(inputs) == 2:
-            latent, action = inputs
-        else:
-            raise TypeError(
-                f"ActionRotationDynamics takes (latent, action) or their concatenation, got {len(inputs)} tensors."
-            )
-        return self.sphere.unembed(self.rotate(self.sphere.embed(latent), action))
+    def move(self, points: torch.Tensor, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``R(a) u`` (:meth:`rotate`): the latent itself plays no part."""
+        return self.rotate(points, action)
 
 
-def with_rotation_dynamics(
-    world_model: WorldModel, dynamics: ActionRotationDynamics | StateRotationDynamics
-) -> WorldModel:
+def with_rotation_dynamics(world_model: WorldModel, dynamics: SphereDynamics) -> WorldModel:
     """``world_model`` with ``dynamics`` in place of its dynamics module, on the same keys (its encoder and reward
     head are shared, not copied).
 
@@ -183,9 +169,10 @@ def with_rotation_dynamics(
         >>> rotated.dynamics.in_keys, rotated.dynamics.out_keys, rotated.encoder is wm.encoder
         (['latent', 'action'], [('next', 'latent')], True)
     """
-    if not isinstance(dynamics, ActionRotationDynamics | StateRotationDynamics):
+    if not isinstance(dynamics, SphereDynamics):
         raise TypeError(
-            f"dynamics must be an ActionRotationDynamics or a StateRotationDynamics, got {type(dynamics).__name__}."
+            "dynamics must be a SphereDynamics (an ActionRotationDynamics or a StateRotationDynamics), got "
+            f"{type(dynamics).__name__}."
         )
     old = world_model.dynamics
     module = TensorDictModule(dynamics, in_keys=list(old.in_keys), out_keys=list(old.out_keys))

@@ -21,12 +21,12 @@ import torch
 from torch import nn
 
 from torchrl_sileo._validation import check_integer, check_real
-from torchrl_sileo.latent.simplex import SimplexSphere
+from torchrl_sileo.agents.sphere_dynamics import SphereDynamics
 
 __all__ = ["StateRotationDynamics"]
 
 
-class StateRotationDynamics(nn.Module):
+class StateRotationDynamics(SphereDynamics):
     """TD-MPC2's dynamics ``(latent, action) -> next latent`` as ``unembed(exp(A(z, a)) embed(z))``, ``A`` in so(L).
 
     ``A(z, a) = sum_i w_i(z, a) G_i`` with ``generators`` learned skew-symmetric ``G_i`` and weights ``w`` from an
@@ -73,14 +73,11 @@ class StateRotationDynamics(nn.Module):
         simnorm_dim: int = 8,
         device: torch.device | str | None = None,
     ) -> None:
-        super().__init__()
-        self.latent_dim = check_integer("latent_dim", latent_dim, minimum=2)
-        self.action_dim = check_integer("action_dim", action_dim)
+        super().__init__(latent_dim, action_dim, simnorm_dim)
         self.num_generators = check_integer("generators", generators)
         self.terms = check_integer("terms", terms)
         check_integer("hidden", hidden)
         check_real("init_scale", init_scale, minimum=0.0)
-        self.sphere = SimplexSphere(latent_dim, simnorm_dim)
         #: ``P_i`` ``(k, L, L)``: the generators are ``P_i - P_i^T``
         self.raw = nn.Parameter(
             torch.randn(generators, latent_dim, latent_dim, device=device) * (init_scale / latent_dim)
@@ -137,14 +134,6 @@ class StateRotationDynamics(nn.Module):
     def _weights(self, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.weights(torch.cat((latent, action), -1))
 
-    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        """The next SimNorm latent ``(..., L)`` from ``(latent, action)`` or their concatenation."""
-        if len(inputs) == 1:
-            latent, action = inputs[0].split((self.latent_dim, self.action_dim), dim=-1)
-        elif len(inputs) == 2:
-            latent, action = inputs
-        else:
-            raise TypeError(
-                f"StateRotationDynamics takes (latent, action) or their concatenation, got {len(inputs)} tensors."
-            )
-        return self.sphere.unembed(self.rotate(self.sphere.embed(latent), latent, action))
+    def move(self, points: torch.Tensor, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``exp(A(z, a)) u`` (:meth:`rotate`)."""
+        return self.rotate(points, latent, action)
