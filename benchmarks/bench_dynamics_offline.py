@@ -42,10 +42,8 @@ import torch
 from _quick import parse_args, quick_dir
 from bench_dynamics_report import quick_runs, scores
 from bench_model_quality import machine
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import nn
-from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.data.replay_buffers import SliceSampler
 
 from torchrl_sileo.agents import (
     StateRotationDynamics,
@@ -56,6 +54,7 @@ from torchrl_sileo.agents import (
 )
 from torchrl_sileo.agents.checkpoints import seed_everything
 from torchrl_sileo.agents.replay import make_replay_buffer
+from torchrl_sileo.agents.tdmpc2 import DYNAMICS
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -95,7 +94,7 @@ class ActionLinear(ActionGenerators):
 
 
 DIAGNOSTICS = {"action_generators": ActionGenerators, "action_linear": ActionLinear}
-CANDIDATES = ("mlp", "rotation", "state_rotation", *DIAGNOSTICS)
+CANDIDATES = (*DYNAMICS, *DIAGNOSTICS)
 
 
 def load_transitions(run_dir: Path) -> TensorDictBase:
@@ -124,7 +123,7 @@ def pooled(run_dirs: list[Path]) -> tuple[TensorDictBase, TensorDictBase]:
 
 def build(name: str, seed: int, observation_dim: int, action_dim: int, episode_length: int) -> TdMpc2Agent:
     seed_everything(seed)
-    dynamics = name if name in ("mlp", "rotation", "state_rotation") else "mlp"
+    dynamics = name if name in DYNAMICS else "mlp"
     modules = list(make_tdmpc2_modules(observation_dim=observation_dim, action_dim=action_dim, **SIZE,
                                        dynamics=dynamics))  # fmt: skip
     if name in DIAGNOSTICS:
@@ -135,22 +134,17 @@ def build(name: str, seed: int, observation_dim: int, action_dim: int, episode_l
 def train(name: str, args, data: TensorDictBase, held: TensorDictBase) -> dict:
     """One candidate trained for ``args.updates`` updates; its scores every ``args.eval_every``."""
     agent = build(name, args.seed, data["observation"].shape[-1], data["action"].shape[-1], held.shape[1])
-    buffer = ReplayBuffer(
-        storage=LazyTensorStorage(len(data)),
-        sampler=SliceSampler(slice_len=3, traj_key="episode", strict_length=True, output_layout="batch_time"),
-        batch_size=args.batch_size * 3,
+    buffer = make_replay_buffer(
+        len(data), num_envs=1, horizon=agent.planner.horizon, batch_size=args.batch_size
     )
     buffer.extend(data)
-    rollout = TensorDict({"observation": held["observation"], "action": held["action"],
-                          "next": {"observation": held["next", "observation"], "reward": held["next", "reward"]}},
-                         batch_size=held.shape)  # fmt: skip
     curve, seconds = [], 0.0
     for update in range(1, args.updates + 1):
         start = time.process_time()
         agent.update(buffer.sample())
         seconds += time.process_time() - start
         if update % args.eval_every == 0 or update == args.updates:
-            curve.append({"update": update, **scores(agent, rollout, args.horizon)})
+            curve.append({"update": update, **scores(agent, held, args.horizon)})
     latent = " ".join(f"{v:.3f}" for v in curve[-1]["latent"])
     print(f"{name}, {args.updates} updates: held-out latent MSE / no change at k=1..{args.horizon} {latent}; "
           f"reward error at k=1 {curve[-1]['reward'][0]:.4f} (no change {curve[-1]['reward_no_change'][0]:.4f})",

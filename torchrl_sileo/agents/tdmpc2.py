@@ -19,9 +19,11 @@ from torchrl_sileo.agents.state_rotation_dynamics import StateRotationDynamics
 from torchrl_sileo.agents.tdmpc2_loss import SampledPairTdMpc2Loss
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner
 
-#: the dynamics of :func:`make_tdmpc2_modules`: TD-MPC2's MLP, the latent rotated by the action, or rotated by a
+#: the rotation dynamics of :func:`make_tdmpc2_modules` by name: the latent rotated by the action, or rotated by a
 #: generator of the latent and the action
-DYNAMICS = ("mlp", "rotation", "state_rotation")
+SPHERE_DYNAMICS = {"rotation": ActionRotationDynamics, "state_rotation": StateRotationDynamics}
+#: the dynamics of :func:`make_tdmpc2_modules`: TD-MPC2's MLP or one of :data:`SPHERE_DYNAMICS`
+DYNAMICS = ("mlp", *SPHERE_DYNAMICS)
 
 
 def tdmpc2_discount(episode_length: int, denom: float = 5, low: float = 0.95, high: float = 0.995) -> float:
@@ -117,9 +119,8 @@ def make_tdmpc2_modules(
             device=device,
         )  # fmt: skip
     )
-    if dynamics != "mlp":
-        rotation_cls = ActionRotationDynamics if dynamics == "rotation" else StateRotationDynamics
-        rotation = rotation_cls(latent_dim, action_dim, simnorm_dim=simnorm_dim, device=device)
+    if dynamics in SPHERE_DYNAMICS:
+        rotation = SPHERE_DYNAMICS[dynamics](latent_dim, action_dim, simnorm_dim=simnorm_dim, device=device)
         world_model = with_rotation_dynamics(world_model, rotation)
     if fast_mish:
         for module in (world_model, policy, q_ensemble._q_template, q_ensemble._target_q_template):
