@@ -1,6 +1,6 @@
 """What TD-MPC2's dynamics predicts k = 1..5 steps ahead: rotation dynamics against the MLP, from trained runs.
 
-Each run is a train recipe run of ``agent=tdmpc2`` (``agent.dynamics=mlp`` or ``rotation``), read from its
+Each run is a train recipe run of ``agent=tdmpc2`` (any ``agent.dynamics``), read from its
 ``checkpoint/`` (copied first, so a run still training is left alone). Every agent plays ``--episodes``
 deterministic episodes of its task with its own planner; these episodes, never in any replay buffer, are pooled,
 and every agent's model is scored on all of them, so the models meet the same windows. From each step ``t`` of
@@ -13,6 +13,10 @@ compared k steps on:
 * **reward**: the mean absolute error of the reward head read at the imagined latent with the action executed
   there, ``R(z_hat_{t+k}, a_{t+k})``, against the reward the env gave, beside the same head at the encoded true
   latent (``enc``: the head's own error, the floor) and at ``z_t`` (no change).
+
+For a state-rotation run (``agent.dynamics=state_rotation``) the report adds the spectral norm of its generator
+``A(z, a)`` at the episodes' latents and actions and the largest distance of its Taylor step from the exact
+``exp(A) u``: whether the truncated series the agent plans with is the rotation it stands for.
 
 Usage::
 
@@ -42,7 +46,7 @@ from bench_model_quality import machine
 from tensordict import TensorDict, TensorDictBase
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
-from torchrl_sileo.agents import TdMpc2Agent
+from torchrl_sileo.agents import StateRotationDynamics, TdMpc2Agent
 from torchrl_sileo.agents.checkpoints import CheckpointError
 from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.envs import evaluate_returns
@@ -102,6 +106,26 @@ def scores(agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int) -> dict[st
     return out
 
 
+@torch.no_grad()
+def taylor_check(agent: TdMpc2Agent, rollout: TensorDictBase) -> dict[str, float] | None:
+    """For a :class:`~torchrl_sileo.agents.StateRotationDynamics`, the spectral norm of its generators ``A(z, a)``
+    at the episodes' latents and actions (median and max) and the largest distance of its Taylor step from the
+    exact ``exp(A) u``; ``None`` for any other dynamics."""
+    world_model = agent.loss.world_model
+    dynamics = world_model.dynamics.module
+    if not isinstance(dynamics, StateRotationDynamics):
+        return None
+    z = world_model.encoder.module(rollout["observation"]).flatten(0, -2)
+    action = rollout["action"].flatten(0, -2)
+    generator = dynamics.generator(z, action)
+    norm = torch.linalg.matrix_norm(generator, ord=2)
+    u = dynamics.sphere.embed(z)
+    exact = (torch.linalg.matrix_exp(generator) @ u.unsqueeze(-1)).squeeze(-1)
+    error = (dynamics.rotate(u, z, action) - exact).norm(dim=-1)
+    return {"norm_median": float(norm.median()), "norm_max": float(norm.max()), "taylor_error_max": float(error.max()),
+            "step_median": float((exact - u).norm(dim=-1).median())}  # fmt: skip
+
+
 def report(runs: list[dict], args, path: Path) -> None:
     """``path`` .md (the tables), .json (the numbers) and .png (both errors against k)."""
     ks = range(1, args.horizon + 1)
@@ -145,6 +169,21 @@ def report(runs: list[dict], args, path: Path) -> None:
                                strict=True)
         ]  # fmt: skip
         lines.append(f"| {r['run']} | {r['dynamics']} | " + " | ".join(cells) + " |")
+    checked = [r for r in runs if r.get("taylor")]
+    if checked:
+        lines += [
+            "",
+            "State rotation: the spectral norm of its generator `A(z, a)` at the episodes' latents and actions, "
+            f"the largest distance of its {checked[0]['taylor']['terms']}-term Taylor step from the exact "
+            "`exp(A) u` on the sphere, and the median length of a step `|exp(A) u - u|`:",
+            "",
+            "| run | agent step | median | max | Taylor error (max) | step (median) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in checked:
+            t = r["taylor"]
+            lines.append(f"| {r['run']} | {r['agent_step']} | {t['norm_median']:.3f} | {t['norm_max']:.3f} | "
+                         f"{t['taylor_error_max']:.1e} | {t['step_median']:.3f} |")  # fmt: skip
     lines += ["", f"Figure: [`{path.name}.png`]({path.name}.png).", ""]
     path.with_suffix(".md").write_text("\n".join(lines))
     path.with_suffix(".json").write_text(json.dumps(runs, indent=1))
@@ -170,9 +209,9 @@ def report(runs: list[dict], args, path: Path) -> None:
 
 
 def quick_runs(folder: Path) -> list[Path]:
-    """Two tiny runs, MLP and rotation dynamics, trained here by the train recipe."""
+    """Two tiny runs, MLP and state-rotation dynamics, trained here by the train recipe."""
     runs = []
-    for dynamics in ("mlp", "rotation"):
+    for dynamics in ("mlp", "state_rotation"):
         run = folder / f"tiny-{dynamics}"
         command = [sys.executable, str(ROOT / "recipes" / "train.py"), "budget=tiny", "progress=false",
                    "logger=csv", f"agent.dynamics={dynamics}", f"run_dir={run}", f"hydra.run.dir={run}"]  # fmt: skip
@@ -210,12 +249,18 @@ def main() -> None:
             result = scores(trainer.agent, pooled, args.horizon)
             dynamics = trainer.cfg.agent.dynamics
             name = run.name if args.quick else os.path.relpath(run, ROOT)
+            taylor = taylor_check(trainer.agent, pooled)
+            if taylor is not None:
+                taylor["terms"] = trainer.agent.loss.world_model.dynamics.module.terms
             runs.append({"run": name, "dynamics": dynamics, "agent_step": trainer.step,
-                         "episodes": args.episodes, "scores": result})  # fmt: skip
+                         "episodes": args.episodes, "scores": result, "taylor": taylor})  # fmt: skip
             latent = " ".join(f"{v:.3f}" for v in result["latent"])
             print(f"{dynamics} dynamics, agent step {trainer.step}: latent MSE / no change at k=1..{args.horizon} "
                   f"{latent}; reward error at k={args.horizon} {result['reward'][-1]:.4f} "
                   f"(encoded {result['reward_encoded'][-1]:.4f}, no change {result['reward_no_change'][-1]:.4f})")  # fmt: skip
+            if taylor is not None:
+                print(f"{dynamics} generator norm median {taylor['norm_median']:.3f} max {taylor['norm_max']:.3f}; "
+                      f"Taylor step error max {taylor['taylor_error_max']:.1e}")  # fmt: skip
             trainer.close()
     report(runs, args, args.out)
     print(f"wrote {args.out_name}.md")

@@ -227,8 +227,7 @@ def test_bad_dynamics_settings_fail_at_start(tmp_path):
     ):
         OnlineTrainer(_compose(*fast, "agent.dynamics=spline"))
     with pytest.raises(
-        ValueError,
-        match=r"^agent.dynamics must be 'mlp' or 'state_rotation' unless model.latent_dim \(20\) is even",
+        ValueError, match=r"^model.latent_dim must be a multiple of model.simnorm_dim \(8\), got 20"
     ):
         OnlineTrainer(_compose(*fast, "agent.dynamics=rotation", "model.latent_dim=20"))
     with pytest.raises(

@@ -243,11 +243,10 @@ def validate(cfg: TrainConfig) -> None:
 
     dynamics, latent, groups = cfg.agent.dynamics, cfg.model.latent_dim, cfg.model.simnorm_dim
     check("agent.dynamics", dynamics, dynamics in DYNAMICS, f"one of {', '.join(map(repr, DYNAMICS))}")
-    check("agent.dynamics", dynamics, dynamics != "rotation" or (latent % 2 == 0 and latent % groups == 0),
-          f"'mlp' or 'state_rotation' unless model.latent_dim ({latent}) is even and a multiple of model.simnorm_dim ({groups}) (the "
-          "rotation turns latent_dim / 2 planes of SimNorm's sphere)")  # fmt: skip
-    check("model.latent_dim", cfg.model.latent_dim, cfg.model.latent_dim % cfg.model.simnorm_dim == 0,
-          f"a multiple of model.simnorm_dim ({cfg.model.simnorm_dim})")  # fmt: skip
+    check("model.latent_dim", latent, latent % groups == 0, f"a multiple of model.simnorm_dim ({groups})")
+    check("agent.dynamics", dynamics, dynamics != "rotation" or latent % 2 == 0,
+          f"'mlp' or 'state_rotation' unless model.latent_dim ({latent}) is even (the rotation turns "
+          "latent_dim / 2 planes of SimNorm's sphere)")  # fmt: skip
     check("model.num_q", cfg.model.num_q, cfg.model.num_q >= 2, ">= 2")
     check("logger.backend", cfg.logger.backend, cfg.logger.backend in ("wandb", "csv", "none"),
           "one of 'wandb', 'csv', 'none'")  # fmt: skip
