@@ -27,6 +27,7 @@ error at the imagined latent (beside the same head at the window's first latent,
 Usage::
 
     python benchmarks/bench_dynamics_offline.py --out benchmarks/dynamics_offline   # writes .md, .json, .png
+    python benchmarks/bench_dynamics_offline.py --dynamics state_rotation --hidden 256 --out ...  # a wider weight MLP
     python benchmarks/bench_dynamics_offline.py --quick    # a tiny run trained here, 20 updates each
 """
 
@@ -55,6 +56,7 @@ from torchrl_sileo.agents import (
 from torchrl_sileo.agents.checkpoints import seed_everything
 from torchrl_sileo.agents.replay import make_replay_buffer
 from torchrl_sileo.agents.tdmpc2 import DYNAMICS
+from torchrl_sileo.config import StateRotationConfig
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -121,19 +123,24 @@ def pooled(run_dirs: list[Path]) -> tuple[TensorDictBase, TensorDictBase]:
     return torch.cat(train), torch.stack([h[:length] for h in held])
 
 
-def build(name: str, seed: int, observation_dim: int, action_dim: int, episode_length: int) -> TdMpc2Agent:
-    seed_everything(seed)
+def build(name: str, args, observation_dim: int, action_dim: int, episode_length: int) -> TdMpc2Agent:
+    """The candidate ``name``; the generator families (the state rotation and the diagnostics) take
+    ``args.generators`` and ``args.hidden``."""
+    seed_everything(args.seed)
     dynamics = name if name in DYNAMICS else "mlp"
+    generators = {"generators": args.generators, "hidden": args.hidden}
+    options = generators if dynamics == "state_rotation" else None
     modules = list(make_tdmpc2_modules(observation_dim=observation_dim, action_dim=action_dim, **SIZE,
-                                       dynamics=dynamics))  # fmt: skip
+                                       dynamics=dynamics, dynamics_options=options))  # fmt: skip
     if name in DIAGNOSTICS:
-        modules[0] = with_rotation_dynamics(modules[0], DIAGNOSTICS[name](SIZE["latent_dim"], action_dim))
+        diagnostic = DIAGNOSTICS[name](SIZE["latent_dim"], action_dim, **generators)
+        modules[0] = with_rotation_dynamics(modules[0], diagnostic)
     return TdMpc2Agent(*modules, discount=tdmpc2_discount(episode_length))
 
 
 def train(name: str, args, data: TensorDictBase, held: TensorDictBase) -> dict:
     """One candidate trained for ``args.updates`` updates; its scores every ``args.eval_every``."""
-    agent = build(name, args.seed, data["observation"].shape[-1], data["action"].shape[-1], held.shape[1])
+    agent = build(name, args, data["observation"].shape[-1], data["action"].shape[-1], held.shape[1])
     buffer = make_replay_buffer(
         len(data), num_envs=1, horizon=agent.planner.horizon, batch_size=args.batch_size
     )
@@ -152,6 +159,13 @@ def train(name: str, args, data: TensorDictBase, held: TensorDictBase) -> dict:
     return {"dynamics": name, "seed": args.seed, "curve": curve, "cpu_s_per_update": seconds / args.updates}
 
 
+def generator_flags(args) -> str:
+    """``--generators`` and ``--hidden`` where they differ from the library's defaults, for the command line."""
+    flags = [f"--{n} {getattr(args, n)} " for n in ("generators", "hidden")
+             if getattr(args, n) != getattr(StateRotationConfig, n)]  # fmt: skip
+    return "".join(flags)
+
+
 def report(results: list[dict], args, sizes: tuple[int, int, int], path: Path) -> None:
     """``path`` .md (the table at the last evaluation), .json (every evaluation) and .png (both figures)."""
     ks = range(1, args.horizon + 1)
@@ -161,7 +175,7 @@ def report(results: list[dict], args, sizes: tuple[int, int, int], path: Path) -
         "",
         f"Command: `python benchmarks/bench_dynamics_offline.py --run-dirs {runs} --dynamics "
         f"{' '.join(args.dynamics)} --updates {args.updates} --eval-every {args.eval_every} --seed {args.seed} "
-        f"--out {args.out_name}`.",
+        f"{generator_flags(args)}--out {args.out_name}`.",
         "",
         f"Machine: {machine()}.",
         "",
@@ -233,9 +247,13 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--horizon", type=int, default=5, help="the largest k scored")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--generators", type=int, default=StateRotationConfig.generators,
+                        help="the state rotation's and the diagnostics' generators")  # fmt: skip
+    parser.add_argument("--hidden", type=int, default=StateRotationConfig.hidden,
+                        help="the width of their weight MLP")  # fmt: skip
     parser.add_argument("--out", type=Path, default=HERE / "dynamics_offline")
     args = parse_args(parser, {"updates": 20, "eval_every": 10, "batch_size": 16, "horizon": 3})
-    for name in ("updates", "eval_every", "batch_size", "horizon"):
+    for name in ("updates", "eval_every", "batch_size", "horizon", "generators", "hidden"):
         if getattr(args, name) < 1:
             raise SystemExit(
                 f"error: --{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}"

@@ -10,7 +10,10 @@ from scipy.linalg import expm
 from tensordict import TensorDict
 
 from tests.test_rotation_dynamics import SEARCH, _slice_batch
+from tests.test_train_recipe import _compose
 from torchrl_sileo.agents import StateRotationDynamics, TdMpc2Agent, make_tdmpc2_modules
+from torchrl_sileo.agents.registry import make_agent
+from torchrl_sileo.agents.trainer import OnlineTrainer
 from torchrl_sileo.latent.simplex import SimplexSphere
 
 L, A, K = 16, 3, 4
@@ -162,3 +165,24 @@ def test_a_tdmpc2_update_trains_the_state_rotation_and_the_planner_plans(optimiz
                      "_tdmpc2_prev_mean": torch.zeros(3, 3, A)}, batch_size=[3])  # fmt: skip
     action = agent.planner(td)["action"]
     assert action.shape == (3, A) and torch.isfinite(action).all() and (action.abs() <= 1).all()
+
+
+def test_the_config_sets_the_state_rotation_and_leaves_the_mlp_alone():
+    """``agent.state_rotation.*`` reach the module built by the recipe's registry; the MLP takes no options."""
+    cfg = _compose("budget=tiny", "agent.dynamics=state_rotation", "agent.state_rotation.generators=3",
+                   "agent.state_rotation.hidden=5", "agent.state_rotation.terms=2")  # fmt: skip
+    rotation = make_agent(cfg, 5, A, 0.99).loss.world_model.dynamics.module
+    assert isinstance(rotation, StateRotationDynamics)
+    assert (rotation.num_generators, rotation.weights[0].out_features, rotation.terms) == (3, 5, 2)
+    assert rotation.generators().shape == (3, cfg.model.latent_dim, cfg.model.latent_dim)
+    mlp = make_agent(_compose("budget=tiny", "agent.state_rotation.hidden=5"), 5, A, 0.99)
+    assert not isinstance(mlp.loss.world_model.dynamics.module, StateRotationDynamics)
+    with pytest.raises(ValueError, match=r"^dynamics_options must be empty with dynamics='mlp'"):
+        make_tdmpc2_modules(observation_dim=5, action_dim=A, latent_dim=L, dynamics_options={"hidden": 4})
+
+
+@pytest.mark.parametrize("key", ["generators", "hidden", "terms"])
+def test_bad_state_rotation_settings_fail_at_start_naming_the_key(key, tmp_path):
+    with pytest.raises(ValueError, match=rf"^agent.state_rotation.{key} must be a positive integer, got 0"):
+        OnlineTrainer(_compose("budget=tiny", f"run_dir={tmp_path}", "agent.dynamics=state_rotation",
+                               f"agent.state_rotation.{key}=0"))  # fmt: skip

@@ -130,6 +130,16 @@ class SkillsConfig(PruningConfig):
 
 
 @dataclass
+class StateRotationConfig:
+    """:class:`~torchrl_sileo.agents.StateRotationDynamics`' settings, read with ``agent.dynamics=state_rotation``
+    only (ours: no counterpart in the official code)."""
+
+    generators: int = 8  # k, the learned skew-symmetric generators G_i (a plan's cost grows with k L^2)
+    hidden: int = 64  # width of the MLP [z, a] -> hidden -> k of the generators' weights
+    terms: int = 4  # Taylor terms of exp(A) u
+
+
+@dataclass
 class AgentConfig:
     """Planner, loss and optimiser settings of TD-MPC2 (all from tdmpc2/config.yaml)."""
 
@@ -161,6 +171,8 @@ class AgentConfig:
     # action, torchrl_sileo.agents.ActionRotationDynamics; needs an even model.latent_dim) or state_rotation (rotated
     # by a generator of the latent and the action, torchrl_sileo.agents.StateRotationDynamics)
     dynamics: str = "mlp"
+    # ours: the state rotation's generators, weight MLP and Taylor terms (read with agent.dynamics=state_rotation)
+    state_rotation: StateRotationConfig = field(default_factory=StateRotationConfig)
     # ours, not in the official config: True plans the envs of a batch at once, runs only the two sampled
     # Q-functions of the value rules and uses a one-exp Mish (same algorithm); False is torchrl's TD-MPC2 as is.
     optimized: bool = True
@@ -221,7 +233,9 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("task.action_repeat", "task.episode_length", "agent.horizon", "agent.num_samples",
                  "agent.num_elites", "agent.iterations", "agent.batch_size", "agent.buffer_size",
                  "model.latent_dim", "model.mlp_dim", "model.enc_dim", "model.num_enc_layers", "model.num_q",
-                 "model.simnorm_dim", "num_envs", "eval_episodes", "logger.log_every"):  # fmt: skip
+                 "model.simnorm_dim", "num_envs", "eval_episodes", "logger.log_every",
+                 "agent.state_rotation.generators", "agent.state_rotation.hidden",
+                 "agent.state_rotation.terms"):  # fmt: skip
         value = _get(cfg, name)
         check(name, value, isinstance(value, int) and value > 0, "a positive integer")
     check("num_threads", cfg.num_threads, cfg.num_threads is None or cfg.num_threads > 0,

@@ -62,6 +62,7 @@ def build_tdmpc2(cfg: TrainConfig, observation_dim: int, action_dim: int, discou
         num_enc_layers=m.num_enc_layers, mlp_dim=m.mlp_dim, num_q=m.num_q, simnorm_dim=m.simnorm_dim,
         num_bins=m.num_bins, vmin=m.vmin, vmax=m.vmax, dropout=m.dropout, log_std_min=m.log_std_min,
         log_std_max=m.log_std_max, fast_mish=a.optimized, dynamics=a.dynamics, device=cfg.device,
+        dynamics_options=dataclasses.asdict(a.state_rotation) if a.dynamics == "state_rotation" else None,
     )  # fmt: skip
     return TdMpc2Agent(
         *modules, horizon=a.horizon, discount=discount, num_samples=a.num_samples, num_elites=a.num_elites,

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from types import SimpleNamespace
+from typing import Any
 
 import torch
 from hydra.utils import instantiate
@@ -54,6 +56,7 @@ def make_tdmpc2_modules(
     log_std_max: float = 2.0,
     fast_mish: bool = True,
     dynamics: str = "mlp",
+    dynamics_options: Mapping[str, Any] | None = None,
     device: torch.device | str | None = None,
 ) -> tuple[TensorDictModuleBase, TensorDictModuleBase, TdMpc2QEnsemble]:
     """Build TD-MPC2's world model, policy prior and Q ensemble with torchrl's factories.
@@ -64,6 +67,8 @@ def make_tdmpc2_modules(
     ``"rotation"`` (:class:`~torchrl_sileo.agents.ActionRotationDynamics` on the same keys: the latent rotated
     by the action; ``latent_dim`` must then be even) or ``"state_rotation"``
     (:class:`~torchrl_sileo.agents.StateRotationDynamics`: rotated by a generator of the latent and the action).
+    ``dynamics_options`` are keyword arguments of the rotation dynamics' class (as ``{"hidden": 256}`` for the
+    state rotation); the MLP takes none.
 
     >>> wm, pi, qs = make_tdmpc2_modules(observation_dim=24, action_dim=6, latent_dim=128, mlp_dim=384, num_q=2)
     >>> qs.num_q, wm.encoder.out_keys
@@ -71,6 +76,10 @@ def make_tdmpc2_modules(
     >>> wm = make_tdmpc2_modules(observation_dim=24, action_dim=6, latent_dim=128, dynamics="rotation")[0]
     >>> type(wm.dynamics.module).__name__, wm.dynamics.out_keys
     ('ActionRotationDynamics', [('next', 'latent')])
+    >>> wm = make_tdmpc2_modules(observation_dim=24, action_dim=6, latent_dim=128, dynamics="state_rotation",
+    ...                          dynamics_options={"generators": 16, "hidden": 256})[0]
+    >>> wm.dynamics.module.num_generators, wm.dynamics.module.weights[0].out_features
+    (16, 256)
     """
     # Imported here: torchrl's config package registers hydra ConfigStore nodes as a side effect of import.
     from torchrl.trainers.algorithms.configs import (
@@ -83,6 +92,11 @@ def make_tdmpc2_modules(
                         ("num_enc_layers", num_enc_layers), ("num_q", num_q)):  # fmt: skip
         check_integer(name, value)
     check_one_of("dynamics", dynamics, DYNAMICS)
+    if dynamics_options and dynamics not in SPHERE_DYNAMICS:
+        raise ValueError(
+            f"dynamics_options must be empty with dynamics={dynamics!r} (TD-MPC2's MLP takes the model's sizes), "
+            f"got {dict(dynamics_options)!r}."
+        )
     world_model = instantiate(
         TdMpc2WorldModelConfig(
             observation_dim=observation_dim,
@@ -120,7 +134,9 @@ def make_tdmpc2_modules(
         )  # fmt: skip
     )
     if dynamics in SPHERE_DYNAMICS:
-        rotation = SPHERE_DYNAMICS[dynamics](latent_dim, action_dim, simnorm_dim=simnorm_dim, device=device)
+        rotation = SPHERE_DYNAMICS[dynamics](
+            latent_dim, action_dim, simnorm_dim=simnorm_dim, device=device, **dict(dynamics_options or {})
+        )
         world_model = with_rotation_dynamics(world_model, rotation)
     if fast_mish:
         for module in (world_model, policy, q_ensemble._q_template, q_ensemble._target_q_template):
