@@ -17,7 +17,12 @@ Candidates (each a drop-in for the dynamics MLP on SimNorm's latent):
 - ``action_generators`` (a diagnostic): the same generators with weights ``w(a)`` of the action alone: rotations
   that do not commute, still a function of the action alone;
 - ``action_linear`` (a diagnostic): ``u' = normalise((I + sum_i w_i(a) B_i) u)`` with unconstrained ``B_i``: a
-  linear map of the action alone that need not be a rotation.
+  linear map of the action alone that need not be a rotation;
+- ``low_rank_generators`` (a diagnostic): the state rotation with generators ``U_i V_i^T - V_i U_i^T`` of rank
+  ``2 --rank``, whose products would cost ``4 L rank`` instead of ``L^2``.
+
+``--generators`` and ``--hidden`` set the generator families' sizes (the state rotation's are
+``agent.state_rotation.generators`` and ``hidden``).
 
 Figure: on the held-out episodes, under each model's own encoder, the latent MSE k = 1..5 steps ahead over no
 change's (below 1 beats no change; a collapsing latent cannot make it small) and the reward head's mean absolute
@@ -95,7 +100,26 @@ class ActionLinear(ActionGenerators):
         return self.raw
 
 
-DIAGNOSTICS = {"action_generators": ActionGenerators, "action_linear": ActionLinear}
+class LowRankGenerators(StateRotationDynamics):
+    """:class:`StateRotationDynamics` with generators of rank ``2 rank``: ``G_i = U_i V_i^T - V_i U_i^T``, ``U_i``
+    and ``V_i`` ``(L, rank)``, so that ``G_i u`` costs ``4 L rank`` instead of ``L^2`` (scored here by the same
+    Taylor step through the full matrices: quality, not speed)."""
+
+    def __init__(self, latent_dim: int, action_dim: int, rank: int, **kwargs) -> None:
+        super().__init__(latent_dim, action_dim, **kwargs)
+        del self.raw
+        scale = (0.1 / (latent_dim * rank**0.5)) ** 0.5  # U V^T's entries: 0.1 / L, as the full P_i's
+        shape = (self.num_generators, latent_dim, rank)
+        self.u, self.v = (nn.Parameter(torch.randn(shape) * scale) for _ in range(2))
+
+    def generators(self) -> torch.Tensor:
+        p = self.u @ self.v.mT
+        return p - p.mT
+
+
+DIAGNOSTICS = {"action_generators": ActionGenerators, "action_linear": ActionLinear,
+               "low_rank_generators": LowRankGenerators}  # fmt: skip
+DIAGNOSTIC_OPTIONS = {"low_rank_generators": ("rank",)}  # flags a diagnostic reads beyond the sizes
 CANDIDATES = (*DYNAMICS, *DIAGNOSTICS)
 
 
@@ -133,7 +157,8 @@ def build(name: str, args, observation_dim: int, action_dim: int, episode_length
     modules = list(make_tdmpc2_modules(observation_dim=observation_dim, action_dim=action_dim, **SIZE,
                                        dynamics=dynamics, dynamics_options=options))  # fmt: skip
     if name in DIAGNOSTICS:
-        diagnostic = DIAGNOSTICS[name](SIZE["latent_dim"], action_dim, **generators)
+        extra = {option: getattr(args, option) for option in DIAGNOSTIC_OPTIONS.get(name, ())}
+        diagnostic = DIAGNOSTICS[name](SIZE["latent_dim"], action_dim, **generators, **extra)
         modules[0] = with_rotation_dynamics(modules[0], diagnostic)
     return TdMpc2Agent(*modules, discount=tdmpc2_discount(episode_length))
 
@@ -160,9 +185,12 @@ def train(name: str, args, data: TensorDictBase, held: TensorDictBase) -> dict:
 
 
 def generator_flags(args) -> str:
-    """``--generators`` and ``--hidden`` where they differ from the library's defaults, for the command line."""
+    """``--generators`` and ``--hidden`` where they differ from the library's defaults, and ``--rank`` where it is
+    read, for the command line."""
     flags = [f"--{n} {getattr(args, n)} " for n in ("generators", "hidden")
              if getattr(args, n) != getattr(StateRotationConfig, n)]  # fmt: skip
+    if "low_rank_generators" in args.dynamics:
+        flags.append(f"--rank {args.rank} ")
     return "".join(flags)
 
 
@@ -251,9 +279,10 @@ def main() -> None:
                         help="the state rotation's and the diagnostics' generators")  # fmt: skip
     parser.add_argument("--hidden", type=int, default=StateRotationConfig.hidden,
                         help="the width of their weight MLP")  # fmt: skip
+    parser.add_argument("--rank", type=int, default=8, help="U_i's and V_i's columns (low_rank_generators)")
     parser.add_argument("--out", type=Path, default=HERE / "dynamics_offline")
     args = parse_args(parser, {"updates": 20, "eval_every": 10, "batch_size": 16, "horizon": 3})
-    for name in ("updates", "eval_every", "batch_size", "horizon", "generators", "hidden"):
+    for name in ("updates", "eval_every", "batch_size", "horizon", "generators", "hidden", "rank"):
         if getattr(args, name) < 1:
             raise SystemExit(
                 f"error: --{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}"
