@@ -28,6 +28,10 @@ agent:
   discount_max: 0.995
   buffer_size: 1000000
   dynamics: state_rotation
+  state_rotation:
+    generators: 8
+    hidden: 64
+    terms: 4
   optimized: true
   dynamics_space: observation
   skills:

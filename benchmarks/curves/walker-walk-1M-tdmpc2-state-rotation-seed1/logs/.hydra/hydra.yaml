@@ -144,12 +144,12 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/bench5
+    cwd: /tmp/bench7
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /tmp/bench5/recipes/../configs
+    - path: /tmp/bench7/recipes/../configs
       schema: file
       provider: main
     - path: ''
