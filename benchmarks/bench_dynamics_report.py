@@ -110,7 +110,7 @@ def scores(agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int) -> dict[st
 def taylor_check(agent: TdMpc2Agent, rollout: TensorDictBase) -> dict[str, float] | None:
     """For a :class:`~torchrl_sileo.agents.StateRotationDynamics`, the spectral norm of its generators ``A(z, a)``
     at the episodes' latents and actions (median and max) and the largest distance of its Taylor step from the
-    exact ``exp(A) u``; ``None`` for any other dynamics."""
+    exact ``exp(A) u``, with its number of Taylor terms; ``None`` for any other dynamics."""
     world_model = agent.loss.world_model
     dynamics = world_model.dynamics.module
     if not isinstance(dynamics, StateRotationDynamics):
@@ -123,7 +123,7 @@ def taylor_check(agent: TdMpc2Agent, rollout: TensorDictBase) -> dict[str, float
     exact = (torch.linalg.matrix_exp(generator) @ u.unsqueeze(-1)).squeeze(-1)
     error = (dynamics.rotate(u, z, action) - exact).norm(dim=-1)
     return {"norm_median": float(norm.median()), "norm_max": float(norm.max()), "taylor_error_max": float(error.max()),
-            "step_median": float((exact - u).norm(dim=-1).median())}  # fmt: skip
+            "step_median": float((exact - u).norm(dim=-1).median()), "terms": dynamics.terms}  # fmt: skip
 
 
 def report(runs: list[dict], args, path: Path) -> None:
@@ -250,8 +250,6 @@ def main() -> None:
             dynamics = trainer.cfg.agent.dynamics
             name = run.name if args.quick else os.path.relpath(run, ROOT)
             taylor = taylor_check(trainer.agent, pooled)
-            if taylor is not None:
-                taylor["terms"] = trainer.agent.loss.world_model.dynamics.module.terms
             runs.append({"run": name, "dynamics": dynamics, "agent_step": trainer.step,
                          "episodes": args.episodes, "scores": result, "taylor": taylor})  # fmt: skip
             latent = " ".join(f"{v:.3f}" for v in result["latent"])
