@@ -21,6 +21,7 @@ from tests.test_train_recipe import ENV, FAST, TRAIN, _compose, _rows
 from torchrl_sileo.agents.checkpoints import config_differences
 from torchrl_sileo.agents.registry import unused_settings
 from torchrl_sileo.agents.trainer import MANIFEST, CheckpointError, OnlineTrainer
+from torchrl_sileo.config import AgentConfig
 
 # Columns and logged series that measure time: they differ between any two runs.
 TIMED = {"wall_time", "skills/planner_time_s"}
@@ -341,9 +342,37 @@ def test_a_resume_may_change_how_long_and_how_it_reports_and_what_the_agent_neve
     shutil.copytree(two_checkpoints[1], tmp_path / "checkpoint")
     trainer = OnlineTrainer(_compose(
         *ARGS, "steps=60", "eval_every=30", "checkpoint_every=0", "logger=none", "num_threads=1",
-        "agent.skills.forgetting=0.5", "agent.skills.subspace_dim=null", f"run_dir={tmp_path}", "resume=true",
+        "agent.skills.forgetting=0.5", "agent.skills.subspace_dim=null", "agent.state_rotation.hidden=5",
+        f"run_dir={tmp_path}", "resume=true",
     ))  # fmt: skip
     assert (trainer.step, trainer.updates) == (50, 50)
+    trainer.close()
+
+
+def test_a_resume_compares_a_setting_the_checkpoint_predates_with_its_default(tmp_path):
+    """A state-rotation checkpoint written before ``agent.state_rotation`` existed resumes with the defaults (what
+    it was trained with) and refuses another width, naming it, instead of failing to load the weights."""
+    import torchrl_sileo.agents.checkpoints as checkpoints
+
+    run = [*ARGS, "agent.dynamics=state_rotation", "task.episode_length=10", "seed_steps=10"]
+    OnlineTrainer(_compose(*run, "steps=20", f"run_dir={tmp_path}")).train()
+    state_file = tmp_path / "checkpoint" / "state.pt"
+    state = torch.load(state_file, weights_only=False)
+    assert state["config"]["agent"].pop("state_rotation") == {"generators": 8, "hidden": 64, "terms": 4}
+    torch.save(state, state_file)
+    (tmp_path / "checkpoint" / MANIFEST).unlink()
+    checkpoints._write_manifest(tmp_path / "checkpoint")  # an older trainer's checkpoint, complete and valid
+    before = _files(tmp_path)
+    with pytest.raises(CheckpointError, match="trained with other settings") as error:
+        OnlineTrainer(_compose(*run, "steps=30", "agent.state_rotation.hidden=256", f"run_dir={tmp_path}",
+                               "resume=true"))  # fmt: skip
+    assert (
+        "agent.state_rotation.hidden was 64 (its default: the checkpoint predates the setting), 256 here. "
+        "Pass agent.state_rotation.hidden=64 to continue" in str(error.value)
+    )
+    assert _files(tmp_path) == before
+    trainer = OnlineTrainer(_compose(*run, "steps=30", f"run_dir={tmp_path}", "resume=true"))
+    assert trainer.step == 20
     trainer.close()
 
 
@@ -354,9 +383,16 @@ def test_config_differences_reads_the_settings_a_checkpoint_holds():
     assert config_differences(saved, given) == {"agent.skills.prior": (2.0, 0.5)}
     assert config_differences(saved, given, ignore=["agent.skills"]) == {}
     assert config_differences(saved, saved) == {}
-    assert unused_settings("sileo") == ()  # the SILEO agent reads every setting
+    # a setting that the checkpoint predates is compared with its default, where there is one
+    defaults = {"agent": {"horizon": 3, "skills": {"prior": 1.0}}, "seed": 0}
+    assert config_differences(saved, given, defaults=defaults) == {
+        "agent.horizon": (3, 5), "agent.skills.prior": (2.0, 0.5)}  # fmt: skip
+    assert config_differences(saved, {**given, "agent": {"lr": 0.1, "horizon": 3}}, defaults=defaults) == {}
+    # the SILEO agent reads every setting, but the state rotation's, which only that dynamics reads
+    assert unused_settings(AgentConfig(name="sileo", dynamics="state_rotation")) == ()
+    assert unused_settings(AgentConfig(name="sileo")) == ("agent.state_rotation",)
     with pytest.raises(ValueError, match="agent.name must be one of"):
-        unused_settings("dreamer")
+        unused_settings(AgentConfig(name="dreamer"))
 
 
 def test_a_new_run_refuses_a_directory_with_outputs(two_checkpoints, tmp_path):

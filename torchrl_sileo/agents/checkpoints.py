@@ -43,7 +43,7 @@ import torch
 from omegaconf import OmegaConf
 from torchrl.data import ReplayBuffer
 
-from torchrl_sileo.config import TrainConfig, config_dict
+from torchrl_sileo.config import AgentConfig, LoggerConfig, ModelConfig, TaskConfig, TrainConfig, config_dict
 
 __all__ = [
     "MANIFEST",
@@ -136,12 +136,16 @@ RUN_CONTROL = frozenset({
 })  # fmt: skip
 
 
-def config_differences(saved: dict, config: dict, ignore: Iterable[str] = ()) -> dict[str, tuple[Any, Any]]:
+def config_differences(
+    saved: dict, config: dict, ignore: Iterable[str] = (), defaults: dict | None = None
+) -> dict[str, tuple[Any, Any]]:
     """The settings, by dotted name, whose value in ``config`` differs from the checkpoint's ``saved`` config:
     ``{name: (saved value, value in config)}``.
 
     :data:`RUN_CONTROL` and the names in ``ignore`` (with everything under them, as ``"agent.skills"``) are left
-    out, and so are settings that ``saved`` does not hold (added to the config after the checkpoint was written).
+    out. A setting that ``saved`` does not hold (added to the config after the checkpoint was written) was trained
+    with the behaviour its default stands for: it is compared with its value in ``defaults``, and left out when
+    ``defaults`` does not hold it either.
 
     Examples:
         >>> saved = {"seed": 1, "steps": 100, "agent": {"lr": 3e-4, "skills": {"forgetting": 1.0}}}
@@ -149,22 +153,44 @@ def config_differences(saved: dict, config: dict, ignore: Iterable[str] = ()) ->
         {'agent.lr': (0.0003, 0.001), 'agent.skills.forgetting': (1.0, None)}
         >>> config_differences(saved, {"seed": 1, "agent": {"lr": 3e-4, "skills": {}}}, ignore=["agent.skills"])
         {}
+        >>> config_differences(saved, {"seed": 1, "agent": {"lr": 3e-4, "width": 256}}, defaults={"agent": {"width": 64}})
+        {'agent.width': (64, 256)}
     """
     ignored = tuple(ignore)
     out: dict[str, tuple[Any, Any]] = {}
 
-    def walk(old: Any, new: Any, name: str) -> None:
+    def walk(old: Any, new: Any, default: Any, name: str) -> None:
         if name in RUN_CONTROL or any(name == i or name.startswith(f"{i}.") for i in ignored):
             return
         if isinstance(old, dict) and isinstance(new, dict):
-            for key in old:
-                if key in new:
-                    walk(old[key], new[key], f"{name}.{key}" if name else str(key))
+            default = default if isinstance(default, dict) else {}
+            for key in new:
+                if key in old or key in default:
+                    value = old[key] if key in old else default[key]
+                    walk(value, new[key], default.get(key), f"{name}.{key}" if name else str(key))
         elif old != new:
             out[name] = (old, new)
 
-    walk(saved, config, "")
+    walk(saved, config, defaults or {}, "")
     return out
+
+
+def _holds(config: dict, name: str) -> bool:
+    """Whether ``config`` holds the dotted setting ``name``."""
+    for part in name.split("."):
+        if not isinstance(config, dict) or part not in config:
+            return False
+        config = config[part]
+    return True
+
+
+def _defaults() -> dict:
+    """Every setting's default, as :func:`~torchrl_sileo.config.config_dict` writes a config (``"???"`` for the
+    task's name, which has none): what :func:`read_checkpoint` compares a setting with when a checkpoint predates
+    it."""
+    return config_dict(
+        TrainConfig(task=TaskConfig(), agent=AgentConfig(), model=ModelConfig(), logger=LoggerConfig())
+    )
 
 
 def _hydra_value(value: Any) -> str:
@@ -179,8 +205,9 @@ def read_checkpoint(run_dir: Path, config: TrainConfig | dict, ignore: Iterable[
 
     A resumed run must be the run that was trained: every setting but :data:`RUN_CONTROL` and ``ignore`` (the
     settings the agent does not read, see :func:`~torchrl_sileo.agents.registry.unused_settings`) must equal the
-    checkpoint's. A default that changed since the checkpoint was written is caught here, and the error gives
-    the overrides that continue the run as it was.
+    checkpoint's. A default that changed since the checkpoint was written is caught here, and so is a setting
+    added since, given a value other than its default; the error gives the overrides that continue the run as it
+    was.
 
     Raises:
         CheckpointError: if ``run_dir`` holds none, a corrupt one, or one written with other settings.
@@ -194,10 +221,13 @@ def read_checkpoint(run_dir: Path, config: TrainConfig | dict, ignore: Iterable[
     state = torch.load(path / "state.pt", weights_only=False)
     if not isinstance(config, dict):
         config = config_dict(config)
-    differences = config_differences(state["config"], config, ignore)
+    differences = config_differences(state["config"], config, ignore, defaults=_defaults())
     if differences:
         found = "; ".join(
-            f"{name} is {old!r} in the checkpoint, {new!r} here" for name, (old, new) in differences.items()
+            f"{name} is {old!r} in the checkpoint, {new!r} here"
+            if _holds(state["config"], name)
+            else f"{name} was {old!r} (its default: the checkpoint predates the setting), {new!r} here"
+            for name, (old, new) in differences.items()
         )
         overrides = " ".join(f"{name}={_hydra_value(old)}" for name, (old, _) in differences.items())
         raise CheckpointError(

@@ -14,7 +14,7 @@ import torch
 
 from torchrl_sileo.agents.sileo import SileoAgent
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules
-from torchrl_sileo.config import TrainConfig, seed_steps
+from torchrl_sileo.config import AgentConfig, TrainConfig, seed_steps
 
 AGENTS: dict[str, Callable[..., Any]] = {}
 _UNUSED: dict[str, tuple[str, ...]] = {}
@@ -33,17 +33,20 @@ def register_agent(
     return wrap
 
 
-def unused_settings(name: str) -> tuple[str, ...]:
-    """The config settings that the agent ``name`` never reads: a resumed run may change them
-    (:func:`~torchrl_sileo.agents.checkpoints.read_checkpoint`).
+def unused_settings(agent: AgentConfig) -> tuple[str, ...]:
+    """The config settings that the agent configured by ``agent`` never reads: a resumed run may change them
+    (:func:`~torchrl_sileo.agents.checkpoints.read_checkpoint`). They are those its builder registers, and
+    ``agent.state_rotation`` unless ``agent.dynamics`` is ``state_rotation``.
 
     Examples:
-        >>> unused_settings("tdmpc2")
-        ('agent.dynamics_space', 'agent.skills')
+        >>> unused_settings(AgentConfig(name="tdmpc2"))
+        ('agent.dynamics_space', 'agent.skills', 'agent.state_rotation')
+        >>> unused_settings(AgentConfig(name="sileo", dynamics="state_rotation"))
+        ()
     """
-    if name not in AGENTS:
-        raise ValueError(f"agent.name must be one of {sorted(AGENTS)}, got {name!r}.")
-    return _UNUSED[name]
+    if agent.name not in AGENTS:
+        raise ValueError(f"agent.name must be one of {sorted(AGENTS)}, got {agent.name!r}.")
+    return _UNUSED[agent.name] + (("agent.state_rotation",) if agent.dynamics != "state_rotation" else ())
 
 
 def make_agent(cfg: TrainConfig, observation_dim: int, action_dim: int, discount: float) -> Any:

@@ -84,7 +84,7 @@ class OnlineTrainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.ckpt_dir = self.run_dir / "checkpoint"
         if cfg.resume:
-            state = checkpoints.read_checkpoint(self.run_dir, cfg, ignore=unused_settings(cfg.agent.name))
+            state = checkpoints.read_checkpoint(self.run_dir, cfg, ignore=unused_settings(cfg.agent))
         else:
             checkpoints.refuse_prior_outputs(self.run_dir)
             state = None
