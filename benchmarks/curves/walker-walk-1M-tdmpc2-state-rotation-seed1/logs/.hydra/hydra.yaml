@@ -144,12 +144,12 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/bench7
+    cwd: /tmp/bench8
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /tmp/bench7/recipes/../configs
+    - path: /tmp/bench8/recipes/../configs
       schema: file
       provider: main
     - path: ''

@@ -28,6 +28,10 @@ agent:
   discount_max: 0.995
   buffer_size: 1000000
   dynamics: state_rotation
+  state_rotation:
+    generators: 8
+    hidden: 64
+    terms: 4
   optimized: true
   dynamics_space: observation
   skills:
@@ -104,7 +108,7 @@ eval_at_start: false
 eval_episodes: 3
 eval_video: false
 checkpoint_every: 1000
-resume: false
+resume: true
 run_dir: /work/main/benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed2
 device: cpu
 num_threads: 1

@@ -126,11 +126,11 @@ hydra:
     - logger=csv
     - checkpoint_every=1000
     - run_dir=/work/main/benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed2
-    - resume=false
+    - resume=true
   job:
     name: train
     chdir: null
-    override_dirname: agent.dynamics=state_rotation,agent=tdmpc2,checkpoint_every=1000,eval_at_start=false,eval_episodes=3,eval_every=2000,logger=csv,model=1M,num_threads=1,resume=false,run_dir=/work/main/benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed2,seed=2,steps=10000,task=walker-walk
+    override_dirname: agent.dynamics=state_rotation,agent=tdmpc2,checkpoint_every=1000,eval_at_start=false,eval_episodes=3,eval_every=2000,logger=csv,model=1M,num_threads=1,resume=true,run_dir=/work/main/benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed2,seed=2,steps=10000,task=walker-walk
     id: ???
     num: ???
     config_name: train
@@ -144,12 +144,12 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/bench5
+    cwd: /tmp/bench8
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /tmp/bench5/recipes/../configs
+    - path: /tmp/bench8/recipes/../configs
       schema: file
       provider: main
     - path: ''

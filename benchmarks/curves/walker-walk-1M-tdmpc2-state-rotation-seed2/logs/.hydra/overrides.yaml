@@ -11,4 +11,4 @@
 - logger=csv
 - checkpoint_every=1000
 - run_dir=/work/main/benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed2
-- resume=false
+- resume=true
