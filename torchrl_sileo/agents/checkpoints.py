@@ -175,15 +175,6 @@ def config_differences(
     return out
 
 
-def _holds(config: dict, name: str) -> bool:
-    """Whether ``config`` holds the dotted setting ``name``."""
-    for part in name.split("."):
-        if not isinstance(config, dict) or part not in config:
-            return False
-        config = config[part]
-    return True
-
-
 def _defaults() -> dict:
     """Every setting's default, as :func:`~torchrl_sileo.config.config_dict` writes a config (``"???"`` for the
     task's name, which has none): what :func:`read_checkpoint` compares a setting with when a checkpoint predates
@@ -223,9 +214,11 @@ def read_checkpoint(run_dir: Path, config: TrainConfig | dict, ignore: Iterable[
         config = config_dict(config)
     differences = config_differences(state["config"], config, ignore, defaults=_defaults())
     if differences:
+        # the differences in the settings that the checkpoint holds; the others it predates
+        held = config_differences(state["config"], config, ignore)
         found = "; ".join(
             f"{name} is {old!r} in the checkpoint, {new!r} here"
-            if _holds(state["config"], name)
+            if name in held
             else f"{name} was {old!r} (its default: the checkpoint predates the setting), {new!r} here"
             for name, (old, new) in differences.items()
         )
