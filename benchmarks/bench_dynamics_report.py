@@ -12,7 +12,11 @@ compared k steps on:
   change, and a collapsing latent cannot make it small;
 * **reward**: the mean absolute error of the reward head read at the imagined latent with the action executed
   there, ``R(z_hat_{t+k}, a_{t+k})``, against the reward the env gave, beside the same head at the encoded true
-  latent (``enc``: the head's own error, the floor) and at ``z_t`` (no change).
+  latent (``enc``: the head's own error, the floor) and at ``z_t`` (no change);
+* **probe** (from two pooled episodes): what each latent keeps of the observation, the error of a linear read-out
+  ``P(z) ~ o`` (ridge, each episode predicted from the others) over the observation's variance, and the dynamics
+  in observation units, ``|P(z_hat_{t+k}) - o_{t+k}|^2`` over no change's ``|o_t - o_{t+k}|^2``: the same units
+  for every agent, whatever its latent.
 
 For a state-rotation run (``agent.dynamics=state_rotation``) the report adds the spectral norm of its generator
 ``A(z, a)`` at the episodes' latents and actions and the largest distance of its Taylor step from the exact
@@ -53,6 +57,7 @@ from torchrl_sileo.envs import evaluate_returns
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+PROBE_RIDGES = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1)  # the linear probe's ridge strengths, per transition
 
 
 def load(run_dir: Path, episodes: int, scratch: Path) -> OnlineTrainer:
@@ -77,6 +82,25 @@ def episodes_of(trainer: OnlineTrainer) -> TensorDictBase:
 
 
 @torch.no_grad()
+def imagine(
+    agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The encoded latents of ``rollout``, ``(E, T + 1, L)``, and the latents its dynamics imagines k = 1..horizon
+    steps on from every step that leaves ``horizon`` steps, with the executed actions: k's entry is
+    ``(E, T - horizon, L)``, its window ``i`` started at step ``i`` and scored against the latent at ``i + k``."""
+    world_model = agent.loss.world_model
+    observation = torch.cat([rollout["observation"], rollout["next", "observation"][:, -1:]], dim=1)
+    z = world_model.encoder.module(observation)
+    action = rollout["action"]
+    starts = action.shape[1] - horizon  # every window holds the k imagined steps and the one scored
+    imagined, chain = z[:, :starts], []
+    for k in range(1, horizon + 1):
+        imagined = world_model.dynamics.module(imagined, action[:, k - 1 : k - 1 + starts])
+        chain.append(imagined)
+    return z, chain
+
+
+@torch.no_grad()
 def scores(agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int) -> dict[str, list[float]]:
     """Latent error over no change's and reward errors, k = 1..horizon, of a TD-MPC2 agent on ``rollout``."""
     world_model, q = agent.loss.world_model, agent.loss.q_ensemble
@@ -87,16 +111,12 @@ def scores(agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int) -> dict[st
         td = TensorDict({head.in_keys[0]: latent, head.in_keys[1]: action}, batch_size=latent.shape[:-1])
         return symlog_two_hot_decode(head(td).get(head.out_keys[0]), *support).squeeze(-1)
 
-    observation = torch.cat([rollout["observation"], rollout["next", "observation"][:, -1:]], dim=1)
-    z = world_model.encoder.module(observation)  # (E, T + 1, L)
+    z, chain = imagine(agent, rollout, horizon)
     action, target = rollout["action"], rollout["next", "reward"].squeeze(-1)
-    steps = action.shape[1]
-    starts = steps - horizon  # every window holds the k imagined steps and the one scored
+    starts = chain[0].shape[1]
     start = z[:, :starts]
-    imagined = start
     out: dict[str, list[float]] = {"latent": [], "reward": [], "reward_encoded": [], "reward_no_change": []}
-    for k in range(1, horizon + 1):
-        imagined = world_model.dynamics.module(imagined, action[:, k - 1 : k - 1 + starts])
+    for k, imagined in enumerate(chain, start=1):
         truth = z[:, k : k + starts]
         base = (start - truth).pow(2).sum(-1).mean()
         out["latent"].append(float((imagined - truth).pow(2).sum(-1).mean() / base))
@@ -104,6 +124,84 @@ def scores(agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int) -> dict[st
         for name, latent in (("reward", imagined), ("reward_encoded", truth), ("reward_no_change", start)):
             out[name].append(float((reward(latent, scored) - observed).abs().mean()))
     return out
+
+
+def _ridge_fit(latent: torch.Tensor, target: torch.Tensor, ridge: float) -> torch.Tensor:
+    """Ridge least squares ``target ~ [latent, 1] W`` (``min |X W - Y|^2 + ridge * N * |W|^2``), float64."""
+    x = torch.cat([latent, torch.ones_like(latent[:, :1])], 1)
+    gram = x.mT @ x + ridge * len(x) * torch.eye(x.shape[1], dtype=x.dtype)
+    return torch.linalg.solve(gram, x.mT @ target)
+
+
+def _ridge_apply(latent: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    return torch.cat([latent, torch.ones_like(latent[..., :1])], -1) @ weight
+
+
+def fit_probe(latents: list[torch.Tensor], targets: list[torch.Tensor]) -> tuple[torch.Tensor, float]:
+    """A linear probe from latents to observations over episodes (lists of ``(T, L)`` and ``(T, D)``, float64),
+    and its ridge strength: the one of :data:`PROBE_RIDGES` that predicts each episode best from the others
+    (leave one episode out), or the middle one where a single episode leaves nothing to hold out.
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> latents = [torch.randn(100, 6, generator=g, dtype=torch.float64) for _ in range(3)]
+        >>> weight, ridge = fit_probe(latents, [z @ torch.ones(6, 2, dtype=torch.float64) for z in latents])
+        >>> ridge, round(float(_ridge_apply(torch.ones(1, 6, dtype=torch.float64), weight)[0, 0]), 3)
+        (1e-05, 6.0)
+    """
+    ridge = PROBE_RIDGES[len(PROBE_RIDGES) // 2]
+    if len(latents) > 1:
+
+        def held_out_error(strength: float) -> float:
+            total = 0.0
+            for e in range(len(latents)):
+                rest = [i for i in range(len(latents)) if i != e]
+                weight = _ridge_fit(torch.cat([latents[i] for i in rest]), torch.cat([targets[i] for i in rest]),
+                                    strength)  # fmt: skip
+                total += float((_ridge_apply(latents[e], weight) - targets[e]).pow(2).sum())
+            return total
+
+        ridge = min(PROBE_RIDGES, key=held_out_error)
+    return _ridge_fit(torch.cat(latents), torch.cat(targets), ridge), ridge
+
+
+@torch.no_grad()
+def probe(agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int) -> dict[str, float | list[float]] | None:
+    """What the agent's latent keeps of the observation, and its dynamics read in observation units.
+
+    A linear probe ``P`` from the encoded latent to the observation (standardised by the pooled episodes' mean and
+    std per dimension: the same units for every agent) is fitted on all episodes but one and scored on that one,
+    each episode in turn (:func:`fit_probe`). ``missed``: the probe's squared error over the held-out observations'
+    variance about the fitted episodes' mean (1 - R^2: what a linear read-out of the latent misses). Then for
+    k = 1..horizon, over no change in the observation ``|o_t - o_{t+k}|^2``: ``imagined``, the probe read at the
+    latent the dynamics imagines, ``|P(z_hat_{t+k}) - o_{t+k}|^2``; ``encoded``, the probe at the true latent
+    (its floor). ``None`` for fewer than two episodes."""
+    episodes = rollout.shape[0]
+    if episodes < 2:
+        return None
+    z, chain = imagine(agent, rollout, horizon)
+    observation = torch.cat([rollout["observation"], rollout["next", "observation"][:, -1:]], dim=1).double()
+    flat = observation.flatten(0, 1)
+    observation = (observation - flat.mean(0)) / flat.std(0).clamp_min(1e-6)
+    z, chain = z.double(), [c.double() for c in chain]
+    starts = chain[0].shape[1]
+    missed = variance = 0.0
+    imagined = [0.0] * horizon
+    encoded = [0.0] * horizon
+    no_change = [0.0] * horizon
+    for e in range(episodes):
+        rest = [i for i in range(episodes) if i != e]
+        weight, _ = fit_probe([z[i] for i in rest], [observation[i] for i in rest])
+        mean = torch.cat([observation[i] for i in rest]).mean(0)
+        missed += float((_ridge_apply(z[e], weight) - observation[e]).pow(2).sum())
+        variance += float((observation[e] - mean).pow(2).sum())
+        for k in range(1, horizon + 1):
+            truth = observation[e, k : k + starts]
+            imagined[k - 1] += float((_ridge_apply(chain[k - 1][e], weight) - truth).pow(2).sum())
+            encoded[k - 1] += float((_ridge_apply(z[e, k : k + starts], weight) - truth).pow(2).sum())
+            no_change[k - 1] += float((observation[e, :starts] - truth).pow(2).sum())
+    return {"missed": missed / variance, "imagined": [a / b for a, b in zip(imagined, no_change, strict=True)],
+            "encoded": [a / b for a, b in zip(encoded, no_change, strict=True)]}  # fmt: skip
 
 
 @torch.no_grad()
@@ -184,6 +282,27 @@ def report(runs: list[dict], args, path: Path) -> None:
             t = r["taylor"]
             lines.append(f"| {r['run']} | {r['agent_step']} | {t['norm_median']:.3f} | {t['norm_max']:.3f} | "
                          f"{t['taylor_error_max']:.1e} | {t['step_median']:.3f} |")  # fmt: skip
+    probed = [r for r in runs if r.get("probe")]
+    if probed:
+        lines += [
+            "",
+            "What each latent keeps of the observation: a linear probe from the encoded latent to the observation "
+            "(ridge, each episode predicted from the others; the observations standardised over the pooled "
+            "episodes, the same units for every agent). `missed`: the probe's error over the observation's variance "
+            "(1 - R^2). Then the probe read at the imagined latent k steps ahead, over no change in the observation "
+            "`|o_t - o_{t+k}|^2`, with the probe at the true latent (its floor) after the slash:",
+            "",
+            f"| run | dynamics | missed | {head} |",
+            "|---|---|---|" + "---|" * len(ks),
+        ]
+        for r in probed:
+            cells = [
+                f"{a:.3f} / {b:.3f}"
+                for a, b in zip(r["probe"]["imagined"], r["probe"]["encoded"], strict=True)
+            ]
+            lines.append(
+                f"| {r['run']} | {r['dynamics']} | {r['probe']['missed']:.3f} | " + " | ".join(cells) + " |"
+            )
     lines += ["", f"Figure: [`{path.name}.png`]({path.name}.png).", ""]
     path.with_suffix(".md").write_text("\n".join(lines))
     path.with_suffix(".json").write_text(json.dumps(runs, indent=1))
@@ -250,12 +369,17 @@ def main() -> None:
             dynamics = trainer.cfg.agent.dynamics
             name = run.name if args.quick else os.path.relpath(run, ROOT)
             taylor = taylor_check(trainer.agent, pooled)
+            probed = probe(trainer.agent, pooled, args.horizon)
             runs.append({"run": name, "dynamics": dynamics, "agent_step": trainer.step,
-                         "episodes": args.episodes, "scores": result, "taylor": taylor})  # fmt: skip
+                         "episodes": args.episodes, "scores": result, "taylor": taylor, "probe": probed})  # fmt: skip
             latent = " ".join(f"{v:.3f}" for v in result["latent"])
             print(f"{dynamics} dynamics, agent step {trainer.step}: latent MSE / no change at k=1..{args.horizon} "
                   f"{latent}; reward error at k={args.horizon} {result['reward'][-1]:.4f} "
                   f"(encoded {result['reward_encoded'][-1]:.4f}, no change {result['reward_no_change'][-1]:.4f})")  # fmt: skip
+            if probed is not None:
+                imagined = " ".join(f"{v:.3f}" for v in probed["imagined"])
+                print(f"{dynamics} probe: observation variance missed {probed['missed']:.3f}; imagined latent read "
+                      f"as observation / no change at k=1..{args.horizon} {imagined}")  # fmt: skip
             if taylor is not None:
                 print(f"{dynamics} generator norm median {taylor['norm_median']:.3f} max {taylor['norm_max']:.3f}; "
                       f"Taylor step error max {taylor['taylor_error_max']:.1e}")  # fmt: skip
