@@ -12,4 +12,4 @@
 - logger=csv
 - checkpoint_every=1000
 - run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-hidden256-seed1
-- resume=false
+- resume=true

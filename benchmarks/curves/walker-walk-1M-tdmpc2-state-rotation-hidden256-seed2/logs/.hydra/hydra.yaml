@@ -127,11 +127,11 @@ hydra:
     - logger=csv
     - checkpoint_every=1000
     - run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-hidden256-seed2
-    - resume=false
+    - resume=true
   job:
     name: train
     chdir: null
-    override_dirname: agent.dynamics=state_rotation,agent.state_rotation.hidden=256,agent=tdmpc2,checkpoint_every=1000,eval_at_start=false,eval_episodes=3,eval_every=2000,logger=csv,model=1M,num_threads=1,resume=false,run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-hidden256-seed2,seed=2,steps=10000,task=walker-walk
+    override_dirname: agent.dynamics=state_rotation,agent.state_rotation.hidden=256,agent=tdmpc2,checkpoint_every=1000,eval_at_start=false,eval_episodes=3,eval_every=2000,logger=csv,model=1M,num_threads=1,resume=true,run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-hidden256-seed2,seed=2,steps=10000,task=walker-walk
     id: ???
     num: ???
     config_name: train
@@ -150,7 +150,7 @@ hydra:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /tmp/bench9/recipes/../configs
+    - path: /tmp/bench10/recipes/../configs
       schema: file
       provider: main
     - path: ''
