@@ -46,7 +46,13 @@ def unused_settings(agent: AgentConfig) -> tuple[str, ...]:
     """
     if agent.name not in AGENTS:
         raise ValueError(f"agent.name must be one of {sorted(AGENTS)}, got {agent.name!r}.")
-    return _UNUSED[agent.name] + (("agent.state_rotation",) if agent.dynamics != "state_rotation" else ())
+    return _UNUSED[agent.name] + (("agent.state_rotation",) if _dynamics_options(agent) is None else ())
+
+
+def _dynamics_options(agent: AgentConfig) -> dict[str, Any] | None:
+    """The settings that ``agent.dynamics`` reads (``make_tdmpc2_modules(dynamics_options=...)``): those of
+    ``agent.state_rotation`` for the state rotation, none for the MLP and the fixed planes."""
+    return dataclasses.asdict(agent.state_rotation) if agent.dynamics == "state_rotation" else None
 
 
 def make_agent(cfg: TrainConfig, observation_dim: int, action_dim: int, discount: float) -> Any:
@@ -65,7 +71,7 @@ def build_tdmpc2(cfg: TrainConfig, observation_dim: int, action_dim: int, discou
         num_enc_layers=m.num_enc_layers, mlp_dim=m.mlp_dim, num_q=m.num_q, simnorm_dim=m.simnorm_dim,
         num_bins=m.num_bins, vmin=m.vmin, vmax=m.vmax, dropout=m.dropout, log_std_min=m.log_std_min,
         log_std_max=m.log_std_max, fast_mish=a.optimized, dynamics=a.dynamics, device=cfg.device,
-        dynamics_options=dataclasses.asdict(a.state_rotation) if a.dynamics == "state_rotation" else None,
+        dynamics_options=_dynamics_options(a),
     )  # fmt: skip
     return TdMpc2Agent(
         *modules, horizon=a.horizon, discount=discount, num_samples=a.num_samples, num_elites=a.num_elites,
