@@ -71,6 +71,7 @@ from torch import nn  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_sileo import RotationWorldModel  # noqa: E402
+from torchrl_sileo.agents.checkpoints import machine as machine_description  # noqa: E402
 from torchrl_sileo.geometry import geodesic_distance, project_to_so, solve_wahba  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -656,16 +657,10 @@ def rule_ratio(fits: list[dict], c: float, tau: float, name: str) -> float:
 
 
 def hardware() -> str:
-    """The CPU model, cores, torch version and thread count of this machine."""
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread"
+    """The CPU model (``checkpoints.machine``'s), cores, torch version and thread count of this machine."""
+    return (
+        f"{machine_description()['cpu']}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread"
+    )
 
 
 def busy(load: float) -> str:

@@ -80,6 +80,7 @@ os.environ.setdefault("WANDB_MODE", "offline")
 
 import torch  # noqa: E402
 from _quick import parse_args, quick_dir  # noqa: E402
+from bench_model_quality import hardware  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import RandomPolicy  # noqa: E402
 
@@ -502,11 +503,8 @@ def ms(x: torch.Tensor) -> str:
 
 
 def machine() -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), "unknown CPU")  # fmt: skip
     load = os.getloadavg()
-    return (f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread, load average "
-            f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1/5/15 min) at the end")  # fmt: skip
+    return f"{hardware()}, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1/5/15 min) at the end"
 
 
 def committed_returns(seeds, space: str = "observation") -> dict[int, dict[str, torch.Tensor]]:

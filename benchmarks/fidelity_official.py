@@ -75,6 +75,7 @@ from torch import nn  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode  # noqa: E402
 
+from torchrl_sileo.agents.checkpoints import machine as machine_description  # noqa: E402
 from torchrl_sileo.agents.registry import build_tdmpc2  # noqa: E402
 from torchrl_sileo.agents.tdmpc2 import make_tdmpc2_modules, tdmpc2_discount  # noqa: E402
 from torchrl_sileo.agents.tdmpc2_planner import BatchedTdMpc2Planner  # noqa: E402
@@ -977,14 +978,8 @@ def fmt(x: float) -> str:
 
 
 def machine() -> str:
-    model = "unknown CPU"
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
     return (
-        f"{model}, {os.cpu_count()} cores (1 torch thread), Python {platform.python_version()}, torch "
+        f"{machine_description()['cpu']}, {os.cpu_count()} cores (1 torch thread), Python {platform.python_version()}, torch "
         f"{torch.__version__}, torchrl {torchrl.__version__}, tensordict {tensordict.__version__}; load "
         f"average {os.getloadavg()[0]:.1f} at the start (the machine is shared)"
     )

@@ -376,6 +376,32 @@ def test_a_resume_compares_a_setting_the_checkpoint_predates_with_its_default(tm
     trainer.close()
 
 
+def test_a_checkpoint_records_its_machine_and_a_resume_elsewhere_says_so(tmp_path, caplog):
+    """The checkpoint holds the machine it was written on; a resume on a machine described otherwise (another
+    CPU, other kernels) continues, and warns naming both, since its results may then differ in the last digits."""
+    import torchrl_sileo.agents.checkpoints as checkpoints
+
+    run = [*ARGS, "task.episode_length=10", "seed_steps=10"]
+    OnlineTrainer(_compose(*run, "steps=20", f"run_dir={tmp_path}")).train()
+    state_file = tmp_path / "checkpoint" / "state.pt"
+    state = torch.load(state_file, weights_only=False)
+    here = checkpoints.machine()
+    assert state["machine"] == here and here["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    with caplog.at_level(logging.WARNING, logger="torchrl_sileo.agents.trainer"):
+        OnlineTrainer(_compose(*run, "steps=30", f"run_dir={tmp_path}", "resume=true")).close()
+    assert "was written on" not in caplog.text  # the same machine: nothing to say
+    state["machine"] = {**here, "cpu": "Other CPU (family 1 model 2)", "cpu_capability": "DEFAULT"}
+    torch.save(state, state_file)
+    (tmp_path / "checkpoint" / MANIFEST).unlink()
+    checkpoints._write_manifest(tmp_path / "checkpoint")
+    with caplog.at_level(logging.WARNING, logger="torchrl_sileo.agents.trainer"):
+        trainer = OnlineTrainer(_compose(*run, "steps=30", f"run_dir={tmp_path}", "resume=true"))
+    assert trainer.step == 20
+    trainer.close()
+    assert f"written on Other CPU (family 1 model 2), torch {torch.__version__} with DEFAULT kernels" in caplog.text
+    assert f"this machine is {here['cpu']}" in caplog.text
+
+
 def test_config_differences_reads_the_settings_a_checkpoint_holds():
     saved = {"seed": 1, "steps": 9, "logger": {"name": "csv"}, "agent": {"lr": 0.1, "skills": {"prior": 2.0}}}
     given = {"seed": 1, "steps": 99, "logger": {"name": "wandb"}, "num_threads": 4,  # run control, newer keys

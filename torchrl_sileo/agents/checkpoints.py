@@ -53,6 +53,7 @@ __all__ = [
     "csv_sizes",
     "find_checkpoint",
     "has_checkpoint",
+    "machine",
     "read_checkpoint",
     "refuse_prior_outputs",
     "rng_state",
@@ -335,6 +336,40 @@ def refuse_prior_outputs(run_dir: Path) -> None:
             f"run_dir {run_dir} already holds the outputs of a run ({', '.join(names[:4])}): pass resume=true to "
             "continue it, or choose an empty run_dir."
         )
+
+
+# --- the machine ------------------------------------------------------------------------------------------
+def machine() -> dict[str, str]:
+    """What a run's floating-point results depend on beyond its code and config: the CPU (``/proc/cpuinfo``'s
+    model name, vendor, family, model and stepping, where it exists), the instruction set torch's CPU kernels
+    dispatch to (``torch.backends.cpu.get_cpu_capability()``) and the torch version.
+
+    A run resumes to the digit on a machine with the same description. On another, the kernels may round
+    differently, and training amplifies the difference: the continued run is a valid run, but not the one that
+    an uninterrupted run would have been.
+
+    Examples:
+        >>> sorted(machine())
+        ['cpu', 'cpu_capability', 'torch']
+        >>> machine()["torch"] == torch.__version__
+        True
+    """
+    fields = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "vendor_id", "cpu family", "model", "stepping") and key not in fields:
+                fields[key] = value.strip()
+            elif not line.strip() and fields:
+                break  # the first processor's block
+    except OSError:
+        pass
+    cpu = fields.get("model name", "unknown CPU")
+    if "cpu family" in fields:
+        cpu += f" ({fields.get('vendor_id', '?')} family {fields['cpu family']} model {fields.get('model', '?')} "
+        cpu += f"stepping {fields.get('stepping', '?')})"
+    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__}
 
 
 # --- random states ------------------------------------------------------------------------------------------

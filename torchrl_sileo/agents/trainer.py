@@ -40,6 +40,11 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+def _describe(machine: dict[str, str]) -> str:
+    """One line of :func:`~torchrl_sileo.agents.checkpoints.machine`'s description."""
+    return f"{machine['cpu']}, torch {machine['torch']} with {machine['cpu_capability']} kernels"
+
+
 class OnlineTrainer:
     """TD-MPC2's online loop on torchrl's ``Collector`` and ``ReplayBuffer``.
 
@@ -145,6 +150,7 @@ class OnlineTrainer:
         self._wall_before = self.wall_time
         self._timings = {"collect": 0.0, "update": 0.0}
         self._set_threads()
+        log.info("machine: %s, %d torch threads", _describe(checkpoints.machine()), torch.get_num_threads())
         self._bar = tqdm(total=cfg.steps, initial=self.step, unit="step", disable=not cfg.progress,
                          dynamic_ncols=True)  # fmt: skip
         # Built first: building it draws random numbers (see _make_collector), before the first evaluation.
@@ -323,6 +329,7 @@ class OnlineTrainer:
             "eval_episodes": self.cfg.eval_episodes,
             "outputs": checkpoints.csv_sizes(self.run_dir),
             "config": config_dict(self.cfg),
+            "machine": checkpoints.machine(),
         }
         checkpoints.write_checkpoint(self.run_dir, state, self.buffer)
         self.checkpoint_due = state["checkpoint_due"]
@@ -346,6 +353,13 @@ class OnlineTrainer:
         self.at_boundary, self.checkpoint_due = state["at_boundary"], state["checkpoint_due"]
         self._saved = (self.step, self.updates, self.eval_step)
         checkpoints.set_rng_state(state["rng"])
+        here = checkpoints.machine()
+        if state.get("machine", here) != here:  # checkpoints written before the machine was recorded: no news
+            log.warning(
+                "the checkpoint was written on %s and this machine is %s: the run continues, but its results "
+                "may differ in the last digits from an uninterrupted run's, and training amplifies that",
+                _describe(state["machine"]), _describe(here),
+            )  # fmt: skip
         self.env.load_state_dict(state["env"])
         if state["eval_episodes"] == self.cfg.eval_episodes:
             self.eval_env.load_state_dict(state["eval_env"])
