@@ -312,15 +312,22 @@ def report(runs: list[dict], args, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    fig, axes = plt.subplots(1, 3 if probed else 2, figsize=(13.5 if probed else 9, 3.4))
     for r in runs:
         label = f"{r['dynamics']} (step {r['agent_step']})"
         axes[0].plot(ks, r["scores"]["latent"], marker="o", label=label)
         line = axes[1].plot(ks, r["scores"]["reward"], marker="o", label=label)[0]
         axes[1].plot(ks, r["scores"]["reward_no_change"], ls=":", color=line.get_color())
+        if r.get("probe"):
+            line = axes[2].plot(ks, r["probe"]["imagined"], marker="o", label=label)[0]
+            axes[2].plot(ks, r["probe"]["encoded"], ls=":", color=line.get_color())
     axes[0].axhline(1.0, color="grey", lw=0.8, ls="--")
     axes[0].set(xlabel="steps ahead k", ylabel="latent MSE / no change", title="latent")
     axes[1].set(xlabel="steps ahead k", ylabel="reward MAE", title="reward (dotted: no change)")
+    if probed:
+        axes[2].axhline(1.0, color="grey", lw=0.8, ls="--")
+        axes[2].set(xlabel="steps ahead k", ylabel="observation MSE / no change",
+                    title="through the linear probe (dotted: true latent)")  # fmt: skip
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path.with_suffix(".png"), dpi=120)

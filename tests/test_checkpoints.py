@@ -398,7 +398,10 @@ def test_a_checkpoint_records_its_machine_and_a_resume_elsewhere_says_so(tmp_pat
         trainer = OnlineTrainer(_compose(*run, "steps=30", f"run_dir={tmp_path}", "resume=true"))
     assert trainer.step == 20
     trainer.close()
-    assert f"written on Other CPU (family 1 model 2), torch {torch.__version__} with DEFAULT kernels" in caplog.text
+    assert (
+        f"written on Other CPU (family 1 model 2), torch {torch.__version__} with DEFAULT kernels"
+        in caplog.text
+    )
     assert f"this machine is {here['cpu']}" in caplog.text
 
 

@@ -1,0 +1,14 @@
+- task=walker-walk
+- agent=tdmpc2
+- agent.dynamics=state_rotation
+- model=1M
+- seed=1
+- steps=20000
+- eval_every=2000
+- eval_episodes=3
+- eval_at_start=false
+- num_threads=1
+- logger=csv
+- checkpoint_every=1000
+- run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed1-repeat
+- resume=false
