@@ -81,6 +81,11 @@ def episodes_of(trainer: OnlineTrainer) -> TensorDictBase:
     return rollout.select("observation", "action", ("next", "observation"), ("next", "reward"))
 
 
+def observations(rollout: TensorDictBase) -> torch.Tensor:
+    """Every observation of each episode of ``rollout``, the last next one included: ``(E, T + 1, D)``."""
+    return torch.cat([rollout["observation"], rollout["next", "observation"][:, -1:]], dim=1)
+
+
 @torch.no_grad()
 def imagine(
     agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int
@@ -89,8 +94,7 @@ def imagine(
     steps on from every step that leaves ``horizon`` steps, with the executed actions: k's entry is
     ``(E, T - horizon, L)``, its window ``i`` started at step ``i`` and scored against the latent at ``i + k``."""
     world_model = agent.loss.world_model
-    observation = torch.cat([rollout["observation"], rollout["next", "observation"][:, -1:]], dim=1)
-    z = world_model.encoder.module(observation)
+    z = world_model.encoder.module(observations(rollout))
     action = rollout["action"]
     starts = action.shape[1] - horizon  # every window holds the k imagined steps and the one scored
     imagined, chain = z[:, :starts], []
@@ -180,7 +184,7 @@ def probe(agent: TdMpc2Agent, rollout: TensorDictBase, horizon: int) -> dict[str
     if episodes < 2:
         return None
     z, chain = imagine(agent, rollout, horizon)
-    observation = torch.cat([rollout["observation"], rollout["next", "observation"][:, -1:]], dim=1).double()
+    observation = observations(rollout).double()
     flat = observation.flatten(0, 1)
     observation = (observation - flat.mean(0)) / flat.std(0).clamp_min(1e-6)
     z, chain = z.double(), [c.double() for c in chain]
