@@ -44,8 +44,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from _machine import machine
 from _quick import parse_args
-from bench_model_quality import machine
 from torch import nn
 
 from torchrl_sileo.agents import ActionRotationDynamics, make_tdmpc2_modules

@@ -19,7 +19,10 @@ Candidates (each a drop-in for the dynamics MLP on SimNorm's latent):
 - ``action_linear`` (a diagnostic): ``u' = normalise((I + sum_i w_i(a) B_i) u)`` with unconstrained ``B_i``: a
   linear map of the action alone that need not be a rotation;
 - ``low_rank_generators`` (a diagnostic): the state rotation with generators ``U_i V_i^T - V_i U_i^T`` of rank
-  ``2 --rank``, whose products would cost ``4 L rank`` instead of ``L^2``.
+  ``2 --rank``, whose products would cost ``4 L rank`` instead of ``L^2``;
+- ``plane_rotation`` (a diagnostic): one rotation per step in the plane of the sphere point and a direction that
+  TD-MPC2's dynamics MLP picks from latent and action. It constrains nothing (every point is one such rotation
+  away), so it tells what the sphere map costs apart from the generators.
 
 ``--generators`` and ``--hidden`` set the generator families' sizes (the state rotation's are
 ``agent.state_rotation.generators`` and ``hidden``).
@@ -45,9 +48,9 @@ import time
 from pathlib import Path
 
 import torch
+from _machine import machine
 from _quick import parse_args, quick_dir
-from bench_dynamics_report import quick_runs, scores
-from bench_model_quality import machine
+from bench_dynamics_report import markdown_table, quick_runs, scores
 from tensordict import TensorDictBase
 from torch import nn
 
@@ -60,6 +63,7 @@ from torchrl_sileo.agents import (
 )
 from torchrl_sileo.agents.checkpoints import seed_everything
 from torchrl_sileo.agents.replay import make_replay_buffer
+from torchrl_sileo.agents.sphere_dynamics import SphereDynamics
 from torchrl_sileo.agents.tdmpc2 import DYNAMICS
 from torchrl_sileo.config import StateRotationConfig
 
@@ -117,8 +121,31 @@ class LowRankGenerators(StateRotationDynamics):
         return p - p.mT
 
 
+class PlaneRotation(SphereDynamics):
+    """One rotation per step in the plane of ``u`` and a direction an MLP of ``[z, a]`` picks:
+    ``exp(d u^T - u d^T) u = cos|d| u + sin|d| d / |d|``, ``d`` the MLP's output made tangent at ``u``. Any
+    point of the sphere is one such step away, so the rotation constrains nothing: beside the state rotation it
+    separates what its shared generators cost from what the sphere map (SimNorm's square roots, one sphere)
+    costs. The MLP is TD-MPC2's dynamics MLP without its last LayerNorm and SimNorm, its output layer scaled by
+    0.1 at the start (near the identity, as the generators)."""
+
+    def __init__(self, latent_dim: int, action_dim: int, body: nn.Module, **_sizes: int) -> None:
+        super().__init__(latent_dim, action_dim, simnorm_dim=8)  # the generator sizes do not apply
+        self.direction = body
+        with torch.no_grad():
+            body[-1].weight.mul_(0.1)
+            body[-1].bias.mul_(0.1)
+
+    def move(self, points: torch.Tensor, latent: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        d = self.direction(torch.cat((latent, action), -1))
+        d = d - (d * points).sum(-1, keepdim=True) * points
+        angle = d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        out = angle.cos() * points + angle.sin() * d / angle
+        return out / out.norm(dim=-1, keepdim=True)
+
+
 DIAGNOSTICS = {"action_generators": ActionGenerators, "action_linear": ActionLinear,
-               "low_rank_generators": LowRankGenerators}  # fmt: skip
+               "low_rank_generators": LowRankGenerators, "plane_rotation": PlaneRotation}  # fmt: skip
 DIAGNOSTIC_OPTIONS = {"low_rank_generators": ("rank",)}  # flags a diagnostic reads beyond the sizes
 CANDIDATES = (*DYNAMICS, *DIAGNOSTICS)
 
@@ -158,6 +185,9 @@ def build(name: str, args, observation_dim: int, action_dim: int, episode_length
                                        dynamics=dynamics, dynamics_options=options))  # fmt: skip
     if name in DIAGNOSTICS:
         extra = {option: getattr(args, option) for option in DIAGNOSTIC_OPTIONS.get(name, ())}
+        # the plane rotation's direction: the body of the MLP built above, without its last LayerNorm and SimNorm
+        if name == "plane_rotation":
+            extra = {"body": nn.Sequential(*list(modules[0].dynamics.module)[:-2])}
         diagnostic = DIAGNOSTICS[name](SIZE["latent_dim"], action_dim, **generators, **extra)
         modules[0] = with_rotation_dynamics(modules[0], diagnostic)
     return TdMpc2Agent(*modules, discount=tdmpc2_discount(episode_length))
@@ -211,30 +241,22 @@ def report(results: list[dict], args, sizes: tuple[int, int, int], path: Path) -
         "episode of each run). Every candidate: TD-MPC2's full update from scratch at the 1M size, batch "
         f"{args.batch_size}, horizon 3, seed {args.seed}; scored under its own encoder at every step of a "
         "held-out episode that leaves k steps. See the script's docstring for the candidates.",
-        "",
+    ]
+    lines += markdown_table(
         f"Held-out latent MSE k steps ahead over no change's after {args.updates} updates (below 1 beats no change), "
         "and CPU seconds per update:",
-        "",
-        "| dynamics | " + " | ".join(f"k = {k}" for k in ks) + " | CPU s / update |",
-        "|---|" + "---|" * (len(ks) + 1),
-    ]
-    for r in results:
-        last = r["curve"][-1]
-        lines.append(f"| {r['dynamics']} | " + " | ".join(f"{v:.3f}" for v in last["latent"])
-                     + f" | {r['cpu_s_per_update']:.3f} |")  # fmt: skip
-    lines += [
-        "",
+        ["dynamics", *(f"k = {k}" for k in ks), "CPU s / update"],
+        [[r["dynamics"], *(f"{v:.3f}" for v in r["curve"][-1]["latent"]), f"{r['cpu_s_per_update']:.3f}"]
+         for r in results],
+    )  # fmt: skip
+    lines += markdown_table(
         "Reward k steps ahead, mean absolute error of the reward head at the imagined latent / at the window's first "
         "latent (no change) / at the encoded true latent (the head's own error):",
-        "",
-        "| dynamics | " + " | ".join(f"k = {k}" for k in ks) + " |",
-        "|---|" + "---|" * len(ks),
-    ]
-    for r in results:
-        last = r["curve"][-1]
-        cells = [f"{a:.4f} / {b:.4f} / {c:.4f}" for a, b, c in
-                 zip(last["reward"], last["reward_no_change"], last["reward_encoded"], strict=True)]  # fmt: skip
-        lines.append(f"| {r['dynamics']} | " + " | ".join(cells) + " |")
+        ["dynamics", *(f"k = {k}" for k in ks)],
+        [[r["dynamics"], *(f"{a:.4f} / {b:.4f} / {c:.4f}" for a, b, c in
+          zip(*(r["curve"][-1][n] for n in ("reward", "reward_no_change", "reward_encoded")), strict=True))]
+         for r in results],
+    )  # fmt: skip
     lines += ["", f"Figure: [`{path.name}.png`]({path.name}.png): the latent error at k = 1 and 5 over the updates, "
               "and against k at the end.", ""]  # fmt: skip
     path.with_suffix(".md").write_text("\n".join(lines))

@@ -45,8 +45,8 @@ import tempfile
 from pathlib import Path
 
 import torch
+from _machine import machine
 from _quick import parse_args, quick_dir
-from bench_model_quality import machine
 from tensordict import TensorDict, TensorDictBase
 from torchrl.modules.models.tdmpc2 import symlog_two_hot_decode
 
@@ -228,10 +228,22 @@ def taylor_check(agent: TdMpc2Agent, rollout: TensorDictBase) -> dict[str, float
             "step_median": float((exact - u).norm(dim=-1).median()), "terms": dynamics.terms}  # fmt: skip
 
 
+def markdown_table(intro: str, columns: list[str], rows: list[list[str]]) -> list[str]:
+    """A Markdown table after its introducing sentence, as lines."""
+    return [
+        "",
+        intro,
+        "",
+        "| " + " | ".join(columns) + " |",
+        "|" + "---|" * len(columns),
+        *("| " + " | ".join(row) + " |" for row in rows),
+    ]
+
+
 def report(runs: list[dict], args, path: Path) -> None:
     """``path`` .md (the tables), .json (the numbers) and .png (both errors against k)."""
     ks = range(1, args.horizon + 1)
-    head = " | ".join(f"k = {k}" for k in ks)
+    head = [f"k = {k}" for k in ks]
     lines = [
         "# TD-MPC2's dynamics k steps ahead: rotation against the MLP",
         "",
@@ -244,69 +256,47 @@ def report(runs: list[dict], args, path: Path) -> None:
         "pooled "
         f"({sum(r['episodes'] for r in runs)} episodes, none in any replay buffer); every model scored on all of "
         "them, from every step of an episode that leaves k steps.",
-        "",
-        "Latent MSE k steps ahead over no change's, under each agent's own encoder (below 1 beats no change):",
-        "",
-        f"| run | dynamics | agent step | {head} |",
-        "|---|---|---|" + "---|" * len(ks),
     ]
-    for r in runs:
-        lines.append(
-            f"| {r['run']} | {r['dynamics']} | {r['agent_step']} | "
-            + " | ".join(f"{v:.3f}" for v in r["scores"]["latent"])
-            + " |"
-        )
-    lines += [
-        "",
+    lines += markdown_table(
+        "Latent MSE k steps ahead over no change's, under each agent's own encoder (below 1 beats no change):",
+        ["run", "dynamics", "agent step", *head],
+        [[r["run"], r["dynamics"], str(r["agent_step"]), *(f"{v:.3f}" for v in r["scores"]["latent"])]
+         for r in runs],
+    )  # fmt: skip
+    lines += markdown_table(
         "Reward k steps ahead, mean absolute error: the reward head at the imagined latent / at the encoded true "
         "latent (the head's own error) / at the window's first latent (no change):",
-        "",
-        f"| run | dynamics | {head} |",
-        "|---|---|" + "---|" * len(ks),
-    ]
-    for r in runs:
-        cells = [
-            f"{a:.3f} / {b:.3f} / {c:.3f}"
+        ["run", "dynamics", *head],
+        [[r["run"], r["dynamics"],
+          *(f"{a:.3f} / {b:.3f} / {c:.3f}"
             for a, b, c in zip(*(r["scores"][n] for n in ("reward", "reward_encoded", "reward_no_change")),
-                               strict=True)
-        ]  # fmt: skip
-        lines.append(f"| {r['run']} | {r['dynamics']} | " + " | ".join(cells) + " |")
+                               strict=True))]
+         for r in runs],
+    )  # fmt: skip
     checked = [r for r in runs if r.get("taylor")]
     if checked:
-        lines += [
-            "",
+        lines += markdown_table(
             "State rotation: the spectral norm of its generator `A(z, a)` at the episodes' latents and actions, "
             f"the largest distance of its {checked[0]['taylor']['terms']}-term Taylor step from the exact "
             "`exp(A) u` on the sphere, and the median length of a step `|exp(A) u - u|`:",
-            "",
-            "| run | agent step | median | max | Taylor error (max) | step (median) |",
-            "|---|---|---|---|---|---|",
-        ]
-        for r in checked:
-            t = r["taylor"]
-            lines.append(f"| {r['run']} | {r['agent_step']} | {t['norm_median']:.3f} | {t['norm_max']:.3f} | "
-                         f"{t['taylor_error_max']:.1e} | {t['step_median']:.3f} |")  # fmt: skip
+            ["run", "agent step", "median", "max", "Taylor error (max)", "step (median)"],
+            [[r["run"], str(r["agent_step"]), f"{t['norm_median']:.3f}", f"{t['norm_max']:.3f}",
+              f"{t['taylor_error_max']:.1e}", f"{t['step_median']:.3f}"]
+             for r in checked for t in [r["taylor"]]],
+        )  # fmt: skip
     probed = [r for r in runs if r.get("probe")]
     if probed:
-        lines += [
-            "",
+        lines += markdown_table(
             "What each latent keeps of the observation: a linear probe from the encoded latent to the observation "
             "(ridge, each episode predicted from the others; the observations standardised over the pooled "
             "episodes, the same units for every agent). `missed`: the probe's error over the observation's variance "
             "(1 - R^2). Then the probe read at the imagined latent k steps ahead, over no change in the observation "
             "`|o_t - o_{t+k}|^2`, with the probe at the true latent (its floor) after the slash:",
-            "",
-            f"| run | dynamics | missed | {head} |",
-            "|---|---|---|" + "---|" * len(ks),
-        ]
-        for r in probed:
-            cells = [
-                f"{a:.3f} / {b:.3f}"
-                for a, b in zip(r["probe"]["imagined"], r["probe"]["encoded"], strict=True)
-            ]
-            lines.append(
-                f"| {r['run']} | {r['dynamics']} | {r['probe']['missed']:.3f} | " + " | ".join(cells) + " |"
-            )
+            ["run", "dynamics", "missed", *head],
+            [[r["run"], r["dynamics"], f"{r['probe']['missed']:.3f}",
+              *(f"{a:.3f} / {b:.3f}" for a, b in zip(r["probe"]["imagined"], r["probe"]["encoded"], strict=True))]
+             for r in probed],
+        )  # fmt: skip
     lines += ["", f"Figure: [`{path.name}.png`]({path.name}.png).", ""]
     path.with_suffix(".md").write_text("\n".join(lines))
     path.with_suffix(".json").write_text(json.dumps(runs, indent=1))

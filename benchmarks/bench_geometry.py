@@ -23,10 +23,10 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 
 import torch
+from _machine import hardware
 from _quick import parse_args
 from _timing import race
 
@@ -127,10 +127,7 @@ def main() -> None:
     args = parse_args(parser, quick)
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(
-        f"machine: {platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}, "
-        f"{platform.processor() or platform.platform()}"
-    )
+    print(f"machine: {hardware()}")
     if "solve" in args.only:
         bench_solve(args.actions, args.n, args.repeats)
     if "accumulate" in args.only:

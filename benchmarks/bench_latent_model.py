@@ -61,15 +61,13 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
+from _machine import busy, hardware, machine
 from _primitive_runs import NUM_PRIMITIVES, collect_primitive_runs
 from bench_model_quality import (
     AffinePredictor,
     MLPPredictor,
     Normaliser,
     Split,
-    busy,
-    hardware,
-    machine,
     no_change,
     seeded,
 )

@@ -30,8 +30,8 @@ import os
 from functools import partial
 
 import torch
+from _machine import machine
 from _timing import race
-from bench_model_quality import machine
 
 from torchrl_sileo import RotationWorldModel, SubspaceRotations
 from torchrl_sileo.agents.tdmpc2 import make_tdmpc2_modules

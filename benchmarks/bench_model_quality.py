@@ -63,6 +63,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
 
 import torch  # noqa: E402
+from _machine import machine  # noqa: E402
 from _primitive_runs import roll_out  # noqa: E402
 from _quick import parse_args, quick_dir  # noqa: E402
 from _timing import race  # noqa: E402
@@ -71,7 +72,6 @@ from torch import nn  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_sileo import RotationWorldModel  # noqa: E402
-from torchrl_sileo.agents.checkpoints import machine as machine_description  # noqa: E402
 from torchrl_sileo.geometry import geodesic_distance, project_to_so, solve_wahba  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -654,24 +654,6 @@ def rule_ratio(fits: list[dict], c: float, tau: float, name: str) -> float:
     )
     den = sum(x["base"] * x["n_test"] for x in fits)
     return math.sqrt(num / den)
-
-
-def hardware() -> str:
-    """The CPU model (``checkpoints.machine``'s), cores, torch version and thread count of this machine."""
-    return (
-        f"{machine_description()['cpu']}, {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread"
-    )
-
-
-def busy(load: float) -> str:
-    """Whether a 1-minute load average says that other processes ran beside a benchmark, which holds about one
-    core itself."""
-    return "busy: other processes ran alongside" if load > 1.5 else "quiet"
-
-
-def machine() -> str:
-    load = os.getloadavg()[0]
-    return f"{hardware()}, load average {load:.2f} at the end ({busy(load)})"
 
 
 def plot(results: dict, path: Path) -> None:

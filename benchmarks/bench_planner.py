@@ -30,9 +30,9 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import platform
 
 import torch
+from _machine import hardware
 from _quick import parse_args
 from _timing import race
 from tensordict import TensorDict
@@ -153,9 +153,7 @@ def main() -> None:
     )
     args = parse_args(parser, {"repeats": 1, "envs": [1], "skills": 8, "tasks": ["walker"], "samples": 64})
     torch.set_num_threads(args.threads)
-    print(
-        f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)"
-    )
+    print(hardware())
     for heads in args.heads:
         for task in args.tasks:
             bench_task(task, args.envs, args.skills, args.repeats, heads, args.samples)

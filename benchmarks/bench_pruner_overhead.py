@@ -16,11 +16,11 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
 import torch
+from _machine import hardware
 from _quick import parse_args
 from torchrl.envs import TransformedEnv
 
@@ -63,8 +63,7 @@ def main() -> None:
     ours, base = min(times["pruned"]), min(times["bare"])
     paired = statistics.median(p / b for p, b in zip(times["pruned"], times["bare"], strict=True))
     ours_ms, base_ms = 1e3 * ours / args.steps, 1e3 * base / args.steps
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread, "
-          f"{args.clock} time")  # fmt: skip
+    print(f"machine: {hardware()}, {args.clock} time")
     print(f"{args.task}, {args.steps}-step rollouts, best of {args.repeats}, "
           f"record_observations={not args.no_record_observations}")  # fmt: skip
     print(f"bare env.rollout: {base_ms:.3f} ms/step; with SkillPruner: {ours_ms:.3f} ms/step")

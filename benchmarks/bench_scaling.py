@@ -23,12 +23,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from _machine import hardware
 from _quick import parse_args, quick_dir
 from bench_planner import random_skills
 from tensordict import TensorDict
@@ -194,7 +194,7 @@ def plot(
         ax.plot([r["K"] for r in by_k], [r["tdmpc2"] for r in by_k], "m:", label="TdMpc2Planner vs K")
     ax.set(xscale="log", xlabel="d or K", ylabel="s per plan (1 env)", title="planning")
     ax.legend(fontsize=7)
-    fig.suptitle(f"{platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread")
+    fig.suptitle(hardware())
     fig.tight_layout()
     fig.savefig(out, dpi=110)
 
@@ -213,7 +213,7 @@ def main() -> None:
     out = args.out or (quick_dir() if args.quick else Path(__file__).parent) / "scaling.png"
     dims, skills = {d: DIMS[d] for d in args.dims}, tuple(args.skills)
     torch.set_num_threads(1)
-    print(f"{platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread")
+    print(hardware())
     predict, plan = [], []
     if "predict" in args.only:
         print("\n| d | K | sparse us | padded us | buckets us | dense us | auto us (path) | one GEMM us | "

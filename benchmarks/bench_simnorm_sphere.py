@@ -28,9 +28,9 @@ import os
 from pathlib import Path
 
 import torch
+from _machine import machine
 from _quick import parse_args, quick_dir
 from bench_latent_model import REGIMES, collect
-from bench_model_quality import machine
 
 from torchrl_sileo import RotationWorldModel, SimplexSphere
 from torchrl_sileo.agents.tdmpc2 import TdMpc2Agent, make_tdmpc2_modules

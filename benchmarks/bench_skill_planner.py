@@ -79,8 +79,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
 
 import torch  # noqa: E402
+from _machine import machine  # noqa: E402
 from _quick import parse_args, quick_dir  # noqa: E402
-from bench_model_quality import hardware  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from torchrl.envs.utils import RandomPolicy  # noqa: E402
 
@@ -500,11 +500,6 @@ def ms(x: torch.Tensor) -> str:
     if x.numel() == 0:
         return "—"
     return f"{float(x.mean()):.1f} ± {float(x.std()):.1f}" if x.numel() > 1 else f"{float(x.mean()):.1f}"
-
-
-def machine() -> str:
-    load = os.getloadavg()
-    return f"{hardware()}, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1/5/15 min) at the end"
 
 
 def committed_returns(seeds, space: str = "observation") -> dict[int, dict[str, torch.Tensor]]:

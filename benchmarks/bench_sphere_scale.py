@@ -39,8 +39,9 @@ import torch  # noqa: E402
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+from _machine import machine  # noqa: E402
 from _primitive_runs import NUM_PRIMITIVES, collect_primitive_runs  # noqa: E402
-from bench_model_quality import CACHE, Normaliser, Split, library_predictor, machine  # noqa: E402
+from bench_model_quality import CACHE, Normaliser, Split, library_predictor  # noqa: E402
 
 from torchrl_sileo import RotationWorldModel  # noqa: E402
 from torchrl_sileo.world_model import choose_sphere_scale, default_sphere_scales  # noqa: E402

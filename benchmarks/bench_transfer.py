@@ -18,12 +18,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 
 import numpy as np
 import scipy.linalg
 import torch
+from _machine import hardware
 from _quick import parse_args
 from _timing import race
 from scipy.optimize import linear_sum_assignment
@@ -134,9 +134,7 @@ def main() -> None:
     args = parse_args(parser, quick)
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(
-        f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} threads"
-    )
+    print(hardware())
     if "basis" in args.only:
         bench_basis(args.points, args.dim + 1, args.repeats)
     if "match" in args.only:

@@ -24,10 +24,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 from collections.abc import Callable
 
 import torch
+from _machine import hardware
 from _quick import parse_args
 from _timing import race
 from tensordict import TensorDict
@@ -172,9 +172,7 @@ def main() -> None:
     quick = {"repeats": 1, "skills": 8, "calls": 2, "dims": [14, 28, 56], "transitions": 2048}
     args = parse_args(parser, quick)
     torch.set_num_threads(args.threads)
-    print(
-        f"{platform.processor() or platform.machine()}, torch {torch.__version__}, {args.threads} thread(s)"
-    )
+    print(hardware())
     if "predict" in args.only:
         bench_predict(batch=512, num_skills=args.skills, repeats=args.repeats, calls=args.calls)
     if "observe" in args.only:

@@ -375,6 +375,7 @@ def test_latent_model_report_states_the_load_of_its_runs(monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
     module = importlib.import_module("bench_latent_model")
     monkeypatch.setattr(module.os, "getloadavg", lambda: (0.1, 0.1, 0.1))  # the load now: quiet
+    monkeypatch.setattr(module.torch, "get_num_threads", lambda: 1)
     line = module.run_machine([{"load": 2.1}, {"load": 1.8}])
     assert line.endswith(
         "1 torch thread, load average 1.80-2.10 at the end of the runs (busy: other processes ran alongside)"
@@ -385,6 +386,19 @@ def test_latent_model_report_states_the_load_of_its_runs(monkeypatch):
     )
     assert module.run_machine([{}]).endswith("1 torch thread; the load of 1 of the 1 runs was not recorded")
     assert module.run_machine([]).endswith("load average 0.10 at the end (quiet)")  # no runs: the load now
+
+
+def test_reports_name_the_cpu_cores_torch_and_threads(monkeypatch):
+    """Every report's machine line names the CPU as a checkpoint records it, the cores, the torch version and the
+    torch threads of the run, in the singular for one."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    module = importlib.import_module("_machine")
+    cpu = module.machine_description()["cpu"]
+    for threads, word in ((1, "1 torch thread"), (3, "3 torch threads")):
+        monkeypatch.setattr(module.torch, "get_num_threads", lambda n=threads: n)
+        assert module.hardware() == f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, {word}"
+    monkeypatch.setattr(module.os, "getloadavg", lambda: (2.0, 0.0, 0.0))
+    assert module.machine().endswith("load average 2.00 at the end (busy: other processes ran alongside)")
 
 
 def test_latent_model_rows_do_not_depend_on_what_ran_before(monkeypatch, tmp_path):

@@ -108,7 +108,7 @@ eval_at_start: false
 eval_episodes: 3
 eval_video: false
 checkpoint_every: 1000
-resume: false
+resume: true
 run_dir: benchmarks/curves/walker-walk-1M-tdmpc2-seed1-repeat
 device: cpu
 num_threads: 1

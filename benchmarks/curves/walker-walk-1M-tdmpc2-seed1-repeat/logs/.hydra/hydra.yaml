@@ -125,11 +125,11 @@ hydra:
     - logger=csv
     - checkpoint_every=1000
     - run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-seed1-repeat
-    - resume=false
+    - resume=true
   job:
     name: train
     chdir: null
-    override_dirname: agent=tdmpc2,checkpoint_every=1000,eval_at_start=false,eval_episodes=3,eval_every=2000,logger=csv,model=1M,num_threads=1,resume=false,run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-seed1-repeat,seed=1,steps=40000,task=walker-walk
+    override_dirname: agent=tdmpc2,checkpoint_every=1000,eval_at_start=false,eval_episodes=3,eval_every=2000,logger=csv,model=1M,num_threads=1,resume=true,run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-seed1-repeat,seed=1,steps=40000,task=walker-walk
     id: ???
     num: ???
     config_name: train
@@ -148,7 +148,7 @@ hydra:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /tmp/bench10/recipes/../configs
+    - path: /tmp/bench11/recipes/../configs
       schema: file
       provider: main
     - path: ''

@@ -10,4 +10,4 @@
 - logger=csv
 - checkpoint_every=1000
 - run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-seed1-repeat
-- resume=false
+- resume=true

@@ -115,9 +115,9 @@ hydra:
     task:
     - task=walker-walk
     - agent=tdmpc2
-    - agent.dynamics=state_rotation
     - model=1M
     - seed=1
+    - agent.dynamics=state_rotation
     - steps=20000
     - eval_every=2000
     - eval_episodes=3
@@ -126,11 +126,11 @@ hydra:
     - logger=csv
     - checkpoint_every=1000
     - run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed1-repeat
-    - resume=false
+    - resume=true
   job:
     name: train
     chdir: null
-    override_dirname: agent.dynamics=state_rotation,agent=tdmpc2,checkpoint_every=1000,eval_at_start=false,eval_episodes=3,eval_every=2000,logger=csv,model=1M,num_threads=1,resume=false,run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed1-repeat,seed=1,steps=20000,task=walker-walk
+    override_dirname: agent.dynamics=state_rotation,agent=tdmpc2,checkpoint_every=1000,eval_at_start=false,eval_episodes=3,eval_every=2000,logger=csv,model=1M,num_threads=1,resume=true,run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed1-repeat,seed=1,steps=20000,task=walker-walk
     id: ???
     num: ???
     config_name: train
@@ -149,7 +149,7 @@ hydra:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /tmp/bench10/recipes/../configs
+    - path: /tmp/bench11/recipes/../configs
       schema: file
       provider: main
     - path: ''

@@ -1,8 +1,8 @@
 - task=walker-walk
 - agent=tdmpc2
-- agent.dynamics=state_rotation
 - model=1M
 - seed=1
+- agent.dynamics=state_rotation
 - steps=20000
 - eval_every=2000
 - eval_episodes=3
@@ -11,4 +11,4 @@
 - logger=csv
 - checkpoint_every=1000
 - run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-state-rotation-seed1-repeat
-- resume=false
+- resume=true
