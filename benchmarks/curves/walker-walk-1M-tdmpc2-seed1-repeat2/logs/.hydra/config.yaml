@@ -1,0 +1,115 @@
+task:
+  name: walker-walk
+  action_repeat: 2
+  episode_length: 500
+agent:
+  name: tdmpc2
+  horizon: 3
+  num_samples: 512
+  num_elites: 64
+  num_pi_trajs: 24
+  iterations: 6
+  min_std: 0.05
+  max_std: 2.0
+  temperature: 0.5
+  batch_size: 256
+  rho: 0.5
+  consistency_coef: 20.0
+  reward_coef: 0.1
+  value_coef: 0.1
+  entropy_coef: 0.0001
+  lr: 0.0003
+  enc_lr_scale: 0.3
+  grad_clip_norm: 20.0
+  tau: 0.01
+  discount: null
+  discount_denom: 5.0
+  discount_min: 0.95
+  discount_max: 0.995
+  buffer_size: 1000000
+  dynamics: mlp
+  state_rotation:
+    generators: 8
+    hidden: 64
+    terms: 4
+  optimized: true
+  dynamics_space: observation
+  skills:
+    num_primitives: 16
+    min_frequency: 0.01
+    min_distance: 0.1
+    threshold: mean_std
+    deviation: 2.0
+    min_continuation_fraction: 0.1
+    max_continuations: null
+    discount: null
+    min_age: 0
+    retire_unused: true
+    min_expected_occurrences: 5.0
+    composites: true
+    kmedoids_kwargs: {}
+    pretrain_steps: 100000
+    prune_every: 50000
+    prune_buffer_size: 50000
+    max_skills: 512
+    max_length: 8
+    sphere_map: stereographic
+    prune_sphere_map: null
+    sphere_scale: auto
+    resolve_every: 64
+    forgetting: null
+    identity_prior: 2.0
+    min_transitions: null
+    refit: true
+    fit_seed_phase: false
+    holdout_every: 10
+    holdout_world_model: false
+    continuous_envs: 0
+    latent_learner: wahba
+    num_generators: 32
+    sphere_dim: 64
+    sphere_hidden: 512
+    sphere_steps: 200
+    subspace_dim: 16
+    rotation_coef: 1.0
+    rotation_lr: 0.001
+    shape_encoder: true
+    rotation_label_tolerance: 1.0e-05
+    terminal: null
+    reward_tune_steps: 0
+    reward_tune_consistency: 0.1
+model:
+  size: 1M
+  latent_dim: 128
+  enc_dim: 256
+  num_enc_layers: 2
+  mlp_dim: 384
+  num_q: 2
+  simnorm_dim: 8
+  num_bins: 101
+  vmin: -10.0
+  vmax: 10.0
+  dropout: 0.01
+  log_std_min: -10.0
+  log_std_max: 2.0
+logger:
+  backend: csv
+  project: null
+  entity: null
+  group: null
+  log_every: 1000
+seed: 1
+steps: 40000
+seed_steps: null
+num_envs: 1
+buffer_store: episode
+eval_every: 2000
+eval_at_start: false
+eval_episodes: 3
+eval_video: false
+checkpoint_every: 1000
+resume: false
+run_dir: benchmarks/curves/walker-walk-1M-tdmpc2-seed1-repeat2
+device: cpu
+num_threads: 1
+progress: true

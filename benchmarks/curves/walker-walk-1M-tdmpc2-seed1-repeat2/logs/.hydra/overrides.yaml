@@ -1,0 +1,12 @@
+- task=walker-walk
+- agent=tdmpc2
+- model=1M
+- seed=1
+- steps=40000
+- eval_every=2000
+- eval_episodes=3
+- eval_at_start=false
+- num_threads=1
+- logger=csv
+- checkpoint_every=1000
+- run_dir=benchmarks/curves/walker-walk-1M-tdmpc2-seed1-repeat2
