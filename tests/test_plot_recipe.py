@@ -96,6 +96,8 @@ def test_learning_curves_draw_the_mean_over_seeds_and_the_published_points(x, ou
     labels = ax.get_legend_handles_labels()[1]
     assert labels[0] == "ours (2 seeds)"
     assert "updates" in ax.get_xlabel() if x == "updates" else "environment steps" in ax.get_xlabel()
+    # step ticks in thousands: 100k, not 100000
+    assert ax.xaxis.get_major_formatter()(ours_x[-1], 0) == f"{ours_x[-1] // 1000}k"
 
 
 def test_learning_curves_count_distinct_seeds_and_keep_short_runs_readable(tmp_path):

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter
 
 REFERENCE = Path(__file__).resolve().parents[1] / "data" / "tdmpc2_results"
 # x axes: the column of eval.csv / skills.csv. Updates are agent steps: TD-MPC2 (and so SILEO) makes one update
@@ -19,6 +20,19 @@ REFERENCE = Path(__file__).resolve().parents[1] / "data" / "tdmpc2_results"
 X_COLUMNS = {"env_steps": "step", "updates": "agent_step"}
 X_LABELS = {"env_steps": "environment steps", "updates": "updates (agent steps)"}
 log = logging.getLogger(__name__)
+
+
+def step_label(value: float, _position: object = None) -> str:
+    """A tick label of a step axis in thousands (``20k``), so that five-digit steps do not run into each other.
+
+    Examples:
+        >>> [step_label(v) for v in (0, 500, 20_000, 2_500, -4_000)]
+        ['0', '500', '20k', '2.5k', '-4k']
+    """
+    return f"{value / 1000:g}k" if abs(value) >= 1000 else f"{value:g}"
+
+
+STEP_TICKS = FuncFormatter(step_label)
 
 
 def _save(fig: Figure, out: str | Path) -> Figure:

@@ -10,7 +10,16 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from torchrl_sileo._validation import check_integer
-from torchrl_sileo.plotting._common import X_LABELS, _band, _save, _series, _x_column, curve, read_reference
+from torchrl_sileo.plotting._common import (
+    STEP_TICKS,
+    X_LABELS,
+    _band,
+    _save,
+    _series,
+    _x_column,
+    curve,
+    read_reference,
+)
 
 
 def _seeds(pattern: str) -> set[str]:
@@ -101,6 +110,7 @@ def plot_learning_curves(
         ax.axhline(random, color="grey", ls=":", label=f"random actions ({random:.0f})")
     xlabel = X_LABELS[x] if x == "updates" else f"{X_LABELS[x]} (action repeat {action_repeat})"
     ax.set(xlabel=xlabel, ylabel="episode return", title=task, xlim=(-0.02 * limit, 1.05 * limit))
+    ax.xaxis.set_major_formatter(STEP_TICKS)
     drawn = [float(np.max(line.get_ydata())) for line in ax.lines if len(line.get_ydata())]
     top = max([1.0, *drawn, float(high.max())])
     ax.set_ylim(0, 1.1 * top)
@@ -150,6 +160,7 @@ def plot_pruning_curves(runs: dict[str, str], out: str | Path, *, x: str = "upda
         _band(composites_ax, _series(pattern, "skills.csv", x, ["skills/composites"]), label, marker=".")
     for ax, what in ((skills_ax, "skills (primitives + composites)"), (composites_ax, "composite skills")):
         ax.set(xlabel=X_LABELS[x], ylabel=what, title=what)
+        ax.xaxis.set_major_formatter(STEP_TICKS)
         ax.set_ylim(bottom=0)
         ax.legend(loc="upper left", fontsize=8)
         ax.grid(alpha=0.3)

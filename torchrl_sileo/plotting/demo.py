@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from torchrl_sileo.plotting._common import _save
+from torchrl_sileo.plotting._common import STEP_TICKS, _save
 
 
 def plot_demo(
@@ -87,6 +87,7 @@ def plot_demo(
     if random_level is not None:
         ax.axhline(random_level, ls=":", color="grey", label=f"random actions ({random_level:.0f})")
     ax.set(xlabel="environment steps", ylabel="episode return", title="3. Learning: return over training")
+    ax.xaxis.set_major_formatter(STEP_TICKS)
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=7, loc="upper left")
     ax.grid(alpha=0.3)
