@@ -129,8 +129,10 @@ class PlaneRotation(SphereDynamics):
     costs. The MLP is TD-MPC2's dynamics MLP without its last LayerNorm and SimNorm, its output layer scaled by
     0.1 at the start (near the identity, as the generators)."""
 
-    def __init__(self, latent_dim: int, action_dim: int, body: nn.Module, **_sizes: int) -> None:
-        super().__init__(latent_dim, action_dim, simnorm_dim=8)  # the generator sizes do not apply
+    def __init__(
+        self, latent_dim: int, action_dim: int, body: nn.Module, simnorm_dim: int = 8, **_sizes: int
+    ) -> None:
+        super().__init__(latent_dim, action_dim, simnorm_dim)  # the generator sizes do not apply
         self.direction = body
         with torch.no_grad():
             body[-1].weight.mul_(0.1)
@@ -185,9 +187,9 @@ def build(name: str, args, observation_dim: int, action_dim: int, episode_length
                                        dynamics=dynamics, dynamics_options=options))  # fmt: skip
     if name in DIAGNOSTICS:
         extra = {option: getattr(args, option) for option in DIAGNOSTIC_OPTIONS.get(name, ())}
-        # the plane rotation's direction: the body of the MLP built above, without its last LayerNorm and SimNorm
+        # the plane rotation's direction: the MLP built above without its last LayerNorm and SimNorm
         if name == "plane_rotation":
-            extra = {"body": nn.Sequential(*list(modules[0].dynamics.module)[:-2])}
+            extra["body"] = nn.Sequential(*list(modules[0].dynamics.module)[:-2])
         diagnostic = DIAGNOSTICS[name](SIZE["latent_dim"], action_dim, **generators, **extra)
         modules[0] = with_rotation_dynamics(modules[0], diagnostic)
     return TdMpc2Agent(*modules, discount=tdmpc2_discount(episode_length))

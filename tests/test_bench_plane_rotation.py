@@ -22,9 +22,8 @@ class _Planted(nn.Module):
 
     def __init__(self, directions: torch.Tensor) -> None:
         super().__init__()
-        self.out = nn.Linear(
-            1, directions.shape[-1]
-        )  # scaled by PlaneRotation at the start, then overwritten
+        # the output layer that PlaneRotation scales at the start; its output is not used
+        self.out = nn.Linear(1, directions.shape[-1])
         self.directions = directions
 
     def __getitem__(self, index: int) -> nn.Linear:
